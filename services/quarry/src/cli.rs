@@ -1,0 +1,252 @@
+//! Command-line syntax: raw values only; [`crate::run`] validates them into settings.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+/// quarry: train retrieval-localization networks on a million geo-tagged images.
+#[derive(Debug, Parser)]
+#[command(name = "quarry", version, about, long_about = None)]
+pub struct Cli {
+    /// More log output (-v: debug, -vv: trace). RUST_LOG overrides.
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Top-level commands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Render the built-in synthetic world (a RobotCar stand-in) into a store.
+    Synth(SynthArgs),
+    /// Build, inspect and check image stores.
+    #[command(subcommand)]
+    Store(StoreCommand),
+    /// Benchmarks: each prints its figures beside the baseline it ran in the same run.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+/// Size presets.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum PresetArg {
+    /// About 2k images (tests).
+    Tiny,
+    /// About 50k images (the demo).
+    Small,
+    /// 1M+ images (RobotCar scale; use --metadata-only for mining work).
+    Full,
+}
+
+/// Record codecs.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum CodecArg {
+    /// JPEG (lossy, smallest; quality from --quality).
+    Jpeg,
+    /// PNG (lossless).
+    Png,
+    /// Raw HWC RGB u8 compressed with zstd (lossless, fastest to decode).
+    RawZstd,
+}
+
+/// Encoding options shared by every command that writes a store.
+#[derive(Debug, Args)]
+pub struct EncodeArgs {
+    /// Codec of the records.
+    #[arg(long, value_enum, default_value = "jpeg")]
+    pub codec: CodecArg,
+    /// JPEG quality (1-100).
+    #[arg(long, default_value_t = 90, value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub quality: u8,
+    /// zstd level for raw-zstd.
+    #[arg(long, default_value_t = 3)]
+    pub zstd_level: i32,
+    /// Continue an interrupted build of the same output instead of starting over.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// `quarry synth`.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Output store directory (replaced atomically when the build completes).
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// Size preset.
+    #[arg(long, value_enum, default_value = "tiny", conflicts_with = "images")]
+    pub preset: PresetArg,
+    /// Approximate number of images instead of a preset.
+    #[arg(long)]
+    pub images: Option<u64>,
+    /// Seed: the same seed gives the same store, byte for byte.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Positions, headings and conditions only, no pixels (for mining work at scale).
+    #[arg(long)]
+    pub metadata_only: bool,
+    /// Image width (height follows at 3:4).
+    #[arg(long, default_value_t = 240)]
+    pub width: u32,
+    /// Encoding.
+    #[command(flatten)]
+    pub encode: EncodeArgs,
+}
+
+/// `quarry store ...`.
+#[derive(Debug, Subcommand)]
+pub enum StoreCommand {
+    /// Import a dataset into a store.
+    #[command(subcommand)]
+    Import(ImportCommand),
+    /// Counts per sequence, condition and split, extent, spacing, a contact sheet and the
+    /// raw-pixel retrieval baseline (same- vs cross-condition).
+    Inspect(InspectArgs),
+    /// Check every record (header, CRC32C, optionally decode) and list corrupt ones by id.
+    Verify(VerifyArgs),
+}
+
+/// `quarry store inspect`.
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// Store directory.
+    pub store: PathBuf,
+    /// Where to write the contact sheet PNG (default: `<store>-contact.png`).
+    #[arg(long)]
+    pub sheet: Option<PathBuf>,
+    /// Skip the raw-pixel retrieval baseline.
+    #[arg(long)]
+    pub no_baseline: bool,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+/// `quarry store verify`.
+#[derive(Debug, Args)]
+pub struct VerifyArgs {
+    /// Store directory.
+    pub store: PathBuf,
+    /// Also decode every record (slower; catches payloads with a valid CRC that do not decode).
+    #[arg(long)]
+    pub decode: bool,
+}
+
+/// Options every importer shares.
+#[derive(Debug, Args)]
+pub struct ImportCommon {
+    /// Output store directory.
+    #[arg(short, long)]
+    pub out: PathBuf,
+    /// Resize so the longer side has this many pixels (the paper: 240).
+    #[arg(long, default_value_t = 240)]
+    pub longer_side: u32,
+    /// Encoding.
+    #[command(flatten)]
+    pub encode: EncodeArgs,
+}
+
+/// `quarry store import ...`.
+#[derive(Debug, Subcommand)]
+pub enum ImportCommand {
+    /// A CSV `name,easting,northing,yaw,timestamp,sequence,condition` and an image root.
+    Csv {
+        /// The CSV file (header row required; yaw in radians, timestamp in µs).
+        csv: PathBuf,
+        /// Directory the `name` column is relative to.
+        #[arg(long)]
+        images: PathBuf,
+        /// Split of every image (train unless the CSV has a `split` column).
+        #[arg(long, default_value = "train")]
+        split: String,
+        /// Common options.
+        #[command(flatten)]
+        common: ImportCommon,
+    },
+    /// Oxford RobotCar: `<date>/stereo/centre/*.png` (Bayer GBRG), `<date>/stereo.timestamps`, `<date>/gps/ins.csv`.
+    Robotcar {
+        /// Root holding one folder per traversal date.
+        root: PathBuf,
+        /// Traversal folder names to import (default: all under the root).
+        #[arg(long, value_delimiter = ',')]
+        sequences: Vec<String>,
+        /// Reference traversal (its images get split `reference`; default: the paper's 2014-12-02-15-30-08).
+        #[arg(long, default_value = "2014-12-02-15-30-08")]
+        reference: String,
+        /// Query traversals (split `query`; default: the paper's sun, night, snow and roadworks dates).
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "2014-11-18-13-20-12,2014-12-17-18-18-43,2015-02-03-08-45-10,2015-08-14-14-54-57"
+        )]
+        queries: Vec<String>,
+        /// Keep every n-th image only.
+        #[arg(long, default_value_t = 1)]
+        every: usize,
+        /// Common options.
+        #[command(flatten)]
+        common: ImportCommon,
+    },
+    /// Pittsburgh 30k/250k: a NetVLAD `dbStruct` .mat file (or the plain variant) and the image root.
+    Pittsburgh {
+        /// The .mat file.
+        mat: PathBuf,
+        /// Directory holding the database and query images named in the .mat file.
+        #[arg(long)]
+        images: PathBuf,
+        /// Query image directory, if separate from --images.
+        #[arg(long)]
+        queries_root: Option<PathBuf>,
+        /// Keep pitch-2 views (dropped by default, as in the paper).
+        #[arg(long)]
+        keep_pitch2: bool,
+        /// Drop references farther than this from every query (metres; the paper: 100). 0 keeps all.
+        #[arg(long, default_value_t = 100.0)]
+        max_ref_dist: f64,
+        /// Common options.
+        #[command(flatten)]
+        common: ImportCommon,
+    },
+    /// COLD Freiburg: `seq<k>_<condition><n>/std_cam/t<sec>_x<m>_y<m>_a<rad>.jpeg`.
+    Cold {
+        /// Root holding the sequence folders.
+        root: PathBuf,
+        /// Reference sequence folder (the paper: seq3_cloudy1).
+        #[arg(long, default_value = "seq3_cloudy1")]
+        reference: String,
+        /// Query sequence folders (the paper: seq3_cloudy2, seq3_sunny1).
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "seq3_cloudy2,seq3_sunny1"
+        )]
+        queries: Vec<String>,
+        /// Common options.
+        #[command(flatten)]
+        common: ImportCommon,
+    },
+}
+
+/// `quarry bench ...`.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Random-access read and decode throughput of a store, beside memcpy and decode-only limits.
+    Store(BenchStoreArgs),
+}
+
+/// `quarry bench store`.
+#[derive(Debug, Args)]
+pub struct BenchStoreArgs {
+    /// Store directory.
+    pub store: PathBuf,
+    /// Random reads per measurement.
+    #[arg(long, default_value_t = 4000)]
+    pub reads: usize,
+    /// Threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Seed of the random access order.
+    #[arg(long, default_value_t = 7)]
+    pub seed: u64,
+}

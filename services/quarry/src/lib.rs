@@ -1,0 +1,70 @@
+//! The `quarry` command: every user-facing job behind one CLI.
+//!
+//! # Layout
+//! - [`cli`]: argument syntax (clap derive).
+//! - [`synth`]: `quarry synth`.
+//! - [`store_cmd`]: `quarry store inspect|verify|import`.
+//! - [`bench_store`]: `quarry bench store`.
+//! - [`progress`]: progress bars shared by long jobs.
+
+pub mod bench_store;
+pub mod cli;
+pub mod import_cmd;
+pub mod progress;
+pub mod store_cmd;
+pub mod synth;
+
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use cli::{BenchCommand, CodecArg, Command, EncodeArgs, StoreCommand};
+use quarry_store::{Codec, EncodeOptions, Store};
+
+/// Sets up `tracing` output on stderr (RUST_LOG wins over -v).
+pub fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "info",
+        1 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
+/// Runs one parsed command.
+pub fn run(cli: cli::Cli) -> Result<()> {
+    match cli.command {
+        Command::Synth(args) => synth::run(&args),
+        Command::Store(StoreCommand::Inspect(args)) => store_cmd::inspect(&args),
+        Command::Store(StoreCommand::Verify(args)) => store_cmd::verify(&args),
+        Command::Store(StoreCommand::Import(cmd)) => store_cmd::import(cmd),
+        Command::Bench(BenchCommand::Store(args)) => bench_store::run(&args),
+    }
+}
+
+/// Resolves the encoding flags.
+pub fn encode_options(a: &EncodeArgs) -> EncodeOptions {
+    let codec = match a.codec {
+        CodecArg::Jpeg => Codec::Jpeg,
+        CodecArg::Png => Codec::Png,
+        CodecArg::RawZstd => Codec::RawZstd,
+    };
+    EncodeOptions {
+        codec,
+        jpeg_quality: a.quality,
+        zstd_level: a.zstd_level,
+    }
+}
+
+/// Opens a store for reading.
+pub fn open_store(dir: &Path) -> Result<Store> {
+    // SAFETY: quarry never modifies a committed store in place (rebuilds swap in a new
+    // directory), so the maps stay valid unless another tool truncates the files.
+    unsafe { Store::open(dir) }.with_context(|| format!("opening store {}", dir.display()))
+}

@@ -1,0 +1,340 @@
+//! `quarry store inspect|verify|import`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use quarry_eval::{raw_pixel_descriptor, AccuracyTable, EvalSet};
+use quarry_store::{codec, RgbImage, Split, Store};
+
+use crate::cli::{ImportCommand, InspectArgs, VerifyArgs};
+
+/// Most queries per condition in the raw-pixel baseline (a deterministic subsample beyond that).
+const BASELINE_MAX_QUERIES: usize = 1500;
+/// Places (columns) on the contact sheet.
+const SHEET_PLACES: usize = 6;
+
+/// Figures printed by `inspect`, also written as JSON.
+#[derive(Debug, Serialize)]
+pub struct InspectReport {
+    /// Images in the store.
+    pub images: usize,
+    /// Images per split name.
+    pub per_split: BTreeMap<String, usize>,
+    /// Images per condition name.
+    pub per_condition: BTreeMap<String, usize>,
+    /// (name, tags, images, median spacing in metres) per sequence.
+    pub sequences: Vec<(String, String, usize, f64)>,
+    /// [min easting, min northing, max easting, max northing].
+    pub extent: [f64; 4],
+    /// The raw-pixel retrieval table, when the store has references and queries with pixels.
+    pub baseline: Option<AccuracyTable>,
+}
+
+/// Prints what a store holds, writes the contact sheet and runs the raw-pixel baseline.
+pub fn inspect(args: &InspectArgs) -> Result<()> {
+    let store = crate::open_store(&args.store)?;
+    let m = store.manifest();
+    let entries = store.entries();
+    let mut per_split = BTreeMap::new();
+    let mut per_condition = BTreeMap::new();
+    let mut per_seq: Vec<Vec<usize>> = vec![Vec::new(); m.sequences.len()];
+    let mut extent = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
+    for (i, e) in entries.iter().enumerate() {
+        *per_split
+            .entry(
+                Split::from_u8(e.split)
+                    .expect("checked on open")
+                    .name()
+                    .to_string(),
+            )
+            .or_insert(0) += 1;
+        *per_condition
+            .entry(store.condition_name(e.condition).to_string())
+            .or_insert(0) += 1;
+        per_seq[e.sequence as usize].push(i);
+        extent = [
+            extent[0].min(e.easting),
+            extent[1].min(e.northing),
+            extent[2].max(e.easting),
+            extent[3].max(e.northing),
+        ];
+    }
+    let sequences: Vec<(String, String, usize, f64)> = m
+        .sequences
+        .iter()
+        .zip(&per_seq)
+        .map(|(s, ids)| {
+            let mut gaps: Vec<f64> = ids
+                .windows(2)
+                .map(|w| {
+                    let (a, b) = (&entries[w[0]], &entries[w[1]]);
+                    ((a.easting - b.easting).powi(2) + (a.northing - b.northing).powi(2)).sqrt()
+                })
+                .collect();
+            gaps.sort_by(f64::total_cmp);
+            let median = gaps.get(gaps.len() / 2).copied().unwrap_or(0.0);
+            (s.name.clone(), s.conditions.join(","), ids.len(), median)
+        })
+        .collect();
+    println!(
+        "store {} — {} images, codec {}, frame {} {}",
+        args.store.display(),
+        store.len(),
+        m.codec.name(),
+        m.frame.kind,
+        m.frame.zone
+    );
+    println!("  source: {}", m.source);
+    println!(
+        "  extent: easting {:.1}..{:.1}, northing {:.1}..{:.1} m",
+        extent[0], extent[2], extent[1], extent[3]
+    );
+    println!("  per split:     {}", fmt_counts(&per_split));
+    println!("  per condition: {}", fmt_counts(&per_condition));
+    println!(
+        "  {:<32} {:<22} {:>8} {:>10}",
+        "sequence", "tags", "images", "spacing m"
+    );
+    for (name, tags, n, sp) in &sequences {
+        println!("  {name:<32} {tags:<22} {n:>8} {sp:>10.2}");
+    }
+    let mut baseline = None;
+    if !m.metadata_only && !store.is_empty() {
+        let sheet = args
+            .sheet
+            .clone()
+            .unwrap_or_else(|| sibling(&args.store, "-contact.png"));
+        contact_sheet(&store, &sheet)?;
+        println!("  contact sheet: {}", sheet.display());
+        if !args.no_baseline {
+            baseline = raw_pixel_baseline(&store)?;
+            match &baseline {
+                Some(t) => println!(
+                    "\nraw-pixel baseline ({}x{} RGB, exact NN), top-1 within d:\n{t}",
+                    quarry_eval::RAW_GRID.0,
+                    quarry_eval::RAW_GRID.1
+                ),
+                None => println!("  (no reference + query images: raw-pixel baseline skipped)"),
+            }
+        }
+    }
+    if let Some(path) = &args.json {
+        let report = InspectReport {
+            images: store.len(),
+            per_split,
+            per_condition,
+            sequences,
+            extent,
+            baseline,
+        };
+        let text = serde_json::to_string_pretty(&report)?;
+        quarry_store::writer::write_atomic(path, text.as_bytes())?;
+    }
+    Ok(())
+}
+
+fn fmt_counts(m: &BTreeMap<String, usize>) -> String {
+    m.iter()
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn sibling(dir: &Path, suffix: &str) -> PathBuf {
+    let mut name = dir
+        .file_name()
+        .map(|n| n.to_os_string())
+        .unwrap_or_else(|| "store".into());
+    name.push(suffix);
+    dir.with_file_name(name)
+}
+
+fn yaw_close(a: f64, b: f64, max: f64) -> bool {
+    let d = (a - b).rem_euclid(std::f64::consts::TAU);
+    d.min(std::f64::consts::TAU - d) < max
+}
+
+/// One row per condition, one column per place: the same places seen under every condition.
+fn contact_sheet(store: &Store, path: &Path) -> Result<()> {
+    let entries = store.entries();
+    let conds: Vec<u8> = {
+        let mut c: Vec<u8> = entries.iter().map(|e| e.condition).collect();
+        c.sort();
+        c.dedup();
+        c
+    };
+    // Places: evenly spaced along the longest sequence.
+    let seq = (0..store.manifest().sequences.len() as u32)
+        .max_by_key(|&s| entries.iter().filter(|e| e.sequence == s).count())
+        .unwrap_or(0);
+    let along: Vec<&quarry_store::IndexEntry> =
+        entries.iter().filter(|e| e.sequence == seq).collect();
+    let places: Vec<&quarry_store::IndexEntry> = (0..SHEET_PLACES)
+        .map(|k| along[(k * 2 + 1) * along.len() / (2 * SHEET_PLACES)])
+        .collect();
+    let (tw, th) = (120u32, 90u32);
+    let mut sheet = image::RgbImage::new(tw * SHEET_PLACES as u32, th * conds.len() as u32);
+    for (r, &c) in conds.iter().enumerate() {
+        for (k, p) in places.iter().enumerate() {
+            let best = entries
+                .iter()
+                .filter(|e| e.condition == c && yaw_close(e.yaw, p.yaw, 30f64.to_radians()))
+                .min_by(|a, b| {
+                    let da = (a.easting - p.easting).powi(2) + (a.northing - p.northing).powi(2);
+                    let db = (b.easting - p.easting).powi(2) + (b.northing - p.northing).powi(2);
+                    da.total_cmp(&db)
+                });
+            let Some(e) = best else { continue };
+            let Some(img) = store.decode_lenient(e.image_id) else {
+                continue;
+            };
+            let small = codec::resize(&img, tw, th);
+            for (i, px) in small.pixels.chunks_exact(3).enumerate() {
+                let (x, y) = (i as u32 % tw, i as u32 / tw);
+                sheet.put_pixel(
+                    k as u32 * tw + x,
+                    r as u32 * th + y,
+                    image::Rgb([px[0], px[1], px[2]]),
+                );
+            }
+        }
+    }
+    let tmp = path.with_extension("png.tmp");
+    sheet
+        .save_with_format(&tmp, image::ImageFormat::Png)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
+    Ok(())
+}
+
+fn subsample(mut ids: Vec<u64>, max: usize) -> Vec<u64> {
+    if ids.len() > max {
+        let step = ids.len() as f64 / max as f64;
+        ids = (0..max).map(|k| ids[(k as f64 * step) as usize]).collect();
+    }
+    ids
+}
+
+/// Top-1 retrieval with raw pixels: same-condition queries (test split, reference condition) and
+/// cross-condition queries (query split, per condition) against the reference split.
+pub fn raw_pixel_baseline(store: &Store) -> Result<Option<AccuracyTable>> {
+    let entries = store.entries();
+    let refs: Vec<u64> = entries
+        .iter()
+        .filter(|e| e.split == Split::Reference as u8)
+        .map(|e| e.image_id)
+        .collect();
+    if refs.is_empty() {
+        return Ok(None);
+    }
+    let ref_cond = entries[refs[0] as usize].condition;
+    let mut columns: Vec<(String, Vec<u64>)> = Vec::new();
+    let same: Vec<u64> = entries
+        .iter()
+        .filter(|e| e.split == Split::Test as u8 && e.condition == ref_cond)
+        .map(|e| e.image_id)
+        .collect();
+    if !same.is_empty() {
+        columns.push((
+            format!("same:{}", store.condition_name(ref_cond)),
+            subsample(same, BASELINE_MAX_QUERIES),
+        ));
+    }
+    for c in 0..store.manifest().conditions.len() as u8 {
+        let q: Vec<u64> = entries
+            .iter()
+            .filter(|e| e.split == Split::Query as u8 && e.condition == c)
+            .map(|e| e.image_id)
+            .collect();
+        if !q.is_empty() {
+            columns.push((
+                store.condition_name(c).to_string(),
+                subsample(q, BASELINE_MAX_QUERIES),
+            ));
+        }
+    }
+    if columns.is_empty() {
+        return Ok(None);
+    }
+    let describe = |ids: &[u64]| -> Vec<(u64, Vec<f32>)> {
+        ids.par_iter()
+            .filter_map(|&id| {
+                store
+                    .decode_lenient(id)
+                    .map(|img: RgbImage| (id, raw_pixel_descriptor(&img)))
+            })
+            .collect()
+    };
+    let r = describe(&refs);
+    let dim = r
+        .first()
+        .map(|x| x.1.len())
+        .context("no reference image decodes")?;
+    let ref_pos: Vec<[f64; 2]> = r.iter().map(|(id, _)| pos(store, *id)).collect();
+    let ref_desc: Vec<f32> = r.iter().flat_map(|x| x.1.iter().copied()).collect();
+    let (mut qpos, mut qcond, mut qdesc) = (Vec::new(), Vec::new(), Vec::new());
+    for (c, (_, ids)) in columns.iter().enumerate() {
+        for (id, d) in describe(ids) {
+            qpos.push(pos(store, id));
+            qcond.push(c);
+            qdesc.extend(d);
+        }
+    }
+    let set = EvalSet {
+        refs: &ref_pos,
+        queries: &qpos,
+        query_condition: &qcond,
+        conditions: columns.iter().map(|c| c.0.clone()).collect(),
+        thresholds: vec![5.0, 10.0, 15.0],
+    };
+    let top = quarry_eval::top1(&ref_desc, &qdesc, dim);
+    let mut table = set.table();
+    table.rows.push(set.retrieval_row("raw pixels", &top));
+    table.rows.push(set.upper_bound_row());
+    Ok(Some(table))
+}
+
+fn pos(store: &Store, id: u64) -> [f64; 2] {
+    let e = &store.entries()[id as usize];
+    [e.easting, e.northing]
+}
+
+/// Checks every record and lists the corrupt ones; fails when any is corrupt.
+pub fn verify(args: &VerifyArgs) -> Result<()> {
+    let store = crate::open_store(&args.store)?;
+    let pb = crate::progress::bar(store.len() as u64, "verifying");
+    let report = store.verify(args.decode, &|n| pb.set_position(n));
+    pb.finish_and_clear();
+    println!(
+        "{}: checked {} records{}",
+        args.store.display(),
+        report.checked,
+        if args.decode { " (decoded)" } else { "" }
+    );
+    if report.corrupt.is_empty() {
+        println!("  all records intact");
+        return Ok(());
+    }
+    for (id, why) in &report.corrupt {
+        println!("  corrupt: {id}: {why}");
+    }
+    bail!(
+        "{} of {} records are corrupt (ids above); readers skip them, or rebuild the store",
+        report.corrupt.len(),
+        report.checked
+    )
+}
+
+/// Runs an importer.
+pub fn import(cmd: ImportCommand) -> Result<()> {
+    crate::import_cmd::run(cmd)
+}

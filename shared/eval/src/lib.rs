@@ -1,0 +1,259 @@
+//! Retrieval evaluation as in the paper's Table 2: for each query, is its top-1 reference within
+//! d metres? Reported per query condition, with the mean over conditions and the ground-truth
+//! upper bound (is any reference within d at all).
+//!
+//! # Layout
+//! - [`raw_pixel_descriptor`]: the no-learning baseline (downsampled, normalised pixels).
+//! - [`top1`]: exact nearest-neighbour retrieval by inner product of unit descriptors.
+//! - [`AccuracyTable`]: accuracy per condition and threshold, printable as the paper's table.
+
+use rayon::prelude::*;
+use serde::Serialize;
+
+use quarry_store::{codec, RgbImage};
+
+/// Width and height of the raw-pixel descriptor grid (32×24 RGB = 2304-d).
+pub const RAW_GRID: (u32, u32) = (32, 24);
+
+/// A downsampled image as a zero-mean, unit-norm vector: the paper's "raw pixels" baseline.
+pub fn raw_pixel_descriptor(img: &RgbImage) -> Vec<f32> {
+    let small = codec::resize(img, RAW_GRID.0, RAW_GRID.1);
+    let mut v: Vec<f32> = small.pixels.iter().map(|&p| p as f32).collect();
+    normalize(&mut v);
+    v
+}
+
+/// Makes `v` zero-mean and unit-norm (left at zero when constant).
+pub fn normalize(v: &mut [f32]) {
+    let mean = v.iter().sum::<f32>() / v.len().max(1) as f32;
+    v.iter_mut().for_each(|x| *x -= mean);
+    let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        v.iter_mut().for_each(|x| *x /= norm);
+    }
+}
+
+/// For each query (rows of `queries`, `dim` wide), the index of the reference with the largest
+/// inner product (exact search).
+pub fn top1(refs: &[f32], queries: &[f32], dim: usize) -> Vec<usize> {
+    assert!(
+        dim > 0 && refs.len() % dim == 0 && queries.len() % dim == 0,
+        "descriptor sizes do not match dim {dim}"
+    );
+    queries
+        .par_chunks(dim)
+        .map(|q| {
+            let mut best = (f32::NEG_INFINITY, 0usize);
+            for (i, r) in refs.chunks_exact(dim).enumerate() {
+                let s: f32 = q.iter().zip(r).map(|(a, b)| a * b).sum();
+                if s > best.0 {
+                    best = (s, i);
+                }
+            }
+            best.1
+        })
+        .collect()
+}
+
+/// One row of results: accuracy (fraction) per condition and threshold.
+#[derive(Clone, Debug, Serialize)]
+pub struct AccuracyRow {
+    /// What produced the row (e.g. "raw pixels", "trained", "upper bound").
+    pub name: String,
+    /// `acc[c][k]`: fraction of condition `c`'s queries correct within `thresholds[k]`.
+    pub acc: Vec<Vec<f64>>,
+}
+
+/// The paper-style table: rows of methods, column groups of query conditions.
+#[derive(Clone, Debug, Serialize)]
+pub struct AccuracyTable {
+    /// Distance thresholds, metres.
+    pub thresholds: Vec<f64>,
+    /// Condition names of the column groups.
+    pub conditions: Vec<String>,
+    /// Query counts per condition.
+    pub counts: Vec<usize>,
+    /// Result rows.
+    pub rows: Vec<AccuracyRow>,
+}
+
+/// Positions and condition of queries, positions of references.
+pub struct EvalSet<'a> {
+    /// Reference positions (easting, northing).
+    pub refs: &'a [[f64; 2]],
+    /// Query positions.
+    pub queries: &'a [[f64; 2]],
+    /// Condition column of each query (index into the table's conditions).
+    pub query_condition: &'a [usize],
+    /// Condition names.
+    pub conditions: Vec<String>,
+    /// Thresholds, metres.
+    pub thresholds: Vec<f64>,
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+impl EvalSet<'_> {
+    fn row(&self, name: &str, correct: impl Fn(usize, f64) -> bool) -> AccuracyRow {
+        let nc = self.conditions.len();
+        let mut hits = vec![vec![0usize; self.thresholds.len()]; nc];
+        let mut counts = vec![0usize; nc];
+        for (q, &c) in self.query_condition.iter().enumerate() {
+            counts[c] += 1;
+            for (k, &t) in self.thresholds.iter().enumerate() {
+                hits[c][k] += correct(q, t) as usize;
+            }
+        }
+        let acc = hits
+            .iter()
+            .zip(&counts)
+            .map(|(h, &n)| {
+                h.iter()
+                    .map(|&x| if n == 0 { 0.0 } else { x as f64 / n as f64 })
+                    .collect()
+            })
+            .collect();
+        AccuracyRow {
+            name: name.to_string(),
+            acc,
+        }
+    }
+
+    /// The row for a retrieval result (`top1[q]` = reference index retrieved for query q).
+    pub fn retrieval_row(&self, name: &str, top1: &[usize]) -> AccuracyRow {
+        self.row(name, |q, t| dist(self.queries[q], self.refs[top1[q]]) <= t)
+    }
+
+    /// The ground-truth upper bound: some reference lies within the threshold.
+    pub fn upper_bound_row(&self) -> AccuracyRow {
+        let nearest: Vec<f64> = self
+            .queries
+            .par_iter()
+            .map(|&q| {
+                self.refs
+                    .iter()
+                    .map(|&r| dist(q, r))
+                    .fold(f64::INFINITY, f64::min)
+            })
+            .collect();
+        self.row("upper bound", |q, t| nearest[q] <= t)
+    }
+
+    /// An empty table with this set's columns.
+    pub fn table(&self) -> AccuracyTable {
+        let mut counts = vec![0; self.conditions.len()];
+        self.query_condition.iter().for_each(|&c| counts[c] += 1);
+        AccuracyTable {
+            thresholds: self.thresholds.clone(),
+            conditions: self.conditions.clone(),
+            counts,
+            rows: vec![],
+        }
+    }
+}
+
+impl AccuracyTable {
+    /// Mean accuracy over conditions with queries, per threshold.
+    pub fn mean(&self, row: &AccuracyRow) -> Vec<f64> {
+        let used: Vec<usize> = (0..self.conditions.len())
+            .filter(|&c| self.counts[c] > 0)
+            .collect();
+        (0..self.thresholds.len())
+            .map(|k| used.iter().map(|&c| row.acc[c][k]).sum::<f64>() / used.len().max(1) as f64)
+            .collect()
+    }
+}
+
+impl std::fmt::Display for AccuracyTable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let th: Vec<String> = self.thresholds.iter().map(|t| format!("{t}m")).collect();
+        let cols: Vec<usize> = (0..self.conditions.len())
+            .filter(|&c| self.counts[c] > 0)
+            .collect();
+        write!(f, "{:<22}", "% top-1 within")?;
+        for &c in &cols {
+            write!(
+                f,
+                "| {:^w$} ",
+                format!("{} (n={})", self.conditions[c], self.counts[c]),
+                w = 6 * th.len()
+            )?;
+        }
+        writeln!(f, "| {:^w$}", "mean", w = 6 * th.len())?;
+        write!(f, "{:<22}", "")?;
+        for _ in 0..=cols.len() {
+            write!(f, "| ")?;
+            for t in &th {
+                write!(f, "{t:>5} ")?;
+            }
+        }
+        writeln!(f)?;
+        for row in &self.rows {
+            write!(f, "{:<22}", row.name)?;
+            for &c in &cols {
+                write!(f, "| ")?;
+                for k in 0..th.len() {
+                    write!(f, "{:>5.1} ", 100.0 * row.acc[c][k])?;
+                }
+            }
+            write!(f, "| ")?;
+            for m in self.mean(row) {
+                write!(f, "{:>5.1} ", 100.0 * m)?;
+            }
+            writeln!(f)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn top1_finds_the_best_inner_product() {
+        let refs = [1.0, 0.0, 0.0, 1.0, -1.0, 0.0];
+        let queries = [0.1, 0.9, -0.9, 0.1];
+        assert_eq!(top1(&refs, &queries, 2), vec![1, 2]);
+    }
+
+    #[test]
+    fn accuracy_counts_per_condition_and_threshold() {
+        let refs = [[0.0, 0.0], [100.0, 0.0]];
+        let queries = [[3.0, 0.0], [12.0, 0.0], [96.0, 0.0]];
+        let set = EvalSet {
+            refs: &refs,
+            queries: &queries,
+            query_condition: &[0, 0, 1],
+            conditions: vec!["a".into(), "b".into()],
+            thresholds: vec![5.0, 15.0],
+        };
+        let row = set.retrieval_row("x", &[0, 0, 0]);
+        assert_eq!(row.acc, vec![vec![0.5, 1.0], vec![0.0, 0.0]]);
+        let ub = set.upper_bound_row();
+        assert_eq!(ub.acc, vec![vec![0.5, 1.0], vec![1.0, 1.0]]);
+        let mut table = set.table();
+        table.rows.push(row);
+        assert_eq!(table.mean(&table.rows[0]), vec![0.25, 0.5]);
+        assert!(table.to_string().contains("a (n=2)"));
+    }
+
+    #[test]
+    fn raw_descriptor_is_unit_and_exposure_invariant() {
+        let mut img = RgbImage::new(64, 48);
+        for (i, p) in img.pixels.iter_mut().enumerate() {
+            *p = (i % 200) as u8;
+        }
+        let mut brighter = img.clone();
+        brighter
+            .pixels
+            .iter_mut()
+            .for_each(|p| *p = p.saturating_add(20));
+        let (a, b) = (raw_pixel_descriptor(&img), raw_pixel_descriptor(&brighter));
+        let dot: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+        assert!((a.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);
+        assert!(dot > 0.99, "{dot}");
+    }
+}
