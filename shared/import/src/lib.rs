@@ -1,1 +1,19 @@
-//! quarry-import
+//! Importers of real datasets into quarry stores: a generic CSV, Oxford RobotCar, Pittsburgh
+//! (NetVLAD `.mat` files) and COLD Freiburg. Each reads its dataset's own layout, reports what it
+//! read, kept and skipped (and why), and writes through the same resumable store builder.
+//!
+//! # Layout
+//! - [`pipeline`]: the shared part: load, resize, encode in parallel, append in order, report.
+//! - [`csv_import`], [`robotcar`], [`pittsburgh`], [`cold`]: one module per dataset layout.
+//! - [`mat`]: a reader for MATLAB v5 `.mat` files (plain and compressed), enough for `dbStruct`.
+//! - [`bayer`]: GBRG demosaicing of RobotCar's raw stereo images.
+
+pub mod bayer;
+pub mod cold;
+pub mod csv_import;
+pub mod mat;
+pub mod pipeline;
+pub mod pittsburgh;
+pub mod robotcar;
+
+pub use pipeline::{ImportError, ImportItem, ImportOptions, ImportReport};
