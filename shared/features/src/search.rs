@@ -1,0 +1,355 @@
+//! Exact k-nearest / k-farthest search of a batch of queries against cached rows.
+//!
+//! Rows are processed in fixed blocks of [`BLOCK`]: each block is converted from f16 to f32
+//! once and multiplied against all queries with one single-threaded GEMM; squared distances
+//! `|q|² + |r|² − 2 q·r` then feed one bounded heap per query. Threads take disjoint ranges of
+//! blocks and their heaps are merged. Because blocks and GEMM shapes do not depend on the thread
+//! count, and ties are broken by row index, the result is the same for any number of threads.
+
+use std::cmp::Ordering;
+use std::collections::BinaryHeap;
+
+use half::slice::HalfFloatSliceExt;
+use rayon::prelude::*;
+
+use crate::store::FeatureCache;
+
+/// Rows per block.
+pub const BLOCK: usize = 4096;
+
+/// Which end of the distance ranking to return.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SearchOrder {
+    /// The k smallest distances.
+    Nearest,
+    /// The k largest distances.
+    Farthest,
+}
+
+/// One search result: a row and its squared Euclidean distance to the query.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Neighbour {
+    /// Row index in the cache.
+    pub row: u32,
+    /// Squared Euclidean distance.
+    pub dist: f32,
+}
+
+/// Heap entry ordered so that the heap's top is the entry to evict first.
+#[derive(Clone, Copy, Debug)]
+struct Entry {
+    key: f32, // dist for Nearest, -dist for Farthest: the heap keeps the k smallest keys
+    row: u32,
+}
+
+impl PartialEq for Entry {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp(o) == Ordering::Equal
+    }
+}
+impl Eq for Entry {}
+impl PartialOrd for Entry {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Entry {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.key.total_cmp(&o.key).then(self.row.cmp(&o.row))
+    }
+}
+
+struct TopK {
+    k: usize,
+    heap: BinaryHeap<Entry>,
+}
+
+impl TopK {
+    fn new(k: usize) -> Self {
+        Self {
+            k,
+            heap: BinaryHeap::with_capacity(k + 1),
+        }
+    }
+
+    #[inline]
+    fn would_take(&self, key: f32, row: u32) -> bool {
+        self.heap.len() < self.k
+            || Entry { key, row } < *self.heap.peek().expect("non-empty when full")
+    }
+
+    #[inline]
+    fn push(&mut self, key: f32, row: u32) {
+        if self.heap.len() < self.k {
+            self.heap.push(Entry { key, row });
+        } else if let Some(mut top) = self.heap.peek_mut() {
+            *top = Entry { key, row };
+        }
+    }
+
+    fn merge(&mut self, other: TopK) {
+        for e in other.heap {
+            if self.would_take(e.key, e.row) {
+                self.push(e.key, e.row);
+            }
+        }
+    }
+}
+
+/// The rows a search covers.
+#[derive(Clone, Copy, Debug)]
+pub enum Rows<'a> {
+    /// Every computed row.
+    All,
+    /// Only these rows (computed ones among them).
+    Subset(&'a [u32]),
+}
+
+/// `dst (m×n, row-major) = lhs (m×k, row-major) · rhsᵀ` where `rhs` is n×k row-major; one thread.
+pub fn gemm_nt(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32], dst: &mut [f32]) {
+    assert!(
+        lhs.len() >= m * k && rhs.len() >= n * k && dst.len() >= m * n,
+        "gemm_nt: buffers too small for {m}x{n}x{k}"
+    );
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: the asserts above bound every index gemm touches: dst (i, j) at i*n + j, lhs (i, l)
+    // at i*k + l, rhsᵀ (l, j) at j*k + l; read_dst = false so dst may hold anything.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            k as isize,
+            rhs.as_ptr(),
+            k as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// For each query (rows of `queries`, `cache.dim()` wide), the k nearest or farthest rows in
+/// `rows` that hold a computed feature and that `accept(query, row)` allows, sorted best first.
+/// `accept` runs only for candidates that would enter the top k, so it may be moderately costly.
+pub fn search(
+    cache: &FeatureCache,
+    queries: &[f32],
+    k: usize,
+    order: SearchOrder,
+    rows: Rows<'_>,
+    accept: &(dyn Fn(usize, u32) -> bool + Sync),
+) -> Vec<Vec<Neighbour>> {
+    let d = cache.dim();
+    assert_eq!(
+        queries.len() % d,
+        0,
+        "query buffer is not a multiple of the dimension {d}"
+    );
+    let q = queries.len() / d;
+    if q == 0 || k == 0 {
+        return vec![Vec::new(); q];
+    }
+    let qnorm: Vec<f32> = queries
+        .chunks_exact(d)
+        .map(|v| v.iter().map(|x| x * x).sum())
+        .collect();
+    let n_rows = match rows {
+        Rows::All => cache.len(),
+        Rows::Subset(s) => s.len(),
+    };
+    let n_blocks = n_rows.div_ceil(BLOCK);
+    let threads = rayon::current_num_threads().clamp(1, n_blocks.max(1));
+    let per = n_blocks.div_ceil(threads).max(1);
+    let sign = if order == SearchOrder::Nearest {
+        1.0
+    } else {
+        -1.0
+    };
+    let versions = cache.versions();
+    let norms = cache.norms();
+    let all = cache.rows();
+    let heaps = (0..threads)
+        .into_par_iter()
+        .map(|t| {
+            let mut heaps: Vec<TopK> = (0..q).map(|_| TopK::new(k)).collect();
+            let mut block = vec![0f32; BLOCK * d];
+            let mut scores = vec![0f32; q * BLOCK];
+            let mut ids = vec![0u32; BLOCK];
+            for b in (t * per)..((t + 1) * per).min(n_blocks) {
+                let lo = b * BLOCK;
+                let hi = (lo + BLOCK).min(n_rows);
+                let nb = hi - lo;
+                match rows {
+                    Rows::All => {
+                        all[lo * d..hi * d].convert_to_f32_slice(&mut block[..nb * d]);
+                        ids[..nb]
+                            .iter_mut()
+                            .enumerate()
+                            .for_each(|(j, id)| *id = (lo + j) as u32);
+                    }
+                    Rows::Subset(s) => {
+                        for (j, &r) in s[lo..hi].iter().enumerate() {
+                            ids[j] = r;
+                            let r = r as usize;
+                            all[r * d..(r + 1) * d]
+                                .convert_to_f32_slice(&mut block[j * d..(j + 1) * d]);
+                        }
+                    }
+                }
+                gemm_nt(q, nb, d, queries, &block[..nb * d], &mut scores[..q * nb]);
+                for (i, heap) in heaps.iter_mut().enumerate() {
+                    let srow = &scores[i * nb..(i + 1) * nb];
+                    for (j, &s) in srow.iter().enumerate() {
+                        let r = ids[j];
+                        let dist = qnorm[i] + norms[r as usize] - 2.0 * s;
+                        let key = sign * dist;
+                        if heap.would_take(key, r)
+                            && versions[r as usize] != crate::store::NEVER
+                            && accept(i, r)
+                        {
+                            heap.push(key, r);
+                        }
+                    }
+                }
+            }
+            heaps
+        })
+        .reduce_with(|mut a, b| {
+            for (x, y) in a.iter_mut().zip(b) {
+                x.merge(y);
+            }
+            a
+        })
+        .expect("at least one thread");
+    heaps
+        .into_iter()
+        .map(|h| {
+            let mut v: Vec<Entry> = h.heap.into_vec();
+            v.sort();
+            v.into_iter()
+                .map(|e| Neighbour {
+                    row: e.row,
+                    dist: sign * e.key,
+                })
+                .collect()
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use rand::{Rng, SeedableRng};
+
+    fn random_cache(n: usize, d: usize, seed: u64, missing_every: usize) -> FeatureCache {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut c = FeatureCache::new(n, d).unwrap();
+        for i in 0..n {
+            if missing_every > 0 && i % missing_every == 0 {
+                continue;
+            }
+            let v: Vec<f32> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
+            c.set_row(i, &v, i as i64).unwrap();
+        }
+        c
+    }
+
+    /// Brute force on the same f16-rounded rows, with the same (distance, row) order.
+    fn brute(
+        c: &FeatureCache,
+        q: &[f32],
+        k: usize,
+        order: SearchOrder,
+        accept: impl Fn(u32) -> bool,
+    ) -> Vec<u32> {
+        let mut all: Vec<(f64, u32)> = (0..c.len())
+            .filter(|&r| c.has(r) && accept(r as u32))
+            .map(|r| {
+                let row = c.row_f32(r);
+                let d: f64 = row
+                    .iter()
+                    .zip(q)
+                    .map(|(a, b)| ((a - b) as f64).powi(2))
+                    .sum();
+                (if order == SearchOrder::Nearest { d } else { -d }, r as u32)
+            })
+            .collect();
+        all.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        all.into_iter().take(k).map(|x| x.1).collect()
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        #[test]
+        fn matches_brute_force(n in 1usize..9000, d in 1usize..40, k in 1usize..20, seed in 0u64..1000, far in any::<bool>()) {
+            let c = random_cache(n, d, seed, 7);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 1);
+            let queries: Vec<f32> = (0..3 * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+            let order = if far { SearchOrder::Farthest } else { SearchOrder::Nearest };
+            let got = search(&c, &queries, k, order, Rows::All, &|_, r| r % 5 != 1);
+            for (qi, res) in got.iter().enumerate() {
+                let want = brute(&c, &queries[qi * d..(qi + 1) * d], k, order, |r| r % 5 != 1);
+                let got_rows: Vec<u32> = res.iter().map(|x| x.row).collect();
+                // f32 GEMM and the f64 reference may order near-ties differently: compare distances.
+                prop_assert_eq!(got_rows.len(), want.len());
+                for (g, w) in got_rows.iter().zip(&want) {
+                    let dg: f32 = c.row_f32(*g as usize).iter().zip(&queries[qi*d..]).map(|(a, b)| (a - b) * (a - b)).sum();
+                    let dw: f32 = c.row_f32(*w as usize).iter().zip(&queries[qi*d..]).map(|(a, b)| (a - b) * (a - b)).sum();
+                    prop_assert!((dg - dw).abs() <= 1e-3 * (1.0 + dw.abs()), "query {} got {} ({}) want {} ({})", qi, g, dg, w, dw);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn subset_search_and_thread_independence() {
+        let c = random_cache(10_000, 16, 3, 0);
+        let q: Vec<f32> = (0..32).map(|i| (i as f32 * 0.37).sin()).collect();
+        let subset: Vec<u32> = (0..10_000).step_by(3).collect();
+        let one = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let two = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let a = one.install(|| {
+            search(
+                &c,
+                &q,
+                10,
+                SearchOrder::Farthest,
+                Rows::Subset(&subset),
+                &|_, _| true,
+            )
+        });
+        let b = two.install(|| {
+            search(
+                &c,
+                &q,
+                10,
+                SearchOrder::Farthest,
+                Rows::Subset(&subset),
+                &|_, _| true,
+            )
+        });
+        assert_eq!(a, b);
+        assert!(a[0].iter().all(|x| x.row % 3 == 0));
+        assert!(a[0].windows(2).all(|w| w[0].dist >= w[1].dist));
+    }
+}
