@@ -1,1 +1,461 @@
-//! quarry-geo
+//! Geometry of mining: a kd-tree (`kiddo`) over the train images' positions, positives by
+//! radius and heading, negatives by rejection sampling, and the paper's epoch of anchors.
+//!
+//! # Layout
+//! - [`GeoConfig`]: radii r1/r2, the yaw limit and whether yaw differences wrap around.
+//! - [`GeoIndex`]: positions and headings of the train split, the tree, positives and negatives.
+//! - [`epoch_anchors`]: one anchor per metre of the reference traversal (or every train image).
+//!
+//! Negatives never scan the N images: a random train image is drawn and rejected if it lies
+//! within r2 of the anchor (or, with pairwise negatives, of any negative already chosen). The
+//! draw count is bounded, so an impossible request is an error, never an endless loop.
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use quarry_store::{Split, Store};
+
+/// Radii and heading limit of positives and negatives.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GeoConfig {
+    /// Positives lie within this distance of the anchor, metres (paper: 10; COLD: 1).
+    pub r1: f64,
+    /// Negatives lie beyond this distance, metres (paper: 25; COLD: 4).
+    pub r2: f64,
+    /// Positives differ in heading by less than this, radians (paper: 30°).
+    pub max_yaw: f64,
+    /// Take the heading difference with wrap-around (off only in the reference-code compatibility mode).
+    pub wrap_yaw: bool,
+}
+
+impl Default for GeoConfig {
+    fn default() -> Self {
+        Self {
+            r1: 10.0,
+            r2: 25.0,
+            max_yaw: 30f64.to_radians(),
+            wrap_yaw: true,
+        }
+    }
+}
+
+impl GeoConfig {
+    /// The paper's radii for COLD Freiburg (indoor, metres are small).
+    pub fn cold() -> Self {
+        Self {
+            r1: 1.0,
+            r2: 4.0,
+            ..Self::default()
+        }
+    }
+
+    /// Checks the radii make sense (r1 < r2, both positive and finite).
+    pub fn validate(&self) -> Result<(), GeoError> {
+        if !(self.r1 > 0.0 && self.r2.is_finite() && self.r1 < self.r2 && self.max_yaw > 0.0) {
+            return Err(GeoError::BadConfig(format!(
+                "need 0 < r1 < r2 and max_yaw > 0, got r1 = {}, r2 = {}, max_yaw = {}°",
+                self.r1,
+                self.r2,
+                self.max_yaw.to_degrees()
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Absolute heading difference in radians; with `wrap`, the shorter way round (in [0, π]).
+pub fn yaw_diff(a: f64, b: f64, wrap: bool) -> f64 {
+    let d = (a - b).abs();
+    if wrap {
+        let d = d.rem_euclid(std::f64::consts::TAU);
+        d.min(std::f64::consts::TAU - d)
+    } else {
+        d
+    }
+}
+
+/// Why a geometric query failed.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum GeoError {
+    /// No valid negative could be found within the draw budget.
+    #[error(
+        "no valid negative for anchor {anchor}: found {have} of {want} after {draws} random draws among {n} train images \
+         (each must lie beyond r2 = {r2} m of the anchor{pn}); the world is too small or too dense for these settings: \
+         lower the negative count or r2{hint}"
+    )]
+    NoNegative {
+        /// Anchor (train index).
+        anchor: u32,
+        /// Negatives found.
+        have: usize,
+        /// Negatives wanted.
+        want: usize,
+        /// Draws made.
+        draws: usize,
+        /// Train images.
+        n: usize,
+        /// r2, metres.
+        r2: f64,
+        /// " and of every other chosen negative" with PN.
+        pn: &'static str,
+        /// ", or disable pairwise negatives" with PN.
+        hint: &'static str,
+    },
+    /// Settings are inconsistent.
+    #[error("bad geometry settings: {0}")]
+    BadConfig(String),
+    /// The train split is empty.
+    #[error("the store has no {0} images to mine from")]
+    Empty(&'static str),
+}
+
+/// Positions and headings of the mining set (the train split) with a kd-tree over them.
+pub struct GeoIndex {
+    pos: Vec<[f64; 2]>,
+    yaw: Vec<f64>,
+    ids: Vec<u64>,
+    tree: ImmutableKdTree<f64, 2>,
+}
+
+/// Draws per wanted negative before giving up (a valid one is found in a few draws in any real world).
+const DRAWS_PER_NEGATIVE: usize = 2000;
+
+impl GeoIndex {
+    /// Builds the index over points (store id, easting/northing, yaw).
+    pub fn new(ids: Vec<u64>, pos: Vec<[f64; 2]>, yaw: Vec<f64>) -> Result<Self, GeoError> {
+        if pos.is_empty() {
+            return Err(GeoError::Empty("train"));
+        }
+        assert!(
+            ids.len() == pos.len() && yaw.len() == pos.len(),
+            "ids, positions and yaws differ in length"
+        );
+        let tree = ImmutableKdTree::new_from_slice(&pos);
+        Ok(Self {
+            pos,
+            yaw,
+            ids,
+            tree,
+        })
+    }
+
+    /// The index over a store's images of `split`.
+    pub fn from_store(store: &Store, split: Split) -> Result<Self, GeoError> {
+        let sel: Vec<&quarry_store::IndexEntry> = store
+            .entries()
+            .iter()
+            .filter(|e| e.split == split as u8)
+            .collect();
+        if sel.is_empty() {
+            return Err(GeoError::Empty(split.name()));
+        }
+        Self::new(
+            sel.iter().map(|e| e.image_id).collect(),
+            sel.iter().map(|e| [e.easting, e.northing]).collect(),
+            sel.iter().map(|e| e.yaw).collect(),
+        )
+    }
+
+    /// Number of indexed images.
+    pub fn len(&self) -> usize {
+        self.pos.len()
+    }
+
+    /// True when empty (never: construction refuses it).
+    pub fn is_empty(&self) -> bool {
+        self.pos.is_empty()
+    }
+
+    /// Position of index `i`.
+    pub fn pos(&self, i: u32) -> [f64; 2] {
+        self.pos[i as usize]
+    }
+
+    /// Heading of index `i`.
+    pub fn yaw(&self, i: u32) -> f64 {
+        self.yaw[i as usize]
+    }
+
+    /// Store image id of index `i`.
+    pub fn image_id(&self, i: u32) -> u64 {
+        self.ids[i as usize]
+    }
+
+    /// Squared distance between two indexed images.
+    #[inline]
+    pub fn dist2(&self, a: u32, b: u32) -> f64 {
+        let (p, q) = (self.pos[a as usize], self.pos[b as usize]);
+        (p[0] - q[0]) * (p[0] - q[0]) + (p[1] - q[1]) * (p[1] - q[1])
+    }
+
+    /// Indices within `r` of `p` (inclusive), sorted.
+    pub fn within(&self, p: [f64; 2], r: f64) -> Vec<u32> {
+        let mut v: Vec<u32> = self
+            .tree
+            .within_unsorted::<SquaredEuclidean>(&p, r * r)
+            .into_iter()
+            .map(|n| n.item as u32)
+            .collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// Positives of anchor `a`: within r1 and |Δyaw| < max_yaw, the anchor itself excluded; sorted.
+    pub fn positives(&self, a: u32, cfg: &GeoConfig) -> Vec<u32> {
+        let ya = self.yaw[a as usize];
+        let mut v: Vec<u32> = self
+            .tree
+            .within_unsorted::<SquaredEuclidean>(&self.pos[a as usize], cfg.r1 * cfg.r1)
+            .into_iter()
+            .map(|n| n.item as u32)
+            .filter(|&i| i != a && yaw_diff(self.yaw[i as usize], ya, cfg.wrap_yaw) < cfg.max_yaw)
+            .collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// True when `c` may join `chosen` as a negative of `anchor`: beyond r2 of the anchor, not
+    /// already chosen, and with `pn` beyond r2 of every chosen negative.
+    #[inline]
+    pub fn valid_negative(&self, anchor: u32, c: u32, chosen: &[u32], pn: bool, r2: f64) -> bool {
+        let r2sq = r2 * r2;
+        self.dist2(anchor, c) > r2sq
+            && !chosen.contains(&c)
+            && (!pn || chosen.iter().all(|&o| self.dist2(o, c) > r2sq))
+    }
+
+    /// Adds `count` random negatives of `anchor` to `chosen` by rejection sampling (PN rule
+    /// applied against everything already in `chosen` when `pn`).
+    pub fn random_negatives(
+        &self,
+        anchor: u32,
+        chosen: &mut Vec<u32>,
+        count: usize,
+        pn: bool,
+        r2: f64,
+        rng: &mut impl Rng,
+    ) -> Result<(), GeoError> {
+        let want = chosen.len() + count;
+        let budget = DRAWS_PER_NEGATIVE * count.max(1);
+        let mut draws = 0;
+        while chosen.len() < want {
+            if draws == budget {
+                return Err(GeoError::NoNegative {
+                    anchor,
+                    have: chosen.len(),
+                    want,
+                    draws,
+                    n: self.len(),
+                    r2,
+                    pn: if pn {
+                        " and of every other chosen negative"
+                    } else {
+                        ""
+                    },
+                    hint: if pn {
+                        ", or disable pairwise negatives"
+                    } else {
+                        ""
+                    },
+                });
+            }
+            draws += 1;
+            let c = rng.random_range(0..self.len() as u32);
+            if self.valid_negative(anchor, c, chosen, pn, r2) {
+                chosen.push(c);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// How an epoch's anchors are chosen.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EpochMode {
+    /// The paper's: one anchor per metre of the reference traversal, a random train image within
+    /// 1 m of that point (any traversal).
+    ReferenceMetre,
+    /// Every train image once.
+    AllTrain,
+}
+
+/// Points along a track every `step` metres, not bridging gaps longer than `max_gap`.
+pub fn resample_track(track: &[[f64; 2]], step: f64, max_gap: f64) -> Vec<[f64; 2]> {
+    let mut out = Vec::new();
+    let mut carry = 0.0;
+    for w in track.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        let len = ((b[0] - a[0]).powi(2) + (b[1] - a[1]).powi(2)).sqrt();
+        if len > max_gap {
+            carry = 0.0;
+            continue;
+        }
+        let mut s = carry;
+        while s < len {
+            let t = s / len;
+            out.push([a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t]);
+            s += step;
+        }
+        carry = s - len;
+    }
+    out
+}
+
+/// The anchors (train indices) of `epoch`, shuffled deterministically from `(seed, epoch)`.
+/// `reference_track` is the reference traversal's train-split positions in time order.
+pub fn epoch_anchors(
+    index: &GeoIndex,
+    reference_track: &[[f64; 2]],
+    mode: EpochMode,
+    seed: u64,
+    epoch: u64,
+) -> Vec<u32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut anchors: Vec<u32> = match mode {
+        EpochMode::AllTrain => (0..index.len() as u32).collect(),
+        EpochMode::ReferenceMetre => resample_track(reference_track, 1.0, 20.0)
+            .into_iter()
+            .filter_map(|p| {
+                let near = index.within(p, 1.0);
+                (!near.is_empty()).then(|| near[rng.random_range(0..near.len())])
+            })
+            .collect(),
+    };
+    anchors.shuffle(&mut rng);
+    anchors
+}
+
+/// The reference track of a store: train-split positions of the sequence tagged `reference` in
+/// the manifest (or, failing that, of the train sequence with most images), in time order.
+pub fn reference_track(store: &Store) -> Vec<[f64; 2]> {
+    let m = store.manifest();
+    let entries = store.entries();
+    let tagged = m
+        .sequences
+        .iter()
+        .position(|s| s.conditions.iter().any(|c| c == "reference"));
+    let seq = tagged.map(|s| s as u32).unwrap_or_else(|| {
+        let mut counts = vec![0usize; m.sequences.len()];
+        entries
+            .iter()
+            .filter(|e| e.split == Split::Train as u8)
+            .for_each(|e| counts[e.sequence as usize] += 1);
+        (0..counts.len()).max_by_key(|&i| counts[i]).unwrap_or(0) as u32
+    });
+    let mut pts: Vec<(i64, [f64; 2])> = entries
+        .iter()
+        .filter(|e| e.sequence == seq && e.split == Split::Train as u8)
+        .map(|e| (e.timestamp_us, [e.easting, e.northing]))
+        .collect();
+    pts.sort_by_key(|p| p.0);
+    pts.into_iter().map(|p| p.1).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn grid(n: usize, spacing: f64) -> GeoIndex {
+        let pos: Vec<[f64; 2]> = (0..n)
+            .map(|i| [(i % 50) as f64 * spacing, (i / 50) as f64 * spacing])
+            .collect();
+        let yaw = (0..n).map(|i| (i as f64 * 0.7) % 6.0 - 3.0).collect();
+        GeoIndex::new((0..n as u64).collect(), pos, yaw).unwrap()
+    }
+
+    #[test]
+    fn yaw_difference_wraps_around() {
+        let (a, b) = (179f64.to_radians(), (-179f64).to_radians());
+        assert!((yaw_diff(a, b, true).to_degrees() - 2.0).abs() < 1e-9);
+        assert!((yaw_diff(a, b, false).to_degrees() - 358.0).abs() < 1e-9);
+    }
+
+    proptest! {
+        #[test]
+        fn positives_match_brute_force(n in 2usize..600, spacing in 0.5f64..6.0, a in 0usize..600) {
+            let g = grid(n, spacing);
+            let a = (a % n) as u32;
+            let cfg = GeoConfig::default();
+            let got = g.positives(a, &cfg);
+            let want: Vec<u32> = (0..n as u32)
+                .filter(|&i| i != a && g.dist2(a, i) <= cfg.r1 * cfg.r1 && yaw_diff(g.yaw(i), g.yaw(a), true) < cfg.max_yaw)
+                .collect();
+            prop_assert_eq!(got, want);
+        }
+
+        #[test]
+        fn random_negatives_obey_radii(n in 50usize..2000, seed in 0u64..500, pn in any::<bool>()) {
+            let g = grid(n, 4.0);
+            let cfg = GeoConfig::default();
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let a = (seed as usize % n) as u32;
+            let mut chosen = Vec::new();
+            match g.random_negatives(a, &mut chosen, 6, pn, cfg.r2, &mut rng) {
+                Ok(()) => {
+                    prop_assert_eq!(chosen.len(), 6);
+                    for (i, &c) in chosen.iter().enumerate() {
+                        prop_assert!(g.dist2(a, c) > cfg.r2 * cfg.r2);
+                        prop_assert!(!chosen[..i].contains(&c));
+                        if pn {
+                            for &o in &chosen[..i] {
+                                prop_assert!(g.dist2(o, c) > cfg.r2 * cfg.r2);
+                            }
+                        }
+                    }
+                }
+                Err(GeoError::NoNegative { .. }) => {
+                    // Only acceptable when the grid is genuinely too small: its extent is below
+                    // what 6 mutually distant negatives need.
+                    prop_assert!(n <= 400, "gave up on a {} image grid", n);
+                }
+                Err(e) => prop_assert!(false, "{}", e),
+            }
+        }
+    }
+
+    #[test]
+    fn impossible_negatives_are_an_error_not_a_hang() {
+        let g = grid(30, 0.5); // all within 25 m of each other
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let err = g
+            .random_negatives(0, &mut Vec::new(), 3, true, 25.0, &mut rng)
+            .unwrap_err();
+        assert!(err.to_string().contains("too small or too dense"), "{err}");
+        assert!(GeoConfig {
+            r1: 30.0,
+            ..GeoConfig::default()
+        }
+        .validate()
+        .is_err());
+    }
+
+    #[test]
+    fn epoch_has_one_anchor_per_metre_and_is_deterministic() {
+        let pos: Vec<[f64; 2]> = (0..400).map(|i| [i as f64 * 0.5, 0.0]).collect();
+        let g = GeoIndex::new((0..400).collect(), pos.clone(), vec![0.0; 400]).unwrap();
+        let track: Vec<[f64; 2]> = (0..100).map(|i| [i as f64 * 2.0, 0.0]).collect();
+        let a = epoch_anchors(&g, &track, EpochMode::ReferenceMetre, 5, 0);
+        assert_eq!(a.len(), 198);
+        assert_eq!(
+            a,
+            epoch_anchors(&g, &track, EpochMode::ReferenceMetre, 5, 0)
+        );
+        assert_ne!(
+            a,
+            epoch_anchors(&g, &track, EpochMode::ReferenceMetre, 5, 1)
+        );
+        for &i in &a {
+            assert!(g.pos(i)[0] <= 198.0 + 1.0);
+        }
+        assert_eq!(
+            epoch_anchors(&g, &track, EpochMode::AllTrain, 5, 0).len(),
+            400
+        );
+        // Gaps longer than 20 m are not bridged.
+        let gap = [[0.0, 0.0], [10.0, 0.0], [150.0, 0.0], [160.0, 0.0]];
+        assert_eq!(resample_track(&gap, 1.0, 20.0).len(), 20);
+    }
+}

@@ -1,1 +1,497 @@
-//! quarry-mining
+//! Tuple mining, the paper's Algorithms 1 and 2: hard positives (HP) and pairwise negatives (PN)
+//! against a feature cache, random positives and negatives by rejection sampling, and the
+//! quadruplet's other negative.
+//!
+//! # Layout
+//! - [`MiningConfig`]: counts, radii, HP/PN switches and the reference-code compatibility mode.
+//! - [`Miner`]: mines batches of anchors; [`Miner::mine_range`] a range of an epoch in parallel.
+//! - [`Tuple`]: what the trainer needs (ids, anchor–positive metric distances, cache version).
+//! - [`reference`]: a faithful port of the released reference code's mining (the benchmark's baseline).
+//!
+//! # Determinism
+//! The tuple for (seed, epoch, anchor index) is the same whatever the number of threads or
+//! processes: every random choice comes from a generator seeded by that triple, and the feature
+//! search runs in fixed batches of [`BATCH`] consecutive indices (so shards of an epoch must start
+//! at multiples of [`BATCH`]).
+
+pub mod reference;
+
+use rand::seq::index::sample;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use quarry_features::search::{search, Rows, SearchOrder};
+use quarry_features::FeatureCache;
+use quarry_geo::{GeoConfig, GeoError, GeoIndex};
+
+/// Anchors whose feature searches are batched into one GEMM.
+pub const BATCH: usize = 256;
+
+/// How tuples are mined.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MiningConfig {
+    /// Positives per tuple (paper: 12).
+    pub positives: usize,
+    /// Of which hard (farthest in feature space), when `hp` (paper: 6).
+    pub hard_positives: usize,
+    /// Negatives per tuple (paper: 12 for triplet losses, 11 for quadruplet).
+    pub negatives: usize,
+    /// Of which hard (nearest in feature space) (paper: 6).
+    pub hard_negatives: usize,
+    /// Mine the quadruplet's other negative (beyond r2 of the anchor and of every negative).
+    pub other_negative: bool,
+    /// Hard positives on (off: all positives random).
+    pub hp: bool,
+    /// Pairwise negatives on (every negative beyond r2 of every other).
+    pub pn: bool,
+    /// Radii and heading limit.
+    pub geo: GeoConfig,
+    /// Reproduce the released code where it differs from the paper (see [`MiningConfig::compat`]).
+    pub compat: bool,
+}
+
+/// Cache entries the released code ranks (of its 1250): the 250 farthest are never seen.
+pub const COMPAT_RANKED: usize = 1000;
+
+impl Default for MiningConfig {
+    fn default() -> Self {
+        Self::triplet()
+    }
+}
+
+impl MiningConfig {
+    /// The paper's triplet-style tuple: 12 positives (6 hard), 12 negatives (6 hard), HP + PN.
+    pub fn triplet() -> Self {
+        Self {
+            positives: 12,
+            hard_positives: 6,
+            negatives: 12,
+            hard_negatives: 6,
+            other_negative: false,
+            hp: true,
+            pn: true,
+            geo: GeoConfig::default(),
+            compat: false,
+        }
+    }
+
+    /// The quadruplet tuple: 12 positives, 11 negatives and 1 other negative.
+    pub fn quadruplet() -> Self {
+        Self {
+            negatives: 11,
+            other_negative: true,
+            ..Self::triplet()
+        }
+    }
+
+    /// The released reference code's behaviour: the cache query returns only the 1000 nearest of
+    /// 1250 cached images, random positives are drawn with replacement, and the yaw difference
+    /// is taken without wrap-around.
+    pub fn compat(self) -> Self {
+        Self {
+            compat: true,
+            geo: GeoConfig {
+                wrap_yaw: false,
+                ..self.geo
+            },
+            ..self
+        }
+    }
+
+    /// Checks counts and radii.
+    pub fn validate(&self) -> Result<(), MiningError> {
+        self.geo.validate().map_err(MiningError::Geo)?;
+        if self.positives == 0 || self.negatives == 0 {
+            return Err(MiningError::BadConfig(
+                "a tuple needs at least one positive and one negative".into(),
+            ));
+        }
+        if self.hard_positives > self.positives || self.hard_negatives > self.negatives {
+            return Err(MiningError::BadConfig(format!(
+                "hard counts exceed totals: {} of {} positives, {} of {} negatives",
+                self.hard_positives, self.positives, self.hard_negatives, self.negatives
+            )));
+        }
+        Ok(())
+    }
+
+    /// Images per tuple (anchor + positives + negatives + other).
+    pub fn tuple_size(&self) -> usize {
+        1 + self.positives + self.negatives + self.other_negative as usize
+    }
+}
+
+/// Why mining failed.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum MiningError {
+    /// A geometric request cannot be met.
+    #[error(transparent)]
+    Geo(#[from] GeoError),
+    /// Settings are inconsistent.
+    #[error("bad mining settings: {0}")]
+    BadConfig(String),
+}
+
+/// One mined tuple. Indices are train indices of the [`GeoIndex`] (= cache rows); use
+/// [`GeoIndex::image_id`] for store ids.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Tuple {
+    /// Epoch.
+    pub epoch: u64,
+    /// Index of the anchor in the epoch.
+    pub index: u64,
+    /// Anchor.
+    pub anchor: u32,
+    /// Positives, hard ones first.
+    pub positives: Vec<u32>,
+    /// Negatives, hard ones first.
+    pub negatives: Vec<u32>,
+    /// The quadruplet's other negative.
+    pub other: Option<u32>,
+    /// Metric distance anchor–positive, metres (for the distance losses).
+    pub pos_dist_m: Vec<f32>,
+    /// How many positives are hard.
+    pub hard_positives: usize,
+    /// How many negatives are hard.
+    pub hard_negatives: usize,
+    /// Version of the cache mined against.
+    pub cache_version: u64,
+    /// Oldest training step among the cache rows the tuple's hard examples came from (None when none was used).
+    pub oldest_row_step: Option<i64>,
+    /// True when there were fewer positives than wanted and some were repeated.
+    pub repeated_positives: bool,
+}
+
+/// The cache as mining sees it: the rows that count as cached (a policy's members, or every
+/// computed row), and a version counter.
+pub struct CacheView<'a> {
+    cache: &'a FeatureCache,
+    members: Option<Vec<u32>>,
+    is_member: Vec<bool>,
+    /// Incremented by whoever updates the cache; stamped on tuples.
+    pub version: u64,
+}
+
+impl<'a> CacheView<'a> {
+    /// Every computed row counts (the whole-database policy).
+    pub fn whole(cache: &'a FeatureCache, version: u64) -> Self {
+        let is_member = (0..cache.len()).map(|i| cache.has(i)).collect();
+        Self {
+            cache,
+            members: None,
+            is_member,
+            version,
+        }
+    }
+
+    /// Only `members` count (the paper's sliding window).
+    pub fn subset(cache: &'a FeatureCache, mut members: Vec<u32>, version: u64) -> Self {
+        members.retain(|&m| (m as usize) < cache.len() && cache.has(m as usize));
+        members.sort_unstable();
+        members.dedup();
+        let mut is_member = vec![false; cache.len()];
+        members.iter().for_each(|&m| is_member[m as usize] = true);
+        Self {
+            cache,
+            members: Some(members),
+            is_member,
+            version,
+        }
+    }
+
+    /// True when row `i` is cached and computed.
+    #[inline]
+    pub fn has(&self, i: u32) -> bool {
+        self.is_member[i as usize]
+    }
+
+    /// The underlying cache.
+    pub fn cache(&self) -> &FeatureCache {
+        self.cache
+    }
+
+    fn rows(&self) -> Rows<'_> {
+        match &self.members {
+            Some(m) => Rows::Subset(m),
+            None => Rows::All,
+        }
+    }
+
+    fn member_count(&self) -> usize {
+        self.members
+            .as_ref()
+            .map(Vec::len)
+            .unwrap_or(self.cache.len())
+    }
+}
+
+fn splitmix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The generator for one tuple: a function of (seed, epoch, index) only.
+pub fn tuple_rng(seed: u64, epoch: u64, index: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(splitmix(splitmix(splitmix(seed) ^ epoch) ^ index))
+}
+
+/// Squared feature distance of two cache rows computed from their f16 values.
+pub fn feature_dist(cache: &FeatureCache, a: &[f32], row: u32) -> f32 {
+    cache
+        .row(row as usize)
+        .iter()
+        .zip(a)
+        .map(|(r, x)| (r.to_f32() - x) * (r.to_f32() - x))
+        .sum()
+}
+
+/// Mines tuples against a geo index and a cache.
+pub struct Miner<'a> {
+    geo: &'a GeoIndex,
+    cfg: MiningConfig,
+}
+
+/// Result of mining one anchor: a tuple, or `None` when the anchor has no positive (skipped).
+pub type MineResult = Result<Option<Tuple>, MiningError>;
+
+impl<'a> Miner<'a> {
+    /// A miner; the configuration is validated here.
+    pub fn new(geo: &'a GeoIndex, cfg: MiningConfig) -> Result<Self, MiningError> {
+        cfg.validate()?;
+        Ok(Self { geo, cfg })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &MiningConfig {
+        &self.cfg
+    }
+
+    /// Mines `anchors[range]` of an epoch (`range.start` a multiple of [`BATCH`]) in parallel on
+    /// the current rayon pool; results in index order.
+    pub fn mine_range(
+        &self,
+        view: &CacheView<'_>,
+        seed: u64,
+        epoch: u64,
+        anchors: &[u32],
+        range: std::ops::Range<usize>,
+    ) -> Vec<MineResult> {
+        assert!(
+            range.start % BATCH == 0,
+            "shards must start at a multiple of BATCH ({BATCH}) for determinism"
+        );
+        let starts: Vec<usize> = range.clone().step_by(BATCH).collect();
+        starts
+            .par_iter()
+            .flat_map_iter(|&s| {
+                let e = (s + BATCH).min(range.end);
+                let items: Vec<(u64, u32)> = (s..e).map(|i| (i as u64, anchors[i])).collect();
+                self.mine_batch(view, seed, epoch, &items)
+            })
+            .collect()
+    }
+
+    /// Mines one batch of (epoch index, anchor) items.
+    pub fn mine_batch(
+        &self,
+        view: &CacheView<'_>,
+        seed: u64,
+        epoch: u64,
+        items: &[(u64, u32)],
+    ) -> Vec<MineResult> {
+        let cfg = &self.cfg;
+        let d = view.cache().dim();
+        let r2sq = cfg.geo.r2 * cfg.geo.r2;
+        // Anchors with a cached feature take part in the feature search.
+        let with_feature: Vec<usize> = (0..items.len()).filter(|&k| view.has(items[k].1)).collect();
+        let mut queries = Vec::with_capacity(with_feature.len() * d);
+        for &k in &with_feature {
+            queries.extend(view.cache().row_f32(items[k].1 as usize));
+        }
+        let want_hn = cfg.hard_negatives;
+        let k0 = if cfg.compat {
+            COMPAT_RANKED.min(view.member_count())
+        } else {
+            (4 * want_hn + 16).min(view.member_count())
+        };
+        let ranked: Vec<Vec<u32>> = if (want_hn > 0 || cfg.compat) && !with_feature.is_empty() {
+            let anchors: Vec<u32> = with_feature.iter().map(|&k| items[k].1).collect();
+            // Compat ranks the whole cache like the released code; otherwise only valid negatives enter the heaps.
+            let accept = |q: usize, r: u32| cfg.compat || self.geo.dist2(anchors[q], r) > r2sq;
+            search(
+                view.cache(),
+                &queries,
+                k0,
+                SearchOrder::Nearest,
+                view.rows(),
+                &accept,
+            )
+            .into_iter()
+            .map(|v| v.into_iter().map(|n| n.row).collect())
+            .collect()
+        } else {
+            vec![Vec::new(); with_feature.len()]
+        };
+        let mut slot = vec![usize::MAX; items.len()];
+        with_feature
+            .iter()
+            .enumerate()
+            .for_each(|(j, &k)| slot[k] = j);
+        items
+            .iter()
+            .enumerate()
+            .map(|(k, &(index, anchor))| {
+                let feat = (slot[k] != usize::MAX)
+                    .then(|| (&queries[slot[k] * d..(slot[k] + 1) * d], &ranked[slot[k]]));
+                self.mine_one(view, seed, epoch, index, anchor, feat, k0)
+            })
+            .collect()
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn mine_one(
+        &self,
+        view: &CacheView<'_>,
+        seed: u64,
+        epoch: u64,
+        index: u64,
+        anchor: u32,
+        feat: Option<(&[f32], &Vec<u32>)>,
+        k0: usize,
+    ) -> MineResult {
+        let cfg = &self.cfg;
+        let geo = self.geo;
+        let positives_all = geo.positives(anchor, &cfg.geo);
+        if positives_all.is_empty() {
+            return Ok(None);
+        }
+        let mut rng = tuple_rng(seed, epoch, index);
+        let mut oldest: Option<i64> = None;
+        let mut note = |row: u32| {
+            let v = view.cache().versions()[row as usize];
+            oldest = Some(oldest.map_or(v, |o: i64| o.min(v)));
+        };
+        // Hard positives: the cached positives farthest from the anchor in feature space.
+        let mut pos: Vec<u32> = Vec::with_capacity(cfg.positives);
+        if let (true, Some((a, ranked))) = (cfg.hp && cfg.hard_positives > 0, feat) {
+            let mut cand: Vec<(f32, u32)> = if cfg.compat {
+                let seen: std::collections::HashSet<u32> = ranked.iter().copied().collect();
+                positives_all
+                    .iter()
+                    .copied()
+                    .filter(|p| seen.contains(p))
+                    .map(|p| (feature_dist(view.cache(), a, p), p))
+                    .collect()
+            } else {
+                positives_all
+                    .iter()
+                    .copied()
+                    .filter(|&p| view.has(p))
+                    .map(|p| (feature_dist(view.cache(), a, p), p))
+                    .collect()
+            };
+            cand.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
+            pos.extend(cand.iter().take(cfg.hard_positives).map(|c| c.1));
+        }
+        let hard_positives = pos.len();
+        pos.iter().for_each(|&p| note(p));
+        // Easy positives: random, without replacement from the rest (the released code: with replacement).
+        let rest: Vec<u32> = positives_all
+            .iter()
+            .copied()
+            .filter(|p| !pos.contains(p))
+            .collect();
+        let need = cfg.positives - pos.len();
+        let mut repeated = false;
+        if cfg.compat {
+            pos.extend((0..need).map(|_| positives_all[rng.random_range(0..positives_all.len())]));
+        } else if rest.len() >= need {
+            pos.extend(
+                sample(&mut rng, rest.len(), need)
+                    .into_iter()
+                    .map(|i| rest[i]),
+            );
+        } else {
+            pos.extend(&rest);
+            repeated = true;
+            while pos.len() < cfg.positives {
+                pos.push(positives_all[rng.random_range(0..positives_all.len())]);
+            }
+        }
+        // Hard negatives: nearest valid negatives, greedily under the PN rule.
+        let mut negs: Vec<u32> = Vec::with_capacity(cfg.negatives + 1);
+        if let (true, Some((a, ranked))) = (cfg.hard_negatives > 0, feat) {
+            let r2 = cfg.geo.r2;
+            let greedy = |list: &[u32], negs: &mut Vec<u32>| {
+                for &c in list {
+                    if negs.len() == cfg.hard_negatives {
+                        break;
+                    }
+                    if geo.valid_negative(anchor, c, negs, cfg.pn, r2) {
+                        negs.push(c);
+                    }
+                }
+            };
+            greedy(ranked, &mut negs);
+            // The batched search returns a prefix of the ranking; extend it if PN used it up.
+            let mut k = k0;
+            while !cfg.compat
+                && negs.len() < cfg.hard_negatives
+                && ranked.len() == k
+                && k < view.member_count()
+            {
+                k = (k * 4).min(view.member_count());
+                negs.clear();
+                let r2sq = r2 * r2;
+                let longer = search(
+                    view.cache(),
+                    a,
+                    k,
+                    SearchOrder::Nearest,
+                    view.rows(),
+                    &|_, r| geo.dist2(anchor, r) > r2sq,
+                );
+                let list: Vec<u32> = longer[0].iter().map(|n| n.row).collect();
+                greedy(&list, &mut negs);
+                if list.len() < k {
+                    break;
+                }
+            }
+        }
+        let hard_negatives = negs.len();
+        negs.iter().for_each(|&n| note(n));
+        let missing = cfg.negatives - negs.len();
+        geo.random_negatives(anchor, &mut negs, missing, cfg.pn, cfg.geo.r2, &mut rng)?;
+        let other = if cfg.other_negative {
+            let mut all = negs.clone();
+            geo.random_negatives(anchor, &mut all, 1, true, cfg.geo.r2, &mut rng)?;
+            all.pop()
+        } else {
+            None
+        };
+        let pos_dist_m = pos
+            .iter()
+            .map(|&p| geo.dist2(anchor, p).sqrt() as f32)
+            .collect();
+        Ok(Some(Tuple {
+            epoch,
+            index,
+            anchor,
+            positives: pos,
+            negatives: negs,
+            other,
+            pos_dist_m,
+            hard_positives,
+            hard_negatives,
+            cache_version: view.version,
+            oldest_row_step: oldest,
+            repeated_positives: repeated,
+        }))
+    }
+}
+
+#[cfg(test)]
+mod tests;
