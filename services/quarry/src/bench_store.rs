@@ -31,24 +31,13 @@ impl Figure {
 /// Runs the benchmark and prints the table.
 pub fn run(args: &BenchStoreArgs) -> Result<()> {
     let store = crate::open_store(&args.store)?;
-    ensure!(
-        !store.manifest().metadata_only,
-        "{} is metadata-only: nothing to read",
-        args.store.display()
-    );
+    ensure!(!store.manifest().metadata_only, "{} is metadata-only: nothing to read", args.store.display());
     ensure!(!store.is_empty(), "{} is empty", args.store.display());
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads.unwrap_or(0))
-        .build()?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
-    let ids: Vec<u64> = (0..args.reads)
-        .map(|_| rng.random_range(0..store.len() as u64))
-        .collect();
+    let ids: Vec<u64> = (0..args.reads).map(|_| rng.random_range(0..store.len() as u64)).collect();
     let codec = store.manifest().codec;
-    let bytes: u64 = ids
-        .iter()
-        .map(|&id| store.entries()[id as usize].len as u64)
-        .sum();
+    let bytes: u64 = ids.iter().map(|&id| store.entries()[id as usize].len as u64).sum();
     let threads = pool.current_num_threads();
     // Warm the page cache so every figure measures the same memory-resident bytes.
     ids.par_iter().for_each(|&id| {
@@ -57,12 +46,7 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
     let time = |name: &'static str, f: &(dyn Fn(u64) + Sync)| {
         let t = Instant::now();
         pool.install(|| ids.par_iter().for_each(|&id| f(id)));
-        Figure {
-            name,
-            secs: t.elapsed().as_secs_f64(),
-            records: ids.len(),
-            bytes,
-        }
+        Figure { name, secs: t.elapsed().as_secs_f64(), records: ids.len(), bytes }
     };
     let memcpy = time("memcpy of the payload bytes from the map (limit)", &|id| {
         let e = &store.entries()[id as usize];
@@ -72,24 +56,16 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
         std::hint::black_box(&v);
     });
     let checked = time("read + header/CRC32C check", &|id| {
-        std::hint::black_box(
-            store
-                .payload(id)
-                .expect("corrupt record in benchmark store"),
-        );
+        std::hint::black_box(store.payload(id).expect("corrupt record in benchmark store"));
     });
     let read_decode = time("read + check + decode (quarry)", &|id| {
         let e = &store.entries()[id as usize];
         let mut img = RgbImage::new(e.width as u32, e.height as u32);
-        store
-            .decode_into(id, &mut img)
-            .expect("corrupt record in benchmark store");
+        store.decode_into(id, &mut img).expect("corrupt record in benchmark store");
         std::hint::black_box(&img);
     });
-    let in_memory: Vec<Vec<u8>> = ids
-        .iter()
-        .map(|&id| store.payload(id).map(<[u8]>::to_vec))
-        .collect::<Result<_, _>>()?;
+    let in_memory: Vec<Vec<u8>> =
+        ids.iter().map(|&id| store.payload(id).map(<[u8]>::to_vec)).collect::<Result<_, _>>()?;
     let t = Instant::now();
     pool.install(|| {
         in_memory.par_iter().zip(&ids).for_each(|(p, &id)| {
@@ -128,10 +104,7 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
         "    read+check / memcpy               = {:.3}  (CRC32C cost against a plain copy)",
         checked.rate() / memcpy.rate()
     );
-    println!(
-        "    read+check+decode / memcpy        = {:.4}",
-        read_decode.rate() / memcpy.rate()
-    );
+    println!("    read+check+decode / memcpy        = {:.4}", read_decode.rate() / memcpy.rate());
     if codec == Codec::RawZstd {
         println!("    (raw-zstd: decoding is a copy, so the memcpy limit is the relevant one)");
     }

@@ -216,11 +216,7 @@ pub enum ImportCommand {
         #[arg(long, default_value = "seq3_cloudy1")]
         reference: String,
         /// Query sequence folders (the paper: seq3_cloudy2, seq3_sunny1).
-        #[arg(
-            long,
-            value_delimiter = ',',
-            default_value = "seq3_cloudy2,seq3_sunny1"
-        )]
+        #[arg(long, value_delimiter = ',', default_value = "seq3_cloudy2,seq3_sunny1")]
         queries: Vec<String>,
         /// Common options.
         #[command(flatten)]
@@ -233,6 +229,43 @@ pub enum ImportCommand {
 pub enum BenchCommand {
     /// Random-access read and decode throughput of a store, beside memcpy and decode-only limits.
     Store(BenchStoreArgs),
+    /// Mining throughput: quarry (paper cache, whole cache) against the reference algorithm.
+    Mining(BenchMiningArgs),
+}
+
+/// `quarry bench mining`.
+#[derive(Debug, Args)]
+pub struct BenchMiningArgs {
+    /// Images in the synthetic metadata-only world (RobotCar-like density: many traversals).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub images: u64,
+    /// Mine a store's train split instead of a synthetic world.
+    #[arg(long)]
+    pub store: Option<PathBuf>,
+    /// Feature dimension of the cache.
+    #[arg(long, default_value_t = 256)]
+    pub dim: usize,
+    /// Threads (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Seed of the world, features and mining.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Tuples mined for (a) (over several epochs when one has fewer anchors).
+    #[arg(long, default_value_t = 100_000)]
+    pub paper_tuples: usize,
+    /// Tuples mined for (b) (rounded up to whole batches).
+    #[arg(long, default_value_t = 512)]
+    pub whole_tuples: usize,
+    /// Time budget of the reference algorithm (c), seconds.
+    #[arg(long, default_value_t = 5.0)]
+    pub reference_seconds: f64,
+    /// Skip the scaling table over N and threads.
+    #[arg(long)]
+    pub no_scaling: bool,
+    /// Also write the figures as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// `quarry bench store`.

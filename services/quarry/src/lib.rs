@@ -4,9 +4,10 @@
 //! - [`cli`]: argument syntax (clap derive).
 //! - [`synth`]: `quarry synth`.
 //! - [`store_cmd`]: `quarry store inspect|verify|import`.
-//! - [`bench_store`]: `quarry bench store`.
+//! - [`bench_store`], [`bench_mining`]: `quarry bench store|mining`.
 //! - [`progress`]: progress bars shared by long jobs.
 
+pub mod bench_mining;
 pub mod bench_store;
 pub mod cli;
 pub mod import_cmd;
@@ -30,11 +31,8 @@ pub fn init_logging(verbose: u8) {
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .try_init();
+    let _ =
+        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
 }
 
 /// Runs one parsed command.
@@ -45,6 +43,7 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::Store(StoreCommand::Verify(args)) => store_cmd::verify(&args),
         Command::Store(StoreCommand::Import(cmd)) => store_cmd::import(cmd),
         Command::Bench(BenchCommand::Store(args)) => bench_store::run(&args),
+        Command::Bench(BenchCommand::Mining(args)) => bench_mining::run(&args),
     }
 }
 
@@ -55,11 +54,7 @@ pub fn encode_options(a: &EncodeArgs) -> EncodeOptions {
         CodecArg::Png => Codec::Png,
         CodecArg::RawZstd => Codec::RawZstd,
     };
-    EncodeOptions {
-        codec,
-        jpeg_quality: a.quality,
-        zstd_level: a.zstd_level,
-    }
+    EncodeOptions { codec, jpeg_quality: a.quality, zstd_level: a.zstd_level }
 }
 
 /// Opens a store for reading.

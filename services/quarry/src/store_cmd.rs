@@ -42,31 +42,13 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
     let mut per_split = BTreeMap::new();
     let mut per_condition = BTreeMap::new();
     let mut per_seq: Vec<Vec<usize>> = vec![Vec::new(); m.sequences.len()];
-    let mut extent = [
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    ];
+    let mut extent = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     for (i, e) in entries.iter().enumerate() {
-        *per_split
-            .entry(
-                Split::from_u8(e.split)
-                    .expect("checked on open")
-                    .name()
-                    .to_string(),
-            )
-            .or_insert(0) += 1;
-        *per_condition
-            .entry(store.condition_name(e.condition).to_string())
-            .or_insert(0) += 1;
+        *per_split.entry(Split::from_u8(e.split).expect("checked on open").name().to_string()).or_insert(0) += 1;
+        *per_condition.entry(store.condition_name(e.condition).to_string()).or_insert(0) += 1;
         per_seq[e.sequence as usize].push(i);
-        extent = [
-            extent[0].min(e.easting),
-            extent[1].min(e.northing),
-            extent[2].max(e.easting),
-            extent[3].max(e.northing),
-        ];
+        extent =
+            [extent[0].min(e.easting), extent[1].min(e.northing), extent[2].max(e.easting), extent[3].max(e.northing)];
     }
     let sequences: Vec<(String, String, usize, f64)> = m
         .sequences
@@ -94,25 +76,16 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
         m.frame.zone
     );
     println!("  source: {}", m.source);
-    println!(
-        "  extent: easting {:.1}..{:.1}, northing {:.1}..{:.1} m",
-        extent[0], extent[2], extent[1], extent[3]
-    );
+    println!("  extent: easting {:.1}..{:.1}, northing {:.1}..{:.1} m", extent[0], extent[2], extent[1], extent[3]);
     println!("  per split:     {}", fmt_counts(&per_split));
     println!("  per condition: {}", fmt_counts(&per_condition));
-    println!(
-        "  {:<32} {:<22} {:>8} {:>10}",
-        "sequence", "tags", "images", "spacing m"
-    );
+    println!("  {:<32} {:<22} {:>8} {:>10}", "sequence", "tags", "images", "spacing m");
     for (name, tags, n, sp) in &sequences {
         println!("  {name:<32} {tags:<22} {n:>8} {sp:>10.2}");
     }
     let mut baseline = None;
     if !m.metadata_only && !store.is_empty() {
-        let sheet = args
-            .sheet
-            .clone()
-            .unwrap_or_else(|| sibling(&args.store, "-contact.png"));
+        let sheet = args.sheet.clone().unwrap_or_else(|| sibling(&args.store, "-contact.png"));
         contact_sheet(&store, &sheet)?;
         println!("  contact sheet: {}", sheet.display());
         if !args.no_baseline {
@@ -128,14 +101,7 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
         }
     }
     if let Some(path) = &args.json {
-        let report = InspectReport {
-            images: store.len(),
-            per_split,
-            per_condition,
-            sequences,
-            extent,
-            baseline,
-        };
+        let report = InspectReport { images: store.len(), per_split, per_condition, sequences, extent, baseline };
         let text = serde_json::to_string_pretty(&report)?;
         quarry_store::writer::write_atomic(path, text.as_bytes())?;
     }
@@ -143,17 +109,11 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
 }
 
 fn fmt_counts(m: &BTreeMap<String, usize>) -> String {
-    m.iter()
-        .map(|(k, v)| format!("{k} {v}"))
-        .collect::<Vec<_>>()
-        .join(", ")
+    m.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
 }
 
 fn sibling(dir: &Path, suffix: &str) -> PathBuf {
-    let mut name = dir
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_else(|| "store".into());
+    let mut name = dir.file_name().map(|n| n.to_os_string()).unwrap_or_else(|| "store".into());
     name.push(suffix);
     dir.with_file_name(name)
 }
@@ -176,11 +136,9 @@ fn contact_sheet(store: &Store, path: &Path) -> Result<()> {
     let seq = (0..store.manifest().sequences.len() as u32)
         .max_by_key(|&s| entries.iter().filter(|e| e.sequence == s).count())
         .unwrap_or(0);
-    let along: Vec<&quarry_store::IndexEntry> =
-        entries.iter().filter(|e| e.sequence == seq).collect();
-    let places: Vec<&quarry_store::IndexEntry> = (0..SHEET_PLACES)
-        .map(|k| along[(k * 2 + 1) * along.len() / (2 * SHEET_PLACES)])
-        .collect();
+    let along: Vec<&quarry_store::IndexEntry> = entries.iter().filter(|e| e.sequence == seq).collect();
+    let places: Vec<&quarry_store::IndexEntry> =
+        (0..SHEET_PLACES).map(|k| along[(k * 2 + 1) * along.len() / (2 * SHEET_PLACES)]).collect();
     let (tw, th) = (120u32, 90u32);
     let mut sheet = image::RgbImage::new(tw * SHEET_PLACES as u32, th * conds.len() as u32);
     for (r, &c) in conds.iter().enumerate() {
@@ -200,18 +158,12 @@ fn contact_sheet(store: &Store, path: &Path) -> Result<()> {
             let small = codec::resize(&img, tw, th);
             for (i, px) in small.pixels.chunks_exact(3).enumerate() {
                 let (x, y) = (i as u32 % tw, i as u32 / tw);
-                sheet.put_pixel(
-                    k as u32 * tw + x,
-                    r as u32 * th + y,
-                    image::Rgb([px[0], px[1], px[2]]),
-                );
+                sheet.put_pixel(k as u32 * tw + x, r as u32 * th + y, image::Rgb([px[0], px[1], px[2]]));
             }
         }
     }
     let tmp = path.with_extension("png.tmp");
-    sheet
-        .save_with_format(&tmp, image::ImageFormat::Png)
-        .with_context(|| format!("writing {}", tmp.display()))?;
+    sheet.save_with_format(&tmp, image::ImageFormat::Png).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
     Ok(())
 }
@@ -228,11 +180,7 @@ fn subsample(mut ids: Vec<u64>, max: usize) -> Vec<u64> {
 /// cross-condition queries (query split, per condition) against the reference split.
 pub fn raw_pixel_baseline(store: &Store) -> Result<Option<AccuracyTable>> {
     let entries = store.entries();
-    let refs: Vec<u64> = entries
-        .iter()
-        .filter(|e| e.split == Split::Reference as u8)
-        .map(|e| e.image_id)
-        .collect();
+    let refs: Vec<u64> = entries.iter().filter(|e| e.split == Split::Reference as u8).map(|e| e.image_id).collect();
     if refs.is_empty() {
         return Ok(None);
     }
@@ -244,22 +192,13 @@ pub fn raw_pixel_baseline(store: &Store) -> Result<Option<AccuracyTable>> {
         .map(|e| e.image_id)
         .collect();
     if !same.is_empty() {
-        columns.push((
-            format!("same:{}", store.condition_name(ref_cond)),
-            subsample(same, BASELINE_MAX_QUERIES),
-        ));
+        columns.push((format!("same:{}", store.condition_name(ref_cond)), subsample(same, BASELINE_MAX_QUERIES)));
     }
     for c in 0..store.manifest().conditions.len() as u8 {
-        let q: Vec<u64> = entries
-            .iter()
-            .filter(|e| e.split == Split::Query as u8 && e.condition == c)
-            .map(|e| e.image_id)
-            .collect();
+        let q: Vec<u64> =
+            entries.iter().filter(|e| e.split == Split::Query as u8 && e.condition == c).map(|e| e.image_id).collect();
         if !q.is_empty() {
-            columns.push((
-                store.condition_name(c).to_string(),
-                subsample(q, BASELINE_MAX_QUERIES),
-            ));
+            columns.push((store.condition_name(c).to_string(), subsample(q, BASELINE_MAX_QUERIES)));
         }
     }
     if columns.is_empty() {
@@ -267,18 +206,11 @@ pub fn raw_pixel_baseline(store: &Store) -> Result<Option<AccuracyTable>> {
     }
     let describe = |ids: &[u64]| -> Vec<(u64, Vec<f32>)> {
         ids.par_iter()
-            .filter_map(|&id| {
-                store
-                    .decode_lenient(id)
-                    .map(|img: RgbImage| (id, raw_pixel_descriptor(&img)))
-            })
+            .filter_map(|&id| store.decode_lenient(id).map(|img: RgbImage| (id, raw_pixel_descriptor(&img))))
             .collect()
     };
     let r = describe(&refs);
-    let dim = r
-        .first()
-        .map(|x| x.1.len())
-        .context("no reference image decodes")?;
+    let dim = r.first().map(|x| x.1.len()).context("no reference image decodes")?;
     let ref_pos: Vec<[f64; 2]> = r.iter().map(|(id, _)| pos(store, *id)).collect();
     let ref_desc: Vec<f32> = r.iter().flat_map(|x| x.1.iter().copied()).collect();
     let (mut qpos, mut qcond, mut qdesc) = (Vec::new(), Vec::new(), Vec::new());

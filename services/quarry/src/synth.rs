@@ -19,20 +19,10 @@ pub fn run(args: &SynthArgs) -> Result<()> {
         }
         .images(),
     );
-    anyhow::ensure!(
-        images >= 100,
-        "--images must be at least 100 (got {images})"
-    );
-    anyhow::ensure!(
-        (32..=4096).contains(&args.width),
-        "--width must be within 32..=4096"
-    );
+    anyhow::ensure!(images >= 100, "--images must be at least 100 (got {images})");
+    anyhow::ensure!((32..=4096).contains(&args.width), "--width must be within 32..=4096");
     let mut config = WorldConfig::new(args.seed, images);
-    config.camera = Camera {
-        width: args.width,
-        height: args.width * 3 / 4,
-        ..Camera::default()
-    };
+    config.camera = Camera { width: args.width, height: args.width * 3 / 4, ..Camera::default() };
     let t0 = Instant::now();
     let world = World::generate(config);
     let enc = crate::encode_options(&args.encode);
@@ -51,19 +41,13 @@ pub fn run(args: &SynthArgs) -> Result<()> {
             "quarry synth --seed {} --images {images} --width {}{}",
             args.seed,
             args.width,
-            if args.metadata_only {
-                " --metadata-only"
-            } else {
-                ""
-            }
+            if args.metadata_only { " --metadata-only" } else { "" }
         ),
     };
     let pb = crate::progress::bar(world.poses.len() as u64, "rendering");
     let t1 = Instant::now();
     let (manifest, resumed_from) = world
-        .write_store(&args.out, opts, args.encode.resume, &|done, _| {
-            pb.set_position(done)
-        })
+        .write_store(&args.out, opts, args.encode.resume, &|done, _| pb.set_position(done))
         .with_context(|| format!("writing synthetic store {}", args.out.display()))?;
     pb.finish_and_clear();
     let secs = t1.elapsed().as_secs_f64();
@@ -76,11 +60,7 @@ pub fn run(args: &SynthArgs) -> Result<()> {
         manifest.image_count,
         manifest.sequences.len(),
         manifest.conditions.len(),
-        if resumed_from > 0 {
-            format!(", resumed after {resumed_from}")
-        } else {
-            String::new()
-        }
+        if resumed_from > 0 { format!(", resumed after {resumed_from}") } else { String::new() }
     );
     println!(
         "  build: {written} images in {secs:.1}s = {:.0} images/s on {threads} threads ({:.0} images/s per core)",

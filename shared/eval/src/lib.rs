@@ -36,10 +36,7 @@ pub fn normalize(v: &mut [f32]) {
 /// For each query (rows of `queries`, `dim` wide), the index of the reference with the largest
 /// inner product (exact search).
 pub fn top1(refs: &[f32], queries: &[f32], dim: usize) -> Vec<usize> {
-    assert!(
-        dim > 0 && refs.len() % dim == 0 && queries.len() % dim == 0,
-        "descriptor sizes do not match dim {dim}"
-    );
+    assert!(dim > 0 && refs.len() % dim == 0 && queries.len() % dim == 0, "descriptor sizes do not match dim {dim}");
     queries
         .par_chunks(dim)
         .map(|q| {
@@ -109,16 +106,9 @@ impl EvalSet<'_> {
         let acc = hits
             .iter()
             .zip(&counts)
-            .map(|(h, &n)| {
-                h.iter()
-                    .map(|&x| if n == 0 { 0.0 } else { x as f64 / n as f64 })
-                    .collect()
-            })
+            .map(|(h, &n)| h.iter().map(|&x| if n == 0 { 0.0 } else { x as f64 / n as f64 }).collect())
             .collect();
-        AccuracyRow {
-            name: name.to_string(),
-            acc,
-        }
+        AccuracyRow { name: name.to_string(), acc }
     }
 
     /// The row for a retrieval result (`top1[q]` = reference index retrieved for query q).
@@ -131,12 +121,7 @@ impl EvalSet<'_> {
         let nearest: Vec<f64> = self
             .queries
             .par_iter()
-            .map(|&q| {
-                self.refs
-                    .iter()
-                    .map(|&r| dist(q, r))
-                    .fold(f64::INFINITY, f64::min)
-            })
+            .map(|&q| self.refs.iter().map(|&r| dist(q, r)).fold(f64::INFINITY, f64::min))
             .collect();
         self.row("upper bound", |q, t| nearest[q] <= t)
     }
@@ -145,21 +130,14 @@ impl EvalSet<'_> {
     pub fn table(&self) -> AccuracyTable {
         let mut counts = vec![0; self.conditions.len()];
         self.query_condition.iter().for_each(|&c| counts[c] += 1);
-        AccuracyTable {
-            thresholds: self.thresholds.clone(),
-            conditions: self.conditions.clone(),
-            counts,
-            rows: vec![],
-        }
+        AccuracyTable { thresholds: self.thresholds.clone(), conditions: self.conditions.clone(), counts, rows: vec![] }
     }
 }
 
 impl AccuracyTable {
     /// Mean accuracy over conditions with queries, per threshold.
     pub fn mean(&self, row: &AccuracyRow) -> Vec<f64> {
-        let used: Vec<usize> = (0..self.conditions.len())
-            .filter(|&c| self.counts[c] > 0)
-            .collect();
+        let used: Vec<usize> = (0..self.conditions.len()).filter(|&c| self.counts[c] > 0).collect();
         (0..self.thresholds.len())
             .map(|k| used.iter().map(|&c| row.acc[c][k]).sum::<f64>() / used.len().max(1) as f64)
             .collect()
@@ -169,17 +147,10 @@ impl AccuracyTable {
 impl std::fmt::Display for AccuracyTable {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let th: Vec<String> = self.thresholds.iter().map(|t| format!("{t}m")).collect();
-        let cols: Vec<usize> = (0..self.conditions.len())
-            .filter(|&c| self.counts[c] > 0)
-            .collect();
+        let cols: Vec<usize> = (0..self.conditions.len()).filter(|&c| self.counts[c] > 0).collect();
         write!(f, "{:<22}", "% top-1 within")?;
         for &c in &cols {
-            write!(
-                f,
-                "| {:^w$} ",
-                format!("{} (n={})", self.conditions[c], self.counts[c]),
-                w = 6 * th.len()
-            )?;
+            write!(f, "| {:^w$} ", format!("{} (n={})", self.conditions[c], self.counts[c]), w = 6 * th.len())?;
         }
         writeln!(f, "| {:^w$}", "mean", w = 6 * th.len())?;
         write!(f, "{:<22}", "")?;
@@ -247,10 +218,7 @@ mod tests {
             *p = (i % 200) as u8;
         }
         let mut brighter = img.clone();
-        brighter
-            .pixels
-            .iter_mut()
-            .for_each(|p| *p = p.saturating_add(20));
+        brighter.pixels.iter_mut().for_each(|p| *p = p.saturating_add(20));
         let (a, b) = (raw_pixel_descriptor(&img), raw_pixel_descriptor(&brighter));
         let dot: f32 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
         assert!((a.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);

@@ -19,18 +19,12 @@ pub enum CachePolicy {
 
 impl CachePolicy {
     /// The paper's defaults.
-    pub const PAPER: CachePolicy = CachePolicy::PaperWindow {
-        window: 1000,
-        lookahead: 250,
-        refresh_batches: 125,
-    };
+    pub const PAPER: CachePolicy = CachePolicy::PaperWindow { window: 1000, lookahead: 250, refresh_batches: 125 };
 
     /// Index of the refresh that serves batch `batch`.
     pub fn refresh_of(&self, batch: usize) -> usize {
         match self {
-            CachePolicy::PaperWindow {
-                refresh_batches, ..
-            } => batch / (*refresh_batches).max(1),
+            CachePolicy::PaperWindow { refresh_batches, .. } => batch / (*refresh_batches).max(1),
             CachePolicy::WholeDatabase => 0,
         }
     }
@@ -41,21 +35,12 @@ impl CachePolicy {
     pub fn members(&self, r: usize, train_order: &[u32], anchors: &[u32]) -> Vec<u32> {
         let mut m: Vec<u32> = match *self {
             CachePolicy::WholeDatabase => {
-                return train_order
-                    .iter()
-                    .copied()
-                    .collect::<std::collections::BTreeSet<_>>()
-                    .into_iter()
-                    .collect()
+                return train_order.iter().copied().collect::<std::collections::BTreeSet<_>>().into_iter().collect()
             }
-            CachePolicy::PaperWindow {
-                window, lookahead, ..
-            } => {
+            CachePolicy::PaperWindow { window, lookahead, .. } => {
                 let n = train_order.len();
                 let w = window.min(n);
-                let mut v: Vec<u32> = (0..w)
-                    .map(|i| train_order[(r * window + i) % n.max(1)])
-                    .collect();
+                let mut v: Vec<u32> = (0..w).map(|i| train_order[(r * window + i) % n.max(1)]).collect();
                 let start = (r * lookahead).min(anchors.len());
                 v.extend_from_slice(&anchors[start..(start + lookahead).min(anchors.len())]);
                 v
@@ -78,18 +63,11 @@ mod tests {
         let p = CachePolicy::PAPER;
         let m0 = p.members(0, &order, &anchors);
         assert_eq!(m0.len(), 1250);
-        assert!(
-            m0.contains(&2999) && m0.contains(&5000) && m0.contains(&5249) && !m0.contains(&5250)
-        );
+        assert!(m0.contains(&2999) && m0.contains(&5000) && m0.contains(&5249) && !m0.contains(&5250));
         let m1 = p.members(1, &order, &anchors);
         assert!(m1.contains(&1999) && !m1.contains(&2999) && m1.contains(&5250));
         assert_eq!(p.refresh_of(124), 0);
         assert_eq!(p.refresh_of(125), 1);
-        assert_eq!(
-            CachePolicy::WholeDatabase
-                .members(3, &order, &anchors)
-                .len(),
-            3000
-        );
+        assert_eq!(CachePolicy::WholeDatabase.members(3, &order, &anchors).len(), 3000);
     }
 }

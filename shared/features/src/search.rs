@@ -12,10 +12,10 @@ use std::collections::BinaryHeap;
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
-use crate::store::FeatureCache;
+use crate::store::{FeatureCache, NEVER};
 
 /// Rows per block.
-pub const BLOCK: usize = 4096;
+pub const BLOCK: usize = 1024;
 
 /// Which end of the distance ranking to return.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -66,16 +66,25 @@ struct TopK {
 
 impl TopK {
     fn new(k: usize) -> Self {
-        Self {
-            k,
-            heap: BinaryHeap::with_capacity(k + 1),
+        Self { k, heap: BinaryHeap::with_capacity(k + 1) }
+    }
+
+    /// Keys above this never enter (ties are settled by [`TopK::would_take`]).
+    #[inline]
+    fn threshold(&self) -> f32 {
+        if self.heap.len() < self.k {
+            f32::INFINITY
+        } else {
+            self.heap.peek().expect("full").key
         }
     }
 
     #[inline]
     fn would_take(&self, key: f32, row: u32) -> bool {
-        self.heap.len() < self.k
-            || Entry { key, row } < *self.heap.peek().expect("non-empty when full")
+        if self.k == 0 {
+            return false;
+        }
+        self.heap.len() < self.k || Entry { key, row } < *self.heap.peek().expect("non-empty when full")
     }
 
     #[inline]
@@ -141,6 +150,19 @@ pub fn gemm_nt(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32], dst: &mut
     }
 }
 
+/// Per-query candidate lists searched alongside the main search at no extra GEMM cost: for query
+/// i, the k nearest or farthest rows of `lists[i]` (sorted ascending), read from the same score
+/// blocks. Miners use it for hard positives (the farthest of each anchor's cached positives).
+#[derive(Clone, Copy, Debug)]
+pub struct Lists<'a> {
+    /// One sorted row list per query.
+    pub lists: &'a [Vec<u32>],
+    /// Results per query.
+    pub k: usize,
+    /// Which end.
+    pub order: SearchOrder,
+}
+
 /// For each query (rows of `queries`, `cache.dim()` wide), the k nearest or farthest rows in
 /// `rows` that hold a computed feature and that `accept(query, row)` allows, sorted best first.
 /// `accept` runs only for candidates that would enter the top k, so it may be moderately costly.
@@ -152,20 +174,30 @@ pub fn search(
     rows: Rows<'_>,
     accept: &(dyn Fn(usize, u32) -> bool + Sync),
 ) -> Vec<Vec<Neighbour>> {
+    search_with_lists(cache, queries, k, order, rows, accept, None).0
+}
+
+/// [`search`] plus [`Lists`]: returns (main results, per-list results).
+pub fn search_with_lists(
+    cache: &FeatureCache,
+    queries: &[f32],
+    k: usize,
+    order: SearchOrder,
+    rows: Rows<'_>,
+    accept: &(dyn Fn(usize, u32) -> bool + Sync),
+    lists: Option<Lists<'_>>,
+) -> (Vec<Vec<Neighbour>>, Vec<Vec<Neighbour>>) {
     let d = cache.dim();
-    assert_eq!(
-        queries.len() % d,
-        0,
-        "query buffer is not a multiple of the dimension {d}"
-    );
+    assert_eq!(queries.len() % d, 0, "query buffer is not a multiple of the dimension {d}");
     let q = queries.len() / d;
-    if q == 0 || k == 0 {
-        return vec![Vec::new(); q];
+    if let Some(l) = &lists {
+        assert_eq!(l.lists.len(), q, "one candidate list per query");
     }
-    let qnorm: Vec<f32> = queries
-        .chunks_exact(d)
-        .map(|v| v.iter().map(|x| x * x).sum())
-        .collect();
+    let kl = lists.map(|l| l.k).unwrap_or(0);
+    if q == 0 || (k == 0 && kl == 0) {
+        return (vec![Vec::new(); q], vec![Vec::new(); q]);
+    }
+    let qnorm: Vec<f32> = queries.chunks_exact(d).map(|v| v.iter().map(|x| x * x).sum()).collect();
     let n_rows = match rows {
         Rows::All => cache.len(),
         Rows::Subset(s) => s.len(),
@@ -173,11 +205,9 @@ pub fn search(
     let n_blocks = n_rows.div_ceil(BLOCK);
     let threads = rayon::current_num_threads().clamp(1, n_blocks.max(1));
     let per = n_blocks.div_ceil(threads).max(1);
-    let sign = if order == SearchOrder::Nearest {
-        1.0
-    } else {
-        -1.0
-    };
+    let sign_of = |o: SearchOrder| if o == SearchOrder::Nearest { 1.0f32 } else { -1.0 };
+    let sign = sign_of(order);
+    let lsign = lists.map(|l| sign_of(l.order)).unwrap_or(1.0);
     let versions = cache.versions();
     let norms = cache.norms();
     let all = cache.rows();
@@ -185,9 +215,11 @@ pub fn search(
         .into_par_iter()
         .map(|t| {
             let mut heaps: Vec<TopK> = (0..q).map(|_| TopK::new(k)).collect();
+            let mut lheaps: Vec<TopK> = (0..q).map(|_| TopK::new(kl)).collect();
             let mut block = vec![0f32; BLOCK * d];
             let mut scores = vec![0f32; q * BLOCK];
             let mut ids = vec![0u32; BLOCK];
+            let mut rnorm = vec![0f32; BLOCK];
             for b in (t * per)..((t + 1) * per).min(n_blocks) {
                 let lo = b * BLOCK;
                 let hi = (lo + BLOCK).min(n_rows);
@@ -195,58 +227,79 @@ pub fn search(
                 match rows {
                     Rows::All => {
                         all[lo * d..hi * d].convert_to_f32_slice(&mut block[..nb * d]);
-                        ids[..nb]
-                            .iter_mut()
-                            .enumerate()
-                            .for_each(|(j, id)| *id = (lo + j) as u32);
+                        ids[..nb].iter_mut().enumerate().for_each(|(j, id)| *id = (lo + j) as u32);
+                        rnorm[..nb].copy_from_slice(&norms[lo..hi]);
                     }
                     Rows::Subset(s) => {
                         for (j, &r) in s[lo..hi].iter().enumerate() {
                             ids[j] = r;
+                            rnorm[j] = norms[r as usize];
                             let r = r as usize;
-                            all[r * d..(r + 1) * d]
-                                .convert_to_f32_slice(&mut block[j * d..(j + 1) * d]);
+                            all[r * d..(r + 1) * d].convert_to_f32_slice(&mut block[j * d..(j + 1) * d]);
                         }
                     }
                 }
                 gemm_nt(q, nb, d, queries, &block[..nb * d], &mut scores[..q * nb]);
                 for (i, heap) in heaps.iter_mut().enumerate() {
                     let srow = &scores[i * nb..(i + 1) * nb];
-                    for (j, &s) in srow.iter().enumerate() {
-                        let r = ids[j];
-                        let dist = qnorm[i] + norms[r as usize] - 2.0 * s;
-                        let key = sign * dist;
-                        if heap.would_take(key, r)
-                            && versions[r as usize] != crate::store::NEVER
-                            && accept(i, r)
-                        {
-                            heap.push(key, r);
+                    let qn = qnorm[i];
+                    if k > 0 {
+                        let mut thr = heap.threshold();
+                        for (j, (&s, &rn)) in srow.iter().zip(&rnorm[..nb]).enumerate() {
+                            // Plain float compare first: after warm-up almost every score stops here.
+                            let key = sign * (qn + rn - 2.0 * s);
+                            if key <= thr {
+                                let r = ids[j];
+                                if heap.would_take(key, r) && versions[r as usize] != NEVER && accept(i, r) {
+                                    heap.push(key, r);
+                                    thr = heap.threshold();
+                                }
+                            }
+                        }
+                    }
+                    if let Some(l) = &lists {
+                        // The list rows that fall in this block, located by binary search.
+                        let list = &l.lists[i];
+                        let (first, last) = (ids[0], ids[nb - 1]);
+                        let p0 = list.partition_point(|&r| r < first);
+                        let p1 = list.partition_point(|&r| r <= last);
+                        for &r in &list[p0..p1] {
+                            let j = match rows {
+                                Rows::All => Some(r as usize - lo),
+                                Rows::Subset(_) => ids[..nb].binary_search(&r).ok(),
+                            };
+                            if let Some(j) = j {
+                                let key = lsign * (qn + rnorm[j] - 2.0 * srow[j]);
+                                if versions[r as usize] != NEVER && lheaps[i].would_take(key, r) {
+                                    lheaps[i].push(key, r);
+                                }
+                            }
                         }
                     }
                 }
             }
-            heaps
+            (heaps, lheaps)
         })
-        .reduce_with(|mut a, b| {
+        .reduce_with(|(mut a, mut la), (b, lb)| {
             for (x, y) in a.iter_mut().zip(b) {
                 x.merge(y);
             }
-            a
+            for (x, y) in la.iter_mut().zip(lb) {
+                x.merge(y);
+            }
+            (a, la)
         })
         .expect("at least one thread");
-    heaps
-        .into_iter()
-        .map(|h| {
-            let mut v: Vec<Entry> = h.heap.into_vec();
-            v.sort();
-            v.into_iter()
-                .map(|e| Neighbour {
-                    row: e.row,
-                    dist: sign * e.key,
-                })
-                .collect()
-        })
-        .collect()
+    let finish = |hs: Vec<TopK>, sign: f32| -> Vec<Vec<Neighbour>> {
+        hs.into_iter()
+            .map(|h| {
+                let mut v: Vec<Entry> = h.heap.into_vec();
+                v.sort();
+                v.into_iter().map(|e| Neighbour { row: e.row, dist: sign * e.key }).collect()
+            })
+            .collect()
+    };
+    (finish(heaps.0, sign), finish(heaps.1, lsign))
 }
 
 #[cfg(test)]
@@ -269,22 +322,12 @@ mod tests {
     }
 
     /// Brute force on the same f16-rounded rows, with the same (distance, row) order.
-    fn brute(
-        c: &FeatureCache,
-        q: &[f32],
-        k: usize,
-        order: SearchOrder,
-        accept: impl Fn(u32) -> bool,
-    ) -> Vec<u32> {
+    fn brute(c: &FeatureCache, q: &[f32], k: usize, order: SearchOrder, accept: impl Fn(u32) -> bool) -> Vec<u32> {
         let mut all: Vec<(f64, u32)> = (0..c.len())
             .filter(|&r| c.has(r) && accept(r as u32))
             .map(|r| {
                 let row = c.row_f32(r);
-                let d: f64 = row
-                    .iter()
-                    .zip(q)
-                    .map(|(a, b)| ((a - b) as f64).powi(2))
-                    .sum();
+                let d: f64 = row.iter().zip(q).map(|(a, b)| ((a - b) as f64).powi(2)).sum();
                 (if order == SearchOrder::Nearest { d } else { -d }, r as u32)
             })
             .collect();
@@ -316,38 +359,43 @@ mod tests {
     }
 
     #[test]
+    fn per_query_lists_match_brute_force() {
+        let c = random_cache(5000, 12, 9, 11);
+        let q: Vec<f32> = (0..36).map(|i| (i as f32 * 0.91).cos()).collect();
+        let lists: Vec<Vec<u32>> = (0..3u32).map(|i| (0..5000).filter(|r| r % (7 + i) == 0).collect()).collect();
+        for rows in [Rows::All, Rows::Subset(&(0..5000u32).filter(|r| r % 2 == 0).collect::<Vec<_>>())] {
+            let (main, extra) = search_with_lists(
+                &c,
+                &q,
+                3,
+                SearchOrder::Nearest,
+                rows,
+                &|_, _| true,
+                Some(Lists { lists: &lists, k: 5, order: SearchOrder::Farthest }),
+            );
+            assert_eq!(main.len(), 3);
+            for i in 0..3 {
+                let in_rows = |r: u32| match rows {
+                    Rows::All => true,
+                    Rows::Subset(s) => s.binary_search(&r).is_ok(),
+                };
+                let want = brute(&c, &q[i * 12..(i + 1) * 12], 5, SearchOrder::Farthest, |r| {
+                    lists[i].contains(&r) && in_rows(r)
+                });
+                assert_eq!(extra[i].iter().map(|n| n.row).collect::<Vec<_>>(), want, "query {i}");
+            }
+        }
+    }
+
+    #[test]
     fn subset_search_and_thread_independence() {
         let c = random_cache(10_000, 16, 3, 0);
         let q: Vec<f32> = (0..32).map(|i| (i as f32 * 0.37).sin()).collect();
         let subset: Vec<u32> = (0..10_000).step_by(3).collect();
-        let one = rayon::ThreadPoolBuilder::new()
-            .num_threads(1)
-            .build()
-            .unwrap();
-        let two = rayon::ThreadPoolBuilder::new()
-            .num_threads(2)
-            .build()
-            .unwrap();
-        let a = one.install(|| {
-            search(
-                &c,
-                &q,
-                10,
-                SearchOrder::Farthest,
-                Rows::Subset(&subset),
-                &|_, _| true,
-            )
-        });
-        let b = two.install(|| {
-            search(
-                &c,
-                &q,
-                10,
-                SearchOrder::Farthest,
-                Rows::Subset(&subset),
-                &|_, _| true,
-            )
-        });
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let a = one.install(|| search(&c, &q, 10, SearchOrder::Farthest, Rows::Subset(&subset), &|_, _| true));
+        let b = two.install(|| search(&c, &q, 10, SearchOrder::Farthest, Rows::Subset(&subset), &|_, _| true));
         assert_eq!(a, b);
         assert!(a[0].iter().all(|x| x.row % 3 == 0));
         assert!(a[0].windows(2).all(|w| w[0].dist >= w[1].dist));

@@ -45,11 +45,7 @@ pub enum FeatureError {
 }
 
 enum Rows {
-    Owned {
-        rows: Vec<f16>,
-        versions: Vec<i64>,
-        norms: Vec<f32>,
-    },
+    Owned { rows: Vec<f16>, versions: Vec<i64>, norms: Vec<f32> },
     Mapped(Mmap),
 }
 
@@ -79,19 +75,12 @@ impl FeatureCache {
     /// An empty cache of `n` rows of dimension `d` (every row version [`NEVER`]).
     pub fn new(n: usize, d: usize) -> Result<Self, FeatureError> {
         if d == 0 || d > Self::MAX_DIM {
-            return Err(FeatureError::Shape(format!(
-                "dimension {d} outside 1..={}",
-                Self::MAX_DIM
-            )));
+            return Err(FeatureError::Shape(format!("dimension {d} outside 1..={}", Self::MAX_DIM)));
         }
         Ok(Self {
             n,
             d,
-            rows: Rows::Owned {
-                rows: vec![f16::ZERO; n * d],
-                versions: vec![NEVER; n],
-                norms: vec![0.0; n],
-            },
+            rows: Rows::Owned { rows: vec![f16::ZERO; n * d], versions: vec![NEVER; n], norms: vec![0.0; n] },
         })
     }
 
@@ -112,11 +101,7 @@ impl FeatureCache {
 
     fn parts(&self) -> (&[f16], &[i64], &[f32]) {
         match &self.rows {
-            Rows::Owned {
-                rows,
-                versions,
-                norms,
-            } => (rows, versions, norms),
+            Rows::Owned { rows, versions, norms } => (rows, versions, norms),
             Rows::Mapped(m) => {
                 let (v, nn, r, end) = layout(self.n, self.d);
                 let bytes = &m[..end];
@@ -165,20 +150,10 @@ impl FeatureCache {
     pub fn set_row(&mut self, i: usize, feature: &[f32], step: i64) -> Result<(), FeatureError> {
         let (n, d) = (self.n, self.d);
         if i >= n || feature.len() != d {
-            return Err(FeatureError::Shape(format!(
-                "row {i} of {n}, feature of {} for dimension {d}",
-                feature.len()
-            )));
+            return Err(FeatureError::Shape(format!("row {i} of {n}, feature of {} for dimension {d}", feature.len())));
         }
-        let Rows::Owned {
-            rows,
-            versions,
-            norms,
-        } = &mut self.rows
-        else {
-            return Err(FeatureError::Shape(
-                "a memory-mapped cache is read-only".into(),
-            ));
+        let Rows::Owned { rows, versions, norms } = &mut self.rows else {
+            return Err(FeatureError::Shape("a memory-mapped cache is read-only".into()));
         };
         let row = &mut rows[i * d..(i + 1) * d];
         row.convert_from_f32_slice(feature);
@@ -189,12 +164,7 @@ impl FeatureCache {
 
     /// (rows computed, min age, mean age, max age) in steps at `current_step`.
     pub fn age_stats(&self, current_step: i64) -> (usize, i64, f64, i64) {
-        let computed: Vec<i64> = self
-            .versions()
-            .iter()
-            .copied()
-            .filter(|&v| v != NEVER)
-            .collect();
+        let computed: Vec<i64> = self.versions().iter().copied().filter(|&v| v != NEVER).collect();
         if computed.is_empty() {
             return (0, 0, 0.0, 0);
         }
@@ -208,11 +178,7 @@ impl FeatureCache {
     pub fn save(&self, path: &Path) -> Result<(), FeatureError> {
         let io = |op: &'static str, p: &Path| {
             let p = p.to_path_buf();
-            move |source| FeatureError::Io {
-                op,
-                path: p,
-                source,
-            }
+            move |source| FeatureError::Io { op, path: p, source }
         };
         let (v, nn, r, end) = layout(self.n, self.d);
         let (rows, versions, norms) = self.parts();
@@ -238,29 +204,21 @@ impl FeatureCache {
     /// The file must not be truncated or modified while the cache is open (quarry replaces
     /// cache files by rename, which leaves open maps intact).
     pub unsafe fn open(path: &Path) -> Result<Self, FeatureError> {
-        let file = File::open(path).map_err(|source| FeatureError::Io {
-            op: "open",
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let file =
+            File::open(path).map_err(|source| FeatureError::Io { op: "open", path: path.to_path_buf(), source })?;
         // SAFETY: forwarded to the caller by this function's contract.
         let map = unsafe { Mmap::map(&file) }.map_err(|source| FeatureError::Io {
             op: "map",
             path: path.to_path_buf(),
             source,
         })?;
-        let bad = |detail: String| FeatureError::Format {
-            path: path.to_path_buf(),
-            detail,
-        };
+        let bad = |detail: String| FeatureError::Format { path: path.to_path_buf(), detail };
         if map.len() < HEADER || map[..8] != MAGIC {
             return Err(bad("not a quarry feature cache (bad magic)".into()));
         }
         let format = u32::from_le_bytes(map[8..12].try_into().expect("4 bytes"));
         if format != FORMAT {
-            return Err(bad(format!(
-                "format version {format}, this quarry reads {FORMAT}"
-            )));
+            return Err(bad(format!("format version {format}, this quarry reads {FORMAT}")));
         }
         let n = u64::from_le_bytes(map[16..24].try_into().expect("8 bytes")) as usize;
         let d = u64::from_le_bytes(map[24..32].try_into().expect("8 bytes")) as usize;
@@ -269,16 +227,9 @@ impl FeatureCache {
         }
         let end = layout(n, d).3;
         if map.len() < end {
-            return Err(bad(format!(
-                "truncated: {} bytes, {n}×{d} needs {end}",
-                map.len()
-            )));
+            return Err(bad(format!("truncated: {} bytes, {n}×{d} needs {end}", map.len())));
         }
-        Ok(Self {
-            n,
-            d,
-            rows: Rows::Mapped(map),
-        })
+        Ok(Self { n, d, rows: Rows::Mapped(map) })
     }
 }
 
@@ -305,9 +256,6 @@ mod tests {
         let bytes = std::fs::read(&p).unwrap();
         std::fs::write(&p, &bytes[..bytes.len() - 2]).unwrap();
         // SAFETY: private test file.
-        assert!(matches!(
-            unsafe { FeatureCache::open(&p) },
-            Err(FeatureError::Format { .. })
-        ));
+        assert!(matches!(unsafe { FeatureCache::open(&p) }, Err(FeatureError::Format { .. })));
     }
 }

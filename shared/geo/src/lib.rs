@@ -32,23 +32,14 @@ pub struct GeoConfig {
 
 impl Default for GeoConfig {
     fn default() -> Self {
-        Self {
-            r1: 10.0,
-            r2: 25.0,
-            max_yaw: 30f64.to_radians(),
-            wrap_yaw: true,
-        }
+        Self { r1: 10.0, r2: 25.0, max_yaw: 30f64.to_radians(), wrap_yaw: true }
     }
 }
 
 impl GeoConfig {
     /// The paper's radii for COLD Freiburg (indoor, metres are small).
     pub fn cold() -> Self {
-        Self {
-            r1: 1.0,
-            r2: 4.0,
-            ..Self::default()
-        }
+        Self { r1: 1.0, r2: 4.0, ..Self::default() }
     }
 
     /// Checks the radii make sense (r1 < r2, both positive and finite).
@@ -115,8 +106,79 @@ pub enum GeoError {
 pub struct GeoIndex {
     pos: Vec<[f64; 2]>,
     yaw: Vec<f64>,
+    /// Unit heading vectors: with wrap-around, |Δyaw| < limit ⟺ cos Δyaw > cos limit, one dot product.
+    heading: Vec<[f64; 2]>,
     ids: Vec<u64>,
     tree: ImmutableKdTree<f64, 2>,
+    /// Uniform grid of [`GRID_CELL`] cells over the points, for drawing random positives without
+    /// enumerating all of them.
+    grid: Grid,
+}
+
+/// Cell size of the sampling grid, metres (the default r1).
+pub const GRID_CELL: f64 = 10.0;
+/// Draws per wanted random positive before [`GeoIndex::sample_positives`] gives up.
+const DRAWS_PER_POSITIVE: usize = 48;
+
+/// Points bucketed by cell (compressed rows): `items[start[c]..start[c + 1]]` lie in cell c.
+struct Grid {
+    origin: [f64; 2],
+    nx: usize,
+    ny: usize,
+    start: Vec<u32>,
+    items: Vec<u32>,
+}
+
+impl Grid {
+    fn new(pos: &[[f64; 2]]) -> Self {
+        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+        for p in pos {
+            for k in 0..2 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        let nx = (((hi[0] - lo[0]) / GRID_CELL).floor() as usize + 1).min(1 << 16);
+        let ny = (((hi[1] - lo[1]) / GRID_CELL).floor() as usize + 1).min(1 << 16);
+        let cell = |p: &[f64; 2]| {
+            let cx = (((p[0] - lo[0]) / GRID_CELL) as usize).min(nx - 1);
+            let cy = (((p[1] - lo[1]) / GRID_CELL) as usize).min(ny - 1);
+            cy * nx + cx
+        };
+        let mut start = vec![0u32; nx * ny + 1];
+        pos.iter().for_each(|p| start[cell(p) + 1] += 1);
+        for c in 0..nx * ny {
+            start[c + 1] += start[c];
+        }
+        let mut fill = start.clone();
+        let mut items = vec![0u32; pos.len()];
+        for (i, p) in pos.iter().enumerate() {
+            let c = cell(p);
+            items[fill[c] as usize] = i as u32;
+            fill[c] += 1;
+        }
+        Grid { origin: lo, nx, ny, start, items }
+    }
+
+    /// The item ranges of the cells covering the square of half-side `r` around `p`.
+    fn ranges(&self, p: [f64; 2], r: f64) -> Vec<(u32, u32)> {
+        let span = |v: f64, o: f64, n: usize| {
+            let a = (((v - r - o) / GRID_CELL).floor().max(0.0) as usize).min(n - 1);
+            let b = (((v + r - o) / GRID_CELL).floor().max(0.0) as usize).min(n - 1);
+            (a, b)
+        };
+        let (x0, x1) = span(p[0], self.origin[0], self.nx);
+        let (y0, y1) = span(p[1], self.origin[1], self.ny);
+        let mut out = Vec::with_capacity((x1 - x0 + 1) * (y1 - y0 + 1));
+        for cy in y0..=y1 {
+            // Cells of one row are contiguous in `items`.
+            let (a, b) = (self.start[cy * self.nx + x0], self.start[cy * self.nx + x1 + 1]);
+            if b > a {
+                out.push((a, b));
+            }
+        }
+        out
+    }
 }
 
 /// Draws per wanted negative before giving up (a valid one is found in a few draws in any real world).
@@ -128,26 +190,16 @@ impl GeoIndex {
         if pos.is_empty() {
             return Err(GeoError::Empty("train"));
         }
-        assert!(
-            ids.len() == pos.len() && yaw.len() == pos.len(),
-            "ids, positions and yaws differ in length"
-        );
+        assert!(ids.len() == pos.len() && yaw.len() == pos.len(), "ids, positions and yaws differ in length");
         let tree = ImmutableKdTree::new_from_slice(&pos);
-        Ok(Self {
-            pos,
-            yaw,
-            ids,
-            tree,
-        })
+        let heading = yaw.iter().map(|y| [y.cos(), y.sin()]).collect();
+        let grid = Grid::new(&pos);
+        Ok(Self { pos, yaw, heading, ids, tree, grid })
     }
 
     /// The index over a store's images of `split`.
     pub fn from_store(store: &Store, split: Split) -> Result<Self, GeoError> {
-        let sel: Vec<&quarry_store::IndexEntry> = store
-            .entries()
-            .iter()
-            .filter(|e| e.split == split as u8)
-            .collect();
+        let sel: Vec<&quarry_store::IndexEntry> = store.entries().iter().filter(|e| e.split == split as u8).collect();
         if sel.is_empty() {
             return Err(GeoError::Empty(split.name()));
         }
@@ -192,28 +244,93 @@ impl GeoIndex {
 
     /// Indices within `r` of `p` (inclusive), sorted.
     pub fn within(&self, p: [f64; 2], r: f64) -> Vec<u32> {
-        let mut v: Vec<u32> = self
-            .tree
-            .within_unsorted::<SquaredEuclidean>(&p, r * r)
-            .into_iter()
-            .map(|n| n.item as u32)
-            .collect();
+        let mut v: Vec<u32> =
+            self.tree.within_unsorted::<SquaredEuclidean>(&p, r * r).into_iter().map(|n| n.item as u32).collect();
         v.sort_unstable();
         v
     }
 
-    /// Positives of anchor `a`: within r1 and |Δyaw| < max_yaw, the anchor itself excluded; sorted.
+    /// Positives of anchor `a`: within r1 and |Δyaw| < max_yaw, the anchor itself excluded.
+    /// The order is the tree's traversal order: arbitrary but the same on every run and process.
     pub fn positives(&self, a: u32, cfg: &GeoConfig) -> Vec<u32> {
-        let ya = self.yaw[a as usize];
-        let mut v: Vec<u32> = self
-            .tree
-            .within_unsorted::<SquaredEuclidean>(&self.pos[a as usize], cfg.r1 * cfg.r1)
-            .into_iter()
-            .map(|n| n.item as u32)
-            .filter(|&i| i != a && yaw_diff(self.yaw[i as usize], ya, cfg.wrap_yaw) < cfg.max_yaw)
-            .collect();
-        v.sort_unstable();
+        let near = self.tree.within_unsorted::<SquaredEuclidean>(&self.pos[a as usize], cfg.r1 * cfg.r1);
+        let mut v = Vec::with_capacity(near.len());
+        if cfg.wrap_yaw && cfg.max_yaw <= std::f64::consts::PI {
+            let h = self.heading[a as usize];
+            let min_cos = cfg.max_yaw.cos();
+            v.extend(near.into_iter().map(|n| n.item as u32).filter(|&i| {
+                let g = self.heading[i as usize];
+                i != a && h[0] * g[0] + h[1] * g[1] > min_cos
+            }));
+        } else {
+            let ya = self.yaw[a as usize];
+            v.extend(
+                near.into_iter()
+                    .map(|n| n.item as u32)
+                    .filter(|&i| i != a && yaw_diff(self.yaw[i as usize], ya, cfg.wrap_yaw) < cfg.max_yaw),
+            );
+        }
         v
+    }
+
+    /// True when `i` is a positive of `a` (within r1, heading close, not `a` itself).
+    #[inline]
+    pub fn is_positive(&self, a: u32, i: u32, cfg: &GeoConfig) -> bool {
+        if i == a || self.dist2(a, i) > cfg.r1 * cfg.r1 {
+            return false;
+        }
+        if cfg.wrap_yaw && cfg.max_yaw <= std::f64::consts::PI {
+            let (h, g) = (self.heading[a as usize], self.heading[i as usize]);
+            h[0] * g[0] + h[1] * g[1] > cfg.max_yaw.cos()
+        } else {
+            yaw_diff(self.yaw[i as usize], self.yaw[a as usize], cfg.wrap_yaw) < cfg.max_yaw
+        }
+    }
+
+    /// Draws `count` distinct positives of `a` uniformly at random, none of them in `exclude`,
+    /// without enumerating the positives: candidates are drawn uniformly from the grid cells
+    /// around the anchor and kept when they are positives. Returns `None` when the draw budget
+    /// runs out (an anchor with few or no positives); the caller then enumerates them.
+    pub fn sample_positives(
+        &self,
+        a: u32,
+        cfg: &GeoConfig,
+        count: usize,
+        exclude: &[u32],
+        rng: &mut impl Rng,
+    ) -> Option<Vec<u32>> {
+        let ranges = self.grid.ranges(self.pos[a as usize], cfg.r1);
+        let total: u32 = ranges.iter().map(|(x, y)| y - x).sum();
+        let mut out = Vec::with_capacity(count);
+        if total == 0 {
+            return (count == 0).then_some(out);
+        }
+        for _ in 0..DRAWS_PER_POSITIVE * count.max(1) {
+            if out.len() == count {
+                break;
+            }
+            let mut u = rng.random_range(0..total);
+            let mut item = 0;
+            for &(x, y) in &ranges {
+                if u < y - x {
+                    item = self.grid.items[(x + u) as usize];
+                    break;
+                }
+                u -= y - x;
+            }
+            if self.is_positive(a, item, cfg) && !exclude.contains(&item) && !out.contains(&item) {
+                out.push(item);
+            }
+        }
+        (out.len() == count).then_some(out)
+    }
+
+    /// A kd-tree over a subset of the indexed images (e.g. the cached ones), for radius queries
+    /// that only concern that subset.
+    pub fn subset(&self, members: &[u32]) -> PointSet {
+        let pos: Vec<[f64; 2]> = members.iter().map(|&m| self.pos[m as usize]).collect();
+        let tree = (!pos.is_empty()).then(|| ImmutableKdTree::new_from_slice(&pos));
+        PointSet { tree, items: members.to_vec() }
     }
 
     /// True when `c` may join `chosen` as a negative of `anchor`: beyond r2 of the anchor, not
@@ -221,9 +338,7 @@ impl GeoIndex {
     #[inline]
     pub fn valid_negative(&self, anchor: u32, c: u32, chosen: &[u32], pn: bool, r2: f64) -> bool {
         let r2sq = r2 * r2;
-        self.dist2(anchor, c) > r2sq
-            && !chosen.contains(&c)
-            && (!pn || chosen.iter().all(|&o| self.dist2(o, c) > r2sq))
+        self.dist2(anchor, c) > r2sq && !chosen.contains(&c) && (!pn || chosen.iter().all(|&o| self.dist2(o, c) > r2sq))
     }
 
     /// Adds `count` random negatives of `anchor` to `chosen` by rejection sampling (PN rule
@@ -249,16 +364,8 @@ impl GeoIndex {
                     draws,
                     n: self.len(),
                     r2,
-                    pn: if pn {
-                        " and of every other chosen negative"
-                    } else {
-                        ""
-                    },
-                    hint: if pn {
-                        ", or disable pairwise negatives"
-                    } else {
-                        ""
-                    },
+                    pn: if pn { " and of every other chosen negative" } else { "" },
+                    hint: if pn { ", or disable pairwise negatives" } else { "" },
                 });
             }
             draws += 1;
@@ -268,6 +375,27 @@ impl GeoIndex {
             }
         }
         Ok(())
+    }
+}
+
+/// A subset of a [`GeoIndex`] with its own kd-tree.
+pub struct PointSet {
+    tree: Option<ImmutableKdTree<f64, 2>>,
+    items: Vec<u32>,
+}
+
+impl PointSet {
+    /// The subset's members that are positives of `a` (an index of `geo`), sorted.
+    pub fn positives(&self, geo: &GeoIndex, a: u32, cfg: &GeoConfig) -> Vec<u32> {
+        let Some(tree) = &self.tree else { return Vec::new() };
+        let mut v: Vec<u32> = tree
+            .within_unsorted::<SquaredEuclidean>(&geo.pos(a), cfg.r1 * cfg.r1)
+            .into_iter()
+            .map(|n| self.items[n.item as usize])
+            .filter(|&i| geo.is_positive(a, i, cfg))
+            .collect();
+        v.sort_unstable();
+        v
     }
 }
 
@@ -332,16 +460,10 @@ pub fn epoch_anchors(
 pub fn reference_track(store: &Store) -> Vec<[f64; 2]> {
     let m = store.manifest();
     let entries = store.entries();
-    let tagged = m
-        .sequences
-        .iter()
-        .position(|s| s.conditions.iter().any(|c| c == "reference"));
+    let tagged = m.sequences.iter().position(|s| s.conditions.iter().any(|c| c == "reference"));
     let seq = tagged.map(|s| s as u32).unwrap_or_else(|| {
         let mut counts = vec![0usize; m.sequences.len()];
-        entries
-            .iter()
-            .filter(|e| e.split == Split::Train as u8)
-            .for_each(|e| counts[e.sequence as usize] += 1);
+        entries.iter().filter(|e| e.split == Split::Train as u8).for_each(|e| counts[e.sequence as usize] += 1);
         (0..counts.len()).max_by_key(|&i| counts[i]).unwrap_or(0) as u32
     });
     let mut pts: Vec<(i64, [f64; 2])> = entries
@@ -359,9 +481,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn grid(n: usize, spacing: f64) -> GeoIndex {
-        let pos: Vec<[f64; 2]> = (0..n)
-            .map(|i| [(i % 50) as f64 * spacing, (i / 50) as f64 * spacing])
-            .collect();
+        let pos: Vec<[f64; 2]> = (0..n).map(|i| [(i % 50) as f64 * spacing, (i / 50) as f64 * spacing]).collect();
         let yaw = (0..n).map(|i| (i as f64 * 0.7) % 6.0 - 3.0).collect();
         GeoIndex::new((0..n as u64).collect(), pos, yaw).unwrap()
     }
@@ -379,7 +499,8 @@ mod tests {
             let g = grid(n, spacing);
             let a = (a % n) as u32;
             let cfg = GeoConfig::default();
-            let got = g.positives(a, &cfg);
+            let mut got = g.positives(a, &cfg);
+            got.sort_unstable();
             let want: Vec<u32> = (0..n as u32)
                 .filter(|&i| i != a && g.dist2(a, i) <= cfg.r1 * cfg.r1 && yaw_diff(g.yaw(i), g.yaw(a), true) < cfg.max_yaw)
                 .collect();
@@ -416,20 +537,40 @@ mod tests {
         }
     }
 
+    proptest! {
+        #[test]
+        fn sampled_positives_are_distinct_positives(n in 2usize..800, spacing in 0.3f64..4.0, a in 0usize..800, seed in 0u64..100) {
+            let g = grid(n, spacing);
+            let a = (a % n) as u32;
+            let cfg = GeoConfig::default();
+            let all = g.positives(a, &cfg);
+            let exclude: Vec<u32> = all.iter().copied().take(2).collect();
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            match g.sample_positives(a, &cfg, 6, &exclude, &mut rng) {
+                Some(v) => {
+                    prop_assert_eq!(v.len(), 6);
+                    for (k, p) in v.iter().enumerate() {
+                        prop_assert!(all.contains(p) && !exclude.contains(p) && !v[..k].contains(p));
+                    }
+                }
+                // Giving up is only allowed when there are few positives to find.
+                None => prop_assert!(all.len() < 6 + 2 + 24, "gave up with {} positives", all.len()),
+            }
+            let members: Vec<u32> = (0..n as u32).filter(|i| i % 3 == 0).collect();
+            let set = g.subset(&members);
+            let mut want: Vec<u32> = all.iter().copied().filter(|i| i % 3 == 0).collect();
+            want.sort_unstable();
+            prop_assert_eq!(set.positives(&g, a, &cfg), want);
+        }
+    }
+
     #[test]
     fn impossible_negatives_are_an_error_not_a_hang() {
         let g = grid(30, 0.5); // all within 25 m of each other
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let err = g
-            .random_negatives(0, &mut Vec::new(), 3, true, 25.0, &mut rng)
-            .unwrap_err();
+        let err = g.random_negatives(0, &mut Vec::new(), 3, true, 25.0, &mut rng).unwrap_err();
         assert!(err.to_string().contains("too small or too dense"), "{err}");
-        assert!(GeoConfig {
-            r1: 30.0,
-            ..GeoConfig::default()
-        }
-        .validate()
-        .is_err());
+        assert!(GeoConfig { r1: 30.0, ..GeoConfig::default() }.validate().is_err());
     }
 
     #[test]
@@ -439,21 +580,12 @@ mod tests {
         let track: Vec<[f64; 2]> = (0..100).map(|i| [i as f64 * 2.0, 0.0]).collect();
         let a = epoch_anchors(&g, &track, EpochMode::ReferenceMetre, 5, 0);
         assert_eq!(a.len(), 198);
-        assert_eq!(
-            a,
-            epoch_anchors(&g, &track, EpochMode::ReferenceMetre, 5, 0)
-        );
-        assert_ne!(
-            a,
-            epoch_anchors(&g, &track, EpochMode::ReferenceMetre, 5, 1)
-        );
+        assert_eq!(a, epoch_anchors(&g, &track, EpochMode::ReferenceMetre, 5, 0));
+        assert_ne!(a, epoch_anchors(&g, &track, EpochMode::ReferenceMetre, 5, 1));
         for &i in &a {
             assert!(g.pos(i)[0] <= 198.0 + 1.0);
         }
-        assert_eq!(
-            epoch_anchors(&g, &track, EpochMode::AllTrain, 5, 0).len(),
-            400
-        );
+        assert_eq!(epoch_anchors(&g, &track, EpochMode::AllTrain, 5, 0).len(), 400);
         // Gaps longer than 20 m are not bridged.
         let gap = [[0.0, 0.0], [10.0, 0.0], [150.0, 0.0], [160.0, 0.0]];
         assert_eq!(resample_track(&gap, 1.0, 20.0).len(), 20);

@@ -9,16 +9,10 @@ use quarry_store::RgbImage;
 pub fn gbrg_superpixel(raw: &[u8], width: u32, height: u32) -> Result<RgbImage, String> {
     let (w, h) = (width as usize, height as usize);
     if raw.len() != w * h {
-        return Err(format!(
-            "Bayer buffer is {} bytes, {width}x{height} needs {}",
-            raw.len(),
-            w * h
-        ));
+        return Err(format!("Bayer buffer is {} bytes, {width}x{height} needs {}", raw.len(), w * h));
     }
     if w % 2 != 0 || h % 2 != 0 || w == 0 || h == 0 {
-        return Err(format!(
-            "Bayer image {width}x{height} must have even, non-zero sides"
-        ));
+        return Err(format!("Bayer image {width}x{height} must have even, non-zero sides"));
     }
     let mut out = RgbImage::new(width / 2, height / 2);
     for y in 0..h / 2 {
@@ -60,9 +54,7 @@ mod tests {
     #[test]
     fn flat_colour_survives_mosaic_and_demosaic() {
         let mut img = RgbImage::new(8, 6);
-        img.pixels
-            .chunks_exact_mut(3)
-            .for_each(|p| p.copy_from_slice(&[200, 100, 30]));
+        img.pixels.chunks_exact_mut(3).for_each(|p| p.copy_from_slice(&[200, 100, 30]));
         let out = gbrg_superpixel(&mosaic_gbrg(&img), 8, 6).unwrap();
         assert_eq!((out.width, out.height), (4, 3));
         assert!(out.pixels.chunks_exact(3).all(|p| p == [200, 100, 30]));

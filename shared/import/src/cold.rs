@@ -21,9 +21,7 @@ pub struct ColdOptions {
 
 /// Parsed pose of a COLD file name: (seconds, x, y, angle).
 pub fn parse_name(name: &str) -> Option<(f64, f64, f64, f64)> {
-    let stem = name
-        .strip_suffix(".jpeg")
-        .or_else(|| name.strip_suffix(".jpg"))?;
+    let stem = name.strip_suffix(".jpeg").or_else(|| name.strip_suffix(".jpg"))?;
     let mut t = None;
     let (mut x, mut y, mut a) = (None, None, None);
     for part in stem.split('_') {
@@ -43,22 +41,14 @@ pub fn parse_name(name: &str) -> Option<(f64, f64, f64, f64)> {
 /// The condition word of a `seq<k>_<condition><n>` folder name.
 pub fn condition_of(folder: &str) -> Option<String> {
     let rest = folder.split_once('_')?.1;
-    let word: String = rest
-        .chars()
-        .take_while(|c| c.is_ascii_alphabetic())
-        .collect();
+    let word: String = rest.chars().take_while(|c| c.is_ascii_alphabetic()).collect();
     (!word.is_empty()).then_some(word)
 }
 
 /// Reads every sequence folder's file names into items (folders sorted, files by time).
-pub fn read(
-    opts: &ColdOptions,
-) -> Result<(Vec<ImportItem>, ManifestParts, ImportReport), ImportError> {
+pub fn read(opts: &ColdOptions) -> Result<(Vec<ImportItem>, ManifestParts, ImportReport), ImportError> {
     let root = &opts.root;
-    let rd = std::fs::read_dir(root).map_err(|source| ImportError::Io {
-        path: root.clone(),
-        source,
-    })?;
+    let rd = std::fs::read_dir(root).map_err(|source| ImportError::Io { path: root.clone(), source })?;
     let mut folders: Vec<String> = rd
         .flatten()
         .filter(|e| e.path().join("std_cam").is_dir())
@@ -66,10 +56,7 @@ pub fn read(
         .collect();
     folders.sort();
     if folders.is_empty() {
-        return Err(ImportError::format(
-            root,
-            "no seq<k>_<condition><n>/std_cam folder found",
-        ));
+        return Err(ImportError::format(root, "no seq<k>_<condition><n>/std_cam folder found"));
     }
     let mut conds = Names::default();
     let mut report = ImportReport::default();
@@ -77,10 +64,7 @@ pub fn read(
     let mut sequences = Vec::new();
     for (si, folder) in folders.iter().enumerate() {
         let Some(condition) = condition_of(folder) else {
-            return Err(ImportError::format(
-                &root.join(folder),
-                "folder name is not seq<k>_<condition><n>",
-            ));
+            return Err(ImportError::format(&root.join(folder), "folder name is not seq<k>_<condition><n>"));
         };
         let cond = conds.id(&condition) as u8;
         let split = if *folder == opts.reference {
@@ -92,20 +76,13 @@ pub fn read(
         };
         let cam = root.join(folder).join("std_cam");
         let mut files: Vec<(f64, PathBuf, (f64, f64, f64))> = Vec::new();
-        for e in std::fs::read_dir(&cam)
-            .map_err(|source| ImportError::Io {
-                path: cam.clone(),
-                source,
-            })?
-            .flatten()
-        {
+        for e in std::fs::read_dir(&cam).map_err(|source| ImportError::Io { path: cam.clone(), source })?.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
             report.read += 1;
             match parse_name(&name) {
                 Some((t, x, y, a)) => files.push((t, e.path(), (x, y, a))),
-                None => report.skip("file name is not t<sec>_x<m>_y<m>_a<rad>.jpeg", || {
-                    cam.join(&name).display().to_string()
-                }),
+                None => report
+                    .skip("file name is not t<sec>_x<m>_y<m>_a<rad>.jpeg", || cam.join(&name).display().to_string()),
             }
         }
         files.sort_by(|a, b| a.0.total_cmp(&b.0).then_with(|| a.1.cmp(&b.1)));
@@ -121,17 +98,10 @@ pub fn read(
                 split,
             });
         }
-        sequences.push(SequenceInfo {
-            name: folder.clone(),
-            conditions: vec![condition],
-            date: String::new(),
-        });
+        sequences.push(SequenceInfo { name: folder.clone(), conditions: vec![condition], date: String::new() });
     }
     let parts = ManifestParts {
-        frame: Frame {
-            kind: "local".into(),
-            zone: String::new(),
-        },
+        frame: Frame { kind: "local".into(), zone: String::new() },
         conditions: conds.names,
         sequences,
     };
@@ -140,9 +110,7 @@ pub fn read(
 
 /// The path of an image inside a COLD root (used by fixtures).
 pub fn image_path(root: &Path, folder: &str, t: f64, x: f64, y: f64, a: f64) -> PathBuf {
-    root.join(folder)
-        .join("std_cam")
-        .join(format!("t{t:.6}_x{x:.6}_y{y:.6}_a{a:.6}.jpeg"))
+    root.join(folder).join("std_cam").join(format!("t{t:.6}_x{x:.6}_y{y:.6}_a{a:.6}.jpeg"))
 }
 
 #[cfg(test)]

@@ -9,21 +9,11 @@ use quarry_store::{Frame, ManifestParts, SequenceInfo, Split};
 use crate::pipeline::{ImportError, ImportItem, ImportReport, Names};
 
 /// Columns the CSV must have.
-pub const REQUIRED: [&str; 7] = [
-    "name",
-    "easting",
-    "northing",
-    "yaw",
-    "timestamp",
-    "sequence",
-    "condition",
-];
+pub const REQUIRED: [&str; 7] = ["name", "easting", "northing", "yaw", "timestamp", "sequence", "condition"];
 
 /// Parses a split name.
 pub fn parse_split(s: &str) -> Option<Split> {
-    Split::ALL
-        .into_iter()
-        .find(|x| x.name() == s.trim().to_ascii_lowercase())
+    Split::ALL.into_iter().find(|x| x.name() == s.trim().to_ascii_lowercase())
 }
 
 /// Reads the CSV into items (in file order) and manifest parts; bad rows are skipped and counted.
@@ -37,16 +27,10 @@ pub fn read(
         .flexible(true)
         .from_path(csv_path)
         .map_err(|e| ImportError::format(csv_path, format!("cannot open CSV: {e}")))?;
-    let headers = rdr
-        .headers()
-        .map_err(|e| ImportError::format(csv_path, format!("cannot read the header row: {e}")))?
-        .clone();
+    let headers =
+        rdr.headers().map_err(|e| ImportError::format(csv_path, format!("cannot read the header row: {e}")))?.clone();
     let col = |name: &str| headers.iter().position(|h| h.eq_ignore_ascii_case(name));
-    let missing: Vec<&str> = REQUIRED
-        .iter()
-        .copied()
-        .filter(|c| col(c).is_none())
-        .collect();
+    let missing: Vec<&str> = REQUIRED.iter().copied().filter(|c| col(c).is_none()).collect();
     if !missing.is_empty() {
         return Err(ImportError::format(
             csv_path,
@@ -77,15 +61,11 @@ pub fn read(
         let field = |k: usize| rec.get(idx[k]).unwrap_or("");
         let num = |k: usize| field(k).parse::<f64>().ok().filter(|v| v.is_finite());
         let (Some(e), Some(n), Some(y)) = (num(1), num(2), num(3)) else {
-            report.skip("non-numeric easting/northing/yaw", || {
-                format!("line {line}: {:?}", rec)
-            });
+            report.skip("non-numeric easting/northing/yaw", || format!("line {line}: {:?}", rec));
             continue;
         };
         let Ok(t) = field(4).parse::<i64>() else {
-            report.skip("non-integer timestamp", || {
-                format!("line {line}: {:?}", field(4))
-            });
+            report.skip("non-integer timestamp", || format!("line {line}: {:?}", field(4)));
             continue;
         };
         let split = match split_col.and_then(|c| rec.get(c)) {
@@ -100,17 +80,12 @@ pub fn read(
         };
         let path = image_root.join(field(0));
         if !path.is_file() {
-            report.skip("image file missing", || {
-                format!("line {line}: {}", path.display())
-            });
+            report.skip("image file missing", || format!("line {line}: {}", path.display()));
             continue;
         }
         let cond = conds.id(field(6));
         if cond > u8::MAX as usize {
-            return Err(ImportError::format(
-                csv_path,
-                "more than 256 distinct conditions",
-            ));
+            return Err(ImportError::format(csv_path, "more than 256 distinct conditions"));
         }
         items.push(ImportItem {
             path,
@@ -124,19 +99,12 @@ pub fn read(
         });
     }
     let parts = ManifestParts {
-        frame: Frame {
-            kind: "local".into(),
-            zone: String::new(),
-        },
+        frame: Frame { kind: "local".into(), zone: String::new() },
         conditions: conds.names,
         sequences: seqs
             .names
             .into_iter()
-            .map(|name| SequenceInfo {
-                name,
-                conditions: vec![],
-                date: String::new(),
-            })
+            .map(|name| SequenceInfo { name, conditions: vec![], date: String::new() })
             .collect(),
     };
     Ok((items, parts, report))

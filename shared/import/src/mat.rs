@@ -128,10 +128,7 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<(String, Value)>, MatError> {
         return err(format!("version {version:#06x}, expected 0x0100 (MAT v5)"));
     }
     let mut out = Vec::new();
-    let mut cur = Cursor {
-        b: &bytes[128..],
-        pos: 0,
-    };
+    let mut cur = Cursor { b: &bytes[128..], pos: 0 };
     while cur.remaining() >= 8 {
         let (ty, data) = cur.element()?;
         match ty {
@@ -142,10 +139,7 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<(String, Value)>, MatError> {
                     .take(MAX_INFLATED)
                     .read_to_end(&mut inflated)
                     .map_err(|e| MatError(format!("compressed variable does not inflate: {e}")))?;
-                let mut inner = Cursor {
-                    b: &inflated,
-                    pos: 0,
-                };
+                let mut inner = Cursor { b: &inflated, pos: 0 };
                 while inner.remaining() >= 8 {
                     let (ty, data) = inner.element()?;
                     if ty == MI_MATRIX {
@@ -192,10 +186,7 @@ impl<'a> Cursor<'a> {
         }
         let n = self.u32()? as usize;
         if n > self.remaining() {
-            return err(format!(
-                "element of {n} bytes at offset {} runs past the end (truncated file?)",
-                self.pos
-            ));
+            return err(format!("element of {n} bytes at offset {} runs past the end (truncated file?)", self.pos));
         }
         let data = &self.b[self.pos..self.pos + n];
         self.pos += n;
@@ -242,10 +233,7 @@ fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
     }
     let class = flags[0];
     let (_, dims_raw) = c.element()?;
-    let dims: Vec<usize> = numbers(MI_INT32, dims_raw)?
-        .into_iter()
-        .map(|v| v.max(0.0) as usize)
-        .collect();
+    let dims: Vec<usize> = numbers(MI_INT32, dims_raw)?.into_iter().map(|v| v.max(0.0) as usize).collect();
     let (_, name_raw) = c.element()?;
     let name = String::from_utf8_lossy(name_raw).into_owned();
     let count: usize = dims.iter().product();
@@ -268,14 +256,8 @@ fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
             if flen == 0 {
                 return err("struct with zero field-name length");
             }
-            let fields: Vec<String> = names_raw
-                .chunks(flen)
-                .map(|n| {
-                    String::from_utf8_lossy(n)
-                        .trim_end_matches('\0')
-                        .to_string()
-                })
-                .collect();
+            let fields: Vec<String> =
+                names_raw.chunks(flen).map(|n| String::from_utf8_lossy(n).trim_end_matches('\0').to_string()).collect();
             let mut elems = Vec::with_capacity(count);
             for _ in 0..count {
                 let mut vals = Vec::with_capacity(fields.len());
@@ -288,11 +270,7 @@ fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
                 }
                 elems.push(vals);
             }
-            Value::Struct {
-                dims,
-                fields,
-                elems,
-            }
+            Value::Struct { dims, fields, elems }
         }
         MX_CHAR => {
             let (ty, data) = c.element()?;
@@ -300,30 +278,19 @@ fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
             let text: String = if ty == MI_UTF8 {
                 String::from_utf8_lossy(data).into_owned()
             } else {
-                codes
-                    .iter()
-                    .map(|&v| char::from_u32(v as u32).unwrap_or('\u{FFFD}'))
-                    .collect()
+                codes.iter().map(|&v| char::from_u32(v as u32).unwrap_or('\u{FFFD}')).collect()
             };
             let chars: Vec<char> = text.chars().collect();
-            let (r, k) = (
-                dims.first().copied().unwrap_or(0),
-                dims.get(1).copied().unwrap_or(0),
-            );
+            let (r, k) = (dims.first().copied().unwrap_or(0), dims.get(1).copied().unwrap_or(0));
             // Column-major: character (i, j) is at j * rows + i.
-            let rows = (0..r)
-                .map(|i| (0..k).filter_map(|j| chars.get(j * r + i)).collect())
-                .collect();
+            let rows = (0..r).map(|i| (0..k).filter_map(|j| chars.get(j * r + i)).collect()).collect();
             Value::Char { dims, rows }
         }
         6..=15 => {
             let (ty, data) = c.element()?;
             let values = numbers(ty, data)?;
             if values.len() != count {
-                return err(format!(
-                    "numeric array {name:?} has {} values for dims {dims:?}",
-                    values.len()
-                ));
+                return err(format!("numeric array {name:?} has {} values for dims {dims:?}", values.len()));
             }
             Value::Numeric { dims, data: values }
         }
@@ -363,10 +330,7 @@ pub mod write {
         let mut flags = [0u8; 8];
         flags[0] = class;
         element(&mut b, MI_UINT32, &flags);
-        let d: Vec<u8> = dims
-            .iter()
-            .flat_map(|&x| (x as i32).to_le_bytes())
-            .collect();
+        let d: Vec<u8> = dims.iter().flat_map(|&x| (x as i32).to_le_bytes()).collect();
         element(&mut b, MI_INT32, &d);
         element(&mut b, MI_INT8, name.as_bytes());
         match v {
@@ -413,33 +377,23 @@ pub mod write {
 
     /// A char row vector.
     pub fn string(s: &str) -> Value {
-        Value::Char {
-            dims: vec![1, s.chars().count()],
-            rows: vec![s.to_string()],
-        }
+        Value::Char { dims: vec![1, s.chars().count()], rows: vec![s.to_string()] }
     }
 
     /// An N×1 cell of strings.
     pub fn cellstr(v: &[&str]) -> Value {
-        Value::Cell {
-            dims: vec![v.len(), 1],
-            items: v.iter().map(|s| string(s)).collect(),
-        }
+        Value::Cell { dims: vec![v.len(), 1], items: v.iter().map(|s| string(s)).collect() }
     }
 
     /// A rows×cols double matrix from column-major data.
     pub fn matrix(rows: usize, cols: usize, data: Vec<f64>) -> Value {
-        Value::Numeric {
-            dims: vec![rows, cols],
-            data,
-        }
+        Value::Numeric { dims: vec![rows, cols], data }
     }
 
     /// Serialises variables into a MAT v5 file; `header_text` lets tests mimic MATLAB or scipy.
     pub fn to_bytes(vars: &[(&str, Value)], compressed: bool, header_text: &str) -> Vec<u8> {
         let mut out = vec![b' '; 116];
-        out[..header_text.len().min(116)]
-            .copy_from_slice(&header_text.as_bytes()[..header_text.len().min(116)]);
+        out[..header_text.len().min(116)].copy_from_slice(&header_text.as_bytes()[..header_text.len().min(116)]);
         out.extend_from_slice(&[0u8; 8]);
         out.extend_from_slice(&0x0100u16.to_le_bytes());
         out.extend_from_slice(b"IM");
@@ -447,8 +401,7 @@ pub mod write {
             let mut el = Vec::new();
             element(&mut el, MI_MATRIX, &matrix_body(name, v));
             if compressed {
-                let mut z =
-                    flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
+                let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::default());
                 z.write_all(&el).expect("in-memory write");
                 let z = z.finish().expect("in-memory write");
                 out.extend_from_slice(&MI_COMPRESSED.to_le_bytes());
@@ -472,40 +425,20 @@ mod tests {
         let s = Value::Struct {
             dims: vec![1, 1],
             fields: vec!["whichSet".into(), "dbImageFns".into(), "utmDb".into()],
-            elems: vec![vec![
-                string("test"),
-                cellstr(&["a/1.jpg", "b/2.jpg"]),
-                matrix(2, 2, vec![1.0, 2.0, 3.0, 4.0]),
-            ]],
+            elems: vec![vec![string("test"), cellstr(&["a/1.jpg", "b/2.jpg"]), matrix(2, 2, vec![1.0, 2.0, 3.0, 4.0])]],
         };
         for compressed in [false, true] {
-            for header in [
-                "MATLAB 5.0 MAT-file, Platform: GLNXA64",
-                "MATLAB 5.0 MAT-file Platform: posix, Created by scipy",
-            ] {
-                let bytes = to_bytes(
-                    &[
-                        ("dbStruct", s.clone()),
-                        ("x", matrix(1, 3, vec![7.0, 8.0, 9.0])),
-                    ],
-                    compressed,
-                    header,
-                );
+            for header in
+                ["MATLAB 5.0 MAT-file, Platform: GLNXA64", "MATLAB 5.0 MAT-file Platform: posix, Created by scipy"]
+            {
+                let bytes =
+                    to_bytes(&[("dbStruct", s.clone()), ("x", matrix(1, 3, vec![7.0, 8.0, 9.0]))], compressed, header);
                 let vars = parse(&bytes).unwrap();
                 assert_eq!(vars[0].0, "dbStruct");
                 let db = &vars[0].1;
-                assert_eq!(
-                    db.field("dbImageFns").unwrap().strings().unwrap(),
-                    vec!["a/1.jpg", "b/2.jpg"]
-                );
-                assert_eq!(
-                    db.field("whichSet").unwrap().strings().unwrap(),
-                    vec!["test"]
-                );
-                assert_eq!(
-                    db.field("utmDb").unwrap().numeric().unwrap().1,
-                    &[1.0, 2.0, 3.0, 4.0]
-                );
+                assert_eq!(db.field("dbImageFns").unwrap().strings().unwrap(), vec!["a/1.jpg", "b/2.jpg"]);
+                assert_eq!(db.field("whichSet").unwrap().strings().unwrap(), vec!["test"]);
+                assert_eq!(db.field("utmDb").unwrap().numeric().unwrap().1, &[1.0, 2.0, 3.0, 4.0]);
                 assert_eq!(vars[1].1.numeric().unwrap().0, &[1, 3]);
             }
         }
@@ -513,11 +446,7 @@ mod tests {
 
     #[test]
     fn truncated_and_foreign_files_are_errors() {
-        let bytes = to_bytes(
-            &[("x", matrix(1, 3, vec![7.0, 8.0, 9.0]))],
-            false,
-            "MATLAB 5.0 MAT-file",
-        );
+        let bytes = to_bytes(&[("x", matrix(1, 3, vec![7.0, 8.0, 9.0]))], false, "MATLAB 5.0 MAT-file");
         assert!(parse(&bytes[..bytes.len() - 9]).is_err());
         assert!(parse(b"not a mat file").is_err());
         let mut hdf = bytes.clone();

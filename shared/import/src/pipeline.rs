@@ -6,9 +6,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use quarry_store::{
-    codec, BuildOptions, EncodeOptions, ImageMeta, ManifestParts, RgbImage, Split, StoreBuilder,
-};
+use quarry_store::{codec, BuildOptions, EncodeOptions, ImageMeta, ManifestParts, RgbImage, Split, StoreBuilder};
 
 /// Images loaded between two checkpoints.
 const CHUNK: usize = 256;
@@ -48,10 +46,7 @@ pub enum ImportError {
 impl ImportError {
     /// A format error about `path`.
     pub fn format(path: &Path, detail: impl Into<String>) -> Self {
-        ImportError::Format {
-            path: path.to_path_buf(),
-            detail: detail.into(),
-        }
+        ImportError::Format { path: path.to_path_buf(), detail: detail.into() }
     }
 }
 
@@ -108,9 +103,7 @@ impl ImportReport {
     /// Counts one skipped record.
     pub fn skip(&mut self, reason: &str, example: impl FnOnce() -> String) {
         *self.skipped.entry(reason.to_string()).or_insert(0) += 1;
-        self.examples
-            .entry(reason.to_string())
-            .or_insert_with(example);
+        self.examples.entry(reason.to_string()).or_insert_with(example);
     }
 
     /// Total skipped.
@@ -121,19 +114,9 @@ impl ImportReport {
 
 impl std::fmt::Display for ImportReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "read {}, kept {}, skipped {}",
-            self.read,
-            self.kept,
-            self.skipped_total()
-        )?;
+        write!(f, "read {}, kept {}, skipped {}", self.read, self.kept, self.skipped_total())?;
         for (reason, n) in &self.skipped {
-            write!(
-                f,
-                "\n  skipped {n}: {reason} (e.g. {})",
-                self.examples[reason]
-            )?;
+            write!(f, "\n  skipped {n}: {reason} (e.g. {})", self.examples[reason])?;
         }
         Ok(())
     }
@@ -150,16 +133,9 @@ pub fn write_store(
     load: &(dyn Fn(&Path) -> Result<RgbImage, String> + Sync),
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<ImportReport, ImportError> {
-    let build = BuildOptions {
-        encode: opts.encode,
-        metadata_only: false,
-        source: opts.source.clone(),
-    };
-    let mut b = if opts.resume {
-        StoreBuilder::resume(&opts.out, build)?
-    } else {
-        StoreBuilder::create(&opts.out, build)?
-    };
+    let build = BuildOptions { encode: opts.encode, metadata_only: false, source: opts.source.clone() };
+    let mut b =
+        if opts.resume { StoreBuilder::resume(&opts.out, build)? } else { StoreBuilder::create(&opts.out, build)? };
     // On resume the builder holds the images kept so far; kept images are a prefix of `items`
     // minus the skipped ones, so walk items until that many are kept again.
     let already = b.len();
@@ -170,9 +146,7 @@ pub fn write_store(
         // A resumed import re-loads the skipped prefix only to count it; kept ones are not re-encoded.
         match load(&items[next].path) {
             Ok(_) => kept += 1,
-            Err(e) => report.skip("image unreadable", || {
-                format!("{}: {e}", items[next].path.display())
-            }),
+            Err(e) => report.skip("image unreadable", || format!("{}: {e}", items[next].path.display())),
         }
         next += 1;
     }
@@ -214,10 +188,7 @@ pub fn write_store(
         progress(next as u64, total);
     }
     if b.is_empty() {
-        return Err(ImportError::Empty {
-            path: opts.out.clone(),
-            report,
-        });
+        return Err(ImportError::Empty { path: opts.out.clone(), report });
     }
     b.finish(parts)?;
     Ok(report)
@@ -226,11 +197,7 @@ pub fn write_store(
 /// Loads any image file the `image` crate reads (JPEG, PNG) as RGB.
 pub fn load_rgb(path: &Path) -> Result<RgbImage, String> {
     let img = image::open(path).map_err(|e| e.to_string())?.to_rgb8();
-    Ok(RgbImage {
-        width: img.width(),
-        height: img.height(),
-        pixels: img.into_raw(),
-    })
+    Ok(RgbImage { width: img.width(), height: img.height(), pixels: img.into_raw() })
 }
 
 /// Wraps an angle to (-π, π].

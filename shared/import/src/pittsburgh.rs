@@ -32,50 +32,37 @@ pub struct PittsburghOptions {
 /// Heading from a `..._yaw<k>.jpg` file name (k = 1..12), if present.
 pub fn yaw_from_name(name: &str) -> Option<f64> {
     let stem = name.rsplit('/').next()?.split('.').next()?;
-    let k: u32 = stem
-        .split('_')
-        .find_map(|p| p.strip_prefix("yaw"))?
-        .parse()
-        .ok()?;
+    let k: u32 = stem.split('_').find_map(|p| p.strip_prefix("yaw"))?.parse().ok()?;
     let compass = (k.checked_sub(1)? as f64) * 30f64.to_radians();
     Some(wrap_angle(std::f64::consts::FRAC_PI_2 - compass))
 }
 
 fn positions(v: &Value, what: &str, path: &Path) -> Result<Vec<[f64; 2]>, ImportError> {
-    let (dims, data) = v
-        .numeric()
-        .ok_or_else(|| ImportError::format(path, format!("{what} is not a numeric matrix")))?;
+    let (dims, data) =
+        v.numeric().ok_or_else(|| ImportError::format(path, format!("{what} is not a numeric matrix")))?;
     match dims {
         [2, n] => Ok((0..*n).map(|i| [data[2 * i], data[2 * i + 1]]).collect()),
         [n, 2] => Ok((0..*n).map(|i| [data[i], data[n + i]]).collect()),
-        _ => Err(ImportError::format(
-            path,
-            format!("{what} has dims {dims:?}, expected 2×N"),
-        )),
+        _ => Err(ImportError::format(path, format!("{what} has dims {dims:?}, expected 2×N"))),
     }
 }
 
 /// Reads the .mat file into items (database first, then queries) and manifest parts.
-pub fn read(
-    opts: &PittsburghOptions,
-) -> Result<(Vec<ImportItem>, ManifestParts, ImportReport), ImportError> {
+pub fn read(opts: &PittsburghOptions) -> Result<(Vec<ImportItem>, ManifestParts, ImportReport), ImportError> {
     let path = &opts.mat;
-    let bytes = std::fs::read(path).map_err(|source| ImportError::Io {
-        path: path.clone(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| ImportError::Io { path: path.clone(), source })?;
     let vars = mat::parse(&bytes).map_err(|e| ImportError::format(path, e.to_string()))?;
     let top = |name: &str| vars.iter().find(|(n, _)| n == name).map(|(_, v)| v);
     let get = |name: &str| -> Result<&Value, ImportError> {
-        top("dbStruct")
-            .and_then(|s| s.field(name))
-            .or_else(|| top(name))
-            .ok_or_else(|| ImportError::format(path, format!("no `{name}` (neither in dbStruct nor as a variable); is this a NetVLAD Pittsburgh .mat file?")))
+        top("dbStruct").and_then(|s| s.field(name)).or_else(|| top(name)).ok_or_else(|| {
+            ImportError::format(
+                path,
+                format!("no `{name}` (neither in dbStruct nor as a variable); is this a NetVLAD Pittsburgh .mat file?"),
+            )
+        })
     };
     let strings = |name: &str| -> Result<Vec<String>, ImportError> {
-        get(name)?
-            .strings()
-            .ok_or_else(|| ImportError::format(path, format!("`{name}` is not a cell of strings")))
+        get(name)?.strings().ok_or_else(|| ImportError::format(path, format!("`{name}` is not a cell of strings")))
     };
     let db_names = strings("dbImageFns")?;
     let q_names = strings("qImageFns")?;
@@ -106,23 +93,17 @@ pub fn read(
         (-1..=1).any(|dx| {
             (-1..=1).any(|dy| {
                 grid.get(&(cx + dx, cy + dy)).is_some_and(|v| {
-                    v.iter().any(|q| {
-                        (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2)
-                            <= opts.max_ref_dist * opts.max_ref_dist
-                    })
+                    v.iter()
+                        .any(|q| (q[0] - p[0]).powi(2) + (q[1] - p[1]).powi(2) <= opts.max_ref_dist * opts.max_ref_dist)
                 })
             })
         })
     };
-    let q_root = opts
-        .queries_root
-        .clone()
-        .unwrap_or_else(|| opts.images.clone());
+    let q_root = opts.queries_root.clone().unwrap_or_else(|| opts.images.clone());
     let mut items = Vec::new();
-    for (set, names, pos, root, split) in [
-        (0u32, &db_names, &db_pos, &opts.images, Split::Reference),
-        (1, &q_names, &q_pos, &q_root, Split::Query),
-    ] {
+    for (set, names, pos, root, split) in
+        [(0u32, &db_names, &db_pos, &opts.images, Split::Reference), (1, &q_names, &q_pos, &q_root, Split::Query)]
+    {
         for (i, (name, p)) in names.iter().zip(pos.iter()).enumerate() {
             report.read += 1;
             if !opts.keep_pitch2 && name.contains("pitch2") {
@@ -130,10 +111,7 @@ pub fn read(
                 continue;
             }
             if split == Split::Reference && opts.max_ref_dist > 0.0 && !near_query(*p) {
-                report.skip(
-                    "reference farther than --max-ref-dist from every query",
-                    || name.clone(),
-                );
+                report.skip("reference farther than --max-ref-dist from every query", || name.clone());
                 continue;
             }
             let file = root.join(name);
@@ -157,22 +135,11 @@ pub fn read(
         }
     }
     let parts = ManifestParts {
-        frame: Frame {
-            kind: "utm".into(),
-            zone: "17T".into(),
-        },
+        frame: Frame { kind: "utm".into(), zone: "17T".into() },
         conditions: vec!["database".into(), "query".into()],
         sequences: vec![
-            SequenceInfo {
-                name: "database".into(),
-                conditions: vec!["database".into()],
-                date: String::new(),
-            },
-            SequenceInfo {
-                name: "queries".into(),
-                conditions: vec!["query".into()],
-                date: String::new(),
-            },
+            SequenceInfo { name: "database".into(), conditions: vec!["database".into()], date: String::new() },
+            SequenceInfo { name: "queries".into(), conditions: vec!["query".into()], date: String::new() },
         ],
     };
     Ok((items, parts, report))

@@ -55,20 +55,14 @@ fn read_ins(path: &Path) -> Result<(Vec<Ins>, String), ImportError> {
         .trim(csv::Trim::All)
         .from_path(path)
         .map_err(|e| ImportError::format(path, format!("cannot open INS file: {e}")))?;
-    let headers = rdr
-        .headers()
-        .map_err(|e| ImportError::format(path, format!("cannot read the header: {e}")))?
-        .clone();
+    let headers = rdr.headers().map_err(|e| ImportError::format(path, format!("cannot read the header: {e}")))?.clone();
     let col = |name: &str| headers.iter().position(|h| h.eq_ignore_ascii_case(name));
     let need = ["timestamp", "ins_status", "northing", "easting", "yaw"];
     let missing: Vec<&str> = need.iter().copied().filter(|c| col(c).is_none()).collect();
     if !missing.is_empty() {
         return Err(ImportError::format(
             path,
-            format!(
-                "missing INS column(s) {}; expected the RobotCar ins.csv header",
-                missing.join(", ")
-            ),
+            format!("missing INS column(s) {}; expected the RobotCar ins.csv header", missing.join(", ")),
         ));
     }
     let [ct, cs, cn, ce, cy] = need.map(|c| col(c).expect("checked"));
@@ -78,12 +72,9 @@ fn read_ins(path: &Path) -> Result<(Vec<Ins>, String), ImportError> {
     for (i, rec) in rdr.records().enumerate() {
         let rec = rec.map_err(|e| ImportError::format(path, format!("line {}: {e}", i + 2)))?;
         let num = |c: usize| rec.get(c).and_then(|v| v.parse::<f64>().ok());
-        let (Some(t), Some(n), Some(e), Some(y)) = (
-            rec.get(ct).and_then(|v| v.parse::<i64>().ok()),
-            num(cn),
-            num(ce),
-            num(cy),
-        ) else {
+        let (Some(t), Some(n), Some(e), Some(y)) =
+            (rec.get(ct).and_then(|v| v.parse::<i64>().ok()), num(cn), num(ce), num(cy))
+        else {
             return Err(ImportError::format(
                 path,
                 format!("line {}: non-numeric timestamp/northing/easting/yaw", i + 2),
@@ -94,13 +85,7 @@ fn read_ins(path: &Path) -> Result<(Vec<Ins>, String), ImportError> {
                 zone = z.to_string();
             }
         }
-        rows.push(Ins {
-            t,
-            good: rec.get(cs) == Some(INS_GOOD),
-            northing: n,
-            easting: e,
-            yaw: y,
-        });
+        rows.push(Ins { t, good: rec.get(cs) == Some(INS_GOOD), northing: n, easting: e, yaw: y });
     }
     rows.sort_by_key(|r| r.t);
     Ok((rows, zone))
@@ -116,30 +101,17 @@ fn interpolate(rows: &[Ins], t: i64) -> Result<(f64, f64, f64), &'static str> {
     if !a.good || !b.good {
         return Err("INS status is not INS_SOLUTION_GOOD");
     }
-    let alpha = if b.t == a.t {
-        0.0
-    } else {
-        (t - a.t) as f64 / (b.t - a.t) as f64
-    };
+    let alpha = if b.t == a.t { 0.0 } else { (t - a.t) as f64 / (b.t - a.t) as f64 };
     let yaw = wrap_angle(a.yaw + alpha * wrap_angle(b.yaw - a.yaw));
-    Ok((
-        a.easting + alpha * (b.easting - a.easting),
-        a.northing + alpha * (b.northing - a.northing),
-        yaw,
-    ))
+    Ok((a.easting + alpha * (b.easting - a.easting), a.northing + alpha * (b.northing - a.northing), yaw))
 }
 
 /// Reads every traversal's timestamps and INS, returning items in (traversal, time) order.
-pub fn read(
-    opts: &RobotcarOptions,
-) -> Result<(Vec<ImportItem>, ManifestParts, ImportReport), ImportError> {
+pub fn read(opts: &RobotcarOptions) -> Result<(Vec<ImportItem>, ManifestParts, ImportReport), ImportError> {
     let root = &opts.root;
     let mut dates = opts.sequences.clone();
     if dates.is_empty() {
-        let rd = std::fs::read_dir(root).map_err(|source| ImportError::Io {
-            path: root.clone(),
-            source,
-        })?;
+        let rd = std::fs::read_dir(root).map_err(|source| ImportError::Io { path: root.clone(), source })?;
         for e in rd.flatten() {
             if e.path().join("stereo.timestamps").is_file() {
                 dates.push(e.file_name().to_string_lossy().into_owned());
@@ -148,7 +120,10 @@ pub fn read(
         dates.sort();
     }
     if dates.is_empty() {
-        return Err(ImportError::format(root, "no traversal folder with a stereo.timestamps file; expected <root>/<date>/stereo.timestamps"));
+        return Err(ImportError::format(
+            root,
+            "no traversal folder with a stereo.timestamps file; expected <root>/<date>/stereo.timestamps",
+        ));
     }
     let mut conds = Names::default();
     let mut report = ImportReport::default();
@@ -159,22 +134,19 @@ pub fn read(
         let dir = root.join(date);
         let ts_path = dir.join("stereo.timestamps");
         let ins_path = dir.join("gps").join("ins.csv");
-        let ts_text = std::fs::read_to_string(&ts_path).map_err(|source| ImportError::Io {
-            path: ts_path.clone(),
-            source,
-        })?;
+        let ts_text =
+            std::fs::read_to_string(&ts_path).map_err(|source| ImportError::Io { path: ts_path.clone(), source })?;
         if !ins_path.is_file() {
-            return Err(ImportError::format(&ins_path, format!("missing; traversal {date} needs gps/ins.csv (download the GPS/INS archive of that date)")));
+            return Err(ImportError::format(
+                &ins_path,
+                format!("missing; traversal {date} needs gps/ins.csv (download the GPS/INS archive of that date)"),
+            ));
         }
         let (ins, z) = read_ins(&ins_path)?;
         if zone.is_empty() {
             zone = z;
         }
-        let condition = KNOWN_DATES
-            .iter()
-            .find(|d| d.0 == date)
-            .map(|d| d.1)
-            .unwrap_or("unlabelled");
+        let condition = KNOWN_DATES.iter().find(|d| d.0 == date).map(|d| d.1).unwrap_or("unlabelled");
         let cond = conds.id(condition) as u8;
         let split = if *date == opts.reference {
             Split::Reference
@@ -183,20 +155,11 @@ pub fn read(
         } else {
             Split::Train
         };
-        for (k, line) in ts_text
-            .lines()
-            .enumerate()
-            .filter(|(_, l)| !l.trim().is_empty())
-        {
+        for (k, line) in ts_text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
             report.read += 1;
-            let Some(t) = line
-                .split_whitespace()
-                .next()
-                .and_then(|v| v.parse::<i64>().ok())
-            else {
-                report.skip("malformed stereo.timestamps line", || {
-                    format!("{}:{}: {line:?}", ts_path.display(), k + 1)
-                });
+            let Some(t) = line.split_whitespace().next().and_then(|v| v.parse::<i64>().ok()) else {
+                report
+                    .skip("malformed stereo.timestamps line", || format!("{}:{}: {line:?}", ts_path.display(), k + 1));
                 continue;
             };
             if k % opts.every.max(1) != 0 {
@@ -228,14 +191,7 @@ pub fn read(
             date: iso_date(date),
         });
     }
-    let parts = ManifestParts {
-        frame: Frame {
-            kind: "utm".into(),
-            zone,
-        },
-        conditions: conds.names,
-        sequences,
-    };
+    let parts = ManifestParts { frame: Frame { kind: "utm".into(), zone }, conditions: conds.names, sequences };
     Ok((items, parts, report))
 }
 
@@ -253,12 +209,7 @@ pub fn load(path: &Path) -> Result<RgbImage, String> {
     let img = image::open(path).map_err(|e| e.to_string())?;
     let gray = match img {
         image::DynamicImage::ImageLuma8(g) => g,
-        other => {
-            return Err(format!(
-                "expected a single-channel Bayer image, found {:?}",
-                other.color()
-            ))
-        }
+        other => return Err(format!("expected a single-channel Bayer image, found {:?}", other.color())),
     };
     let (w, h) = gray.dimensions();
     crate::bayer::gbrg_superpixel(gray.as_raw(), w, h)
@@ -269,33 +220,18 @@ mod tests {
     use super::*;
 
     fn row(t: i64, good: bool, n: f64, e: f64, yaw: f64) -> Ins {
-        Ins {
-            t,
-            good,
-            northing: n,
-            easting: e,
-            yaw,
-        }
+        Ins { t, good, northing: n, easting: e, yaw }
     }
 
     #[test]
     fn interpolation_wraps_yaw_and_needs_good_rows() {
         let pi = std::f64::consts::PI;
-        let rows = [
-            row(0, true, 0.0, 0.0, pi - 0.1),
-            row(100, true, 10.0, 20.0, -pi + 0.1),
-            row(200, false, 0.0, 0.0, 0.0),
-        ];
+        let rows =
+            [row(0, true, 0.0, 0.0, pi - 0.1), row(100, true, 10.0, 20.0, -pi + 0.1), row(200, false, 0.0, 0.0, 0.0)];
         let (e, n, y) = interpolate(&rows, 50).unwrap();
         assert!((e - 10.0).abs() < 1e-9 && (n - 5.0).abs() < 1e-9);
-        assert!(
-            (y.abs() - pi).abs() < 1e-9,
-            "yaw {y} should pass through ±π, not 0"
-        );
-        assert_eq!(
-            interpolate(&rows, 150),
-            Err("INS status is not INS_SOLUTION_GOOD")
-        );
+        assert!((y.abs() - pi).abs() < 1e-9, "yaw {y} should pass through ±π, not 0");
+        assert_eq!(interpolate(&rows, 150), Err("INS status is not INS_SOLUTION_GOOD"));
         assert_eq!(interpolate(&rows, -5), Err("outside the INS time range"));
     }
 }

@@ -9,30 +9,20 @@ fn picture(w: u32, h: u32, k: u32) -> RgbImage {
     let mut img = RgbImage::new(w, h);
     for (i, p) in img.pixels.chunks_exact_mut(3).enumerate() {
         let (x, y) = (i as u32 % w, i as u32 / w);
-        p.copy_from_slice(&[
-            ((x + k * 40) % 256) as u8,
-            ((y * 2) % 256) as u8,
-            (k * 30 % 256) as u8,
-        ]);
+        p.copy_from_slice(&[((x + k * 40) % 256) as u8, ((y * 2) % 256) as u8, (k * 30 % 256) as u8]);
     }
     img
 }
 
 fn save(img: &RgbImage, path: &Path) {
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();
-    image::RgbImage::from_raw(img.width, img.height, img.pixels.clone())
-        .unwrap()
-        .save(path)
-        .unwrap();
+    image::RgbImage::from_raw(img.width, img.height, img.pixels.clone()).unwrap().save(path).unwrap();
 }
 
 fn options(out: &Path) -> ImportOptions {
     ImportOptions {
         out: out.to_path_buf(),
-        encode: EncodeOptions {
-            codec: Codec::Png,
-            ..Default::default()
-        },
+        encode: EncodeOptions { codec: Codec::Png, ..Default::default() },
         longer_side: 240,
         resume: false,
         source: "test".into(),
@@ -65,41 +55,22 @@ fn csv_import_reads_keeps_and_skips_with_reasons() {
     let (items, parts, report) = csv_import::read(&csv, &root, Split::Train).unwrap();
     assert_eq!(report.read, 5);
     assert_eq!(report.skipped_total(), 2);
-    assert!(
-        report.to_string().contains("image file missing"),
-        "{report}"
-    );
+    assert!(report.to_string().contains("image file missing"), "{report}");
     let out = tmp.path().join("store");
-    let report = pipeline::write_store(
-        &items,
-        parts,
-        &options(&out),
-        report,
-        &pipeline::load_rgb,
-        &|_, _| {},
-    )
-    .unwrap();
+    let report = pipeline::write_store(&items, parts, &options(&out), report, &pipeline::load_rgb, &|_, _| {}).unwrap();
     assert_eq!(report.kept, 3);
     let s = open(&out);
     assert_eq!(s.len(), 3);
     assert_eq!((s.entries()[0].width, s.entries()[0].height), (240, 180));
     assert_eq!(s.entries()[0].split, Split::Reference as u8);
     assert_eq!(s.entries()[1].split, Split::Train as u8);
-    assert!(
-        (s.entries()[1].yaw - (7.0 - std::f64::consts::TAU)).abs() < 1e-9,
-        "yaw wrapped"
-    );
+    assert!((s.entries()[1].yaw - (7.0 - std::f64::consts::TAU)).abs() < 1e-9, "yaw wrapped");
     assert_eq!(s.manifest().conditions, vec!["day", "night"]);
     assert_eq!(s.manifest().sequences.len(), 2);
 
     std::fs::write(&csv, "name,easting,northing,timestamp\n0.png,1,2,3\n").unwrap();
-    let err = csv_import::read(&csv, &root, Split::Train)
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("missing column(s) yaw, sequence, condition") && err.contains("list.csv"),
-        "{err}"
-    );
+    let err = csv_import::read(&csv, &root, Split::Train).unwrap_err().to_string();
+    assert!(err.contains("missing column(s) yaw, sequence, condition") && err.contains("list.csv"), "{err}");
 }
 
 #[test]
@@ -118,10 +89,7 @@ fn robotcar_layout_with_bayer_images_and_ins_interpolation() {
         let raw = bayer::mosaic_gbrg(&picture(1280, 960, k as u32));
         let p = dir.join("stereo/centre").join(format!("{t}.png"));
         std::fs::create_dir_all(p.parent().unwrap()).unwrap();
-        image::GrayImage::from_raw(1280, 960, raw)
-            .unwrap()
-            .save(&p)
-            .unwrap();
+        image::GrayImage::from_raw(1280, 960, raw).unwrap().save(&p).unwrap();
     }
     std::fs::write(dir.join("stereo.timestamps"), ts).unwrap();
     std::fs::create_dir_all(dir.join("gps")).unwrap();
@@ -135,9 +103,7 @@ fn robotcar_layout_with_bayer_images_and_ins_interpolation() {
         (1_500_000, "INS_ALIGNING", 106.0, 212.0, 0.0),
         (2_100_000, "INS_SOLUTION_GOOD", 106.0, 212.0, 0.0),
     ] {
-        ins.push_str(&format!(
-            "{t},{status},51.7,-1.2,100,{n},{e},0,30U,0,0,0,0,0,{yaw}\n"
-        ));
+        ins.push_str(&format!("{t},{status},51.7,-1.2,100,{n},{e},0,30U,0,0,0,0,0,{yaw}\n"));
     }
     std::fs::write(dir.join("gps/ins.csv"), ins).unwrap();
     let opts = robotcar::RobotcarOptions {
@@ -150,41 +116,24 @@ fn robotcar_layout_with_bayer_images_and_ins_interpolation() {
     let (items, parts, report) = robotcar::read(&opts).unwrap();
     assert_eq!(report.read, 5);
     assert_eq!(report.skipped.get("image file missing"), Some(&1));
-    assert_eq!(
-        report.skipped.get("INS status is not INS_SOLUTION_GOOD"),
-        Some(&1),
-        "{report}"
-    );
+    assert_eq!(report.skipped.get("INS status is not INS_SOLUTION_GOOD"), Some(&1), "{report}");
     assert_eq!(items.len(), 3);
     // t = 1.0 s lies halfway between the first two INS rows: position halfway, yaw through ±π.
     assert!((items[0].northing - 101.0).abs() < 1e-9 && (items[0].easting - 202.0).abs() < 1e-9);
     let ins_yaw = pi; // halfway between π−0.05 and −π+0.05 across the wrap
     let want = pipeline::wrap_angle(std::f64::consts::FRAC_PI_2 - ins_yaw);
-    assert!(
-        (pipeline::wrap_angle(items[0].yaw - want)).abs() < 1e-9,
-        "yaw {} want {want}",
-        items[0].yaw
-    );
+    assert!((pipeline::wrap_angle(items[0].yaw - want)).abs() < 1e-9, "yaw {} want {want}", items[0].yaw);
     assert_eq!(parts.frame.zone, "30U");
     assert_eq!(parts.conditions, vec!["overcast"]);
     let out = tmp.path().join("store");
-    let report = pipeline::write_store(
-        &items,
-        parts,
-        &options(&out),
-        report,
-        &robotcar::load,
-        &|_, _| {},
-    )
-    .unwrap();
+    let report = pipeline::write_store(&items, parts, &options(&out), report, &robotcar::load, &|_, _| {}).unwrap();
     assert_eq!(report.kept, 3);
     let s = open(&out);
     assert_eq!((s.entries()[0].width, s.entries()[0].height), (240, 180));
     assert_eq!(s.entries()[0].split, Split::Reference as u8);
     let img = s.decode(1).unwrap();
     // Demosaiced colours follow the source picture (blue channel is constant k*30 for k = 1).
-    let mean_b: f64 =
-        img.pixels.chunks_exact(3).map(|p| p[2] as f64).sum::<f64>() / (240.0 * 180.0);
+    let mean_b: f64 = img.pixels.chunks_exact(3).map(|p| p[2] as f64).sum::<f64>() / (240.0 * 180.0);
     assert!((mean_b - 30.0).abs() < 2.0, "{mean_b}");
 
     std::fs::remove_file(dir.join("gps/ins.csv")).unwrap();
@@ -208,11 +157,7 @@ fn pittsburgh_dbstruct_and_plain_variants() {
         save(&picture(640, 480, k as u32), &root.join(n));
     }
     // utm is 2×N column-major: (easting, northing) per column. The last reference is 500 m away.
-    let utm_db = matrix(
-        2,
-        4,
-        vec![500.0, 600.0, 500.0, 600.0, 520.0, 610.0, 1000.0, 600.0],
-    );
+    let utm_db = matrix(2, 4, vec![500.0, 600.0, 500.0, 600.0, 520.0, 610.0, 1000.0, 600.0]);
     let utm_q = matrix(2, 1, vec![505.0, 605.0]);
     let db_struct = mat::Value::Struct {
         dims: vec![1, 1],
@@ -236,21 +181,12 @@ fn pittsburgh_dbstruct_and_plain_variants() {
     let variants = [
         (
             "struct.mat",
-            to_bytes(
-                &[("dbStruct", db_struct)],
-                true,
-                "MATLAB 5.0 MAT-file Platform: posix, Created by: scipy",
-            ),
+            to_bytes(&[("dbStruct", db_struct)], true, "MATLAB 5.0 MAT-file Platform: posix, Created by: scipy"),
         ),
         (
             "plain.mat",
             to_bytes(
-                &[
-                    ("dbImageFns", cellstr(&db)),
-                    ("qImageFns", cellstr(&q)),
-                    ("utmDb", utm_db),
-                    ("utmQ", utm_q),
-                ],
+                &[("dbImageFns", cellstr(&db)), ("qImageFns", cellstr(&q)), ("utmDb", utm_db), ("utmQ", utm_q)],
                 false,
                 "MATLAB 5.0 MAT-file, Platform: GLNXA64",
             ),
@@ -268,43 +204,19 @@ fn pittsburgh_dbstruct_and_plain_variants() {
         };
         let (items, parts, report) = pittsburgh::read(&opts).unwrap();
         assert_eq!(report.read, 5, "{name}");
-        assert_eq!(
-            report.skipped.get("pitch-2 view"),
-            Some(&1),
-            "{name}: {report}"
-        );
-        assert_eq!(
-            report
-                .skipped
-                .get("reference farther than --max-ref-dist from every query"),
-            Some(&1)
-        );
+        assert_eq!(report.skipped.get("pitch-2 view"), Some(&1), "{name}: {report}");
+        assert_eq!(report.skipped.get("reference farther than --max-ref-dist from every query"), Some(&1));
         assert_eq!(items.len(), 3);
         assert_eq!(items.iter().filter(|i| i.split == Split::Query).count(), 1);
         assert_eq!((items[1].easting, items[1].northing), (520.0, 610.0));
         let out = tmp.path().join(format!("store-{name}"));
-        pipeline::write_store(
-            &items,
-            parts,
-            &options(&out),
-            report,
-            &pipeline::load_rgb,
-            &|_, _| {},
-        )
-        .unwrap();
+        pipeline::write_store(&items, parts, &options(&out), report, &pipeline::load_rgb, &|_, _| {}).unwrap();
         assert_eq!(open(&out).len(), 3);
-        let keep_all = pittsburgh::PittsburghOptions {
-            keep_pitch2: true,
-            max_ref_dist: 0.0,
-            ..opts
-        };
+        let keep_all = pittsburgh::PittsburghOptions { keep_pitch2: true, max_ref_dist: 0.0, ..opts };
         assert_eq!(pittsburgh::read(&keep_all).unwrap().0.len(), 5);
     }
-    std::fs::write(
-        tmp.path().join("bad.mat"),
-        to_bytes(&[("x", matrix(1, 1, vec![1.0]))], false, "MATLAB 5.0"),
-    )
-    .unwrap();
+    std::fs::write(tmp.path().join("bad.mat"), to_bytes(&[("x", matrix(1, 1, vec![1.0]))], false, "MATLAB 5.0"))
+        .unwrap();
     let bad = pittsburgh::PittsburghOptions {
         mat: tmp.path().join("bad.mat"),
         images: root,
@@ -313,10 +225,7 @@ fn pittsburgh_dbstruct_and_plain_variants() {
         max_ref_dist: 100.0,
     };
     let err = pittsburgh::read(&bad).unwrap_err().to_string();
-    assert!(
-        err.contains("dbImageFns") && err.contains("bad.mat"),
-        "{err}"
-    );
+    assert!(err.contains("dbImageFns") && err.contains("bad.mat"), "{err}");
 }
 
 #[test]
@@ -326,14 +235,7 @@ fn cold_file_names_give_poses_and_folders_give_conditions() {
     let mut k = 0;
     for folder in ["seq3_cloudy1", "seq3_sunny1", "seq3_cloudy2"] {
         for i in 0..3 {
-            let p = cold::image_path(
-                &root,
-                folder,
-                1000.0 + i as f64,
-                i as f64 * 0.5,
-                -0.25,
-                0.1 * i as f64,
-            );
+            let p = cold::image_path(&root, folder, 1000.0 + i as f64, i as f64 * 0.5, -0.25, 0.1 * i as f64);
             save(&picture(640, 480, k), &p);
             k += 1;
         }
@@ -354,15 +256,7 @@ fn cold_file_names_give_poses_and_folders_give_conditions() {
     assert_eq!((first.easting, first.northing), (0.0, -0.25));
     assert_eq!(items[3].split, Split::Query);
     let out = tmp.path().join("store");
-    let report = pipeline::write_store(
-        &items,
-        parts,
-        &options(&out),
-        report,
-        &pipeline::load_rgb,
-        &|_, _| {},
-    )
-    .unwrap();
+    let report = pipeline::write_store(&items, parts, &options(&out), report, &pipeline::load_rgb, &|_, _| {}).unwrap();
     assert_eq!(report.kept, 9);
     assert_eq!(open(&out).len(), 9);
 }
@@ -381,29 +275,15 @@ fn unreadable_images_are_skipped_and_import_resumes() {
     std::fs::write(&csv, rows).unwrap();
     let (items, parts, report) = csv_import::read(&csv, &root, Split::Train).unwrap();
     let out = tmp.path().join("store");
-    let report = pipeline::write_store(
-        &items,
-        parts.clone(),
-        &options(&out),
-        report,
-        &pipeline::load_rgb,
-        &|_, _| {},
-    )
-    .unwrap();
+    let report =
+        pipeline::write_store(&items, parts.clone(), &options(&out), report, &pipeline::load_rgb, &|_, _| {}).unwrap();
     assert_eq!((report.kept, report.skipped_total()), (5, 1));
     assert!(report.to_string().contains("2.png"), "{report}");
     // Resuming a finished import is a fresh build: same result.
     let mut o = options(&out);
     o.resume = true;
-    let report2 = pipeline::write_store(
-        &items,
-        parts,
-        &o,
-        Default::default(),
-        &pipeline::load_rgb,
-        &|_, _| {},
-    )
-    .unwrap();
+    let report2 =
+        pipeline::write_store(&items, parts, &o, Default::default(), &pipeline::load_rgb, &|_, _| {}).unwrap();
     assert_eq!(report2.kept, 5);
     assert_eq!(open(&out).len(), 5);
 }

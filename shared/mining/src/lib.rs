@@ -16,17 +16,16 @@
 
 pub mod reference;
 
-use rand::seq::index::sample;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use quarry_features::search::{search, Rows, SearchOrder};
+use quarry_features::search::{search, search_with_lists, Lists, Neighbour, Rows, SearchOrder};
 use quarry_features::FeatureCache;
-use quarry_geo::{GeoConfig, GeoError, GeoIndex};
+use quarry_geo::{GeoConfig, GeoError, GeoIndex, PointSet};
 
 /// Anchors whose feature searches are batched into one GEMM.
-pub const BATCH: usize = 256;
+pub const BATCH: usize = 512;
 
 /// How tuples are mined.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -78,34 +77,21 @@ impl MiningConfig {
 
     /// The quadruplet tuple: 12 positives, 11 negatives and 1 other negative.
     pub fn quadruplet() -> Self {
-        Self {
-            negatives: 11,
-            other_negative: true,
-            ..Self::triplet()
-        }
+        Self { negatives: 11, other_negative: true, ..Self::triplet() }
     }
 
     /// The released reference code's behaviour: the cache query returns only the 1000 nearest of
     /// 1250 cached images, random positives are drawn with replacement, and the yaw difference
     /// is taken without wrap-around.
     pub fn compat(self) -> Self {
-        Self {
-            compat: true,
-            geo: GeoConfig {
-                wrap_yaw: false,
-                ..self.geo
-            },
-            ..self
-        }
+        Self { compat: true, geo: GeoConfig { wrap_yaw: false, ..self.geo }, ..self }
     }
 
     /// Checks counts and radii.
     pub fn validate(&self) -> Result<(), MiningError> {
         self.geo.validate().map_err(MiningError::Geo)?;
         if self.positives == 0 || self.negatives == 0 {
-            return Err(MiningError::BadConfig(
-                "a tuple needs at least one positive and one negative".into(),
-            ));
+            return Err(MiningError::BadConfig("a tuple needs at least one positive and one negative".into()));
         }
         if self.hard_positives > self.positives || self.hard_negatives > self.negatives {
             return Err(MiningError::BadConfig(format!(
@@ -169,6 +155,8 @@ pub struct CacheView<'a> {
     cache: &'a FeatureCache,
     members: Option<Vec<u32>>,
     is_member: Vec<bool>,
+    /// kd-tree over the members (subset views): finds an anchor's cached positives directly.
+    member_set: Option<PointSet>,
     /// Incremented by whoever updates the cache; stamped on tuples.
     pub version: u64,
 }
@@ -177,27 +165,18 @@ impl<'a> CacheView<'a> {
     /// Every computed row counts (the whole-database policy).
     pub fn whole(cache: &'a FeatureCache, version: u64) -> Self {
         let is_member = (0..cache.len()).map(|i| cache.has(i)).collect();
-        Self {
-            cache,
-            members: None,
-            is_member,
-            version,
-        }
+        Self { cache, members: None, is_member, member_set: None, version }
     }
 
-    /// Only `members` count (the paper's sliding window).
-    pub fn subset(cache: &'a FeatureCache, mut members: Vec<u32>, version: u64) -> Self {
+    /// Only `members` count (the paper's sliding window); `geo` indexes the same rows as the cache.
+    pub fn subset(cache: &'a FeatureCache, geo: &GeoIndex, mut members: Vec<u32>, version: u64) -> Self {
         members.retain(|&m| (m as usize) < cache.len() && cache.has(m as usize));
         members.sort_unstable();
         members.dedup();
         let mut is_member = vec![false; cache.len()];
         members.iter().for_each(|&m| is_member[m as usize] = true);
-        Self {
-            cache,
-            members: Some(members),
-            is_member,
-            version,
-        }
+        let member_set = Some(geo.subset(&members));
+        Self { cache, members: Some(members), is_member, member_set, version }
     }
 
     /// True when row `i` is cached and computed.
@@ -219,10 +198,7 @@ impl<'a> CacheView<'a> {
     }
 
     fn member_count(&self) -> usize {
-        self.members
-            .as_ref()
-            .map(Vec::len)
-            .unwrap_or(self.cache.len())
+        self.members.as_ref().map(Vec::len).unwrap_or(self.cache.len())
     }
 }
 
@@ -240,18 +216,23 @@ pub fn tuple_rng(seed: u64, epoch: u64, index: u64) -> ChaCha8Rng {
 
 /// Squared feature distance of two cache rows computed from their f16 values.
 pub fn feature_dist(cache: &FeatureCache, a: &[f32], row: u32) -> f32 {
-    cache
-        .row(row as usize)
-        .iter()
-        .zip(a)
-        .map(|(r, x)| (r.to_f32() - x) * (r.to_f32() - x))
-        .sum()
+    cache.row(row as usize).iter().zip(a).map(|(r, x)| (r.to_f32() - x) * (r.to_f32() - x)).sum()
 }
 
 /// Mines tuples against a geo index and a cache.
 pub struct Miner<'a> {
     geo: &'a GeoIndex,
     cfg: MiningConfig,
+}
+
+/// What the batched feature search found for one anchor.
+struct Features<'a> {
+    /// The anchor's feature.
+    anchor: &'a [f32],
+    /// Nearest cached valid negatives (or, in compat mode, the nearest cache entries), best first.
+    ranked: &'a [u32],
+    /// Farthest cached positives, hardest first.
+    hard_pos: &'a [u32],
 }
 
 /// Result of mining one anchor: a tuple, or `None` when the anchor has no positive (skipped).
@@ -279,10 +260,7 @@ impl<'a> Miner<'a> {
         anchors: &[u32],
         range: std::ops::Range<usize>,
     ) -> Vec<MineResult> {
-        assert!(
-            range.start % BATCH == 0,
-            "shards must start at a multiple of BATCH ({BATCH}) for determinism"
-        );
+        assert!(range.start % BATCH == 0, "shards must start at a multiple of BATCH ({BATCH}) for determinism");
         let starts: Vec<usize> = range.clone().step_by(BATCH).collect();
         starts
             .par_iter()
@@ -295,58 +273,79 @@ impl<'a> Miner<'a> {
     }
 
     /// Mines one batch of (epoch index, anchor) items.
-    pub fn mine_batch(
-        &self,
-        view: &CacheView<'_>,
-        seed: u64,
-        epoch: u64,
-        items: &[(u64, u32)],
-    ) -> Vec<MineResult> {
+    pub fn mine_batch(&self, view: &CacheView<'_>, seed: u64, epoch: u64, items: &[(u64, u32)]) -> Vec<MineResult> {
         let cfg = &self.cfg;
+        let geo = self.geo;
         let d = view.cache().dim();
         let r2sq = cfg.geo.r2 * cfg.geo.r2;
-        // Anchors with a cached feature take part in the feature search.
-        let with_feature: Vec<usize> = (0..items.len()).filter(|&k| view.has(items[k].1)).collect();
+        // Cached positives of each anchor (for hard positives), and all positives where they are
+        // needed anyway. A subset view finds its cached positives in its own small tree, so the
+        // (often thousands of) positives are never enumerated; easy ones are sampled later.
+        let (all_pos, cached_pos): (Vec<Option<Vec<u32>>>, Vec<Vec<u32>>) = items
+            .par_iter()
+            .map(|&(_, a)| match &view.member_set {
+                Some(set) if !cfg.compat => (None, set.positives(geo, a, &cfg.geo)),
+                _ => {
+                    let all = geo.positives(a, &cfg.geo);
+                    let mut cached: Vec<u32> = all.iter().copied().filter(|&p| view.has(p)).collect();
+                    cached.sort_unstable();
+                    (Some(all), cached)
+                }
+            })
+            .unzip();
+        // Anchors with a cached feature (and maybe something to mine) take part in the feature search.
+        let with_feature: Vec<usize> = (0..items.len())
+            .filter(|&k| view.has(items[k].1) && all_pos[k].as_ref().is_none_or(|p| !p.is_empty()))
+            .collect();
         let mut queries = Vec::with_capacity(with_feature.len() * d);
         for &k in &with_feature {
             queries.extend(view.cache().row_f32(items[k].1 as usize));
         }
-        let want_hn = cfg.hard_negatives;
         let k0 = if cfg.compat {
             COMPAT_RANKED.min(view.member_count())
         } else {
-            (4 * want_hn + 16).min(view.member_count())
+            (4 * cfg.hard_negatives + 16).min(view.member_count())
         };
-        let ranked: Vec<Vec<u32>> = if (want_hn > 0 || cfg.compat) && !with_feature.is_empty() {
-            let anchors: Vec<u32> = with_feature.iter().map(|&k| items[k].1).collect();
-            // Compat ranks the whole cache like the released code; otherwise only valid negatives enter the heaps.
-            let accept = |q: usize, r: u32| cfg.compat || self.geo.dist2(anchors[q], r) > r2sq;
-            search(
-                view.cache(),
-                &queries,
-                k0,
-                SearchOrder::Nearest,
-                view.rows(),
-                &accept,
-            )
-            .into_iter()
-            .map(|v| v.into_iter().map(|n| n.row).collect())
-            .collect()
+        let k_hn = if cfg.hard_negatives > 0 || cfg.compat { k0 } else { 0 };
+        // Hard positives ride on the same score blocks: the farthest of each anchor's cached positives.
+        let hp_lists: Vec<Vec<u32>> = if cfg.hp && !cfg.compat {
+            with_feature.iter().map(|&k| cached_pos[k].clone()).collect()
         } else {
             vec![Vec::new(); with_feature.len()]
         };
+        let (ranked, hard_pos) = if with_feature.is_empty() {
+            (Vec::new(), Vec::new())
+        } else {
+            let anchors: Vec<u32> = with_feature.iter().map(|&k| items[k].1).collect();
+            // Compat ranks the whole cache like the released code; otherwise only valid negatives enter the heaps.
+            let accept = |q: usize, r: u32| cfg.compat || geo.dist2(anchors[q], r) > r2sq;
+            let lists = Lists { lists: &hp_lists, k: cfg.hard_positives, order: SearchOrder::Farthest };
+            let (main, hp) = search_with_lists(
+                view.cache(),
+                &queries,
+                k_hn,
+                SearchOrder::Nearest,
+                view.rows(),
+                &accept,
+                Some(lists),
+            );
+            let rows = |v: Vec<Vec<Neighbour>>| -> Vec<Vec<u32>> {
+                v.into_iter().map(|l| l.into_iter().map(|n| n.row).collect()).collect()
+            };
+            (rows(main), rows(hp))
+        };
         let mut slot = vec![usize::MAX; items.len()];
-        with_feature
-            .iter()
-            .enumerate()
-            .for_each(|(j, &k)| slot[k] = j);
-        items
-            .iter()
-            .enumerate()
-            .map(|(k, &(index, anchor))| {
-                let feat = (slot[k] != usize::MAX)
-                    .then(|| (&queries[slot[k] * d..(slot[k] + 1) * d], &ranked[slot[k]]));
-                self.mine_one(view, seed, epoch, index, anchor, feat, k0)
+        with_feature.iter().enumerate().for_each(|(j, &k)| slot[k] = j);
+        (0..items.len())
+            .into_par_iter()
+            .zip(all_pos)
+            .map(|(k, positives_all)| {
+                let (index, anchor) = items[k];
+                let feat = (slot[k] != usize::MAX).then(|| {
+                    let j = slot[k];
+                    Features { anchor: &queries[j * d..(j + 1) * d], ranked: &ranked[j], hard_pos: &hard_pos[j] }
+                });
+                self.mine_one(view, seed, epoch, index, anchor, positives_all, feat, k0)
             })
             .collect()
     }
@@ -359,13 +358,13 @@ impl<'a> Miner<'a> {
         epoch: u64,
         index: u64,
         anchor: u32,
-        feat: Option<(&[f32], &Vec<u32>)>,
+        positives_all: Option<Vec<u32>>,
+        feat: Option<Features<'_>>,
         k0: usize,
     ) -> MineResult {
         let cfg = &self.cfg;
         let geo = self.geo;
-        let positives_all = geo.positives(anchor, &cfg.geo);
-        if positives_all.is_empty() {
+        if positives_all.as_ref().is_some_and(|p| p.is_empty()) {
             return Ok(None);
         }
         let mut rng = tuple_rng(seed, epoch, index);
@@ -376,54 +375,67 @@ impl<'a> Miner<'a> {
         };
         // Hard positives: the cached positives farthest from the anchor in feature space.
         let mut pos: Vec<u32> = Vec::with_capacity(cfg.positives);
-        if let (true, Some((a, ranked))) = (cfg.hp && cfg.hard_positives > 0, feat) {
-            let mut cand: Vec<(f32, u32)> = if cfg.compat {
-                let seen: std::collections::HashSet<u32> = ranked.iter().copied().collect();
-                positives_all
+        if let (true, Some(f)) = (cfg.hp && cfg.hard_positives > 0, &feat) {
+            if cfg.compat {
+                // The released code only sees the ranked (nearest 1000) part of its cache.
+                let seen: std::collections::HashSet<u32> = f.ranked.iter().copied().collect();
+                let mut cand: Vec<(f32, u32)> = positives_all
+                    .as_deref()
+                    .unwrap_or_default()
                     .iter()
                     .copied()
                     .filter(|p| seen.contains(p))
-                    .map(|p| (feature_dist(view.cache(), a, p), p))
-                    .collect()
+                    .map(|p| (feature_dist(view.cache(), f.anchor, p), p))
+                    .collect();
+                cand.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
+                pos.extend(cand.iter().take(cfg.hard_positives).map(|c| c.1));
             } else {
-                positives_all
-                    .iter()
-                    .copied()
-                    .filter(|&p| view.has(p))
-                    .map(|p| (feature_dist(view.cache(), a, p), p))
-                    .collect()
-            };
-            cand.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
-            pos.extend(cand.iter().take(cfg.hard_positives).map(|c| c.1));
+                pos.extend_from_slice(f.hard_pos);
+            }
         }
         let hard_positives = pos.len();
         pos.iter().for_each(|&p| note(p));
-        // Easy positives: random, without replacement from the rest (the released code: with replacement).
-        let rest: Vec<u32> = positives_all
-            .iter()
-            .copied()
-            .filter(|p| !pos.contains(p))
-            .collect();
+        // Easy positives: random, without replacement from the rest (the released code: with
+        // replacement): sampled from the grid when the positives were not enumerated.
         let need = cfg.positives - pos.len();
         let mut repeated = false;
-        if cfg.compat {
-            pos.extend((0..need).map(|_| positives_all[rng.random_range(0..positives_all.len())]));
-        } else if rest.len() >= need {
-            pos.extend(
-                sample(&mut rng, rest.len(), need)
-                    .into_iter()
-                    .map(|i| rest[i]),
-            );
+        let sampled = match &positives_all {
+            None if !cfg.compat => geo.sample_positives(anchor, &cfg.geo, need, &pos, &mut rng),
+            _ => None,
+        };
+        if let Some(v) = sampled {
+            pos.extend(v);
         } else {
-            pos.extend(&rest);
-            repeated = true;
-            while pos.len() < cfg.positives {
-                pos.push(positives_all[rng.random_range(0..positives_all.len())]);
+            // Few positives (or compat mode): enumerate them.
+            let positives_all = positives_all.unwrap_or_else(|| geo.positives(anchor, &cfg.geo));
+            if positives_all.is_empty() {
+                return Ok(None);
+            }
+            if cfg.compat {
+                pos.extend((0..need).map(|_| positives_all[rng.random_range(0..positives_all.len())]));
+            } else if positives_all.len() - hard_positives >= need {
+                // Rejection keeps the draw uniform without replacement; cheap because at most
+                // `positives` indices are ever excluded.
+                let mut picked: Vec<usize> = Vec::with_capacity(need);
+                while picked.len() < need {
+                    let t = rng.random_range(0..positives_all.len());
+                    if !picked.contains(&t) && !pos[..hard_positives].contains(&positives_all[t]) {
+                        picked.push(t);
+                    }
+                }
+                pos.extend(picked.into_iter().map(|i| positives_all[i]));
+            } else {
+                pos.extend(positives_all.iter().copied().filter(|p| !pos.contains(p)).collect::<Vec<_>>());
+                repeated = true;
+                while pos.len() < cfg.positives {
+                    pos.push(positives_all[rng.random_range(0..positives_all.len())]);
+                }
             }
         }
         // Hard negatives: nearest valid negatives, greedily under the PN rule.
         let mut negs: Vec<u32> = Vec::with_capacity(cfg.negatives + 1);
-        if let (true, Some((a, ranked))) = (cfg.hard_negatives > 0, feat) {
+        if let (true, Some(f)) = (cfg.hard_negatives > 0, &feat) {
+            let (a, ranked) = (f.anchor, f.ranked);
             let r2 = cfg.geo.r2;
             let greedy = |list: &[u32], negs: &mut Vec<u32>| {
                 for &c in list {
@@ -438,22 +450,12 @@ impl<'a> Miner<'a> {
             greedy(ranked, &mut negs);
             // The batched search returns a prefix of the ranking; extend it if PN used it up.
             let mut k = k0;
-            while !cfg.compat
-                && negs.len() < cfg.hard_negatives
-                && ranked.len() == k
-                && k < view.member_count()
-            {
+            while !cfg.compat && negs.len() < cfg.hard_negatives && ranked.len() == k && k < view.member_count() {
                 k = (k * 4).min(view.member_count());
                 negs.clear();
                 let r2sq = r2 * r2;
-                let longer = search(
-                    view.cache(),
-                    a,
-                    k,
-                    SearchOrder::Nearest,
-                    view.rows(),
-                    &|_, r| geo.dist2(anchor, r) > r2sq,
-                );
+                let longer =
+                    search(view.cache(), a, k, SearchOrder::Nearest, view.rows(), &|_, r| geo.dist2(anchor, r) > r2sq);
                 let list: Vec<u32> = longer[0].iter().map(|n| n.row).collect();
                 greedy(&list, &mut negs);
                 if list.len() < k {
@@ -472,10 +474,7 @@ impl<'a> Miner<'a> {
         } else {
             None
         };
-        let pos_dist_m = pos
-            .iter()
-            .map(|&p| geo.dist2(anchor, p).sqrt() as f32)
-            .collect();
+        let pos_dist_m = pos.iter().map(|&p| geo.dist2(anchor, p).sqrt() as f32).collect();
         Ok(Some(Tuple {
             epoch,
             index,

@@ -35,20 +35,14 @@ pub fn mine(
     anchor: u32,
     rng: &mut impl Rng,
 ) -> Option<RefTuple> {
-    let geo_cfg = quarry_geo::GeoConfig {
-        wrap_yaw: false,
-        ..cfg.geo
-    };
+    let geo_cfg = quarry_geo::GeoConfig { wrap_yaw: false, ..cfg.geo };
     let positives = geo.positives(anchor, &geo_cfg);
     if positives.is_empty() {
         return None;
     }
     let a = cache.row_f32(anchor as usize);
     // Rank the cache by feature distance (full sort), keep the 1000 nearest.
-    let mut ranked: Vec<(f32, u32)> = members
-        .iter()
-        .map(|&m| (feature_dist(cache, &a, m), m))
-        .collect();
+    let mut ranked: Vec<(f32, u32)> = members.iter().map(|&m| (feature_dist(cache, &a, m), m)).collect();
     ranked.sort_by(|x, y| x.0.total_cmp(&y.0));
     ranked.truncate(COMPAT_RANKED);
     // Hard positives: far to near, linear membership test in the positives list.
@@ -65,10 +59,7 @@ pub fn mine(
         pos.push(positives[rng.random_range(0..positives.len())]);
     }
     // Hard negatives: near to far, outside the excluded set; PN adds each one's r2 ball.
-    let mut excluded: HashSet<u32> = geo
-        .within(geo.pos(anchor), cfg.geo.r2)
-        .into_iter()
-        .collect();
+    let mut excluded: HashSet<u32> = geo.within(geo.pos(anchor), cfg.geo.r2).into_iter().collect();
     let mut negs = Vec::new();
     for &(_, m) in &ranked {
         if negs.len() == cfg.hard_negatives {
@@ -81,9 +72,7 @@ pub fn mine(
     }
     // Random negatives: each from an O(N) scan of the not-excluded list.
     let scan_pick = |excluded: &HashSet<u32>, rng: &mut dyn rand::RngCore| -> Option<u32> {
-        let free: Vec<u32> = (0..geo.len() as u32)
-            .filter(|i| !excluded.contains(i))
-            .collect();
+        let free: Vec<u32> = (0..geo.len() as u32).filter(|i| !excluded.contains(i)).collect();
         (!free.is_empty()).then(|| free[rng.random_range(0..free.len())])
     };
     while negs.len() < cfg.negatives {
@@ -91,15 +80,6 @@ pub fn mine(
         negs.push(n);
         excluded.extend(geo.within(geo.pos(n), cfg.geo.r2));
     }
-    let other = if cfg.other_negative {
-        Some(scan_pick(&excluded, rng)?)
-    } else {
-        None
-    };
-    Some(RefTuple {
-        anchor,
-        positives: pos,
-        negatives: negs,
-        other,
-    })
+    let other = if cfg.other_negative { Some(scan_pick(&excluded, rng)?) } else { None };
+    Some(RefTuple { anchor, positives: pos, negatives: negs, other })
 }

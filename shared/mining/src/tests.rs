@@ -24,10 +24,7 @@ fn world(seed: u64, traversals: usize, side: f64, d: usize) -> (GeoIndex, Featur
                 2 => ([side - t, side], std::f64::consts::PI),
                 _ => ([0.0, side - t], -std::f64::consts::FRAC_PI_2),
             };
-            pos.push([
-                p[0] + rng.random_range(-3.0..3.0),
-                p[1] + rng.random_range(-3.0..3.0),
-            ]);
+            pos.push([p[0] + rng.random_range(-3.0..3.0), p[1] + rng.random_range(-3.0..3.0)]);
             yaw.push(h + rng.random_range(-0.2..0.2));
             s += rng.random_range(1.0..3.0);
         }
@@ -49,30 +46,17 @@ fn world(seed: u64, traversals: usize, side: f64, d: usize) -> (GeoIndex, Featur
 
 fn f64_dist(cache: &FeatureCache, a: u32, b: u32) -> f64 {
     let (x, y) = (cache.row_f32(a as usize), cache.row_f32(b as usize));
-    x.iter()
-        .zip(&y)
-        .map(|(p, q)| ((p - q) as f64).powi(2))
-        .sum()
+    x.iter().zip(&y).map(|(p, q)| ((p - q) as f64).powi(2)).sum()
 }
 
-fn check_tuple(
-    geo: &GeoIndex,
-    view: &CacheView<'_>,
-    cfg: &MiningConfig,
-    t: &Tuple,
-) -> Result<(), TestCaseError> {
+fn check_tuple(geo: &GeoIndex, view: &CacheView<'_>, cfg: &MiningConfig, t: &Tuple) -> Result<(), TestCaseError> {
     let (r1, r2) = (cfg.geo.r1, cfg.geo.r2);
     let a = t.anchor;
     prop_assert_eq!(t.positives.len(), cfg.positives);
     prop_assert_eq!(t.negatives.len(), cfg.negatives);
     prop_assert_eq!(t.other.is_some(), cfg.other_negative);
     for &p in &t.positives {
-        prop_assert!(
-            geo.dist2(a, p) <= r1 * r1,
-            "positive {} at {} m",
-            p,
-            geo.dist2(a, p).sqrt()
-        );
+        prop_assert!(geo.dist2(a, p) <= r1 * r1, "positive {} at {} m", p, geo.dist2(a, p).sqrt());
         prop_assert!(yaw_diff(geo.yaw(a), geo.yaw(p), true) < cfg.geo.max_yaw);
         prop_assert!(p != a);
     }
@@ -80,12 +64,7 @@ fn check_tuple(
         prop_assert!(geo.dist2(a, n) > r2 * r2);
         if cfg.pn {
             for &o in &t.negatives[..i] {
-                prop_assert!(
-                    geo.dist2(o, n) > r2 * r2,
-                    "PN violated between {} and {}",
-                    o,
-                    n
-                );
+                prop_assert!(geo.dist2(o, n) > r2 * r2, "PN violated between {} and {}", o, n);
             }
         }
     }
@@ -94,13 +73,7 @@ fn check_tuple(
         prop_assert!(t.negatives.iter().all(|&n| geo.dist2(n, o) > r2 * r2));
     }
     // No duplicate ids, unless the anchor had too few positives (then only positives repeat).
-    let mut ids: Vec<u32> = t
-        .negatives
-        .iter()
-        .copied()
-        .chain(t.other)
-        .chain([a])
-        .collect();
+    let mut ids: Vec<u32> = t.negatives.iter().copied().chain(t.other).chain([a]).collect();
     let mut p = t.positives.clone();
     p.sort_unstable();
     if !t.repeated_positives {
@@ -122,11 +95,7 @@ fn check_tuple(
             .map(|p| (feature_dist(view.cache(), &af, p), p))
             .collect();
         cached.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
-        let want: Vec<u32> = cached
-            .iter()
-            .take(cfg.hard_positives)
-            .map(|c| c.1)
-            .collect();
+        let want: Vec<u32> = cached.iter().take(cfg.hard_positives).map(|c| c.1).collect();
         prop_assert_eq!(&t.positives[..t.hard_positives], &want[..]);
     } else {
         prop_assert_eq!(t.hard_positives, 0);
@@ -190,7 +159,7 @@ proptest! {
         cfg.pn = pn;
         let view = if window {
             let members: Vec<u32> = (0..geo.len() as u32).filter(|i| i % 3 != 0).collect();
-            CacheView::subset(&cache, members, 4)
+            CacheView::subset(&cache, &geo, members, 4)
         } else {
             CacheView::whole(&cache, 4)
         };
@@ -224,10 +193,7 @@ fn same_tuples_for_any_thread_count_and_shard() {
     let anchors: Vec<u32> = (0..geo.len() as u32).rev().collect();
     let n = anchors.len();
     let run = |threads: usize| {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| miner.mine_range(&view, 3, 2, &anchors, 0..n))
     };
     let one = run(1);
@@ -243,13 +209,7 @@ fn same_tuples_for_any_thread_count_and_shard() {
     assert_ne!(one, pool_mine(&miner, &view, 4, 2, &anchors));
 }
 
-fn pool_mine(
-    miner: &Miner<'_>,
-    view: &CacheView<'_>,
-    seed: u64,
-    epoch: u64,
-    anchors: &[u32],
-) -> Vec<MineResult> {
+fn pool_mine(miner: &Miner<'_>, view: &CacheView<'_>, seed: u64, epoch: u64, anchors: &[u32]) -> Vec<MineResult> {
     miner.mine_range(view, seed, epoch, anchors, 0..anchors.len())
 }
 
@@ -260,33 +220,17 @@ fn anchors_without_positives_are_skipped_and_impossible_worlds_error() {
     let cache = FeatureCache::new(2, 4).unwrap();
     let view = CacheView::whole(&cache, 0);
     let miner = Miner::new(&geo, MiningConfig::triplet()).unwrap();
-    assert_eq!(
-        miner.mine_range(&view, 1, 0, &[0, 1], 0..2),
-        vec![Ok(None), Ok(None)]
-    );
+    assert_eq!(miner.mine_range(&view, 1, 0, &[0, 1], 0..2), vec![Ok(None), Ok(None)]);
     // A dense cluster: positives exist, but no negative can be beyond 25 m.
     let n = 50;
-    let geo = GeoIndex::new(
-        (0..n).collect(),
-        (0..n).map(|i| [i as f64 * 0.3, 0.0]).collect(),
-        vec![0.0; n as usize],
-    )
-    .unwrap();
+    let geo = GeoIndex::new((0..n).collect(), (0..n).map(|i| [i as f64 * 0.3, 0.0]).collect(), vec![0.0; n as usize])
+        .unwrap();
     let cache = FeatureCache::new(n as usize, 4).unwrap();
     let view = CacheView::whole(&cache, 0);
     let miner = Miner::new(&geo, MiningConfig::triplet()).unwrap();
     let r = miner.mine_range(&view, 1, 0, &[3], 0..1);
-    assert!(
-        matches!(
-            &r[0],
-            Err(MiningError::Geo(quarry_geo::GeoError::NoNegative { .. }))
-        ),
-        "{r:?}"
-    );
-    let bad = MiningConfig {
-        hard_positives: 13,
-        ..MiningConfig::triplet()
-    };
+    assert!(matches!(&r[0], Err(MiningError::Geo(quarry_geo::GeoError::NoNegative { .. }))), "{r:?}");
+    let bad = MiningConfig { hard_positives: 13, ..MiningConfig::triplet() };
     assert!(Miner::new(&geo, bad).is_err());
 }
 
@@ -295,11 +239,8 @@ fn compat_mode_reproduces_the_reference_port() {
     // With no hard examples requested beyond what both agree on, compat mode's hard positives
     // are the farthest cached positives among the 1000 nearest cache entries, like the reference.
     let (geo, cache) = world(5, 4, 250.0, 8);
-    let members: Vec<u32> = (0..geo.len() as u32)
-        .filter(|&i| cache.has(i as usize))
-        .take(1250)
-        .collect();
-    let view = CacheView::subset(&cache, members.clone(), 0);
+    let members: Vec<u32> = (0..geo.len() as u32).filter(|&i| cache.has(i as usize)).take(1250).collect();
+    let view = CacheView::subset(&cache, &geo, members.clone(), 0);
     let cfg = MiningConfig::triplet().compat();
     let miner = Miner::new(&geo, cfg).unwrap();
     let anchors: Vec<u32> = members.iter().copied().step_by(11).collect();
@@ -309,18 +250,10 @@ fn compat_mode_reproduces_the_reference_port() {
         let reference = reference::mine(&geo, &cache, &members, &cfg, a, &mut rng);
         match (r, reference) {
             (Ok(Some(t)), Some(rt)) => {
-                assert_eq!(
-                    &t.positives[..t.hard_positives],
-                    &rt.positives[..t.hard_positives],
-                    "anchor {a}"
-                );
+                assert_eq!(&t.positives[..t.hard_positives], &rt.positives[..t.hard_positives], "anchor {a}");
                 assert_eq!(t.hard_negatives, cfg.hard_negatives);
                 // The reference's PN sets and ours agree on which ranked items qualify.
-                assert_eq!(
-                    &t.negatives[..t.hard_negatives],
-                    &rt.negatives[..cfg.hard_negatives],
-                    "anchor {a}"
-                );
+                assert_eq!(&t.negatives[..t.hard_negatives], &rt.negatives[..cfg.hard_negatives], "anchor {a}");
             }
             (Ok(None), None) => {}
             (a, b) => panic!("disagree: {a:?} vs {b:?}"),

@@ -20,11 +20,7 @@ pub struct RgbImage {
 impl RgbImage {
     /// An all-black image.
     pub fn new(width: u32, height: u32) -> Self {
-        Self {
-            width,
-            height,
-            pixels: vec![0; width as usize * height as usize * 3],
-        }
+        Self { width, height, pixels: vec![0; width as usize * height as usize * 3] }
     }
 }
 
@@ -91,11 +87,7 @@ pub struct EncodeOptions {
 
 impl Default for EncodeOptions {
     fn default() -> Self {
-        Self {
-            codec: Codec::Jpeg,
-            jpeg_quality: 90,
-            zstd_level: 3,
-        }
+        Self { codec: Codec::Jpeg, jpeg_quality: 90, zstd_level: 3 }
     }
 }
 
@@ -103,52 +95,27 @@ impl Default for EncodeOptions {
 pub fn encode(img: &RgbImage, opts: &EncodeOptions) -> Result<Vec<u8>, CodecError> {
     let want = img.width as usize * img.height as usize * 3;
     if img.pixels.len() != want {
-        return Err(CodecError::BadBuffer {
-            got: img.pixels.len(),
-            want,
-            width: img.width,
-            height: img.height,
-        });
+        return Err(CodecError::BadBuffer { got: img.pixels.len(), want, width: img.width, height: img.height });
     }
     let mut out = Vec::with_capacity(want / 4);
     match opts.codec {
         Codec::None => return Err(CodecError::NoPixels),
-        Codec::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(
-            &mut out,
-            opts.jpeg_quality.clamp(1, 100),
-        )
-        .write_image(&img.pixels, img.width, img.height, ExtendedColorType::Rgb8)
-        .map_err(|source| CodecError::Image {
-            codec: "jpeg",
-            op: "encode",
-            source,
-        })?,
+        Codec::Jpeg => image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, opts.jpeg_quality.clamp(1, 100))
+            .write_image(&img.pixels, img.width, img.height, ExtendedColorType::Rgb8)
+            .map_err(|source| CodecError::Image { codec: "jpeg", op: "encode", source })?,
         Codec::Png => image::codecs::png::PngEncoder::new(&mut out)
             .write_image(&img.pixels, img.width, img.height, ExtendedColorType::Rgb8)
-            .map_err(|source| CodecError::Image {
-                codec: "png",
-                op: "encode",
-                source,
-            })?,
+            .map_err(|source| CodecError::Image { codec: "png", op: "encode", source })?,
         Codec::RawZstd => {
-            out = zstd::bulk::compress(&img.pixels, opts.zstd_level).map_err(|source| {
-                CodecError::Zstd {
-                    op: "encode",
-                    source,
-                }
-            })?
+            out = zstd::bulk::compress(&img.pixels, opts.zstd_level)
+                .map_err(|source| CodecError::Zstd { op: "encode", source })?
         }
     }
     Ok(out)
 }
 
 /// Decodes a payload of known size into a new image.
-pub fn decode(
-    codec: Codec,
-    payload: &[u8],
-    width: u32,
-    height: u32,
-) -> Result<RgbImage, CodecError> {
+pub fn decode(codec: Codec, payload: &[u8], width: u32, height: u32) -> Result<RgbImage, CodecError> {
     let mut img = RgbImage::new(width, height);
     decode_into(codec, payload, &mut img)?;
     Ok(img)
@@ -164,42 +131,21 @@ pub fn decode_into(codec: Codec, payload: &[u8], out: &mut RgbImage) -> Result<(
         Codec::RawZstd => {
             let n = zstd::bulk::Decompressor::new()
                 .and_then(|mut d| d.decompress_to_buffer(payload, &mut out.pixels[..]))
-                .map_err(|source| CodecError::Zstd {
-                    op: "decode",
-                    source,
-                })?;
+                .map_err(|source| CodecError::Zstd { op: "decode", source })?;
             if n != out.pixels.len() {
-                return Err(CodecError::BadBuffer {
-                    got: n,
-                    want: out.pixels.len(),
-                    width: want_w,
-                    height: want_h,
-                });
+                return Err(CodecError::BadBuffer { got: n, want: out.pixels.len(), width: want_w, height: want_h });
             }
             return Ok(());
         }
         Codec::Jpeg => ImageFormat::Jpeg,
         Codec::Png => ImageFormat::Png,
     };
-    let name = if format == ImageFormat::Jpeg {
-        "jpeg"
-    } else {
-        "png"
-    };
+    let name = if format == ImageFormat::Jpeg { "jpeg" } else { "png" };
     let mut reader = image::ImageReader::with_format(Cursor::new(payload), format);
     reader.limits(image::Limits::default());
-    let dynimg = reader.decode().map_err(|source| CodecError::Image {
-        codec: name,
-        op: "decode",
-        source,
-    })?;
+    let dynimg = reader.decode().map_err(|source| CodecError::Image { codec: name, op: "decode", source })?;
     if dynimg.width() != want_w || dynimg.height() != want_h {
-        return Err(CodecError::SizeMismatch {
-            got_w: dynimg.width(),
-            got_h: dynimg.height(),
-            want_w,
-            want_h,
-        });
+        return Err(CodecError::SizeMismatch { got_w: dynimg.width(), got_h: dynimg.height(), want_w, want_h });
     }
     match dynimg {
         image::DynamicImage::ImageRgb8(buf) => out.pixels.copy_from_slice(buf.as_raw()),
@@ -218,30 +164,17 @@ pub fn resize(img: &RgbImage, width: u32, height: u32) -> RgbImage {
         .expect("RgbImage invariant: pixels.len() == width*height*3");
     let mut dst = fr::images::Image::new(width, height, fr::PixelType::U8x3);
     let mut resizer = fr::Resizer::new();
-    let opts =
-        fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
-    resizer
-        .resize(&src, &mut dst, Some(&opts))
-        .expect("same pixel type on both sides");
-    RgbImage {
-        width,
-        height,
-        pixels: dst.into_vec(),
-    }
+    let opts = fr::ResizeOptions::new().resize_alg(fr::ResizeAlg::Convolution(fr::FilterType::Bilinear));
+    resizer.resize(&src, &mut dst, Some(&opts)).expect("same pixel type on both sides");
+    RgbImage { width, height, pixels: dst.into_vec() }
 }
 
 /// Size that makes the longer side `longer` pixels, keeping the aspect ratio (as the paper: 1280×960 → 240×180).
 pub fn fit_longer_side(width: u32, height: u32, longer: u32) -> (u32, u32) {
     if width >= height {
-        (
-            longer,
-            ((height as u64 * longer as u64 + width as u64 / 2) / width as u64).max(1) as u32,
-        )
+        (longer, ((height as u64 * longer as u64 + width as u64 / 2) / width as u64).max(1) as u32)
     } else {
-        (
-            ((width as u64 * longer as u64 + height as u64 / 2) / height as u64).max(1) as u32,
-            longer,
-        )
+        (((width as u64 * longer as u64 + height as u64 / 2) / height as u64).max(1) as u32, longer)
     }
 }
 
@@ -262,10 +195,7 @@ mod tests {
     fn lossless_codecs_round_trip_exactly() {
         let img = gradient(37, 21);
         for codec in [Codec::Png, Codec::RawZstd] {
-            let opts = EncodeOptions {
-                codec,
-                ..Default::default()
-            };
+            let opts = EncodeOptions { codec, ..Default::default() };
             let bytes = encode(&img, &opts).unwrap();
             assert_eq!(decode(codec, &bytes, 37, 21).unwrap(), img, "{codec:?}");
         }
@@ -276,12 +206,7 @@ mod tests {
         let img = gradient(64, 48);
         let bytes = encode(&img, &EncodeOptions::default()).unwrap();
         let back = decode(Codec::Jpeg, &bytes, 64, 48).unwrap();
-        let err: f64 = img
-            .pixels
-            .iter()
-            .zip(&back.pixels)
-            .map(|(a, b)| (*a as f64 - *b as f64).abs())
-            .sum::<f64>()
+        let err: f64 = img.pixels.iter().zip(&back.pixels).map(|(a, b)| (*a as f64 - *b as f64).abs()).sum::<f64>()
             / img.pixels.len() as f64;
         assert!(err < 4.0, "mean abs error {err}");
     }
@@ -289,32 +214,12 @@ mod tests {
     #[test]
     fn wrong_size_and_garbage_are_errors() {
         let img = gradient(16, 16);
-        let bytes = encode(
-            &img,
-            &EncodeOptions {
-                codec: Codec::Png,
-                ..Default::default()
-            },
-        )
-        .unwrap();
-        assert!(matches!(
-            decode(Codec::Png, &bytes, 16, 15),
-            Err(CodecError::SizeMismatch { .. })
-        ));
+        let bytes = encode(&img, &EncodeOptions { codec: Codec::Png, ..Default::default() }).unwrap();
+        assert!(matches!(decode(Codec::Png, &bytes, 16, 15), Err(CodecError::SizeMismatch { .. })));
         assert!(decode(Codec::Jpeg, &[1, 2, 3, 4], 16, 16).is_err());
         assert!(decode(Codec::RawZstd, &bytes, 16, 16).is_err());
-        let z = encode(
-            &img,
-            &EncodeOptions {
-                codec: Codec::RawZstd,
-                ..Default::default()
-            },
-        )
-        .unwrap();
-        assert!(
-            decode(Codec::RawZstd, &z, 16, 8).is_err(),
-            "zstd output larger than promised must fail"
-        );
+        let z = encode(&img, &EncodeOptions { codec: Codec::RawZstd, ..Default::default() }).unwrap();
+        assert!(decode(Codec::RawZstd, &z, 16, 8).is_err(), "zstd output larger than promised must fail");
     }
 
     #[test]
@@ -326,9 +231,7 @@ mod tests {
     #[test]
     fn resize_keeps_flat_colour() {
         let mut img = RgbImage::new(80, 60);
-        img.pixels
-            .chunks_exact_mut(3)
-            .for_each(|p| p.copy_from_slice(&[10, 200, 30]));
+        img.pixels.chunks_exact_mut(3).for_each(|p| p.copy_from_slice(&[10, 200, 30]));
         let small = resize(&img, 24, 18);
         assert!(small.pixels.chunks_exact(3).all(|p| p == [10, 200, 30]));
     }

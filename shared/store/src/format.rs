@@ -38,12 +38,7 @@ pub struct FileHeader {
 impl FileHeader {
     /// A header for a file of the current version.
     pub fn new(magic: [u8; 8], unit_size: u32) -> Self {
-        Self {
-            magic,
-            version: FORMAT_VERSION,
-            unit_size,
-            reserved: [0; 48],
-        }
+        Self { magic, version: FORMAT_VERSION, unit_size, reserved: [0; 48] }
     }
 }
 
@@ -152,9 +147,7 @@ impl Codec {
 }
 
 /// The role of an image in training and evaluation (as in the paper: disjoint train/test regions).
-#[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
-)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Split {
     /// Train region, training traversals: mined and trained on.
@@ -172,13 +165,7 @@ pub enum Split {
 
 impl Split {
     /// Every split, in id order.
-    pub const ALL: [Split; 5] = [
-        Split::Train,
-        Split::Val,
-        Split::Test,
-        Split::Query,
-        Split::Reference,
-    ];
+    pub const ALL: [Split; 5] = [Split::Train, Split::Val, Split::Test, Split::Query, Split::Reference];
 
     /// The split for a stored byte, or `None` for an unknown value.
     pub fn from_u8(v: u8) -> Option<Self> {

@@ -52,27 +52,17 @@ mod tests {
 
     fn parts() -> ManifestParts {
         ManifestParts {
-            frame: Frame {
-                kind: "local".into(),
-                zone: String::new(),
-            },
+            frame: Frame { kind: "local".into(), zone: String::new() },
             conditions: vec!["overcast".into(), "night".into(), "snow".into()],
             sequences: (0..2)
-                .map(|k| SequenceInfo {
-                    name: format!("seq{k}"),
-                    conditions: vec![],
-                    date: String::new(),
-                })
+                .map(|k| SequenceInfo { name: format!("seq{k}"), conditions: vec![], date: String::new() })
                 .collect(),
         }
     }
 
     fn opts(codec: Codec) -> BuildOptions {
         BuildOptions {
-            encode: EncodeOptions {
-                codec,
-                ..Default::default()
-            },
+            encode: EncodeOptions { codec, ..Default::default() },
             metadata_only: false,
             source: "test".into(),
         }
@@ -108,10 +98,7 @@ mod tests {
                     (e.easting, e.northing, e.yaw, e.timestamp_us),
                     (m.easting, m.northing, m.yaw, m.timestamp_us)
                 );
-                assert_eq!(
-                    (e.sequence, e.condition, e.split),
-                    (m.sequence, m.condition, m.split as u8)
-                );
+                assert_eq!((e.sequence, e.condition, e.split), (m.sequence, m.condition, m.split as u8));
                 assert_eq!(e.offset % format::RECORD_ALIGN, 0);
             }
             assert!(s.verify(true, &|_| {}).corrupt.is_empty());
@@ -122,14 +109,7 @@ mod tests {
     fn metadata_only_store_has_positions_and_no_pixels() {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("m");
-        let mut b = StoreBuilder::create(
-            &dir,
-            BuildOptions {
-                metadata_only: true,
-                ..opts(Codec::Jpeg)
-            },
-        )
-        .unwrap();
+        let mut b = StoreBuilder::create(&dir, BuildOptions { metadata_only: true, ..opts(Codec::Jpeg) }).unwrap();
         for i in 0..100 {
             b.push(&meta(i), None).unwrap();
         }
@@ -138,13 +118,7 @@ mod tests {
         let s = open(&dir).unwrap();
         assert!(s.manifest().metadata_only);
         assert_eq!(s.entries()[42].easting, 63.0);
-        assert!(matches!(
-            s.decode(3),
-            Err(RecordError::Decode {
-                source: CodecError::NoPixels,
-                ..
-            })
-        ));
+        assert!(matches!(s.decode(3), Err(RecordError::Decode { source: CodecError::NoPixels, .. })));
     }
 
     #[test]
@@ -161,10 +135,7 @@ mod tests {
         let err = s.decode(4).unwrap_err().to_string();
         assert!(err.contains("record 4") && err.contains("CRC32C"), "{err}");
         let report = s.verify(true, &|_| {});
-        assert_eq!(
-            report.corrupt.iter().map(|c| c.0).collect::<Vec<_>>(),
-            vec![4]
-        );
+        assert_eq!(report.corrupt.iter().map(|c| c.0).collect::<Vec<_>>(), vec![4]);
         assert!(s.decode_lenient(4).is_none());
         assert!(s.decode_lenient(5).is_some());
         assert_eq!(s.skipped(), 1);
@@ -190,20 +161,14 @@ mod tests {
         let mut flipped = full.clone();
         flipped[64 + 3] ^= 1;
         std::fs::write(&index, &flipped).unwrap();
-        assert!(matches!(
-            open(&dir),
-            Err(StoreOpenError::IndexChecksum { .. })
-        ));
+        assert!(matches!(open(&dir), Err(StoreOpenError::IndexChecksum { .. })));
         std::fs::write(&index, &full).unwrap();
 
         let m = dir.join(manifest::MANIFEST_FILE);
         let text = std::fs::read_to_string(&m).unwrap();
         std::fs::write(&m, text.replace("image_count", "image_cnt")).unwrap();
         let err = open(&dir).err().unwrap().to_string();
-        assert!(
-            err.contains("manifest.toml is not a valid manifest"),
-            "{err}"
-        );
+        assert!(err.contains("manifest.toml is not a valid manifest"), "{err}");
         std::fs::write(&m, text).unwrap();
         assert!(open(&dir).is_ok());
     }
@@ -216,36 +181,20 @@ mod tests {
         // A second build, killed after 7 images (dropped without finish, the last entry half-written).
         let mut b = StoreBuilder::create(&dir, opts(Codec::Png)).unwrap();
         for i in 0..7 {
-            b.push(
-                &meta(i),
-                Some(&codec::encode(&image(i), &b.options().encode).unwrap()),
-            )
-            .unwrap();
+            b.push(&meta(i), Some(&codec::encode(&image(i), &b.options().encode).unwrap())).unwrap();
         }
         b.checkpoint().unwrap();
         drop(b);
         let idx = writer::staging_dir(&dir).join(manifest::INDEX_FILE);
         let len = std::fs::metadata(&idx).unwrap().len();
-        std::fs::OpenOptions::new()
-            .write(true)
-            .open(&idx)
-            .unwrap()
-            .set_len(len - 10)
-            .unwrap();
+        std::fs::OpenOptions::new().write(true).open(&idx).unwrap().set_len(len - 10).unwrap();
         assert_eq!(open(&dir).unwrap().len(), 5, "previous store intact");
 
         let mut b = StoreBuilder::resume(&dir, opts(Codec::Png)).unwrap();
         assert_eq!(b.len(), 6, "the torn 7th entry is dropped");
-        assert!(
-            StoreBuilder::resume(&dir, opts(Codec::Jpeg)).is_err(),
-            "other options are refused"
-        );
+        assert!(StoreBuilder::resume(&dir, opts(Codec::Jpeg)).is_err(), "other options are refused");
         for i in b.len()..12 {
-            b.push(
-                &meta(i),
-                Some(&codec::encode(&image(i), &b.options().encode).unwrap()),
-            )
-            .unwrap();
+            b.push(&meta(i), Some(&codec::encode(&image(i), &b.options().encode).unwrap())).unwrap();
         }
         b.finish(parts()).unwrap();
         let s = open(&dir).unwrap();
@@ -259,9 +208,7 @@ mod tests {
     fn refuses_to_replace_a_foreign_directory() {
         let tmp = tempfile::tempdir().unwrap();
         std::fs::write(tmp.path().join("precious.txt"), "x").unwrap();
-        let err = StoreBuilder::create(tmp.path(), opts(Codec::Png))
-            .err()
-            .unwrap();
+        let err = StoreBuilder::create(tmp.path(), opts(Codec::Png)).err().unwrap();
         assert!(matches!(err, StoreBuildError::NotAStore { .. }));
         assert!(tmp.path().join("precious.txt").exists());
     }

@@ -141,19 +141,12 @@ impl Store {
     /// caller vouches for everyone else.
     pub unsafe fn open(dir: &Path) -> Result<Self, StoreOpenError> {
         let mpath = dir.join(MANIFEST_FILE);
-        let text = std::fs::read_to_string(&mpath).map_err(|source| StoreOpenError::Io {
-            path: mpath.clone(),
-            source,
-        })?;
-        let manifest: Manifest = toml::from_str(&text).map_err(|e| StoreOpenError::Manifest {
-            path: mpath.clone(),
-            detail: e.to_string(),
-        })?;
+        let text =
+            std::fs::read_to_string(&mpath).map_err(|source| StoreOpenError::Io { path: mpath.clone(), source })?;
+        let manifest: Manifest = toml::from_str(&text)
+            .map_err(|e| StoreOpenError::Manifest { path: mpath.clone(), detail: e.to_string() })?;
         if manifest.format_version != FORMAT_VERSION {
-            return Err(StoreOpenError::Version {
-                path: mpath,
-                found: manifest.format_version,
-            });
+            return Err(StoreOpenError::Version { path: mpath, found: manifest.format_version });
         }
         let index_path = dir.join(INDEX_FILE);
         let images_path = dir.join(IMAGES_FILE);
@@ -178,13 +171,7 @@ impl Store {
                 actual: images.len() as u64,
             });
         }
-        let store = Store {
-            dir: dir.to_path_buf(),
-            manifest,
-            index,
-            images,
-            skipped: AtomicU64::new(0),
-        };
+        let store = Store { dir: dir.to_path_buf(), manifest, index, images, skipped: AtomicU64::new(0) };
         let crc = crc32c::crc32c(bytemuck::cast_slice(store.entries()));
         if crc != store.manifest.index_crc32c {
             return Err(StoreOpenError::IndexChecksum {
@@ -198,15 +185,8 @@ impl Store {
     }
 
     fn check_entries(&self, path: &Path) -> Result<(), StoreOpenError> {
-        let bad = |id: u64, detail: String| StoreOpenError::BadEntry {
-            path: path.to_path_buf(),
-            id,
-            detail,
-        };
-        let (n_seq, n_cond) = (
-            self.manifest.sequences.len() as u64,
-            self.manifest.conditions.len() as u64,
-        );
+        let bad = |id: u64, detail: String| StoreOpenError::BadEntry { path: path.to_path_buf(), id, detail };
+        let (n_seq, n_cond) = (self.manifest.sequences.len() as u64, self.manifest.conditions.len() as u64);
         for (i, e) in self.entries().iter().enumerate() {
             let id = i as u64;
             if e.image_id != id {
@@ -215,28 +195,14 @@ impl Store {
             if e.sequence as u64 >= n_seq || e.condition as u64 >= n_cond {
                 return Err(bad(
                     id,
-                    format!(
-                        "sequence {} / condition {} not in the manifest",
-                        e.sequence, e.condition
-                    ),
+                    format!("sequence {} / condition {} not in the manifest", e.sequence, e.condition),
                 ));
             }
             if Split::from_u8(e.split).is_none() || Codec::from_u8(e.codec).is_none() {
-                return Err(bad(
-                    id,
-                    format!("unknown split {} or codec {}", e.split, e.codec),
-                ));
+                return Err(bad(id, format!("unknown split {} or codec {}", e.split, e.codec)));
             }
-            if e.flags & FLAG_NO_PIXELS == 0
-                && e.offset + RECORD_HEADER_LEN + e.len as u64 > self.manifest.images_len
-            {
-                return Err(bad(
-                    id,
-                    format!(
-                        "record at {}+{} lies past the end of images.bin",
-                        e.offset, e.len
-                    ),
-                ));
+            if e.flags & FLAG_NO_PIXELS == 0 && e.offset + RECORD_HEADER_LEN + e.len as u64 > self.manifest.images_len {
+                return Err(bad(id, format!("record at {}+{} lies past the end of images.bin", e.offset, e.len)));
             }
         }
         Ok(())
@@ -255,9 +221,7 @@ impl Store {
     /// All index entries, in id order, straight from the map.
     pub fn entries(&self) -> &[IndexEntry] {
         let n = self.manifest.image_count as usize;
-        bytemuck::cast_slice(
-            &self.index[FILE_HEADER_LEN as usize..][..n * INDEX_ENTRY_LEN as usize],
-        )
+        bytemuck::cast_slice(&self.index[FILE_HEADER_LEN as usize..][..n * INDEX_ENTRY_LEN as usize])
     }
 
     /// Number of images.
@@ -272,37 +236,21 @@ impl Store {
 
     /// The entry of image `id`.
     pub fn entry(&self, id: u64) -> Result<&IndexEntry, RecordError> {
-        self.entries()
-            .get(id as usize)
-            .ok_or(RecordError::OutOfRange {
-                id,
-                count: self.manifest.image_count,
-            })
+        self.entries().get(id as usize).ok_or(RecordError::OutOfRange { id, count: self.manifest.image_count })
     }
 
     /// The encoded payload of image `id`, checked (header and CRC32C), borrowed from the map.
     pub fn payload(&self, id: u64) -> Result<&[u8], RecordError> {
         let e = self.entry(id)?;
-        let corrupt = |detail: String| RecordError::Corrupt {
-            path: self.dir.join(IMAGES_FILE),
-            id,
-            detail,
-        };
+        let corrupt = |detail: String| RecordError::Corrupt { path: self.dir.join(IMAGES_FILE), id, detail };
         if e.flags & FLAG_NO_PIXELS != 0 {
-            return Err(RecordError::Decode {
-                path: self.dir.join(IMAGES_FILE),
-                id,
-                source: CodecError::NoPixels,
-            });
+            return Err(RecordError::Decode { path: self.dir.join(IMAGES_FILE), id, source: CodecError::NoPixels });
         }
         let start = e.offset as usize;
         let body = start + RECORD_HEADER_LEN as usize;
         let h: RecordHeader = bytemuck::pod_read_unaligned(&self.images[start..body]);
         if h.magic != RECORD_MAGIC {
-            return Err(corrupt(format!(
-                "bad record magic {:#010x} at offset {start}",
-                h.magic
-            )));
+            return Err(corrupt(format!("bad record magic {:#010x} at offset {start}", h.magic)));
         }
         if h.len != e.len || h.image_id != id || h.codec != e.codec {
             return Err(corrupt(format!(
@@ -313,10 +261,7 @@ impl Store {
         let payload = &self.images[body..body + e.len as usize];
         let crc = crc32c::crc32c(payload);
         if crc != h.crc32c {
-            return Err(corrupt(format!(
-                "payload CRC32C {crc:#010x}, header says {:#010x}",
-                h.crc32c
-            )));
+            return Err(corrupt(format!("payload CRC32C {crc:#010x}, header says {:#010x}", h.crc32c)));
         }
         Ok(payload)
     }
@@ -393,34 +338,21 @@ impl Store {
             .collect();
         corrupt.sort_by_key(|c| c.0);
         progress(self.len() as u64);
-        VerifyReport {
-            checked: self.len() as u64,
-            corrupt,
-        }
+        VerifyReport { checked: self.len() as u64, corrupt }
     }
 
     /// Condition name of an id, or `"?"`.
     pub fn condition_name(&self, id: u8) -> &str {
-        self.manifest
-            .conditions
-            .get(id as usize)
-            .map(String::as_str)
-            .unwrap_or("?")
+        self.manifest.conditions.get(id as usize).map(String::as_str).unwrap_or("?")
     }
 }
 
 /// # Safety
 /// The file must not be truncated or modified while the map lives.
 unsafe fn map(path: &Path) -> Result<Mmap, StoreOpenError> {
-    let file = File::open(path).map_err(|source| StoreOpenError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let file = File::open(path).map_err(|source| StoreOpenError::Io { path: path.to_path_buf(), source })?;
     // SAFETY: forwarded to the caller.
-    unsafe { Mmap::map(&file) }.map_err(|source| StoreOpenError::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+    unsafe { Mmap::map(&file) }.map_err(|source| StoreOpenError::Io { path: path.to_path_buf(), source })
 }
 
 fn check_header(path: &Path, map: &[u8], magic: [u8; 8], unit: u32) -> Result<(), StoreOpenError> {
@@ -439,10 +371,7 @@ fn check_header(path: &Path, map: &[u8], magic: [u8; 8], unit: u32) -> Result<()
         });
     }
     if h.version != FORMAT_VERSION {
-        return Err(StoreOpenError::Version {
-            path: path.to_path_buf(),
-            found: h.version,
-        });
+        return Err(StoreOpenError::Version { path: path.to_path_buf(), found: h.version });
     }
     if h.unit_size != unit {
         return Err(StoreOpenError::BadHeader {

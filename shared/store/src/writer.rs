@@ -101,19 +101,12 @@ pub enum StoreBuildError {
 const JOURNAL_FILE: &str = "build.toml";
 
 fn io<'a>(op: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> StoreBuildError + 'a {
-    move |source| StoreBuildError::Io {
-        op,
-        path: path.to_path_buf(),
-        source,
-    }
+    move |source| StoreBuildError::Io { op, path: path.to_path_buf(), source }
 }
 
 /// The staging directory for a target: `<target>.partial` beside it.
 pub fn staging_dir(target: &Path) -> PathBuf {
-    let mut name = target
-        .file_name()
-        .map(|n| n.to_os_string())
-        .unwrap_or_else(|| "store".into());
+    let mut name = target.file_name().map(|n| n.to_os_string()).unwrap_or_else(|| "store".into());
     name.push(".partial");
     target.with_file_name(name)
 }
@@ -145,22 +138,15 @@ impl StoreBuilder {
         let journal = staging.join(JOURNAL_FILE);
         let text = toml::to_string(&opts).expect("BuildOptions serialises");
         fs::write(&journal, text).map_err(io("write", &journal))?;
-        let mut images =
-            BufWriter::with_capacity(1 << 20, create_file(&staging.join(IMAGES_FILE))?);
+        let mut images = BufWriter::with_capacity(1 << 20, create_file(&staging.join(IMAGES_FILE))?);
         let mut index = BufWriter::with_capacity(1 << 20, create_file(&staging.join(INDEX_FILE))?);
         let path = staging.join(IMAGES_FILE);
         images
-            .write_all(bytemuck::bytes_of(&FileHeader::new(
-                IMAGES_MAGIC,
-                RECORD_ALIGN as u32,
-            )))
+            .write_all(bytemuck::bytes_of(&FileHeader::new(IMAGES_MAGIC, RECORD_ALIGN as u32)))
             .map_err(io("write", &path))?;
         let path = staging.join(INDEX_FILE);
         index
-            .write_all(bytemuck::bytes_of(&FileHeader::new(
-                INDEX_MAGIC,
-                INDEX_ENTRY_LEN as u32,
-            )))
+            .write_all(bytemuck::bytes_of(&FileHeader::new(INDEX_MAGIC, INDEX_ENTRY_LEN as u32)))
             .map_err(io("write", &path))?;
         Ok(Self {
             target: target.to_path_buf(),
@@ -183,11 +169,10 @@ impl StoreBuilder {
             return Self::create(target, opts);
         };
         check_target(target)?;
-        let old: BuildOptions =
-            toml::from_str(&text).map_err(|e| StoreBuildError::ResumeMismatch {
-                path: staging.clone(),
-                detail: format!("{JOURNAL_FILE} is unreadable ({e})"),
-            })?;
+        let old: BuildOptions = toml::from_str(&text).map_err(|e| StoreBuildError::ResumeMismatch {
+            path: staging.clone(),
+            detail: format!("{JOURNAL_FILE} is unreadable ({e})"),
+        })?;
         if old != opts {
             return Err(StoreBuildError::ResumeMismatch {
                 path: staging,
@@ -199,19 +184,13 @@ impl StoreBuilder {
         let mut images_file = open_rw(&images_path)?;
         let mut index_file = open_rw(&index_path)?;
         let mut index_bytes = Vec::new();
-        index_file
-            .read_to_end(&mut index_bytes)
-            .map_err(io("read", &index_path))?;
-        let images_size = images_file
-            .metadata()
-            .map_err(io("stat", &images_path))?
-            .len();
+        index_file.read_to_end(&mut index_bytes).map_err(io("read", &index_path))?;
+        let images_size = images_file.metadata().map_err(io("stat", &images_path))?.len();
         if index_bytes.len() < FILE_HEADER_LEN as usize || images_size < FILE_HEADER_LEN {
             return Self::create(target, opts);
         }
         let whole = (index_bytes.len() - FILE_HEADER_LEN as usize) / INDEX_ENTRY_LEN as usize;
-        let entries: Vec<IndexEntry> = index_bytes[FILE_HEADER_LEN as usize..]
-            [..whole * INDEX_ENTRY_LEN as usize]
+        let entries: Vec<IndexEntry> = index_bytes[FILE_HEADER_LEN as usize..][..whole * INDEX_ENTRY_LEN as usize]
             .chunks_exact(INDEX_ENTRY_LEN as usize)
             .map(bytemuck::pod_read_unaligned)
             .collect();
@@ -233,18 +212,10 @@ impl StoreBuilder {
             keep = i + 1;
         }
         let index_len = FILE_HEADER_LEN + keep as u64 * INDEX_ENTRY_LEN;
-        index_file
-            .set_len(index_len)
-            .map_err(io("truncate", &index_path))?;
-        images_file
-            .set_len(end)
-            .map_err(io("truncate", &images_path))?;
-        index_file
-            .seek(SeekFrom::End(0))
-            .map_err(io("seek", &index_path))?;
-        images_file
-            .seek(SeekFrom::End(0))
-            .map_err(io("seek", &images_path))?;
+        index_file.set_len(index_len).map_err(io("truncate", &index_path))?;
+        images_file.set_len(end).map_err(io("truncate", &images_path))?;
+        index_file.seek(SeekFrom::End(0)).map_err(io("seek", &index_path))?;
+        images_file.seek(SeekFrom::End(0)).map_err(io("seek", &images_path))?;
         let crc = crc32c::crc32c(bytemuck::cast_slice(&entries[..keep]));
         tracing::info!(kept = keep, dropped = entries.len() - keep, staging = %staging.display(), "resuming build");
         Ok(Self {
@@ -275,19 +246,13 @@ impl StoreBuilder {
     }
 
     /// Appends one image: its encoded payload (None for metadata-only builds) and metadata.
-    pub fn push(
-        &mut self,
-        meta: &ImageMeta,
-        payload: Option<&[u8]>,
-    ) -> Result<u64, StoreBuildError> {
+    pub fn push(&mut self, meta: &ImageMeta, payload: Option<&[u8]>) -> Result<u64, StoreBuildError> {
         let id = self.count;
         let (offset, len, codec, flags) = match (payload, self.opts.metadata_only) {
             (None, true) => (0, 0, Codec::None, FLAG_NO_PIXELS),
             (Some(p), false) => {
-                let len = u32::try_from(p.len()).map_err(|_| StoreBuildError::BadImage {
-                    id,
-                    detail: format!("payload of {} bytes", p.len()),
-                })?;
+                let len = u32::try_from(p.len())
+                    .map_err(|_| StoreBuildError::BadImage { id, detail: format!("payload of {} bytes", p.len()) })?;
                 let header = RecordHeader {
                     magic: RECORD_MAGIC,
                     len,
@@ -300,28 +265,16 @@ impl StoreBuilder {
                 let offset = self.images_len;
                 let end = offset + RECORD_HEADER_LEN + p.len() as u64;
                 let pad = (align_up(end) - end) as usize;
-                self.images
-                    .write_all(bytemuck::bytes_of(&header))
-                    .map_err(io("write", &path))?;
+                self.images.write_all(bytemuck::bytes_of(&header)).map_err(io("write", &path))?;
                 self.images.write_all(p).map_err(io("write", &path))?;
-                self.images
-                    .write_all(&[0u8; RECORD_ALIGN as usize][..pad])
-                    .map_err(io("write", &path))?;
+                self.images.write_all(&[0u8; RECORD_ALIGN as usize][..pad]).map_err(io("write", &path))?;
                 self.images_len = align_up(end);
                 (offset, len, self.opts.encode.codec, 0)
             }
             (Some(_), true) => {
-                return Err(StoreBuildError::BadImage {
-                    id,
-                    detail: "pixels given to a metadata-only build".into(),
-                })
+                return Err(StoreBuildError::BadImage { id, detail: "pixels given to a metadata-only build".into() })
             }
-            (None, false) => {
-                return Err(StoreBuildError::BadImage {
-                    id,
-                    detail: "no pixels given".into(),
-                })
-            }
+            (None, false) => return Err(StoreBuildError::BadImage { id, detail: "no pixels given".into() }),
         };
         let entry = IndexEntry {
             easting: meta.easting,
@@ -340,9 +293,7 @@ impl StoreBuilder {
             flags,
         };
         let path = self.staging.join(INDEX_FILE);
-        self.index
-            .write_all(bytemuck::bytes_of(&entry))
-            .map_err(io("write", &path))?;
+        self.index.write_all(bytemuck::bytes_of(&entry)).map_err(io("write", &path))?;
         self.index_crc = crc32c::crc32c_append(self.index_crc, bytemuck::bytes_of(&entry));
         self.count += 1;
         Ok(id)
@@ -361,14 +312,8 @@ impl StoreBuilder {
         self.checkpoint()?;
         let images_path = self.staging.join(IMAGES_FILE);
         let index_path = self.staging.join(INDEX_FILE);
-        self.images
-            .get_ref()
-            .sync_all()
-            .map_err(io("fsync", &images_path))?;
-        self.index
-            .get_ref()
-            .sync_all()
-            .map_err(io("fsync", &index_path))?;
+        self.images.get_ref().sync_all().map_err(io("fsync", &images_path))?;
+        self.index.get_ref().sync_all().map_err(io("fsync", &index_path))?;
         let manifest = Manifest {
             format_version: FORMAT_VERSION,
             image_count: self.count,
@@ -377,11 +322,7 @@ impl StoreBuilder {
             index_crc32c: self.index_crc,
             metadata_only: self.opts.metadata_only,
             pixel_layout: PIXEL_LAYOUT.to_string(),
-            codec: if self.opts.metadata_only {
-                Codec::None
-            } else {
-                self.opts.encode.codec
-            },
+            codec: if self.opts.metadata_only { Codec::None } else { self.opts.encode.codec },
             frame: parts.frame,
             conditions: parts.conditions,
             sequences: parts.sequences,
@@ -401,14 +342,9 @@ impl StoreBuilder {
 
 fn check_target(target: &Path) -> Result<(), StoreBuildError> {
     if target.exists() {
-        let empty = fs::read_dir(target)
-            .map_err(io("read directory", target))?
-            .next()
-            .is_none();
+        let empty = fs::read_dir(target).map_err(io("read directory", target))?.next().is_none();
         if !empty && !target.join(MANIFEST_FILE).exists() {
-            return Err(StoreBuildError::NotAStore {
-                path: target.to_path_buf(),
-            });
+            return Err(StoreBuildError::NotAStore { path: target.to_path_buf() });
         }
     }
     Ok(())
@@ -419,11 +355,7 @@ fn create_file(path: &Path) -> Result<File, StoreBuildError> {
 }
 
 fn open_rw(path: &Path) -> Result<File, StoreBuildError> {
-    OpenOptions::new()
-        .read(true)
-        .write(true)
-        .open(path)
-        .map_err(io("open", path))
+    OpenOptions::new().read(true).write(true).open(path).map_err(io("open", path))
 }
 
 fn record_ok(file: &mut File, e: &IndexEntry) -> bool {
@@ -454,14 +386,8 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), StoreBuildError> {
 }
 
 fn sync_dir(dir: &Path) -> Result<(), StoreBuildError> {
-    let dir = if dir.as_os_str().is_empty() {
-        Path::new(".")
-    } else {
-        dir
-    };
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(io("fsync directory", dir))
+    let dir = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
+    File::open(dir).and_then(|d| d.sync_all()).map_err(io("fsync directory", dir))
 }
 
 /// Puts `staging` in place of `target` atomically, then deletes what was there before.
@@ -483,15 +409,8 @@ fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
     let ca = CString::new(a.as_os_str().as_bytes())?;
     let cb = CString::new(b.as_os_str().as_bytes())?;
     // SAFETY: both pointers are valid NUL-terminated paths for the duration of the call.
-    let rc = unsafe {
-        libc::renameat2(
-            libc::AT_FDCWD,
-            ca.as_ptr(),
-            libc::AT_FDCWD,
-            cb.as_ptr(),
-            libc::RENAME_EXCHANGE,
-        )
-    };
+    let rc =
+        unsafe { libc::renameat2(libc::AT_FDCWD, ca.as_ptr(), libc::AT_FDCWD, cb.as_ptr(), libc::RENAME_EXCHANGE) };
     if rc == 0 {
         Ok(())
     } else {

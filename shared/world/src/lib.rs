@@ -38,14 +38,8 @@ pub enum Condition {
 
 impl Condition {
     /// All conditions in id order.
-    pub const ALL: [Condition; 6] = [
-        Condition::Overcast,
-        Condition::Sun,
-        Condition::Night,
-        Condition::Rain,
-        Condition::Snow,
-        Condition::Roadworks,
-    ];
+    pub const ALL: [Condition; 6] =
+        [Condition::Overcast, Condition::Sun, Condition::Night, Condition::Rain, Condition::Snow, Condition::Roadworks];
 
     /// Lower-case name.
     pub fn name(self) -> &'static str {
@@ -164,12 +158,7 @@ pub struct WorldConfig {
 impl WorldConfig {
     /// A world of about `images` images with default noise and camera.
     pub fn new(seed: u64, images: u64) -> Self {
-        Self {
-            seed,
-            images,
-            gps_sigma: 1.0,
-            camera: render::Camera::default(),
-        }
+        Self { seed, images, gps_sigma: 1.0, camera: render::Camera::default() }
     }
 }
 
@@ -218,13 +207,7 @@ impl World {
         xs.sort_by(f32::total_cmp);
         // split_x + gap is the easting above which a quarter of the route lies.
         let split_x = xs[xs.len() * 3 / 4] - REGION_GAP - ROAD_HALF;
-        let queries = [
-            Condition::Sun,
-            Condition::Night,
-            Condition::Rain,
-            Condition::Snow,
-            Condition::Roadworks,
-        ];
+        let queries = [Condition::Sun, Condition::Night, Condition::Rain, Condition::Snow, Condition::Roadworks];
         let traversals: Vec<Traversal> = (0..n_trav)
             .map(|i| {
                 let seed = hash3(config.seed, i as u64, 0x7A);
@@ -246,14 +229,7 @@ impl World {
                 }
             })
             .collect();
-        let mut world = World {
-            config,
-            town,
-            traversals,
-            poses: Vec::new(),
-            route_cum,
-            split_x,
-        };
+        let mut world = World { config, town, traversals, poses: Vec::new(), route_cum, split_x };
         world.poses = world.make_poses();
         world
     }
@@ -267,10 +243,8 @@ impl World {
             while s < total {
                 let (tx, ty, tyaw) = self.drive(tr, s);
                 let gps = self.config.gps_sigma;
-                let ex = gps * 2.0 * (noise1(tr.seed ^ 1, s / 40.0) - 0.5)
-                    + 0.2 * gauss(hash3(tr.seed, k, 1));
-                let ey = gps * 2.0 * (noise1(tr.seed ^ 2, s / 40.0) - 0.5)
-                    + 0.2 * gauss(hash3(tr.seed, k, 2));
+                let ex = gps * 2.0 * (noise1(tr.seed ^ 1, s / 40.0) - 0.5) + 0.2 * gauss(hash3(tr.seed, k, 1));
+                let ey = gps * 2.0 * (noise1(tr.seed ^ 2, s / 40.0) - 0.5) + 0.2 * gauss(hash3(tr.seed, k, 2));
                 let eyaw = 0.02 * gauss(hash3(tr.seed, k, 3));
                 let in_test = tx > self.split_x + REGION_GAP;
                 let in_train = tx < self.split_x - REGION_GAP;
@@ -323,10 +297,7 @@ impl World {
 
     /// Condition name of an id.
     pub fn condition_names() -> Vec<String> {
-        Condition::ALL
-            .iter()
-            .map(|c| c.name().to_string())
-            .collect()
+        Condition::ALL.iter().map(|c| c.name().to_string()).collect()
     }
 
     /// Length of the route, metres.
@@ -345,10 +316,7 @@ fn point_at(route: &[[f32; 2]], cum: &[f32], s: f32) -> [f32; 2] {
     };
     let seg = (cum[i + 1] - cum[i]).max(1e-6);
     let t = (s - cum[i]) / seg;
-    [
-        route[i][0] + (route[i + 1][0] - route[i][0]) * t,
-        route[i][1] + (route[i + 1][1] - route[i][1]) * t,
-    ]
+    [route[i][0] + (route[i + 1][0] - route[i][0]) * t, route[i][1] + (route[i + 1][1] - route[i][1]) * t]
 }
 
 /// Left normal of the polyline at arc length `s`.
@@ -385,30 +353,19 @@ mod tests {
             assert!(w
                 .poses
                 .iter()
-                .any(|p| w.traversals[p.traversal as usize].condition == c
-                    && p.split == Split::Train));
+                .any(|p| w.traversals[p.traversal as usize].condition == c && p.split == Split::Train));
         }
     }
 
     #[test]
     fn train_and_test_regions_are_disjoint() {
         let w = World::generate(WorldConfig::new(3, 5000));
-        let eval: Vec<&Pose> = w
-            .poses
-            .iter()
-            .filter(|p| matches!(p.split, Split::Test | Split::Query | Split::Reference))
-            .collect();
+        let eval: Vec<&Pose> =
+            w.poses.iter().filter(|p| matches!(p.split, Split::Test | Split::Query | Split::Reference)).collect();
         let min_eval_x = eval.iter().map(|p| p.true_x).fold(f32::INFINITY, f32::min);
-        let max_train_x = w
-            .poses
-            .iter()
-            .filter(|p| p.split == Split::Train)
-            .map(|p| p.true_x)
-            .fold(f32::NEG_INFINITY, f32::max);
-        assert!(
-            min_eval_x - max_train_x > 2.0 * REGION_GAP - 1.0,
-            "{min_eval_x} vs {max_train_x}"
-        );
+        let max_train_x =
+            w.poses.iter().filter(|p| p.split == Split::Train).map(|p| p.true_x).fold(f32::NEG_INFINITY, f32::max);
+        assert!(min_eval_x - max_train_x > 2.0 * REGION_GAP - 1.0, "{min_eval_x} vs {max_train_x}");
         assert!(!eval.is_empty());
     }
 
@@ -417,11 +374,7 @@ mod tests {
         let a = World::generate(WorldConfig::new(9, 3000));
         let b = World::generate(WorldConfig::new(9, 3000));
         assert_eq!(a.poses.len(), b.poses.len());
-        assert!(a
-            .poses
-            .iter()
-            .zip(&b.poses)
-            .all(|(p, q)| p.x == q.x && p.yaw == q.yaw && p.split == q.split));
+        assert!(a.poses.iter().zip(&b.poses).all(|(p, q)| p.x == q.x && p.yaw == q.yaw && p.split == q.split));
         let c = World::generate(WorldConfig::new(10, 3000));
         assert!(a.poses.len() != c.poses.len() || a.poses[10].x != c.poses[10].x);
     }

@@ -28,12 +28,7 @@ pub struct Camera {
 
 impl Default for Camera {
     fn default() -> Self {
-        Self {
-            width: 240,
-            height: 180,
-            fov_deg: 66.0,
-            height_m: 1.6,
-        }
+        Self { width: 240, height: 180, fov_deg: 66.0, height_m: 1.6 }
     }
 }
 
@@ -136,11 +131,7 @@ impl Look {
                 condition: tr.condition,
             },
         };
-        look.tint = [
-            look.tint[0] * jitter(4),
-            look.tint[1] * jitter(5),
-            look.tint[2] * jitter(6),
-        ];
+        look.tint = [look.tint[0] * jitter(4), look.tint[1] * jitter(5), look.tint[2] * jitter(6)];
         look
     }
 }
@@ -161,11 +152,7 @@ struct Hit {
 /// Renders the view at `pose` into `out` (whose size must match `cam`).
 pub fn render(town: &Town, tr: &Traversal, pose: &Pose, cam: &Camera, out: &mut RgbImage) {
     let (w, h) = (cam.width as usize, cam.height as usize);
-    assert_eq!(
-        out.pixels.len(),
-        w * h * 3,
-        "output buffer does not match the camera size"
-    );
+    assert_eq!(out.pixels.len(), w * h * 3, "output buffer does not match the camera size");
     let look = Look::new(tr);
     let f = (w as f32 / 2.0) / (cam.fov_deg.to_radians() / 2.0).tan();
     let hor = h as f32 * 0.47;
@@ -216,41 +203,15 @@ pub fn render(town: &Town, tr: &Traversal, pose: &Pose, cam: &Camera, out: &mut 
 /// Marches a ray through the building map, returning up to [`MAX_HITS`] facades, nearest first,
 /// each taller on screen than the ones before it (the only ones that can still be seen).
 #[allow(clippy::too_many_arguments)]
-fn cast(
-    town: &Town,
-    px: f32,
-    py: f32,
-    dx: f32,
-    dy: f32,
-    cosr: f32,
-    hor: f32,
-    f: f32,
-    cam_h: f32,
-) -> Vec<Hit> {
+fn cast(town: &Town, px: f32, py: f32, dx: f32, dy: f32, cosr: f32, hor: f32, f: f32, cam_h: f32) -> Vec<Hit> {
     let mut hits = Vec::with_capacity(MAX_HITS);
     let (mut mx, mut my) = ((px / CELL).floor() as i64, (py / CELL).floor() as i64);
     let step_x = if dx > 0.0 { 1 } else { -1 };
     let step_y = if dy > 0.0 { 1 } else { -1 };
-    let ddx = if dx == 0.0 {
-        f32::INFINITY
-    } else {
-        CELL / dx.abs()
-    };
-    let ddy = if dy == 0.0 {
-        f32::INFINITY
-    } else {
-        CELL / dy.abs()
-    };
-    let mut sx = if dx > 0.0 {
-        ((mx + 1) as f32 * CELL - px) / dx.abs()
-    } else {
-        (px - mx as f32 * CELL) / dx.abs()
-    };
-    let mut sy = if dy > 0.0 {
-        ((my + 1) as f32 * CELL - py) / dy.abs()
-    } else {
-        (py - my as f32 * CELL) / dy.abs()
-    };
+    let ddx = if dx == 0.0 { f32::INFINITY } else { CELL / dx.abs() };
+    let ddy = if dy == 0.0 { f32::INFINITY } else { CELL / dy.abs() };
+    let mut sx = if dx > 0.0 { ((mx + 1) as f32 * CELL - px) / dx.abs() } else { (px - mx as f32 * CELL) / dx.abs() };
+    let mut sy = if dy > 0.0 { ((my + 1) as f32 * CELL - py) / dy.abs() } else { (py - my as f32 * CELL) / dy.abs() };
     if dx == 0.0 {
         sx = f32::INFINITY;
     }
@@ -285,13 +246,7 @@ fn cast(
                 } else {
                     (px + t * dx, [0.0, -(step_y as f32)])
                 };
-                hits.push(Hit {
-                    d,
-                    t,
-                    building: b,
-                    u,
-                    n: nrm,
-                });
+                hits.push(Hit { d, t, building: b, u, n: nrm });
                 best_top = top;
                 if hits.len() == MAX_HITS || top <= 0.0 {
                     break;
@@ -305,9 +260,7 @@ fn cast(
 
 /// True when the point (x, y, z) is in the shadow of a building, looking towards the sun.
 fn in_shadow(town: &Town, look: &Look, x: f32, y: f32, z: f32) -> bool {
-    let horiz = (look.sun[0] * look.sun[0] + look.sun[1] * look.sun[1])
-        .sqrt()
-        .max(1e-3);
+    let horiz = (look.sun[0] * look.sun[0] + look.sun[1] * look.sun[1]).sqrt().max(1e-3);
     let (sx, sy) = (look.sun[0] / horiz, look.sun[1] / horiz);
     let rise = look.sun[2] / horiz;
     const STEP: f32 = 2.5;
@@ -327,11 +280,7 @@ fn shadows(look: &Look) -> bool {
 }
 
 fn lerp3(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [
-        a[0] + (b[0] - a[0]) * t,
-        a[1] + (b[1] - a[1]) * t,
-        a[2] + (b[2] - a[2]) * t,
-    ]
+    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
 }
 
 fn scale(c: [f32; 3], s: f32) -> [f32; 3] {
@@ -345,11 +294,7 @@ fn sky(look: &Look, angle: f32, up: f32) -> [f32; 3] {
         _ => {
             // Clouds drift with direction: a soft band of noise across the sky.
             let cl = noise1(7, angle * 6.0 + up * 3.0) * noise1(11, angle * 2.0 - up * 5.0);
-            let k = if look.condition == Condition::Sun {
-                0.35
-            } else {
-                0.12
-            };
+            let k = if look.condition == Condition::Sun { 0.35 } else { 0.12 };
             lerp3(base, [0.95, 0.95, 0.97], k * cl)
         }
     }
@@ -358,23 +303,14 @@ fn sky(look: &Look, angle: f32, up: f32) -> [f32; 3] {
 /// Night lighting at a point: headlights (forward cone) plus street lamps every 25 m along roads.
 fn night_light(gx: f32, gy: f32, t: f32, off: f32) -> f32 {
     let lateral = t * off;
-    let head =
-        2.2 * (-(lateral * lateral) / (2.0 * 3.0 * 3.0)).exp() / (1.0 + (t / 9.0) * (t / 9.0));
+    let head = 2.2 * (-(lateral * lateral) / (2.0 * 3.0 * 3.0)).exp() / (1.0 + (t / 9.0) * (t / 9.0));
     let lx = (gx.rem_euclid(25.0) - 12.5).abs();
     let ly = (gy.rem_euclid(25.0) - 12.5).abs();
     let lamp = 0.55 * (-(lx * lx + ly * ly) / (2.0 * 5.0 * 5.0)).exp();
     head + lamp
 }
 
-fn ground(
-    town: &Town,
-    tr: &Traversal,
-    look: &Look,
-    gx: f32,
-    gy: f32,
-    t: f32,
-    off: f32,
-) -> [f32; 3] {
+fn ground(town: &Town, tr: &Traversal, look: &Look, gx: f32, gy: f32, t: f32, off: f32) -> [f32; 3] {
     let rx = (gx.rem_euclid(BLOCK_PITCH) - BLOCK_PITCH / 2.0).abs(); // distance from block middle
     let ry = (gy.rem_euclid(BLOCK_PITCH) - BLOCK_PITCH / 2.0).abs();
     let dxr = BLOCK_PITCH / 2.0 - rx; // distance to the nearest north-south road centre line
@@ -386,14 +322,10 @@ fn ground(
         // Dashed centre lines and stop lines make the road itself informative.
         let on_ns = dxr < half && dyr >= half;
         let on_ew = dyr < half && dxr >= half;
-        if (on_ns && dxr < 0.12 && gy.rem_euclid(6.0) < 3.0)
-            || (on_ew && dyr < 0.12 && gx.rem_euclid(6.0) < 3.0)
-        {
+        if (on_ns && dxr < 0.12 && gy.rem_euclid(6.0) < 3.0) || (on_ew && dyr < 0.12 && gx.rem_euclid(6.0) < 3.0) {
             c = [0.85, 0.85, 0.8];
         }
-        if look.condition == Condition::Roadworks
-            && unit(hash3((gx / 8.0) as u64, (gy / 8.0) as u64, 31)) < 0.2
-        {
+        if look.condition == Condition::Roadworks && unit(hash3((gx / 8.0) as u64, (gy / 8.0) as u64, 31)) < 0.2 {
             c = [0.45, 0.36, 0.28]; // dug-up patches
         }
         c
@@ -412,11 +344,7 @@ fn ground(
         // Snow everywhere but in two wheel tracks per lane.
         let lane = if dxr < half { dxr } else { dyr };
         let track = ((lane - 1.8).abs() < 0.4 || (lane - 4.0).abs() < 0.4) && lane < half;
-        albedo = if track {
-            lerp3(albedo, [0.9, 0.9, 0.92], 0.3)
-        } else {
-            [0.93, 0.93, 0.95]
-        };
+        albedo = if track { lerp3(albedo, [0.9, 0.9, 0.92], 0.3) } else { [0.93, 0.93, 0.95] };
     }
     let light = match look.condition {
         Condition::Night => look.ambient + night_light(gx, gy, t, off),
@@ -471,21 +399,11 @@ fn facade(
         let j = (u / b.win_dx).floor();
         let fu = u / b.win_dx - j;
         let half = b.win_fill / 2.0;
-        let grain = 0.92
-            + 0.16
-                * unit(hash3(
-                    (u * 4.0) as i64 as u64,
-                    (v * 4.0) as i64 as u64,
-                    hit.building as u64,
-                ));
+        let grain = 0.92 + 0.16 * unit(hash3((u * 4.0) as i64 as u64, (v * 4.0) as i64 as u64, hit.building as u64));
         albedo = scale(b.wall, grain);
         if (fu - 0.5).abs() < half && fv > 0.25 && fv < 0.8 && v < b.height - 0.8 {
             albedo = b.glass;
-            let wh = hash3(
-                hit.building as u64,
-                (k as i64 as u64) << 20 | (j as i64 as u64 & 0xFFFFF),
-                tr.seed,
-            );
+            let wh = hash3(hit.building as u64, (k as i64 as u64) << 20 | (j as i64 as u64 & 0xFFFFF), tr.seed);
             if night && unit(wh) < 0.3 {
                 emissive = 0.5 + 0.4 * unit(mix(wh));
             }
@@ -499,19 +417,11 @@ fn facade(
                 let cu = (u / 14.0).round() * 14.0;
                 let r2 = (u - cu) * (u - cu) + (v - b.height * 0.55) * (v - b.height * 0.55);
                 if r2 < 16.0 {
-                    albedo = if (r2.sqrt() as i64) % 2 == 0 {
-                        b.accent
-                    } else {
-                        [0.95, 0.95, 0.9]
-                    };
+                    albedo = if (r2.sqrt() as i64) % 2 == 0 { b.accent } else { [0.95, 0.95, 0.9] };
                 }
             }
             3 if b.height > 10.0 && v > b.height - 6.0 && v < b.height - 1.5 => {
-                albedo = if ((v * 2.0) as i64 + (u / 3.0) as i64) % 3 == 0 {
-                    [0.1, 0.1, 0.1]
-                } else {
-                    b.accent
-                };
+                albedo = if ((v * 2.0) as i64 + (u / 3.0) as i64) % 3 == 0 { [0.1, 0.1, 0.1] } else { b.accent };
                 if night {
                     emissive = 0.7;
                 }
@@ -555,11 +465,7 @@ fn facade(
     };
     let mut c = scale(albedo, light);
     if emissive > 0.0 {
-        c = [
-            c[0] + emissive,
-            c[1] + emissive * 0.85,
-            c[2] + emissive * 0.55,
-        ];
+        c = [c[0] + emissive, c[1] + emissive * 0.85, c[2] + emissive * 0.55];
     }
     fog(look, c, hit.t)
 }
@@ -584,11 +490,7 @@ fn occluders(
         let hk = hash3(seed, k, 1);
         let d = 6.0 + 30.0 * unit(hk);
         let lat = -5.0 + 10.0 * unit(mix(hk));
-        let col = [
-            unit(hash3(hk, 1, 2)),
-            unit(hash3(hk, 2, 2)),
-            unit(hash3(hk, 3, 2)),
-        ];
+        let col = [unit(hash3(hk, 1, 2)), unit(hash3(hk, 2, 2)), unit(hash3(hk, 3, 2))];
         boxes.push((d, lat, 1.8, 1.5, col, 0));
     }
     if look.condition == Condition::Roadworks {
@@ -597,19 +499,8 @@ fn occluders(
         if unit(site) < 0.7 {
             for k in 0..1 + (unit(hash3(site, 2, 2)) < 0.5) as u64 {
                 let d = 6.0 + 14.0 * unit(hash3(site, k, 5));
-                let side = if unit(hash3(site, k, 1)) < 0.5 {
-                    -1.0
-                } else {
-                    1.0
-                };
-                boxes.push((
-                    d,
-                    side * (2.5 + 2.0 * unit(hash3(site, k, 6))),
-                    4.0,
-                    1.2,
-                    [1.0, 0.45, 0.05],
-                    1,
-                ));
+                let side = if unit(hash3(site, k, 1)) < 0.5 { -1.0 } else { 1.0 };
+                boxes.push((d, side * (2.5 + 2.0 * unit(hash3(site, k, 6))), 4.0, 1.2, [1.0, 0.45, 0.05], 1));
             }
         }
     }
@@ -619,10 +510,7 @@ fn occluders(
         let half = f * bw / 2.0 / d;
         let y_bot = hor + f * cam.height_m / d;
         let y_top = hor - f * (bh - cam.height_m) / d;
-        let (x0, x1) = (
-            (xc - half).max(0.0) as usize,
-            ((xc + half).max(0.0) as usize).min(w),
-        );
+        let (x0, x1) = ((xc - half).max(0.0) as usize, ((xc + half).max(0.0) as usize).min(w));
         let (y0, y1) = (y_top.max(0.0) as usize, (y_bot.max(0.0) as usize).min(h));
         for x in x0..x1 {
             if nearest[x] < d {
@@ -642,11 +530,7 @@ fn occluders(
                     _ => look.ambient + look.diffuse * 0.4,
                 };
                 c = scale(c, light);
-                if look.condition == Condition::Night
-                    && kind == 0
-                    && fy > 0.55
-                    && fy < 0.7
-                    && (fx < 0.15 || fx > 0.85)
+                if look.condition == Condition::Night && kind == 0 && fy > 0.55 && fy < 0.7 && (fx < 0.15 || fx > 0.85)
                 {
                     c = [1.0, 0.15, 0.1]; // tail lights
                 }
@@ -681,21 +565,11 @@ fn finish(
         }
     }
     let seed = hash3(pose.image_id, tr.seed, 0x9015E);
-    let mut streak = vec![
-        false;
-        if look.condition == Condition::Rain {
-            w * h
-        } else {
-            0
-        }
-    ];
+    let mut streak = vec![false; if look.condition == Condition::Rain { w * h } else { 0 }];
     if look.condition == Condition::Rain {
         for k in 0..180u64 {
             let hk = hash3(seed, k, 4);
-            let (x, y) = (
-                (unit(hk) * w as f32) as i64,
-                (unit(mix(hk)) * h as f32) as i64,
-            );
+            let (x, y) = ((unit(hk) * w as f32) as i64, (unit(mix(hk)) * h as f32) as i64);
             for s in 0..8i64 {
                 let (xx, yy) = (x + s / 3, y + s);
                 if xx >= 0 && yy >= 0 && (xx as usize) < w && (yy as usize) < h {
@@ -706,16 +580,11 @@ fn finish(
     }
     let gain = tr.exposure;
     for (i, (c, o)) in frame.iter().zip(out.pixels.chunks_exact_mut(3)).enumerate() {
-        let mut v = [
-            c[0] * look.tint[0] * gain,
-            c[1] * look.tint[1] * gain,
-            c[2] * look.tint[2] * gain,
-        ];
+        let mut v = [c[0] * look.tint[0] * gain, c[1] * look.tint[1] * gain, c[2] * look.tint[2] * gain];
         if let Some((gx, gy)) = glare {
             let (x, y) = ((i % w) as f32, (i / w) as f32);
             let r2 = (x - gx) * (x - gx) + (y - gy) * (y - gy);
-            let g = 0.9 * (-r2 / (2.0 * 45.0 * 45.0)).exp()
-                + 0.15 * (-r2 / (2.0 * 140.0 * 140.0)).exp();
+            let g = 0.9 * (-r2 / (2.0 * 45.0 * 45.0)).exp() + 0.15 * (-r2 / (2.0 * 140.0 * 140.0)).exp();
             v = [v[0] + g, v[1] + g * 0.95, v[2] + g * 0.8];
         }
         if !streak.is_empty() && streak[i] {

@@ -6,8 +6,7 @@ use std::path::Path;
 use rayon::prelude::*;
 
 use quarry_store::{
-    codec, BuildOptions, Frame, ImageMeta, Manifest, ManifestParts, RgbImage, SequenceInfo,
-    StoreBuilder,
+    codec, BuildOptions, Frame, ImageMeta, Manifest, ManifestParts, RgbImage, SequenceInfo, StoreBuilder,
 };
 
 use crate::{Pose, World};
@@ -36,23 +35,14 @@ impl World {
     pub fn render(&self, pose: &Pose) -> RgbImage {
         let cam = &self.config.camera;
         let mut img = RgbImage::new(cam.width, cam.height);
-        crate::render::render(
-            &self.town,
-            &self.traversals[pose.traversal as usize],
-            pose,
-            cam,
-            &mut img,
-        );
+        crate::render::render(&self.town, &self.traversals[pose.traversal as usize], pose, cam, &mut img);
         img
     }
 
     /// The manifest parts describing this world's sequences and conditions.
     pub fn manifest_parts(&self) -> ManifestParts {
         ManifestParts {
-            frame: Frame {
-                kind: "local".into(),
-                zone: String::new(),
-            },
+            frame: Frame { kind: "local".into(), zone: String::new() },
             conditions: World::condition_names(),
             sequences: self
                 .traversals
@@ -76,11 +66,7 @@ impl World {
         resume: bool,
         progress: &(dyn Fn(u64, u64) + Sync),
     ) -> Result<(Manifest, u64), SynthError> {
-        let mut b = if resume {
-            StoreBuilder::resume(target, opts)?
-        } else {
-            StoreBuilder::create(target, opts)?
-        };
+        let mut b = if resume { StoreBuilder::resume(target, opts)? } else { StoreBuilder::create(target, opts)? };
         let total = self.poses.len() as u64;
         let start = b.len() as usize;
         let cam = &self.config.camera;
@@ -96,10 +82,7 @@ impl World {
                     .map(|p| {
                         codec::encode(&self.render(p), &enc)
                             .map(Some)
-                            .map_err(|source| SynthError::Encode {
-                                id: p.image_id,
-                                source,
-                            })
+                            .map_err(|source| SynthError::Encode { id: p.image_id, source })
                     })
                     .collect::<Result<_, _>>()?
             };
@@ -131,14 +114,7 @@ mod tests {
     use quarry_store::{Codec, EncodeOptions, Store};
 
     fn opts(codec: Codec) -> BuildOptions {
-        BuildOptions {
-            encode: EncodeOptions {
-                codec,
-                ..Default::default()
-            },
-            metadata_only: false,
-            source: "t".into(),
-        }
+        BuildOptions { encode: EncodeOptions { codec, ..Default::default() }, metadata_only: false, source: "t".into() }
     }
 
     #[test]
@@ -146,10 +122,8 @@ mod tests {
         let tmp = tempfile::tempdir().unwrap();
         let w = World::generate(WorldConfig::new(5, 300));
         let w2 = World::generate(WorldConfig::new(5, 300));
-        w.write_store(&tmp.path().join("a"), opts(Codec::Png), false, &|_, _| {})
-            .unwrap();
-        w2.write_store(&tmp.path().join("b"), opts(Codec::Png), false, &|_, _| {})
-            .unwrap();
+        w.write_store(&tmp.path().join("a"), opts(Codec::Png), false, &|_, _| {}).unwrap();
+        w2.write_store(&tmp.path().join("b"), opts(Codec::Png), false, &|_, _| {}).unwrap();
         for f in ["images.bin", "index.bin", "manifest.toml"] {
             let a = std::fs::read(tmp.path().join("a").join(f)).unwrap();
             let b = std::fs::read(tmp.path().join("b").join(f)).unwrap();
@@ -161,27 +135,15 @@ mod tests {
     fn resume_gives_the_same_store_as_one_build() {
         let tmp = tempfile::tempdir().unwrap();
         let w = World::generate(WorldConfig::new(6, 1500));
-        w.write_store(
-            &tmp.path().join("full"),
-            opts(Codec::Jpeg),
-            false,
-            &|_, _| {},
-        )
-        .unwrap();
+        w.write_store(&tmp.path().join("full"), opts(Codec::Jpeg), false, &|_, _| {}).unwrap();
         // Interrupt a build after its first chunk by failing from the progress callback's thread.
         let target = tmp.path().join("resumed");
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            w.write_store(&target, opts(Codec::Jpeg), false, &|done, _| {
-                assert!(done < 1000, "simulated kill")
-            })
+            w.write_store(&target, opts(Codec::Jpeg), false, &|done, _| assert!(done < 1000, "simulated kill"))
         }));
         assert!(r.is_err());
-        assert!(
-            !target.exists(),
-            "nothing committed by the interrupted build"
-        );
-        w.write_store(&target, opts(Codec::Jpeg), true, &|_, _| {})
-            .unwrap();
+        assert!(!target.exists(), "nothing committed by the interrupted build");
+        w.write_store(&target, opts(Codec::Jpeg), true, &|_, _| {}).unwrap();
         for f in ["images.bin", "index.bin"] {
             let a = std::fs::read(tmp.path().join("full").join(f)).unwrap();
             let b = std::fs::read(target.join(f)).unwrap();
@@ -195,22 +157,13 @@ mod tests {
     #[test]
     fn rendered_images_vary_by_place_and_condition() {
         let w = World::generate(WorldConfig::new(2, 2000));
-        let mean = |img: &RgbImage| {
-            img.pixels.iter().map(|&v| v as f64).sum::<f64>() / img.pixels.len() as f64
-        };
+        let mean = |img: &RgbImage| img.pixels.iter().map(|&v| v as f64).sum::<f64>() / img.pixels.len() as f64;
         let by_cond = |c: crate::Condition| {
-            let p = w
-                .poses
-                .iter()
-                .find(|p| w.traversals[p.traversal as usize].condition == c)
-                .unwrap();
+            let p = w.poses.iter().find(|p| w.traversals[p.traversal as usize].condition == c).unwrap();
             mean(&w.render(p))
         };
-        let (day, night, snow) = (
-            by_cond(crate::Condition::Overcast),
-            by_cond(crate::Condition::Night),
-            by_cond(crate::Condition::Snow),
-        );
+        let (day, night, snow) =
+            (by_cond(crate::Condition::Overcast), by_cond(crate::Condition::Night), by_cond(crate::Condition::Snow));
         assert!(night < day * 0.5, "night {night} vs day {day}");
         assert!(snow > day, "snow {snow} vs day {day}");
         let a = w.render(&w.poses[10]);

@@ -120,21 +120,13 @@ impl Town {
                             },
                             accent: {
                                 let a = hash3(h, 10, 0);
-                                [
-                                    unit(hash3(a, 1, 1)),
-                                    unit(hash3(a, 2, 1)),
-                                    unit(hash3(a, 3, 1)),
-                                ]
+                                [unit(hash3(a, 1, 1)), unit(hash3(a, 2, 1)), unit(hash3(a, 3, 1))]
                             },
                         });
                         let x0 = bx as f32 * BLOCK_PITCH + inner + lx as f32 * lot;
                         let y0 = by as f32 * BLOCK_PITCH + inner + ly as f32 * lot;
-                        let (cx0, cy0) =
-                            ((x0 / CELL).round() as usize, (y0 / CELL).round() as usize);
-                        let (cx1, cy1) = (
-                            ((x0 + lot) / CELL).round() as usize,
-                            ((y0 + lot) / CELL).round() as usize,
-                        );
+                        let (cx0, cy0) = ((x0 / CELL).round() as usize, (y0 / CELL).round() as usize);
+                        let (cx1, cy1) = (((x0 + lot) / CELL).round() as usize, ((y0 + lot) / CELL).round() as usize);
                         for cy in cy0..cy1.min(cells) {
                             for cx in cx0..cx1.min(cells) {
                                 map[cy * cells + cx] = id;
@@ -145,13 +137,7 @@ impl Town {
             }
         }
         let route = make_route(seed, blocks, route_len);
-        Town {
-            blocks,
-            cells,
-            map,
-            buildings,
-            route,
-        }
+        Town { blocks, cells, map, buildings, route }
     }
 
     /// Building id at a world position (0 for open ground or outside the town).
@@ -221,17 +207,11 @@ fn make_route(seed: u64, blocks: usize, len: f32) -> Vec<[f32; 2]> {
     }
     // Close the loop along x then y.
     while cur != start {
-        let d = if cur.0 != start.0 {
-            ((start.0 - cur.0).signum(), 0)
-        } else {
-            (0, (start.1 - cur.1).signum())
-        };
+        let d = if cur.0 != start.0 { ((start.0 - cur.0).signum(), 0) } else { (0, (start.1 - cur.1).signum()) };
         cur = (cur.0 + d.0, cur.1 + d.1);
         path.push(cur);
     }
-    path.iter()
-        .map(|p| [p.0 as f32 * BLOCK_PITCH, p.1 as f32 * BLOCK_PITCH])
-        .collect()
+    path.iter().map(|p| [p.0 as f32 * BLOCK_PITCH, p.1 as f32 * BLOCK_PITCH]).collect()
 }
 
 #[cfg(test)]
@@ -243,17 +223,10 @@ mod tests {
         let t = Town::generate(7, 800.0);
         let r = &t.route;
         assert_eq!(r.first(), r.last());
-        let len: f32 = r
-            .windows(2)
-            .map(|w| (w[1][0] - w[0][0]).abs() + (w[1][1] - w[0][1]).abs())
-            .sum();
+        let len: f32 = r.windows(2).map(|w| (w[1][0] - w[0][0]).abs() + (w[1][1] - w[0][1]).abs()).sum();
         assert!(len >= 800.0);
         for p in r {
-            assert_eq!(
-                t.building_at(p[0], p[1]),
-                0,
-                "route point {p:?} inside a building"
-            );
+            assert_eq!(t.building_at(p[0], p[1]), 0, "route point {p:?} inside a building");
         }
     }
 }

@@ -1,0 +1,156 @@
+//! Cross-process tests of the store through the real `quarry` binary: builds, kills, resumes,
+//! corruption and truncation reports, and several processes reading one store at once.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+fn quarry() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_quarry"));
+    c.env("RUST_LOG", "warn").env("RAYON_NUM_THREADS", "2");
+    c
+}
+
+fn run(args: &[&str]) -> Output {
+    quarry().args(args).output().expect("quarry runs")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(out.status.success(), "quarry {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn synth(dir: &Path, images: u64, extra: &[&str]) -> String {
+    let d = dir.to_str().unwrap();
+    let n = images.to_string();
+    let mut args = vec!["synth", "--images", &n, "--seed", "4", "--out", d];
+    args.extend_from_slice(extra);
+    ok(&args)
+}
+
+fn bytes(dir: &Path, f: &str) -> Vec<u8> {
+    std::fs::read(dir.join(f)).unwrap()
+}
+
+#[test]
+fn synth_inspect_verify_and_bench_store() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("w");
+    let out = synth(&dir, 600, &[]);
+    assert!(out.contains("images/s"), "{out}");
+    let out = ok(&["store", "inspect", dir.to_str().unwrap()]);
+    assert!(out.contains("per condition") && out.contains("raw pixels") && out.contains("upper bound"), "{out}");
+    assert!(tmp.path().join("w-contact.png").is_file());
+    let out = ok(&["store", "verify", "--decode", dir.to_str().unwrap()]);
+    assert!(out.contains("all records intact"), "{out}");
+    let out = ok(&["bench", "store", dir.to_str().unwrap(), "--reads", "300"]);
+    assert!(out.contains("decode-only") && out.contains("ratios"), "{out}");
+}
+
+#[test]
+fn corrupt_and_truncated_stores_are_reported_by_file_and_record() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("w");
+    synth(&dir, 300, &["--codec", "png"]);
+    let images = dir.join("images.bin");
+    let mut b = std::fs::read(&images).unwrap();
+    // Flip a byte in the middle of the file: inside some record's payload.
+    let mid = b.len() / 2;
+    b[mid] ^= 0x55;
+    std::fs::write(&images, &b).unwrap();
+    let out = run(&["store", "verify", dir.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("corrupt:") && text.contains("CRC32C"), "{text}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("1 of") && err.contains("corrupt"), "{err}");
+
+    let index = dir.join("index.bin");
+    let len = std::fs::metadata(&index).unwrap().len();
+    std::fs::OpenOptions::new().write(true).open(&index).unwrap().set_len(len - 64).unwrap();
+    let out = run(&["store", "inspect", dir.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("index.bin is truncated") && err.contains("rebuild the store"), "{err}");
+}
+
+#[test]
+fn killed_build_leaves_previous_store_and_resume_matches_a_clean_build() {
+    let tmp = tempfile::tempdir().unwrap();
+    let clean = tmp.path().join("clean");
+    synth(&clean, 2500, &[]);
+    let dir = tmp.path().join("w");
+    synth(&dir, 300, &[]);
+    let before = bytes(&dir, "index.bin");
+    // Start the big build over the small store and kill it once its staging directory has data.
+    let mut child = quarry()
+        .args(["synth", "--images", "2500", "--seed", "4", "--out", dir.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let staging: PathBuf = tmp.path().join("w.partial").join("index.bin");
+    let t = Instant::now();
+    while std::fs::metadata(&staging).map(|m| m.len() < 64 * 600).unwrap_or(true) {
+        assert!(t.elapsed() < Duration::from_secs(120), "build never got going");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert_eq!(bytes(&dir, "index.bin"), before, "the previous store must be intact");
+    ok(&["store", "verify", dir.to_str().unwrap()]);
+    let out = synth(&dir, 2500, &["--resume"]);
+    assert!(out.contains("resumed after"), "{out}");
+    for f in ["images.bin", "index.bin", "manifest.toml"] {
+        assert!(bytes(&dir, f) == bytes(&clean, f), "{f} differs from an uninterrupted build");
+    }
+}
+
+#[test]
+fn many_processes_read_one_store_at_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("w");
+    synth(&dir, 400, &["--codec", "raw-zstd"]);
+    let children: Vec<_> = (0..4)
+        .map(|_| {
+            quarry()
+                .args(["store", "verify", "--decode", dir.to_str().unwrap()])
+                .stdout(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    for c in children {
+        let out = c.wait_with_output().unwrap();
+        assert!(out.status.success());
+        assert!(String::from_utf8_lossy(&out.stdout).contains("all records intact"));
+    }
+}
+
+#[test]
+fn bad_inputs_give_clear_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = run(&["store", "inspect", tmp.path().join("nope").to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("manifest.toml"));
+    let csv = tmp.path().join("x.csv");
+    std::fs::write(&csv, "name,northing\na.png,1\n").unwrap();
+    let out = run(&[
+        "store",
+        "import",
+        "csv",
+        csv.to_str().unwrap(),
+        "--images",
+        ".",
+        "--out",
+        tmp.path().join("s").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("x.csv") && err.contains("missing column(s) easting"), "{err}");
+    std::fs::write(tmp.path().join("keep.txt"), "mine").unwrap();
+    let out = run(&["synth", "--images", "100", "--out", tmp.path().to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("not a quarry store"));
+    assert!(tmp.path().join("keep.txt").exists());
+}
