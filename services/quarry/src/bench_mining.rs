@@ -81,6 +81,14 @@ fn build(args: &BenchMiningArgs, n: u64) -> Result<Data> {
     Ok(Data { geo, anchors, cache, source })
 }
 
+/// The paper cache's first window: 1000 images of a shuffled train order plus the next 250 anchors.
+fn paper_members(n: usize, anchors: &[u32], seed: u64) -> Vec<u32> {
+    use rand::seq::SliceRandom;
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    order.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+    CachePolicy::PAPER.members(0, &order, anchors)
+}
+
 /// Mines `count` anchors (whole batches) and returns (tuples/s, tuples mined, anchors skipped
 /// for want of positives or of room for pairwise negatives).
 fn mine_rate(
@@ -115,6 +123,8 @@ struct Row {
     threads: usize,
     paper_cache_tps: f64,
     whole_cache_tps: f64,
+    /// Anchors skipped (no positive, or no room for the pairwise negatives in a small world).
+    skipped_pct: f64,
 }
 
 #[derive(Serialize)]
@@ -174,13 +184,7 @@ pub fn run(args: &BenchMiningArgs) -> Result<()> {
     let (geo, anchors, cache) = (&data.geo, &data.anchors, &data.cache);
     let n = geo.len();
     let miner = Miner::new(geo, cfg)?;
-    let train_order: Vec<u32> = {
-        let mut v: Vec<u32> = (0..n as u32).collect();
-        use rand::seq::SliceRandom;
-        v.shuffle(&mut ChaCha8Rng::seed_from_u64(args.seed));
-        v
-    };
-    let members = CachePolicy::PAPER.members(0, &train_order, anchors);
+    let members = paper_members(n, anchors, args.seed);
     let paper_view = CacheView::subset(cache, geo, members.clone(), 1);
     let whole_view = CacheView::whole(cache, 1);
 
@@ -245,15 +249,21 @@ pub fn run(args: &BenchMiningArgs) -> Result<()> {
             for th in [1usize, 2] {
                 let p = rayon::ThreadPoolBuilder::new().num_threads(th).build()?;
                 let m = Miner::new(&dd.geo, cfg)?;
-                let order: Vec<u32> = (0..dd.geo.len() as u32).collect();
-                let mem = CachePolicy::PAPER.members(0, &order, &dd.anchors);
+                let mem = paper_members(dd.geo.len(), &dd.anchors, args.seed);
                 let pv = CacheView::subset(&dd.cache, &dd.geo, mem, 1);
                 let wv = CacheView::whole(&dd.cache, 1);
-                let (pa, ..) = p.install(|| mine_rate(&m, &pv, &dd.anchors, args.paper_tuples / 2, args.seed))?;
+                let (pa, pn, ps) = p.install(|| mine_rate(&m, &pv, &dd.anchors, args.paper_tuples / 2, args.seed))?;
                 let wn = (args.whole_tuples * 1_000_000 / (dd.geo.len().max(1) * 2)).clamp(BATCH, 8 * BATCH);
                 let (wa, ..) = p.install(|| mine_rate(&m, &wv, &dd.anchors, wn, args.seed))?;
                 log(&format!("    scaling N={} threads={th}: paper {pa:.0}/s, whole {wa:.1}/s", dd.geo.len()));
-                scaling.push(Row { n: dd.geo.len(), threads: th, paper_cache_tps: pa, whole_cache_tps: wa });
+                let skipped_pct = 100.0 * ps as f64 / (pn + ps).max(1) as f64;
+                scaling.push(Row {
+                    n: dd.geo.len(),
+                    threads: th,
+                    paper_cache_tps: pa,
+                    whole_cache_tps: wa,
+                    skipped_pct,
+                });
             }
         }
     }
@@ -280,10 +290,14 @@ pub fn run(args: &BenchMiningArgs) -> Result<()> {
         yes(topk >= 0.7 * peak)
     );
     if !scaling.is_empty() {
-        println!("  scaling            N  threads   (a) tuples/s   (b) tuples/s");
+        println!("  scaling            N  threads   (a) tuples/s   (b) tuples/s   (a) anchors skipped");
         for r in &scaling {
-            println!("  {:>18} {:>8} {:>14.0} {:>14.1}", r.n, r.threads, r.paper_cache_tps, r.whole_cache_tps);
+            println!(
+                "  {:>18} {:>8} {:>14.0} {:>14.1} {:>20.1}%",
+                r.n, r.threads, r.paper_cache_tps, r.whole_cache_tps, r.skipped_pct
+            );
         }
+        println!("  (skipped: small worlds lack room for 12 negatives pairwise beyond 25 m; each costs the full draw budget)");
     }
     if let Some(path) = &args.json {
         let report = Report {

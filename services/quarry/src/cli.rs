@@ -19,6 +19,9 @@ pub struct Cli {
 /// Top-level commands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// The main job: build the `small` synthetic world (reused when already built) and print
+    /// what it holds with the raw-pixel retrieval table (same- vs cross-condition).
+    Demo(DemoArgs),
     /// Render the built-in synthetic world (a RobotCar stand-in) into a store.
     Synth(SynthArgs),
     /// Build, inspect and check image stores.
@@ -66,6 +69,20 @@ pub struct EncodeArgs {
     /// Continue an interrupted build of the same output instead of starting over.
     #[arg(long)]
     pub resume: bool,
+}
+
+/// `quarry demo`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Working directory of the demo (the store goes to `<dir>/small`).
+    #[arg(long, default_value = "runs/demo")]
+    pub dir: PathBuf,
+    /// Size preset of the world.
+    #[arg(long, value_enum, default_value = "small")]
+    pub preset: PresetArg,
+    /// Seed of the world.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
 }
 
 /// `quarry synth`.

@@ -38,6 +38,7 @@ pub fn init_logging(verbose: u8) {
 /// Runs one parsed command.
 pub fn run(cli: cli::Cli) -> Result<()> {
     match cli.command {
+        Command::Demo(args) => demo(&args),
         Command::Synth(args) => synth::run(&args),
         Command::Store(StoreCommand::Inspect(args)) => store_cmd::inspect(&args),
         Command::Store(StoreCommand::Verify(args)) => store_cmd::verify(&args),
@@ -45,6 +46,36 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::Bench(BenchCommand::Store(args)) => bench_store::run(&args),
         Command::Bench(BenchCommand::Mining(args)) => bench_mining::run(&args),
     }
+}
+
+/// `quarry demo`: synth (unless the same world is already built), then inspect.
+fn demo(args: &cli::DemoArgs) -> Result<()> {
+    let name = format!("{:?}", args.preset).to_lowercase();
+    let store = args.dir.join(&name);
+    let synth_args = cli::SynthArgs {
+        out: store.clone(),
+        preset: args.preset,
+        images: None,
+        seed: args.seed,
+        metadata_only: false,
+        width: 240,
+        encode: EncodeArgs { codec: CodecArg::Jpeg, quality: 90, zstd_level: 3, resume: true },
+    };
+    let expected = synth::source_of(&synth_args);
+    // SAFETY: see open_store.
+    let existing = unsafe { Store::open(&store) }.ok().map(|s| s.manifest().source.clone());
+    if existing.as_deref() == Some(expected.as_str()) {
+        println!("reusing {} (built earlier with the same settings)", store.display());
+    } else {
+        std::fs::create_dir_all(&args.dir).with_context(|| format!("creating {}", args.dir.display()))?;
+        synth::run(&synth_args)?;
+    }
+    store_cmd::inspect(&cli::InspectArgs {
+        store,
+        sheet: None,
+        no_baseline: false,
+        json: Some(args.dir.join(format!("{name}-inspect.json"))),
+    })
 }
 
 /// Resolves the encoding flags.

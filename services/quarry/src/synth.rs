@@ -9,16 +9,33 @@ use quarry_world::{render::Camera, Preset, World, WorldConfig};
 
 use crate::cli::{PresetArg, SynthArgs};
 
-/// Builds the world and writes the store, reporting size and speed.
-pub fn run(args: &SynthArgs) -> Result<()> {
-    let images = args.images.unwrap_or(
+fn images_of(args: &SynthArgs) -> u64 {
+    args.images.unwrap_or(
         match args.preset {
             PresetArg::Tiny => Preset::Tiny,
             PresetArg::Small => Preset::Small,
             PresetArg::Full => Preset::Full,
         }
         .images(),
-    );
+    )
+}
+
+/// The provenance string a build with these arguments records in its manifest.
+pub fn source_of(args: &SynthArgs) -> String {
+    format!(
+        "quarry synth --seed {} --images {} --width {} --codec {:?} --quality {}{}",
+        args.seed,
+        images_of(args),
+        args.width,
+        args.encode.codec,
+        args.encode.quality,
+        if args.metadata_only { " --metadata-only" } else { "" }
+    )
+}
+
+/// Builds the world and writes the store, reporting size and speed.
+pub fn run(args: &SynthArgs) -> Result<()> {
+    let images = images_of(args);
     anyhow::ensure!(images >= 100, "--images must be at least 100 (got {images})");
     anyhow::ensure!((32..=4096).contains(&args.width), "--width must be within 32..=4096");
     let mut config = WorldConfig::new(args.seed, images);
@@ -34,16 +51,7 @@ pub fn run(args: &SynthArgs) -> Result<()> {
         "world generated in {:.2}s",
         t0.elapsed().as_secs_f64()
     );
-    let opts = BuildOptions {
-        encode: enc,
-        metadata_only: args.metadata_only,
-        source: format!(
-            "quarry synth --seed {} --images {images} --width {}{}",
-            args.seed,
-            args.width,
-            if args.metadata_only { " --metadata-only" } else { "" }
-        ),
-    };
+    let opts = BuildOptions { encode: enc, metadata_only: args.metadata_only, source: source_of(args) };
     let pb = crate::progress::bar(world.poses.len() as u64, "rendering");
     let t1 = Instant::now();
     let (manifest, resumed_from) = world

@@ -23,6 +23,7 @@ use rayon::prelude::*;
 use quarry_features::search::{search, search_with_lists, Lists, Neighbour, Rows, SearchOrder};
 use quarry_features::FeatureCache;
 use quarry_geo::{GeoConfig, GeoError, GeoIndex, PointSet};
+use quarry_proto::{TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE};
 
 /// Anchors whose feature searches are batched into one GEMM.
 pub const BATCH: usize = 512;
@@ -147,6 +148,42 @@ pub struct Tuple {
     pub oldest_row_step: Option<i64>,
     /// True when there were fewer positives than wanted and some were repeated.
     pub repeated_positives: bool,
+}
+
+impl Tuple {
+    /// The wire form of the tuple, with store image ids.
+    pub fn to_plan(&self, geo: &GeoIndex) -> Result<TuplePlan, MiningError> {
+        if self.positives.len() > MAX_POSITIVES || self.negatives.len() > MAX_NEGATIVES {
+            return Err(MiningError::BadConfig(format!(
+                "a plan holds at most {MAX_POSITIVES} positives and {MAX_NEGATIVES} negatives, the tuple has {} and {}",
+                self.positives.len(),
+                self.negatives.len()
+            )));
+        }
+        let mut plan = TuplePlan {
+            layout_version: LAYOUT_VERSION,
+            n_positives: self.positives.len() as u8,
+            n_negatives: self.negatives.len() as u8,
+            has_other: self.other.is_some() as u8,
+            reserved: 0,
+            epoch: self.epoch,
+            index: self.index,
+            cache_version: self.cache_version,
+            anchor: geo.image_id(self.anchor),
+            positives: [NO_IMAGE; MAX_POSITIVES],
+            negatives: [NO_IMAGE; MAX_NEGATIVES],
+            other_negative: self.other.map(|o| geo.image_id(o)).unwrap_or(NO_IMAGE),
+            pos_dist_m: [0.0; MAX_POSITIVES],
+        };
+        for (k, &p) in self.positives.iter().enumerate() {
+            plan.positives[k] = geo.image_id(p);
+            plan.pos_dist_m[k] = self.pos_dist_m[k];
+        }
+        for (k, &n) in self.negatives.iter().enumerate() {
+            plan.negatives[k] = geo.image_id(n);
+        }
+        Ok(plan)
+    }
 }
 
 /// The cache as mining sees it: the rows that count as cached (a policy's members, or every
