@@ -43,46 +43,49 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
     ids.par_iter().for_each(|&id| {
         let _ = store.payload(id);
     });
-    let time = |name: &'static str, f: &(dyn Fn(u64) + Sync)| {
-        let t = Instant::now();
-        pool.install(|| ids.par_iter().for_each(|&id| f(id)));
-        Figure { name, secs: t.elapsed().as_secs_f64(), records: ids.len(), bytes }
-    };
-    let memcpy = time("memcpy of the payload bytes from the map (limit)", &|id| {
-        let e = &store.entries()[id as usize];
+    let in_memory: Vec<Vec<u8>> = ids.iter().map(|&id| store.payload(id).map(<[u8]>::to_vec)).collect::<Result<_, _>>()?;
+    let memcpy = |id: u64, _: usize| {
         let p = store.payload_unchecked(id);
-        let mut v = vec![0u8; e.len as usize];
+        let mut v = vec![0u8; p.len()];
         v.copy_from_slice(p);
         std::hint::black_box(&v);
-    });
-    let checked = time("read + header/CRC32C check", &|id| {
+    };
+    let checked = |id: u64, _: usize| {
         std::hint::black_box(store.payload(id).expect("corrupt record in benchmark store"));
-    });
-    let read_decode = time("read + check + decode (quarry)", &|id| {
+    };
+    let read_decode = |id: u64, _: usize| {
         let e = &store.entries()[id as usize];
         let mut img = RgbImage::new(e.width as u32, e.height as u32);
         store.decode_into(id, &mut img).expect("corrupt record in benchmark store");
         std::hint::black_box(&img);
-    });
-    let in_memory: Vec<Vec<u8>> =
-        ids.iter().map(|&id| store.payload(id).map(<[u8]>::to_vec)).collect::<Result<_, _>>()?;
-    let t = Instant::now();
-    pool.install(|| {
-        in_memory.par_iter().zip(&ids).for_each(|(p, &id)| {
-            let e = &store.entries()[id as usize];
-            let img = codec::decode(codec, p, e.width as u32, e.height as u32).expect("decodes");
-            std::hint::black_box(&img);
-        })
-    });
-    let decode_only = Figure {
-        name: "decode-only of in-memory bytes (limit)",
-        secs: t.elapsed().as_secs_f64(),
-        records: ids.len(),
-        bytes,
     };
+    let decode_only = |id: u64, k: usize| {
+        let e = &store.entries()[id as usize];
+        let mut img = RgbImage::new(e.width as u32, e.height as u32);
+        codec::decode_into(codec, &in_memory[k], &mut img).expect("decodes");
+        std::hint::black_box(&img);
+    };
+    let cases: [(&'static str, &(dyn Fn(u64, usize) + Sync)); 4] = [
+        ("memcpy of the payload bytes from the map (limit)", &memcpy),
+        ("read + header/CRC32C check", &checked),
+        ("read + check + decode (quarry)", &read_decode),
+        ("decode-only of in-memory bytes (limit)", &decode_only),
+    ];
+    // The VM's speed drifts: interleave the cases over three rounds and keep each one's best.
+    let mut best = [f64::INFINITY; 4];
+    for _ in 0..3 {
+        for (c, (_, f)) in cases.iter().enumerate() {
+            let t = Instant::now();
+            pool.install(|| ids.par_iter().enumerate().for_each(|(k, &id)| f(id, k)));
+            best[c] = best[c].min(t.elapsed().as_secs_f64());
+        }
+    }
+    let figs: Vec<Figure> =
+        cases.iter().zip(best).map(|((name, _), secs)| Figure { name, secs, records: ids.len(), bytes }).collect();
+    let [memcpy, checked, read_decode, decode_only] = [&figs[0], &figs[1], &figs[2], &figs[3]];
     let e0 = store.entries()[0];
     println!(
-        "bench store: {} — {} random reads of {} images, codec {}, {}x{}, mean payload {:.0} B, {threads} threads",
+        "bench store: {} — {} random reads of {} images, codec {}, {}x{}, mean payload {:.0} B, {threads} threads (best of 3 interleaved rounds)",
         args.store.display(),
         ids.len(),
         store.len(),
@@ -92,7 +95,7 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
         bytes as f64 / ids.len() as f64
     );
     println!("  {:<50} {:>12} {:>10}", "measurement", "records/s", "MB/s");
-    for f in [&memcpy, &checked, &read_decode, &decode_only] {
+    for f in [memcpy, checked, read_decode, decode_only] {
         println!("  {:<50} {:>12.0} {:>10.1}", f.name, f.rate(), f.mbps());
     }
     println!("  ratios:");

@@ -53,7 +53,13 @@ impl Look {
     fn new(tr: &Traversal) -> Self {
         let h = tr.seed;
         let az = tr.sun_azimuth;
-        let elev: f32 = (15.0 + 25.0 * unit(hash3(h, 1, 7))).to_radians();
+        // Low sun for the sun condition (long shadows over streets and lower floors); higher,
+        // hazier sun for the summer roadworks.
+        let elev: f32 = match tr.condition {
+            Condition::Sun => 6.0 + 14.0 * unit(hash3(h, 1, 7)),
+            _ => 25.0 + 25.0 * unit(hash3(h, 1, 7)),
+        }
+        .to_radians();
         let sun = [az.cos() * elev.cos(), az.sin() * elev.cos(), elev.sin()];
         let jitter = |k: u64| 0.94 + 0.12 * unit(hash3(h, k, 3));
         let mut look = match tr.condition {
@@ -83,14 +89,15 @@ impl Look {
                 condition: tr.condition,
             },
             Condition::Sun => Look {
-                ambient: 0.45,
-                diffuse: 0.95,
+                // Hard light: deep shadows, sunlit faces near clipping, a warm evening cast.
+                ambient: 0.28,
+                diffuse: 1.35,
                 sun,
-                sky_hor: [0.70, 0.82, 0.95],
+                sky_hor: [0.95, 0.85, 0.65],
                 sky_top: [0.25, 0.45, 0.85],
-                fog: [0.8, 0.85, 0.95],
-                fog_dist: 700.0,
-                tint: [1.12, 1.02, 0.86],
+                fog: [0.95, 0.85, 0.7],
+                fog_dist: 500.0,
+                tint: [1.2, 0.98, 0.75],
                 noise: 0.01,
                 condition: tr.condition,
             },
@@ -584,7 +591,7 @@ fn finish(
         if let Some((gx, gy)) = glare {
             let (x, y) = ((i % w) as f32, (i / w) as f32);
             let r2 = (x - gx) * (x - gx) + (y - gy) * (y - gy);
-            let g = 0.9 * (-r2 / (2.0 * 45.0 * 45.0)).exp() + 0.15 * (-r2 / (2.0 * 140.0 * 140.0)).exp();
+            let g = 1.2 * (-r2 / (2.0 * 60.0 * 60.0)).exp() + 0.2 * (-r2 / (2.0 * 160.0 * 160.0)).exp();
             v = [v[0] + g, v[1] + g * 0.95, v[2] + g * 0.8];
         }
         if !streak.is_empty() && streak[i] {
