@@ -192,7 +192,8 @@ pub fn run(args: &BenchMiningArgs) -> Result<()> {
     let (a_tps, a_n, a_skip) =
         pool.install(|| mine_rate(&miner, &paper_view, anchors, args.paper_tuples, args.seed))?;
     log(&format!("    {a_n} tuples ({a_skip} anchors skipped: no positive, or no room for 12 pairwise negatives): {a_tps:.0} tuples/s"));
-    log("(b) HP+PN over the whole N-image cache ...");
+    log("(b) HP+PN over the whole N-image cache (after one untimed warm-up batch) ...");
+    pool.install(|| mine_rate(&miner, &whole_view, anchors, BATCH, args.seed + 1))?;
     let (b_tps, b_n, _) =
         pool.install(|| mine_rate(&miner, &whole_view, anchors, args.whole_tuples.max(1), args.seed))?;
     log(&format!("    {b_n} tuples: {b_tps:.1} tuples/s"));

@@ -43,7 +43,8 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
     ids.par_iter().for_each(|&id| {
         let _ = store.payload(id);
     });
-    let in_memory: Vec<Vec<u8>> = ids.iter().map(|&id| store.payload(id).map(<[u8]>::to_vec)).collect::<Result<_, _>>()?;
+    let in_memory: Vec<Vec<u8>> =
+        ids.iter().map(|&id| store.payload(id).map(<[u8]>::to_vec)).collect::<Result<_, _>>()?;
     let memcpy = |id: u64, _: usize| {
         let p = store.payload_unchecked(id);
         let mut v = vec![0u8; p.len()];

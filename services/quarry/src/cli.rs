@@ -272,7 +272,7 @@ pub struct BenchMiningArgs {
     #[arg(long, default_value_t = 100_000)]
     pub paper_tuples: usize,
     /// Tuples mined for (b) (rounded up to whole batches).
-    #[arg(long, default_value_t = 512)]
+    #[arg(long, default_value_t = 1536)]
     pub whole_tuples: usize,
     /// Time budget of the reference algorithm (c), seconds.
     #[arg(long, default_value_t = 5.0)]

@@ -245,14 +245,32 @@ pub fn search_with_lists(
                     let qn = qnorm[i];
                     if k > 0 {
                         let mut thr = heap.threshold();
-                        for (j, (&s, &rn)) in srow.iter().zip(&rnorm[..nb]).enumerate() {
-                            // Plain float compare first: after warm-up almost every score stops here.
-                            let key = sign * (qn + rn - 2.0 * s);
-                            if key <= thr {
-                                let r = ids[j];
-                                if heap.would_take(key, r) && versions[r as usize] != NEVER && accept(i, r) {
-                                    heap.push(key, r);
-                                    thr = heap.threshold();
+                        // Lanes of 16: a branch-free lane-wise minimum (vectorised) rules out
+                        // whole chunks; only chunks holding a candidate are walked one by one.
+                        const LANES: usize = 16;
+                        let chunks = nb / LANES;
+                        for c in 0..=chunks {
+                            let (a, z) = (c * LANES, ((c + 1) * LANES).min(nb));
+                            if a == z {
+                                break;
+                            }
+                            if z - a == LANES {
+                                let mut m = [f32::INFINITY; LANES];
+                                for (l, mv) in m.iter_mut().enumerate() {
+                                    *mv = sign * (qn + rnorm[a + l] - 2.0 * srow[a + l]);
+                                }
+                                if m.iter().all(|&v| v > thr) {
+                                    continue;
+                                }
+                            }
+                            for j in a..z {
+                                let key = sign * (qn + rnorm[j] - 2.0 * srow[j]);
+                                if key <= thr {
+                                    let r = ids[j];
+                                    if heap.would_take(key, r) && versions[r as usize] != NEVER && accept(i, r) {
+                                        heap.push(key, r);
+                                        thr = heap.threshold();
+                                    }
                                 }
                             }
                         }
