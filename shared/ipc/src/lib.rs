@@ -1,0 +1,367 @@
+//! Zero-copy channels between quarry's processes over iceoryx2 shared memory: a publish-subscribe
+//! service paired with an event service of the same name, so consumers block on an event (no busy
+//! polling) and producers block when consumers fall behind (back-pressure, no loss, no unbounded
+//! queue).
+//!
+//! # Layout
+//! - [`Qos`]: queue depths and port counts, chosen per channel.
+//! - [`Sender`] / [`Receiver`]: fixed-size messages (tuple plans, control).
+//! - [`SliceSender`] / [`SliceReceiver`]: a `#[repr(C)]` header plus a byte payload (decoded
+//!   batches, feature updates); the producer writes straight into the loaned shared memory.
+//!
+//! Service names come from [`quarry_proto::service_name`], namespaced by the run id.
+
+use std::fmt::Debug;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+/// The iceoryx2 service variant quarry uses between processes.
+pub type Ipc = ipc::Service;
+
+/// A channel operation failed.
+#[derive(Debug, thiserror::Error)]
+#[error("{op} on service `{service}`: {detail}")]
+pub struct IpcError {
+    /// What was being done.
+    pub op: &'static str,
+    /// Full service name.
+    pub service: String,
+    /// iceoryx2's reason.
+    pub detail: String,
+}
+
+fn err<'a>(op: &'static str, service: &'a str) -> impl Fn(&dyn Debug) -> IpcError + 'a {
+    move |e| IpcError { op, service: service.to_string(), detail: format!("{e:?}") }
+}
+
+/// Queue depths and port counts of a channel; every process of a run must use the same.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Qos {
+    /// Producers allowed.
+    pub max_publishers: usize,
+    /// Consumers allowed.
+    pub max_subscribers: usize,
+    /// Messages queued per consumer before producers block: the prefetch depth.
+    pub depth: usize,
+    /// Samples a consumer may hold at once.
+    pub max_borrowed: usize,
+}
+
+impl Default for Qos {
+    fn default() -> Self {
+        Self { max_publishers: 4, max_subscribers: 4, depth: 4, max_borrowed: 2 }
+    }
+}
+
+/// Creates this process's iceoryx2 node (one per process; the name shows in diagnostics).
+pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
+    let n: NodeName = name.try_into().map_err(|e| err("name node", name)(&e))?;
+    NodeBuilder::new().name(&n).create::<Ipc>().map_err(|e| err("create node", name)(&e))
+}
+
+fn service_name(name: &str) -> Result<ServiceName, IpcError> {
+    name.try_into().map_err(|e| err("name service", name)(&e))
+}
+
+fn events(node: &Node<Ipc>, name: &str, qos: &Qos) -> Result<EventFactory<Ipc>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .event()
+        .max_notifiers(qos.max_publishers + 1)
+        .max_listeners(qos.max_subscribers + 1)
+        .open_or_create()
+        .map_err(|e| err("open event service", name)(&e))
+}
+
+/// Producer of fixed-size messages `T`.
+pub struct Sender<T: Debug + ZeroCopySend + Copy + 'static> {
+    name: String,
+    service: PubSubFactory<Ipc, T, ()>,
+    publisher: Publisher<Ipc, T, ()>,
+    notifier: Notifier<Ipc>,
+    _events: EventFactory<Ipc>,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
+    /// Opens (or creates) the channel `name` as a producer.
+    pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
+        let service = node
+            .service_builder(&service_name(name)?)
+            .publish_subscribe::<T>()
+            .max_publishers(qos.max_publishers)
+            .max_subscribers(qos.max_subscribers)
+            .subscriber_max_buffer_size(qos.depth)
+            .subscriber_max_borrowed_samples(qos.max_borrowed)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| err("open publish-subscribe service", name)(&e))?;
+        let publisher = service
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(|e| err("create publisher", name)(&e))?;
+        let ev = events(node, name, &qos)?;
+        let notifier = ev.notifier_builder().create().map_err(|e| err("create notifier", name)(&e))?;
+        Ok(Self { name: name.to_string(), service, publisher, notifier, _events: ev })
+    }
+
+    /// Waits until `n` consumers are connected (a producer must not run ahead of them: messages
+    /// sent before a consumer connects are not delivered to it).
+    pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> Result<(), IpcError> {
+        wait_for(n, timeout, || self.service.dynamic_config().number_of_subscribers(), &self.name)?;
+        self.publisher.update_connections().map_err(|e| err("connect publisher", &self.name)(&e))
+    }
+
+    /// Sends one message, blocking while a consumer's queue is full; returns consumers reached.
+    ///
+    /// A consumer only receives once it has connected to this producer (it does so while
+    /// waiting in [`Receiver::recv_timeout`]); a message that reached nobody is sent again.
+    pub fn send(&self, msg: T) -> Result<usize, IpcError> {
+        retry_until_delivered(&self.name, || {
+            let n = self.publisher.send_copy(msg).map_err(|e| err("send", &self.name)(&e))?;
+            self.notifier.notify().map_err(|e| err("notify", &self.name)(&e))?;
+            Ok(n)
+        })
+    }
+}
+
+/// How long a message that reached no consumer is retried before that is an error.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(30);
+
+fn retry_until_delivered(name: &str, mut send: impl FnMut() -> Result<usize, IpcError>) -> Result<usize, IpcError> {
+    let t = Instant::now();
+    loop {
+        let n = send()?;
+        if n > 0 {
+            return Ok(n);
+        }
+        if t.elapsed() > CONNECT_TIMEOUT {
+            return Err(IpcError {
+                op: "send",
+                service: name.to_string(),
+                detail: format!(
+                    "no consumer took the message for {CONNECT_TIMEOUT:?}: is the consumer process running?"
+                ),
+            });
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+fn wait_for(n: usize, timeout: Duration, count: impl Fn() -> usize, name: &str) -> Result<(), IpcError> {
+    let t = Instant::now();
+    while count() < n {
+        if t.elapsed() > timeout {
+            return Err(IpcError {
+                op: "wait for peers",
+                service: name.to_string(),
+                detail: format!("{} of {n} peers connected after {timeout:?}: is the peer process running?", count()),
+            });
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    Ok(())
+}
+
+/// Consumer of fixed-size messages `T`.
+pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
+    name: String,
+    service: PubSubFactory<Ipc, T, ()>,
+    subscriber: Subscriber<Ipc, T, ()>,
+    listener: Listener<Ipc>,
+    _events: EventFactory<Ipc>,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
+    /// Opens (or creates) the channel `name` as a consumer.
+    pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
+        let service = node
+            .service_builder(&service_name(name)?)
+            .publish_subscribe::<T>()
+            .max_publishers(qos.max_publishers)
+            .max_subscribers(qos.max_subscribers)
+            .subscriber_max_buffer_size(qos.depth)
+            .subscriber_max_borrowed_samples(qos.max_borrowed)
+            .history_size(0)
+            .enable_safe_overflow(false)
+            .open_or_create()
+            .map_err(|e| err("open publish-subscribe service", name)(&e))?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(qos.depth)
+            .create()
+            .map_err(|e| err("create subscriber", name)(&e))?;
+        let ev = events(node, name, &qos)?;
+        let listener = ev.listener_builder().create().map_err(|e| err("create listener", name)(&e))?;
+        Ok(Self { name: name.to_string(), service, subscriber, listener, _events: ev })
+    }
+
+    /// Producers currently connected.
+    pub fn publishers(&self) -> usize {
+        self.service.dynamic_config().number_of_publishers()
+    }
+
+    /// The next message, waiting up to `timeout` on the channel's event (no busy polling).
+    pub fn recv_timeout(&self, timeout: Duration) -> Result<Option<T>, IpcError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            // Keeps the connection to producers that appeared since the last call.
+            self.subscriber.update_connections().map_err(|e| err("connect subscriber", &self.name)(&e))?;
+            if let Some(s) = self.subscriber.receive().map_err(|e| err("receive", &self.name)(&e))? {
+                return Ok(Some(*s));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            // Wake on the next notification (or every 50 ms, to notice new producers).
+            self.listener
+                .timed_wait(|_| {}, left.min(Duration::from_millis(50)))
+                .map_err(|e| err("wait", &self.name)(&e))?;
+        }
+    }
+}
+
+/// Producer of a `#[repr(C)]` header plus a byte payload of up to `max_len` bytes.
+pub struct SliceSender<H: Debug + ZeroCopySend + Default + 'static> {
+    name: String,
+    service: PubSubFactory<Ipc, [u8], H>,
+    publisher: Publisher<Ipc, [u8], H>,
+    notifier: Notifier<Ipc>,
+    _events: EventFactory<Ipc>,
+}
+
+fn slice_service<H: Debug + ZeroCopySend + Default + 'static>(
+    node: &Node<Ipc>,
+    name: &str,
+    qos: &Qos,
+) -> Result<PubSubFactory<Ipc, [u8], H>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<H>()
+        .max_publishers(qos.max_publishers)
+        .max_subscribers(qos.max_subscribers)
+        .subscriber_max_buffer_size(qos.depth)
+        .subscriber_max_borrowed_samples(qos.max_borrowed)
+        .history_size(0)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(|e| err("open publish-subscribe service", name)(&e))
+}
+
+impl<H: Debug + ZeroCopySend + Default + 'static> SliceSender<H> {
+    /// Opens (or creates) the channel `name` as a producer of payloads up to `max_len` bytes.
+    pub fn open(node: &Node<Ipc>, name: &str, qos: Qos, max_len: usize) -> Result<Self, IpcError> {
+        let service = slice_service::<H>(node, name, &qos)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_len)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(2)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(|e| err("create publisher", name)(&e))?;
+        let ev = events(node, name, &qos)?;
+        let notifier = ev.notifier_builder().create().map_err(|e| err("create notifier", name)(&e))?;
+        Ok(Self { name: name.to_string(), service, publisher, notifier, _events: ev })
+    }
+
+    /// Waits until `n` consumers are connected.
+    pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> Result<(), IpcError> {
+        wait_for(n, timeout, || self.service.dynamic_config().number_of_subscribers(), &self.name)?;
+        self.publisher.update_connections().map_err(|e| err("connect publisher", &self.name)(&e))
+    }
+
+    /// Loans `len` bytes of shared memory, lets `fill` write the header and every payload byte
+    /// in place (the only write of those bytes), then sends. Blocks while consumers are full.
+    /// Until a consumer has connected, `fill` may run again for a fresh loan.
+    pub fn send_with(&self, len: usize, mut fill: impl FnMut(&mut H, &mut [u8])) -> Result<usize, IpcError> {
+        retry_until_delivered(&self.name, || self.send_once(len, &mut fill))
+    }
+
+    fn send_once(&self, len: usize, fill: &mut impl FnMut(&mut H, &mut [u8])) -> Result<usize, IpcError> {
+        let mut sample = self.publisher.loan_slice_uninit(len).map_err(|e| err("loan", &self.name)(&e))?;
+        // Zero-initialise once so `fill` gets a plain `&mut [u8]`; a memset of the loaned chunk
+        // (write-only, no copy of pixel data) that keeps the API free of MaybeUninit.
+        let payload = sample.payload_mut();
+        // SAFETY: `payload` is `len` writable bytes of the loaned chunk; writing zeros
+        // initialises all of them, so viewing them as `&mut [u8]` afterwards is sound.
+        let bytes = unsafe {
+            std::ptr::write_bytes(payload.as_mut_ptr(), 0, payload.len());
+            std::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len())
+        };
+        let mut header = H::default();
+        fill(&mut header, bytes);
+        *sample.user_header_mut() = header;
+        // SAFETY: every byte was initialised above.
+        let sample = unsafe { sample.assume_init() };
+        let n = sample.send().map_err(|e| err("send", &self.name)(&e))?;
+        self.notifier.notify().map_err(|e| err("notify", &self.name)(&e))?;
+        Ok(n)
+    }
+}
+
+/// Consumer of header + byte payload messages.
+pub struct SliceReceiver<H: Debug + ZeroCopySend + Default + 'static> {
+    name: String,
+    service: PubSubFactory<Ipc, [u8], H>,
+    subscriber: Subscriber<Ipc, [u8], H>,
+    listener: Listener<Ipc>,
+    _events: EventFactory<Ipc>,
+}
+
+impl<H: Debug + ZeroCopySend + Default + 'static> SliceReceiver<H> {
+    /// Opens (or creates) the channel `name` as a consumer.
+    pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
+        let service = slice_service::<H>(node, name, &qos)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(qos.depth)
+            .create()
+            .map_err(|e| err("create subscriber", name)(&e))?;
+        let ev = events(node, name, &qos)?;
+        let listener = ev.listener_builder().create().map_err(|e| err("create listener", name)(&e))?;
+        Ok(Self { name: name.to_string(), service, subscriber, listener, _events: ev })
+    }
+
+    /// Producers currently connected.
+    pub fn publishers(&self) -> usize {
+        self.service.dynamic_config().number_of_publishers()
+    }
+
+    /// Hands the next message to `use_it` in place (header and payload borrowed from shared
+    /// memory, released when it returns), waiting up to `timeout`. Returns whether one arrived.
+    pub fn recv_with<R>(&self, timeout: Duration, use_it: impl FnOnce(&H, &[u8]) -> R) -> Result<Option<R>, IpcError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.subscriber.update_connections().map_err(|e| err("connect subscriber", &self.name)(&e))?;
+            if let Some(s) = self.subscriber.receive().map_err(|e| err("receive", &self.name)(&e))? {
+                return Ok(Some(use_it(s.user_header(), s.payload())));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Ok(None);
+            }
+            self.listener
+                .timed_wait(|_| {}, left.min(Duration::from_millis(50)))
+                .map_err(|e| err("wait", &self.name)(&e))?;
+        }
+    }
+}
+
+/// Silences iceoryx2's own console logging below warnings (it reports a missing config file on
+/// every start otherwise).
+pub fn quiet_logs() {
+    set_log_level(LogLevel::Warn);
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,109 @@
+//! Channels between two threads, each with its own node (as two processes would have).
+
+use std::time::Duration;
+
+use quarry_proto::{
+    fnv1a, service_name, BatchHeader, TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE,
+};
+
+use super::*;
+
+fn unique(test: &str) -> String {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
+    format!("test-{}-{test}-{t}", std::process::id())
+}
+
+fn plan(i: u64) -> TuplePlan {
+    TuplePlan {
+        layout_version: LAYOUT_VERSION,
+        n_positives: 12,
+        n_negatives: 12,
+        has_other: 0,
+        reserved: 0,
+        epoch: 0,
+        index: i,
+        cache_version: 7,
+        anchor: i * 3,
+        positives: [i; MAX_POSITIVES],
+        negatives: [NO_IMAGE; MAX_NEGATIVES],
+        other_negative: NO_IMAGE,
+        pos_dist_m: [1.5; MAX_POSITIVES],
+    }
+}
+
+#[test]
+fn a_slow_consumer_slows_the_producer_and_loses_nothing() {
+    quiet_logs();
+    let name = service_name(&unique("plans"), quarry_proto::SERVICE_PLANS);
+    let qos = Qos { depth: 2, ..Qos::default() };
+    let node = node("consumer").unwrap();
+    let rx: Receiver<TuplePlan> = Receiver::open(&node, &name, qos).unwrap();
+    let producer_name = name.clone();
+    let producer = std::thread::spawn(move || {
+        let node = super::node("producer").unwrap();
+        let tx: Sender<TuplePlan> = Sender::open(&node, &producer_name, qos).unwrap();
+        tx.wait_for_subscribers(1, Duration::from_secs(10)).unwrap();
+        for i in 0..300 {
+            assert_eq!(tx.send(plan(i)).unwrap(), 1);
+        }
+    });
+    for i in 0..300 {
+        if i % 50 == 0 {
+            std::thread::sleep(Duration::from_millis(20)); // the producer must wait, not drop
+        }
+        let p = rx.recv_timeout(Duration::from_secs(10)).unwrap().expect("a plan within the timeout");
+        assert_eq!(p.index, i, "in order, none lost");
+        assert_eq!(p.anchor, i * 3);
+    }
+    producer.join().unwrap();
+    assert!(rx.recv_timeout(Duration::from_millis(50)).unwrap().is_none());
+}
+
+#[test]
+fn slices_are_written_in_place_and_arrive_intact() {
+    quiet_logs();
+    let name = service_name(&unique("batches"), quarry_proto::SERVICE_BATCHES);
+    let len = 50 * 240 * 180 * 3;
+    let qos = Qos { depth: 2, ..Qos::default() };
+    let node = node("trainer").unwrap();
+    let rx: SliceReceiver<BatchHeader> = SliceReceiver::open(&node, &name, qos).unwrap();
+    let producer_name = name.clone();
+    let producer = std::thread::spawn(move || {
+        let node = super::node("decoder").unwrap();
+        let tx: SliceSender<BatchHeader> = SliceSender::open(&node, &producer_name, qos, len).unwrap();
+        tx.wait_for_subscribers(1, Duration::from_secs(10)).unwrap();
+        for step in 0..4u64 {
+            tx.send_with(len, |h, px| {
+                for (k, b) in px.iter_mut().enumerate() {
+                    *b = (k as u64 * 7 + step) as u8;
+                }
+                h.step = step;
+                h.n_images = 50;
+                h.pixel_checksum = fnv1a(px);
+            })
+            .unwrap();
+        }
+    });
+    for step in 0..4u64 {
+        let ok = rx
+            .recv_with(Duration::from_secs(10), |h, px| {
+                assert_eq!(h.layout_version, LAYOUT_VERSION);
+                assert_eq!((h.step, h.n_images, px.len()), (step, 50, len));
+                fnv1a(px) == h.pixel_checksum
+            })
+            .unwrap()
+            .expect("a batch within the timeout");
+        assert!(ok, "pixel checksum of batch {step}");
+    }
+    producer.join().unwrap();
+}
+
+#[test]
+fn a_missing_peer_is_a_clear_error() {
+    quiet_logs();
+    let name = service_name(&unique("lonely"), quarry_proto::SERVICE_PLANS);
+    let node = node("lonely").unwrap();
+    let tx: Sender<TuplePlan> = Sender::open(&node, &name, Qos::default()).unwrap();
+    let e = tx.wait_for_subscribers(1, Duration::from_millis(100)).unwrap_err().to_string();
+    assert!(e.contains(&name) && e.contains("is the peer process running"), "{e}");
+}
