@@ -179,7 +179,12 @@ pub fn run(args: &BenchMiningArgs) -> Result<()> {
     ensure!((1..=4096).contains(&args.dim), "--dim must be within 1..=4096");
     let pool = rayon::ThreadPoolBuilder::new().num_threads(args.threads.unwrap_or(0)).build()?;
     let threads = pool.current_num_threads();
-    let cfg = MiningConfig::triplet();
+    let mut cfg = if args.quadruplet { MiningConfig::quadruplet() } else { MiningConfig::triplet() };
+    cfg.hp = !args.no_hp;
+    cfg.pn = !args.no_pn;
+    if args.compat {
+        cfg = cfg.compat();
+    }
     let data = pool.install(|| build(args, args.images))?;
     let (geo, anchors, cache) = (&data.geo, &data.anchors, &data.cache);
     let n = geo.len();
@@ -270,8 +275,10 @@ pub fn run(args: &BenchMiningArgs) -> Result<()> {
     }
 
     println!(
-        "quarry bench mining — {} | N = {n}, d = {}, {threads} threads, triplet 12+12 (6 hard + 6), HP + PN",
-        data.source, args.dim
+        "quarry bench mining — {} | N = {n}, d = {}, {threads} threads, {}",
+        data.source,
+        args.dim,
+        describe(&cfg)
     );
     println!("  {:<58} {:>14} {:>12}", "measurement", "tuples/s", "vs (c)");
     println!("  {:<58} {:>14.0} {:>11.0}x", "(a) quarry, paper's 1250-image cache", a_tps, a_tps / c_tps);
@@ -321,6 +328,22 @@ pub fn run(args: &BenchMiningArgs) -> Result<()> {
             .context("writing --json")?;
     }
     Ok(())
+}
+
+/// One line naming the tuple layout and switches, e.g. "triplet 12 pos (6 hard) + 12 neg (6 hard), HP + PN".
+fn describe(c: &MiningConfig) -> String {
+    format!(
+        "{} {} pos ({} hard) + {} neg ({} hard){}, HP {}, PN {}{}",
+        if c.other_negative { "quadruplet" } else { "triplet" },
+        c.positives,
+        if c.hp { c.hard_positives } else { 0 },
+        c.negatives,
+        c.hard_negatives,
+        if c.other_negative { " + 1 other" } else { "" },
+        if c.hp { "on" } else { "off" },
+        if c.pn { "on" } else { "off" },
+        if c.compat { ", reference-code compatibility mode" } else { "" }
+    )
 }
 
 fn yes(ok: bool) -> &'static str {

@@ -28,6 +28,9 @@ impl Figure {
     }
 }
 
+/// One measured operation on (image id, position in the read list).
+type Case<'a> = dyn Fn(u64, usize) + Sync + 'a;
+
 /// Runs the benchmark and prints the table.
 pub fn run(args: &BenchStoreArgs) -> Result<()> {
     let store = crate::open_store(&args.store)?;
@@ -66,7 +69,7 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
         codec::decode_into(codec, &in_memory[k], &mut img).expect("decodes");
         std::hint::black_box(&img);
     };
-    let cases: [(&'static str, &(dyn Fn(u64, usize) + Sync)); 4] = [
+    let cases: [(&'static str, &Case); 4] = [
         ("memcpy of the payload bytes from the map (limit)", &memcpy),
         ("read + header/CRC32C check", &checked),
         ("read + check + decode (quarry)", &read_decode),

@@ -280,6 +280,18 @@ pub struct BenchMiningArgs {
     /// Skip the scaling table over N and threads.
     #[arg(long)]
     pub no_scaling: bool,
+    /// Mine quadruplet tuples (12 positives, 11 negatives, 1 other negative).
+    #[arg(long)]
+    pub quadruplet: bool,
+    /// Hard positives off (the paper's no-HP baseline).
+    #[arg(long)]
+    pub no_hp: bool,
+    /// Pairwise negatives off (the paper's no-PN baseline).
+    #[arg(long)]
+    pub no_pn: bool,
+    /// The released reference code's behaviour (1000 of 1250 ranked, positives with replacement, no yaw wrap).
+    #[arg(long)]
+    pub compat: bool,
     /// Also write the figures as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,

@@ -14,6 +14,8 @@ use crate::cli::{ImportCommand, InspectArgs, VerifyArgs};
 
 /// Most queries per condition in the raw-pixel baseline (a deterministic subsample beyond that).
 const BASELINE_MAX_QUERIES: usize = 1500;
+/// Column-name prefix of the same-condition control column of the baseline.
+const SAME_PREFIX: &str = "same:";
 /// Places (columns) on the contact sheet.
 const SHEET_PLACES: usize = 6;
 
@@ -192,7 +194,8 @@ pub fn raw_pixel_baseline(store: &Store) -> Result<Option<AccuracyTable>> {
         .map(|e| e.image_id)
         .collect();
     if !same.is_empty() {
-        columns.push((format!("same:{}", store.condition_name(ref_cond)), subsample(same, BASELINE_MAX_QUERIES)));
+        columns
+            .push((format!("{SAME_PREFIX}{}", store.condition_name(ref_cond)), subsample(same, BASELINE_MAX_QUERIES)));
     }
     for c in 0..store.manifest().conditions.len() as u8 {
         let q: Vec<u64> =
@@ -230,6 +233,10 @@ pub fn raw_pixel_baseline(store: &Store) -> Result<Option<AccuracyTable>> {
     };
     let top = quarry_eval::top1(&ref_desc, &qdesc, dim);
     let mut table = set.table();
+    // The mean is over the cross-condition columns, as in the paper; the same-condition column is a control.
+    for (c, (name, _)) in columns.iter().enumerate() {
+        table.in_mean[c] = !name.starts_with(SAME_PREFIX);
+    }
     table.rows.push(set.retrieval_row("raw pixels", &top));
     table.rows.push(set.upper_bound_row());
     Ok(Some(table))

@@ -36,7 +36,10 @@ pub fn normalize(v: &mut [f32]) {
 /// For each query (rows of `queries`, `dim` wide), the index of the reference with the largest
 /// inner product (exact search).
 pub fn top1(refs: &[f32], queries: &[f32], dim: usize) -> Vec<usize> {
-    assert!(dim > 0 && refs.len() % dim == 0 && queries.len() % dim == 0, "descriptor sizes do not match dim {dim}");
+    assert!(
+        dim > 0 && refs.len().is_multiple_of(dim) && queries.len().is_multiple_of(dim),
+        "descriptor sizes do not match dim {dim}"
+    );
     queries
         .par_chunks(dim)
         .map(|q| {
@@ -70,6 +73,8 @@ pub struct AccuracyTable {
     pub conditions: Vec<String>,
     /// Query counts per condition.
     pub counts: Vec<usize>,
+    /// Whether each condition counts towards the mean (false for e.g. a same-condition control).
+    pub in_mean: Vec<bool>,
     /// Result rows.
     pub rows: Vec<AccuracyRow>,
 }
@@ -130,14 +135,21 @@ impl EvalSet<'_> {
     pub fn table(&self) -> AccuracyTable {
         let mut counts = vec![0; self.conditions.len()];
         self.query_condition.iter().for_each(|&c| counts[c] += 1);
-        AccuracyTable { thresholds: self.thresholds.clone(), conditions: self.conditions.clone(), counts, rows: vec![] }
+        let in_mean = vec![true; self.conditions.len()];
+        AccuracyTable {
+            thresholds: self.thresholds.clone(),
+            conditions: self.conditions.clone(),
+            counts,
+            in_mean,
+            rows: vec![],
+        }
     }
 }
 
 impl AccuracyTable {
     /// Mean accuracy over conditions with queries, per threshold.
     pub fn mean(&self, row: &AccuracyRow) -> Vec<f64> {
-        let used: Vec<usize> = (0..self.conditions.len()).filter(|&c| self.counts[c] > 0).collect();
+        let used: Vec<usize> = (0..self.conditions.len()).filter(|&c| self.counts[c] > 0 && self.in_mean[c]).collect();
         (0..self.thresholds.len())
             .map(|k| used.iter().map(|&c| row.acc[c][k]).sum::<f64>() / used.len().max(1) as f64)
             .collect()
@@ -152,7 +164,7 @@ impl std::fmt::Display for AccuracyTable {
         for &c in &cols {
             write!(f, "| {:^w$} ", format!("{} (n={})", self.conditions[c], self.counts[c]), w = 6 * th.len())?;
         }
-        writeln!(f, "| {:^w$}", "mean", w = 6 * th.len())?;
+        writeln!(f, "| {:^w$}", "mean (cross)", w = 6 * th.len())?;
         write!(f, "{:<22}", "")?;
         for _ in 0..=cols.len() {
             write!(f, "| ")?;

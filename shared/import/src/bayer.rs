@@ -23,7 +23,7 @@ pub fn gbrg_superpixel(raw: &[u8], width: u32, height: u32) -> Result<RgbImage, 
             let (g1, b) = (top[2 * x], top[2 * x + 1]);
             let (r, g2) = (bottom[2 * x], bottom[2 * x + 1]);
             row[3 * x] = r;
-            row[3 * x + 1] = ((g1 as u16 + g2 as u16 + 1) / 2) as u8;
+            row[3 * x + 1] = (g1 as u16 + g2 as u16).div_ceil(2) as u8;
             row[3 * x + 2] = b;
         }
     }

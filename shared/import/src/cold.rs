@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use quarry_store::{Frame, ManifestParts, SequenceInfo, Split};
 
 use crate::pipeline::{wrap_angle, ImportError, ImportItem, ImportReport, Names};
+use quarry_store::ImageMeta;
 
 /// What to import.
 #[derive(Clone, Debug)]
@@ -89,13 +90,17 @@ pub fn read(opts: &ColdOptions) -> Result<(Vec<ImportItem>, ManifestParts, Impor
         for (t, path, (x, y, a)) in files {
             items.push(ImportItem {
                 path,
-                easting: x,
-                northing: y,
-                yaw: wrap_angle(a),
-                timestamp_us: (t * 1e6).round() as i64,
-                sequence: si as u32,
-                condition: cond,
-                split,
+                meta: ImageMeta {
+                    easting: x,
+                    northing: y,
+                    yaw: wrap_angle(a),
+                    timestamp_us: (t * 1e6).round() as i64,
+                    sequence: si as u32,
+                    condition: cond,
+                    split,
+                    width: 0,
+                    height: 0,
+                },
             });
         }
         sequences.push(SequenceInfo { name: folder.clone(), conditions: vec![condition], date: String::new() });

@@ -7,6 +7,7 @@ use std::path::Path;
 use quarry_store::{Frame, ManifestParts, SequenceInfo, Split};
 
 use crate::pipeline::{ImportError, ImportItem, ImportReport, Names};
+use quarry_store::ImageMeta;
 
 /// Columns the CSV must have.
 pub const REQUIRED: [&str; 7] = ["name", "easting", "northing", "yaw", "timestamp", "sequence", "condition"];
@@ -89,13 +90,17 @@ pub fn read(
         }
         items.push(ImportItem {
             path,
-            easting: e,
-            northing: n,
-            yaw: crate::pipeline::wrap_angle(y),
-            timestamp_us: t,
-            sequence: seqs.id(field(5)) as u32,
-            condition: cond as u8,
-            split,
+            meta: ImageMeta {
+                easting: e,
+                northing: n,
+                yaw: crate::pipeline::wrap_angle(y),
+                timestamp_us: t,
+                sequence: seqs.id(field(5)) as u32,
+                condition: cond as u8,
+                split,
+                width: 0,
+                height: 0,
+            },
         });
     }
     let parts = ManifestParts {

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use quarry_store::{codec, BuildOptions, EncodeOptions, ImageMeta, ManifestParts, RgbImage, Split, StoreBuilder};
+use quarry_store::{codec, BuildOptions, EncodeOptions, ImageMeta, ManifestParts, RgbImage, StoreBuilder};
 
 /// Images loaded between two checkpoints.
 const CHUNK: usize = 256;
@@ -55,20 +55,8 @@ impl ImportError {
 pub struct ImportItem {
     /// Image file.
     pub path: PathBuf,
-    /// Easting, metres.
-    pub easting: f64,
-    /// Northing, metres.
-    pub northing: f64,
-    /// Heading, radians counter-clockwise from the easting axis.
-    pub yaw: f64,
-    /// Capture time, µs.
-    pub timestamp_us: i64,
-    /// Sequence id (index into the manifest parts' sequences).
-    pub sequence: u32,
-    /// Condition id.
-    pub condition: u8,
-    /// Split.
-    pub split: Split,
+    /// Its metadata; width and height are filled in once the image is loaded and resized.
+    pub meta: ImageMeta,
 }
 
 /// Settings of an import.
@@ -166,17 +154,7 @@ pub fn write_store(
         for (it, r) in chunk.iter().zip(encoded) {
             match r {
                 Ok((img, bytes)) => {
-                    let meta = ImageMeta {
-                        easting: it.easting,
-                        northing: it.northing,
-                        yaw: it.yaw,
-                        timestamp_us: it.timestamp_us,
-                        sequence: it.sequence,
-                        condition: it.condition,
-                        split: it.split,
-                        width: img.width as u16,
-                        height: img.height as u16,
-                    };
+                    let meta = ImageMeta { width: img.width as u16, height: img.height as u16, ..it.meta };
                     b.push(&meta, Some(&bytes))?;
                     report.kept += 1;
                 }

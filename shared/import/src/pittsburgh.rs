@@ -13,6 +13,7 @@ use quarry_store::{Frame, ManifestParts, SequenceInfo, Split};
 
 use crate::mat::{self, Value};
 use crate::pipeline::{wrap_angle, ImportError, ImportItem, ImportReport};
+use quarry_store::ImageMeta;
 
 /// What to import.
 #[derive(Clone, Debug)]
@@ -124,13 +125,17 @@ pub fn read(opts: &PittsburghOptions) -> Result<(Vec<ImportItem>, ManifestParts,
             let yaw = yaw_from_name(name).unwrap_or(0.0);
             items.push(ImportItem {
                 path: file,
-                easting: p[0],
-                northing: p[1],
-                yaw,
-                timestamp_us: i as i64,
-                sequence: set,
-                condition: set as u8,
-                split,
+                meta: ImageMeta {
+                    easting: p[0],
+                    northing: p[1],
+                    yaw,
+                    timestamp_us: i as i64,
+                    sequence: set,
+                    condition: set as u8,
+                    split,
+                    width: 0,
+                    height: 0,
+                },
             });
         }
     }

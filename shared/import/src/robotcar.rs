@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use quarry_store::{Frame, ManifestParts, RgbImage, SequenceInfo, Split};
 
 use crate::pipeline::{wrap_angle, ImportError, ImportItem, ImportReport, Names};
+use quarry_store::ImageMeta;
 
 /// Condition tags of the traversals the paper uses (others are `unlabelled`).
 pub const KNOWN_DATES: [(&str, &str); 5] = [
@@ -174,13 +175,17 @@ pub fn read(opts: &RobotcarOptions) -> Result<(Vec<ImportItem>, ManifestParts, I
             match interpolate(&ins, t) {
                 Ok((e, n, yaw_ins)) => items.push(ImportItem {
                     path,
-                    easting: e,
-                    northing: n,
-                    yaw: wrap_angle(std::f64::consts::FRAC_PI_2 - yaw_ins),
-                    timestamp_us: t,
-                    sequence: si as u32,
-                    condition: cond,
-                    split,
+                    meta: ImageMeta {
+                        easting: e,
+                        northing: n,
+                        yaw: wrap_angle(std::f64::consts::FRAC_PI_2 - yaw_ins),
+                        timestamp_us: t,
+                        sequence: si as u32,
+                        condition: cond,
+                        split,
+                        width: 0,
+                        height: 0,
+                    },
                 }),
                 Err(why) => report.skip(why, || format!("{date}/{t}")),
             }

@@ -119,10 +119,10 @@ fn robotcar_layout_with_bayer_images_and_ins_interpolation() {
     assert_eq!(report.skipped.get("INS status is not INS_SOLUTION_GOOD"), Some(&1), "{report}");
     assert_eq!(items.len(), 3);
     // t = 1.0 s lies halfway between the first two INS rows: position halfway, yaw through ±π.
-    assert!((items[0].northing - 101.0).abs() < 1e-9 && (items[0].easting - 202.0).abs() < 1e-9);
+    assert!((items[0].meta.northing - 101.0).abs() < 1e-9 && (items[0].meta.easting - 202.0).abs() < 1e-9);
     let ins_yaw = pi; // halfway between π−0.05 and −π+0.05 across the wrap
     let want = pipeline::wrap_angle(std::f64::consts::FRAC_PI_2 - ins_yaw);
-    assert!((pipeline::wrap_angle(items[0].yaw - want)).abs() < 1e-9, "yaw {} want {want}", items[0].yaw);
+    assert!((pipeline::wrap_angle(items[0].meta.yaw - want)).abs() < 1e-9, "yaw {} want {want}", items[0].meta.yaw);
     assert_eq!(parts.frame.zone, "30U");
     assert_eq!(parts.conditions, vec!["overcast"]);
     let out = tmp.path().join("store");
@@ -207,8 +207,8 @@ fn pittsburgh_dbstruct_and_plain_variants() {
         assert_eq!(report.skipped.get("pitch-2 view"), Some(&1), "{name}: {report}");
         assert_eq!(report.skipped.get("reference farther than --max-ref-dist from every query"), Some(&1));
         assert_eq!(items.len(), 3);
-        assert_eq!(items.iter().filter(|i| i.split == Split::Query).count(), 1);
-        assert_eq!((items[1].easting, items[1].northing), (520.0, 610.0));
+        assert_eq!(items.iter().filter(|i| i.meta.split == Split::Query).count(), 1);
+        assert_eq!((items[1].meta.easting, items[1].meta.northing), (520.0, 610.0));
         let out = tmp.path().join(format!("store-{name}"));
         pipeline::write_store(&items, parts, &options(&out), report, &pipeline::load_rgb, &|_, _| {}).unwrap();
         assert_eq!(open(&out).len(), 3);
@@ -252,9 +252,9 @@ fn cold_file_names_give_poses_and_folders_give_conditions() {
     assert_eq!(items.len(), 9);
     assert_eq!(parts.conditions, vec!["cloudy", "sunny"]);
     let first = &items[0]; // folders sorted: seq3_cloudy1 first
-    assert_eq!(first.split, Split::Reference);
-    assert_eq!((first.easting, first.northing), (0.0, -0.25));
-    assert_eq!(items[3].split, Split::Query);
+    assert_eq!(first.meta.split, Split::Reference);
+    assert_eq!((first.meta.easting, first.meta.northing), (0.0, -0.25));
+    assert_eq!(items[3].meta.split, Split::Query);
     let out = tmp.path().join("store");
     let report = pipeline::write_store(&items, parts, &options(&out), report, &pipeline::load_rgb, &|_, _| {}).unwrap();
     assert_eq!(report.kept, 9);

@@ -80,6 +80,25 @@ fn events(node: &Node<Ipc>, name: &str, qos: &Qos) -> Result<EventFactory<Ipc>, 
         .map_err(|e| err("open event service", name)(&e))
 }
 
+/// The publish-subscribe service of fixed-size messages: no history, no overwriting (producers
+/// wait instead), queues of `qos.depth`.
+fn fixed_service<T: Debug + ZeroCopySend + Copy + 'static>(
+    node: &Node<Ipc>,
+    name: &str,
+    qos: &Qos,
+) -> Result<PubSubFactory<Ipc, T, ()>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<T>()
+        .max_publishers(qos.max_publishers)
+        .max_subscribers(qos.max_subscribers)
+        .subscriber_max_buffer_size(qos.depth)
+        .subscriber_max_borrowed_samples(qos.max_borrowed)
+        .history_size(0)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(|e| err("open publish-subscribe service", name)(&e))
+}
+
 /// Producer of fixed-size messages `T`.
 pub struct Sender<T: Debug + ZeroCopySend + Copy + 'static> {
     name: String,
@@ -92,17 +111,7 @@ pub struct Sender<T: Debug + ZeroCopySend + Copy + 'static> {
 impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
     /// Opens (or creates) the channel `name` as a producer.
     pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
-        let service = node
-            .service_builder(&service_name(name)?)
-            .publish_subscribe::<T>()
-            .max_publishers(qos.max_publishers)
-            .max_subscribers(qos.max_subscribers)
-            .subscriber_max_buffer_size(qos.depth)
-            .subscriber_max_borrowed_samples(qos.max_borrowed)
-            .history_size(0)
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .map_err(|e| err("open publish-subscribe service", name)(&e))?;
+        let service = fixed_service::<T>(node, name, &qos)?;
         let publisher = service
             .publisher_builder()
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
@@ -183,17 +192,7 @@ pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
 impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
     /// Opens (or creates) the channel `name` as a consumer.
     pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
-        let service = node
-            .service_builder(&service_name(name)?)
-            .publish_subscribe::<T>()
-            .max_publishers(qos.max_publishers)
-            .max_subscribers(qos.max_subscribers)
-            .subscriber_max_buffer_size(qos.depth)
-            .subscriber_max_borrowed_samples(qos.max_borrowed)
-            .history_size(0)
-            .enable_safe_overflow(false)
-            .open_or_create()
-            .map_err(|e| err("open publish-subscribe service", name)(&e))?;
+        let service = fixed_service::<T>(node, name, &qos)?;
         let subscriber = service
             .subscriber_builder()
             .buffer_size(qos.depth)
@@ -211,22 +210,31 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
 
     /// The next message, waiting up to `timeout` on the channel's event (no busy polling).
     pub fn recv_timeout(&self, timeout: Duration) -> Result<Option<T>, IpcError> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            // Keeps the connection to producers that appeared since the last call.
+        wait_loop(&self.name, &self.listener, timeout, || {
             self.subscriber.update_connections().map_err(|e| err("connect subscriber", &self.name)(&e))?;
-            if let Some(s) = self.subscriber.receive().map_err(|e| err("receive", &self.name)(&e))? {
-                return Ok(Some(*s));
-            }
-            let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                return Ok(None);
-            }
-            // Wake on the next notification (or every 50 ms, to notice new producers).
-            self.listener
-                .timed_wait(|_| {}, left.min(Duration::from_millis(50)))
-                .map_err(|e| err("wait", &self.name)(&e))?;
+            Ok(self.subscriber.receive().map_err(|e| err("receive", &self.name)(&e))?.map(|s| *s))
+        })
+    }
+}
+
+/// Calls `attempt` (connect + try to receive) until it yields a message or `timeout` passes,
+/// sleeping on the channel's event in between (woken every 50 ms at most, to notice new producers).
+fn wait_loop<R>(
+    name: &str,
+    listener: &Listener<Ipc>,
+    timeout: Duration,
+    mut attempt: impl FnMut() -> Result<Option<R>, IpcError>,
+) -> Result<Option<R>, IpcError> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(r) = attempt()? {
+            return Ok(Some(r));
         }
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            return Ok(None);
+        }
+        listener.timed_wait(|_| {}, left.min(Duration::from_millis(50))).map_err(|e| err("wait", name)(&e))?;
     }
 }
 
@@ -340,20 +348,14 @@ impl<H: Debug + ZeroCopySend + Default + 'static> SliceReceiver<H> {
     /// Hands the next message to `use_it` in place (header and payload borrowed from shared
     /// memory, released when it returns), waiting up to `timeout`. Returns whether one arrived.
     pub fn recv_with<R>(&self, timeout: Duration, use_it: impl FnOnce(&H, &[u8]) -> R) -> Result<Option<R>, IpcError> {
-        let deadline = Instant::now() + timeout;
-        loop {
+        let mut use_it = Some(use_it);
+        wait_loop(&self.name, &self.listener, timeout, || {
             self.subscriber.update_connections().map_err(|e| err("connect subscriber", &self.name)(&e))?;
-            if let Some(s) = self.subscriber.receive().map_err(|e| err("receive", &self.name)(&e))? {
-                return Ok(Some(use_it(s.user_header(), s.payload())));
+            match self.subscriber.receive().map_err(|e| err("receive", &self.name)(&e))? {
+                Some(s) => Ok(Some((use_it.take().expect("called once"))(s.user_header(), s.payload()))),
+                None => Ok(None),
             }
-            let left = deadline.saturating_duration_since(Instant::now());
-            if left.is_zero() {
-                return Ok(None);
-            }
-            self.listener
-                .timed_wait(|_| {}, left.min(Duration::from_millis(50)))
-                .map_err(|e| err("wait", &self.name)(&e))?;
-        }
+        })
     }
 }
 

@@ -297,7 +297,10 @@ impl<'a> Miner<'a> {
         anchors: &[u32],
         range: std::ops::Range<usize>,
     ) -> Vec<MineResult> {
-        assert!(range.start % BATCH == 0, "shards must start at a multiple of BATCH ({BATCH}) for determinism");
+        assert!(
+            range.start.is_multiple_of(BATCH),
+            "shards must start at a multiple of BATCH ({BATCH}) for determinism"
+        );
         let starts: Vec<usize> = range.clone().step_by(BATCH).collect();
         starts
             .par_iter()

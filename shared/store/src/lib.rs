@@ -118,7 +118,9 @@ mod tests {
         let s = open(&dir).unwrap();
         assert!(s.manifest().metadata_only);
         assert_eq!(s.entries()[42].easting, 63.0);
-        assert!(matches!(s.decode(3), Err(RecordError::Decode { source: CodecError::NoPixels, .. })));
+        assert!(
+            matches!(s.decode(3), Err(RecordError::Decode { source, .. }) if matches!(*source, CodecError::NoPixels))
+        );
     }
 
     #[test]

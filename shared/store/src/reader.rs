@@ -108,8 +108,8 @@ pub enum RecordError {
         path: PathBuf,
         /// Image id.
         id: u64,
-        /// Codec error.
-        source: CodecError,
+        /// Codec error (boxed: image errors are large and reads are a hot path).
+        source: Box<CodecError>,
     },
 }
 
@@ -244,7 +244,11 @@ impl Store {
         let e = self.entry(id)?;
         let corrupt = |detail: String| RecordError::Corrupt { path: self.dir.join(IMAGES_FILE), id, detail };
         if e.flags & FLAG_NO_PIXELS != 0 {
-            return Err(RecordError::Decode { path: self.dir.join(IMAGES_FILE), id, source: CodecError::NoPixels });
+            return Err(RecordError::Decode {
+                path: self.dir.join(IMAGES_FILE),
+                id,
+                source: Box::new(CodecError::NoPixels),
+            });
         }
         let start = e.offset as usize;
         let body = start + RECORD_HEADER_LEN as usize;
@@ -292,7 +296,7 @@ impl Store {
         codec::decode_into(codec, payload, out).map_err(|source| RecordError::Decode {
             path: self.dir.join(IMAGES_FILE),
             id,
-            source,
+            source: Box::new(source),
         })
     }
 
@@ -330,7 +334,7 @@ impl Store {
                     self.payload(id).map(|_| ())
                 };
                 let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-                if n % 1024 == 0 {
+                if n.is_multiple_of(1024) {
                     progress(n);
                 }
                 r.err().map(|e| (id, e.to_string()))

@@ -528,7 +528,7 @@ fn occluders(
                 let fx = (x as f32 - (xc - half)) / (2.0 * half);
                 let mut c = match kind {
                     0 if fy < 0.4 && fx > 0.1 && fx < 0.9 => [0.08, 0.09, 0.12], // windows
-                    0 if fy > 0.85 && (fx < 0.25 || fx > 0.75) => [0.03, 0.03, 0.03], // wheels
+                    0 if fy > 0.85 && !(0.25..=0.75).contains(&fx) => [0.03, 0.03, 0.03], // wheels
                     1 if ((fx * 8.0) as i64 + (fy * 3.0) as i64) % 2 == 0 => [0.95, 0.95, 0.95],
                     _ => colr,
                 };
@@ -537,7 +537,11 @@ fn occluders(
                     _ => look.ambient + look.diffuse * 0.4,
                 };
                 c = scale(c, light);
-                if look.condition == Condition::Night && kind == 0 && fy > 0.55 && fy < 0.7 && (fx < 0.15 || fx > 0.85)
+                if look.condition == Condition::Night
+                    && kind == 0
+                    && fy > 0.55
+                    && fy < 0.7
+                    && !(0.15..=0.85).contains(&fx)
                 {
                     c = [1.0, 0.15, 0.1]; // tail lights
                 }

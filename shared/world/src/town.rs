@@ -162,7 +162,7 @@ impl Town {
 /// has not driven yet, so it covers the town and crosses itself at intersections (places passed
 /// with different headings), like a real route.
 fn make_route(seed: u64, blocks: usize, len: f32) -> Vec<[f32; 2]> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_7017E);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EE_D0F7_017E);
     let n = blocks as i32; // intersections 1..n-1 are inside the town (roads at k * pitch)
     let inside = |p: (i32, i32)| p.0 >= 1 && p.0 < n && p.1 >= 1 && p.1 < n;
     let start = (rng.random_range(1..n), rng.random_range(1..n));
