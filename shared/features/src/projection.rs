@@ -1,8 +1,8 @@
 //! Random orthogonal projection from high-dimensional descriptors (NetVLAD: 32,768-d) to the
 //! cache's d, so a million rows fit in memory and search costs O(d) per pair.
 
+use normal::standard_normal;
 use rand::SeedableRng;
-use rand_distr_free::standard_normal;
 
 /// A D → d projection with orthonormal columns (seeded, so every process builds the same one).
 #[derive(Clone, Debug)]
@@ -16,7 +16,7 @@ pub struct Projection {
 }
 
 /// Gaussian samples without an extra dependency (Box–Muller on the seeded generator).
-mod rand_distr_free {
+mod normal {
     use rand::Rng;
 
     /// One standard normal sample.

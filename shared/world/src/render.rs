@@ -184,7 +184,7 @@ pub fn render(town: &Town, tr: &Traversal, pose: &Pose, cam: &Camera, out: &mut 
             } else {
                 let d = f * cam.height_m / (yc - hor);
                 let t = d / cosr;
-                ground(town, tr, &look, px + t * dx, py + t * dy, t, off)
+                ground(town, &look, px + t * dx, py + t * dy, t, off)
             };
         }
         // Buildings, far to near.
@@ -317,7 +317,7 @@ fn night_light(gx: f32, gy: f32, t: f32, off: f32) -> f32 {
     head + lamp
 }
 
-fn ground(town: &Town, tr: &Traversal, look: &Look, gx: f32, gy: f32, t: f32, off: f32) -> [f32; 3] {
+fn ground(town: &Town, look: &Look, gx: f32, gy: f32, t: f32, off: f32) -> [f32; 3] {
     let rx = (gx.rem_euclid(BLOCK_PITCH) - BLOCK_PITCH / 2.0).abs(); // distance from block middle
     let ry = (gy.rem_euclid(BLOCK_PITCH) - BLOCK_PITCH / 2.0).abs();
     let dxr = BLOCK_PITCH / 2.0 - rx; // distance to the nearest north-south road centre line
@@ -363,7 +363,6 @@ fn ground(town: &Town, tr: &Traversal, look: &Look, gx: f32, gy: f32, t: f32, of
         // Wet road: darker, with a sheen of the sky.
         c = lerp3(scale(c, 0.7), look.sky_hor, 0.15);
     }
-    let _ = tr;
     fog(look, c, t)
 }
 
