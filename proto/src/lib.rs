@@ -39,8 +39,8 @@ pub struct TuplePlan {
     pub n_negatives: u8,
     /// 1 when `other_negative` is set (quadruplet losses).
     pub has_other: u8,
-    /// Padding; zero.
-    pub reserved: u8,
+    /// Bit set of `PLAN_*` flags.
+    pub flags: u8,
     /// Epoch the tuple belongs to.
     pub epoch: u64,
     /// Index of the anchor within the epoch.
@@ -59,6 +59,12 @@ pub struct TuplePlan {
     pub pos_dist_m: [f32; MAX_POSITIVES],
 }
 
+/// Plan flag: no tuple for this anchor (no positive, or no room for the negatives); the plan
+/// only keeps the stream complete so every consumer sees every (epoch, index).
+pub const PLAN_SKIP: u8 = 1;
+/// Plan flag: the last plan of its mining batch (consumers move on to the next miner).
+pub const PLAN_LAST_IN_BATCH: u8 = 2;
+
 /// Most images in one decoded batch (2 tuples × 25 images in the paper; room for 2 × 32).
 pub const MAX_BATCH_IMAGES: usize = 64;
 
@@ -72,6 +78,8 @@ pub mod role {
     pub const NEGATIVE: u8 = 2;
     /// The quadruplet's other negative.
     pub const OTHER: u8 = 3;
+    /// Flag: the image's record was corrupt; its pixels are zero.
+    pub const MISSING: u8 = 0x80;
 }
 
 /// Header of a decoded batch. The slice payload holds `n_images` images of `height × width × 3`
@@ -98,11 +106,12 @@ pub struct BatchHeader {
     pub epoch: u64,
     /// Cache version the tuples were mined against.
     pub cache_version: u64,
-    /// FNV-1a hash of the pixel payload, so a consumer can check what it received.
+    /// [`pixel_checksum`] of the pixel payload, so a consumer can check what it received.
     pub pixel_checksum: u64,
     /// Image ids, [`NO_IMAGE`] past `n_images`.
     pub ids: [u64; MAX_BATCH_IMAGES],
-    /// Role of each image ([`role`]).
+    /// Role of each image ([`role`]); [`role::MISSING`] is or-ed in when its record was corrupt
+    /// and the image was zero-filled.
     pub roles: [u8; MAX_BATCH_IMAGES],
     /// Anchor–image metric distance for positives, metres (0 for others).
     pub dist_m: [f32; MAX_BATCH_IMAGES],
@@ -212,12 +221,17 @@ pub fn check_version(peer: &str, found: u32) -> Result<(), VersionMismatch> {
     }
 }
 
-/// FNV-1a over bytes: the batch pixel checksum (cheap, and the same in every process).
-pub fn fnv1a(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for &b in bytes {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+/// Checksum of a batch's pixels (8 bytes a step, multiply-rotate mixing): cheap next to
+/// decoding, the same in every process, and sensitive to any changed or moved byte.
+pub fn pixel_checksum(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0x9E37_79B9_7F4A_7C15 ^ bytes.len() as u64;
+    let mut words = bytes.chunks_exact(8);
+    for w in &mut words {
+        let v = u64::from_le_bytes(w.try_into().expect("8 bytes"));
+        h = (h ^ v).wrapping_mul(0x0000_0100_0000_01B3).rotate_left(23);
+    }
+    for &b in words.remainder() {
+        h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3);
     }
     h
 }
@@ -236,6 +250,16 @@ pub fn service_name(run_id: &str, service: &str) -> String {
     format!("quarry/{run_id}/{service}")
 }
 
+/// Miner `k`'s plan service: `quarry/<run_id>/plans/<k>`.
+pub fn plan_service(run_id: &str, miner: usize) -> String {
+    service_name(run_id, &format!("{SERVICE_PLANS}/{miner}"))
+}
+
+/// Decoder `j`'s batch service: `quarry/<run_id>/batches/<j>`.
+pub fn batch_service(run_id: &str, decoder: usize) -> String {
+    service_name(run_id, &format!("{SERVICE_BATCHES}/{decoder}"))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -247,8 +271,9 @@ mod tests {
         assert!(err.contains("decoder 1") && err.contains("layout version 2"), "{err}");
         assert_eq!(BatchHeader::default().layout_version, LAYOUT_VERSION);
         assert_eq!(FeatureUpdateHeader::default().ids[0], NO_IMAGE);
-        assert_eq!(fnv1a(b""), 0xcbf2_9ce4_8422_2325);
-        assert_ne!(fnv1a(b"a"), fnv1a(b"b"));
+        assert_ne!(pixel_checksum(b"abcdefgh1"), pixel_checksum(b"abcdefgh2"));
+        assert_ne!(pixel_checksum(&[1, 0, 0, 0, 0, 0, 0, 0, 0]), pixel_checksum(&[0, 1, 0, 0, 0, 0, 0, 0, 0]));
+        assert_ne!(pixel_checksum(&[0; 16]), pixel_checksum(&[0; 17]));
         // SAFETY: type_name only returns the static string set by the derive.
         assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v1");
     }

@@ -14,7 +14,7 @@
 use std::fmt::Debug;
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -59,6 +59,18 @@ impl Default for Qos {
     fn default() -> Self {
         Self { max_publishers: 4, max_subscribers: 4, depth: 4, max_borrowed: 2 }
     }
+}
+
+/// Channel settings of the plan services (miner → decoders); every process of a run uses these.
+/// Plans are small, so the queue is deep: miners run well ahead of decoding.
+pub fn plans_qos(decoders: usize) -> Qos {
+    Qos { max_publishers: 1, max_subscribers: decoders.max(1), depth: 1024, max_borrowed: 2 }
+}
+
+/// Channel settings of the batch services (decoder → trainer): `prefetch` decoded batches may
+/// wait ahead of the trainer per decoder; that bounds the shared memory a run uses.
+pub fn batches_qos(prefetch: usize) -> Qos {
+    Qos { max_publishers: 1, max_subscribers: 1, depth: prefetch.max(1), max_borrowed: 2 }
 }
 
 /// Creates this process's iceoryx2 node (one per process; the name shows in diagnostics).
@@ -129,25 +141,44 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
         self.publisher.update_connections().map_err(|e| err("connect publisher", &self.name)(&e))
     }
 
+    /// Waits until every consumer has gone (or `stop`): call after the last message.
+    pub fn linger(&self, stop: &std::sync::atomic::AtomicBool) {
+        linger(|| self.service.dynamic_config().number_of_subscribers(), stop)
+    }
+
     /// Sends one message, blocking while a consumer's queue is full; returns consumers reached.
     ///
     /// A consumer only receives once it has connected to this producer (it does so while
     /// waiting in [`Receiver::recv_timeout`]); a message that reached nobody is sent again.
+    /// Returns 0 when no consumer is left (downstream has finished).
     pub fn send(&self, msg: T) -> Result<usize, IpcError> {
-        retry_until_delivered(&self.name, || {
-            let n = self.publisher.send_copy(msg).map_err(|e| err("send", &self.name)(&e))?;
-            self.notifier.notify().map_err(|e| err("notify", &self.name)(&e))?;
-            Ok(n)
-        })
+        retry_until_delivered(
+            &self.name,
+            || self.service.dynamic_config().number_of_subscribers(),
+            || {
+                let n = self.publisher.send_copy(msg).map_err(|e| err("send", &self.name)(&e))?;
+                self.notifier.notify().map_err(|e| err("notify", &self.name)(&e))?;
+                Ok(n)
+            },
+        )
     }
 }
 
 /// How long a message that reached no consumer is retried before that is an error.
 const CONNECT_TIMEOUT: Duration = Duration::from_secs(30);
 
-fn retry_until_delivered(name: &str, mut send: impl FnMut() -> Result<usize, IpcError>) -> Result<usize, IpcError> {
+/// Sends until some consumer took the message. Returns 0 without sending when no consumer is
+/// registered any more (the downstream processes have finished).
+fn retry_until_delivered(
+    name: &str,
+    subscribers: impl Fn() -> usize,
+    mut send: impl FnMut() -> Result<usize, IpcError>,
+) -> Result<usize, IpcError> {
     let t = Instant::now();
     loop {
+        if subscribers() == 0 {
+            return Ok(0);
+        }
         let n = send()?;
         if n > 0 {
             return Ok(n);
@@ -234,7 +265,24 @@ fn wait_loop<R>(
         if left.is_zero() {
             return Ok(None);
         }
-        listener.timed_wait(|_| {}, left.min(Duration::from_millis(50))).map_err(|e| err("wait", name)(&e))?;
+        match listener.timed_wait(|_| {}, left.min(Duration::from_millis(50))) {
+            Ok(_) => {}
+            // SIGINT/SIGTERM interrupted the wait: raise the stop flag and let the caller wind down.
+            Err(ListenerWaitError::InterruptSignal) => {
+                STOP.store(true, std::sync::atomic::Ordering::SeqCst);
+                return Ok(None);
+            }
+            Err(e) => return Err(err("wait", name)(&e)),
+        }
+    }
+}
+
+/// Blocks until no consumer is connected any more or `stop` is raised. A producer calls this
+/// after its last message: samples live in the producer's shared memory, so a producer that
+/// exits early takes its undelivered messages with it.
+fn linger(count: impl Fn() -> usize, stop: &std::sync::atomic::AtomicBool) {
+    while count() > 0 && !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(5));
     }
 }
 
@@ -288,11 +336,20 @@ impl<H: Debug + ZeroCopySend + Default + 'static> SliceSender<H> {
         self.publisher.update_connections().map_err(|e| err("connect publisher", &self.name)(&e))
     }
 
+    /// Waits until every consumer has gone (or `stop`): call after the last message.
+    pub fn linger(&self, stop: &std::sync::atomic::AtomicBool) {
+        linger(|| self.service.dynamic_config().number_of_subscribers(), stop)
+    }
+
     /// Loans `len` bytes of shared memory, lets `fill` write the header and every payload byte
     /// in place (the only write of those bytes), then sends. Blocks while consumers are full.
     /// Until a consumer has connected, `fill` may run again for a fresh loan.
     pub fn send_with(&self, len: usize, mut fill: impl FnMut(&mut H, &mut [u8])) -> Result<usize, IpcError> {
-        retry_until_delivered(&self.name, || self.send_once(len, &mut fill))
+        retry_until_delivered(
+            &self.name,
+            || self.service.dynamic_config().number_of_subscribers(),
+            || self.send_once(len, &mut fill),
+        )
     }
 
     fn send_once(&self, len: usize, fill: &mut impl FnMut(&mut H, &mut [u8])) -> Result<usize, IpcError> {
@@ -359,11 +416,28 @@ impl<H: Debug + ZeroCopySend + Default + 'static> SliceReceiver<H> {
     }
 }
 
-/// Silences iceoryx2's own console logging below warnings (it reports a missing config file on
-/// every start otherwise).
+/// Silences iceoryx2's own console logging below errors (it warns about a missing config file
+/// on every start otherwise).
 pub fn quiet_logs() {
-    set_log_level(LogLevel::Warn);
+    set_log_level(LogLevel::Error);
 }
 
 #[cfg(test)]
 mod tests;
+
+static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// Installs SIGINT/SIGTERM handlers that raise a flag, and returns it: service loops poll it
+/// between messages and exit cleanly, dropping their ports (which removes their shared memory).
+pub fn stop_flag() -> &'static std::sync::atomic::AtomicBool {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+    &STOP
+}

@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use quarry_proto::{
-    fnv1a, service_name, BatchHeader, TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE,
+    pixel_checksum, service_name, BatchHeader, TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE,
 };
 
 use super::*;
@@ -19,7 +19,7 @@ fn plan(i: u64) -> TuplePlan {
         n_positives: 12,
         n_negatives: 12,
         has_other: 0,
-        reserved: 0,
+        flags: 0,
         epoch: 0,
         index: i,
         cache_version: 7,
@@ -79,7 +79,7 @@ fn slices_are_written_in_place_and_arrive_intact() {
                 }
                 h.step = step;
                 h.n_images = 50;
-                h.pixel_checksum = fnv1a(px);
+                h.pixel_checksum = pixel_checksum(px);
             })
             .unwrap();
         }
@@ -89,7 +89,7 @@ fn slices_are_written_in_place_and_arrive_intact() {
             .recv_with(Duration::from_secs(10), |h, px| {
                 assert_eq!(h.layout_version, LAYOUT_VERSION);
                 assert_eq!((h.step, h.n_images, px.len()), (step, 50, len));
-                fnv1a(px) == h.pixel_checksum
+                pixel_checksum(px) == h.pixel_checksum
             })
             .unwrap()
             .expect("a batch within the timeout");

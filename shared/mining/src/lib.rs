@@ -165,7 +165,7 @@ impl Tuple {
             n_positives: self.positives.len() as u8,
             n_negatives: self.negatives.len() as u8,
             has_other: self.other.is_some() as u8,
-            reserved: 0,
+            flags: 0,
             epoch: self.epoch,
             index: self.index,
             cache_version: self.cache_version,

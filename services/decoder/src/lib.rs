@@ -1,0 +1,203 @@
+//! The decoder process: reads every miner's plans in the miners' round-robin order, groups the
+//! tuples into training steps, and for its own steps (step mod J = j) decodes the images from the
+//! memory-mapped store straight into a loaned shared-memory batch.
+//!
+//! # Layout
+//! - [`DecoderConfig`], [`run`].
+//! - Every decoder sees every plan (so all agree on which tuples form step s, skips included);
+//!   only the owner of a step decodes it, and publishes it on `batches/<j>`.
+//! - A corrupt record is counted, logged, zero-filled and flagged [`role::MISSING`] in the
+//!   header, never a crash.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use quarry_ipc::{batches_qos, plans_qos, Receiver, SliceSender};
+use quarry_proto::{
+    batch_service, check_version, pixel_checksum, plan_service, role, BatchHeader, TuplePlan, MAX_BATCH_IMAGES,
+    PLAN_LAST_IN_BATCH, PLAN_SKIP,
+};
+use quarry_store::{codec, RgbImage, Store};
+
+/// Settings of one decoder.
+#[derive(Clone, Debug)]
+pub struct DecoderConfig {
+    /// Store directory.
+    pub store: PathBuf,
+    /// Run id.
+    pub run_id: String,
+    /// This decoder's index j.
+    pub worker: usize,
+    /// Number of decoders J.
+    pub workers: usize,
+    /// Number of miners K.
+    pub miners: usize,
+    /// Tuples per training step.
+    pub tuples_per_step: usize,
+    /// Steps of the run.
+    pub steps: u64,
+    /// Batches queued ahead of the trainer per decoder.
+    pub prefetch: usize,
+    /// Output image size (default: the store's first image).
+    pub size: Option<(u32, u32)>,
+}
+
+/// Why a decoder stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum DecoderError {
+    /// The store did not open.
+    #[error(transparent)]
+    Store(#[from] quarry_store::StoreOpenError),
+    /// The channel failed.
+    #[error(transparent)]
+    Ipc(#[from] quarry_ipc::IpcError),
+    /// A peer speaks another layout.
+    #[error(transparent)]
+    Version(#[from] quarry_proto::VersionMismatch),
+    /// Settings or plans are inconsistent.
+    #[error("decoder: {0}")]
+    Bad(String),
+}
+
+/// What a decoder did.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct DecoderReport {
+    /// Batches decoded and published.
+    pub batches: u64,
+    /// Images decoded.
+    pub images: u64,
+    /// Corrupt records zero-filled.
+    pub corrupt: u64,
+}
+
+fn tuple_images(p: &TuplePlan) -> impl Iterator<Item = (u64, u8, f32)> + '_ {
+    let pos = (0..p.n_positives as usize).map(|k| (p.positives[k], role::POSITIVE, p.pos_dist_m[k]));
+    let neg = (0..p.n_negatives as usize).map(|k| (p.negatives[k], role::NEGATIVE, 0.0));
+    let other = (p.has_other != 0).then_some((p.other_negative, role::OTHER, 0.0));
+    std::iter::once((p.anchor, role::ANCHOR, 0.0)).chain(pos).chain(neg).chain(other)
+}
+
+/// Decodes until `steps` are published, `stop` is raised, or a peer fails.
+pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, DecoderError> {
+    if cfg.workers == 0 || cfg.worker >= cfg.workers || cfg.miners == 0 || cfg.tuples_per_step == 0 {
+        return Err(DecoderError::Bad(format!(
+            "worker {} of {}, {} miners, {} tuples per step",
+            cfg.worker, cfg.workers, cfg.miners, cfg.tuples_per_step
+        )));
+    }
+    // SAFETY: quarry never modifies a committed store in place.
+    let store = unsafe { Store::open(&cfg.store) }?;
+    let (w, h) = match cfg.size {
+        Some(s) => s,
+        None => {
+            let e = store.entry(0).map_err(|e| DecoderError::Bad(e.to_string()))?;
+            (e.width as u32, e.height as u32)
+        }
+    };
+    let image_len = w as usize * h as usize * 3;
+    let node = quarry_ipc::node(&format!("decoder-{}", cfg.worker))?;
+    let plans: Vec<Receiver<TuplePlan>> = (0..cfg.miners)
+        .map(|k| Receiver::open(&node, &plan_service(&cfg.run_id, k), plans_qos(cfg.workers)))
+        .collect::<Result<_, _>>()?;
+    let tx: SliceSender<BatchHeader> = SliceSender::open(
+        &node,
+        &batch_service(&cfg.run_id, cfg.worker),
+        batches_qos(cfg.prefetch),
+        MAX_BATCH_IMAGES * image_len,
+    )?;
+    tx.wait_for_subscribers(1, Duration::from_secs(60))?;
+    let mut report = DecoderReport::default();
+    let mut pending: VecDeque<TuplePlan> = VecDeque::new();
+    let (mut batch, mut step) = (0u64, 0u64);
+    let mut scratch = RgbImage::new(1, 1);
+    let mut waited = Instant::now();
+    while step < cfg.steps {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let k = (batch % cfg.miners as u64) as usize;
+        let Some(plan) = plans[k].recv_timeout(Duration::from_millis(200))? else {
+            if plans[k].publishers() == 0 && waited.elapsed() > Duration::from_secs(30) {
+                return Err(DecoderError::Bad(format!(
+                    "miner {k} published nothing for 30 s and is not connected: is it running?"
+                )));
+            }
+            continue;
+        };
+        waited = Instant::now();
+        check_version(&format!("miner {k}"), plan.layout_version)?;
+        if plan.flags & PLAN_LAST_IN_BATCH != 0 {
+            batch += 1;
+        }
+        if plan.flags & PLAN_SKIP == 0 {
+            pending.push_back(plan);
+        }
+        while pending.len() >= cfg.tuples_per_step && step < cfg.steps {
+            let tuples: Vec<TuplePlan> = pending.drain(..cfg.tuples_per_step).collect();
+            if step % cfg.workers as u64 == cfg.worker as u64 {
+                let images: Vec<(u64, u8, f32)> = tuples.iter().flat_map(tuple_images).collect();
+                if images.len() > MAX_BATCH_IMAGES {
+                    return Err(DecoderError::Bad(format!(
+                        "step {step} needs {} images, a batch holds {MAX_BATCH_IMAGES}",
+                        images.len()
+                    )));
+                }
+                let mut corrupt = 0u64;
+                tx.send_with(images.len() * image_len, |hdr, px| {
+                    corrupt = 0;
+                    for (slot, &(id, r, dist)) in images.iter().enumerate() {
+                        let out = &mut px[slot * image_len..(slot + 1) * image_len];
+                        let mut r = r;
+                        if !decode_into(&store, id, w, h, &mut scratch, out) {
+                            corrupt += 1;
+                            r |= role::MISSING;
+                        }
+                        hdr.ids[slot] = id;
+                        hdr.roles[slot] = r;
+                        hdr.dist_m[slot] = dist;
+                    }
+                    hdr.n_images = images.len() as u32;
+                    hdr.n_tuples = tuples.len() as u32;
+                    hdr.images_per_tuple = (images.len() / tuples.len()) as u32;
+                    hdr.width = w;
+                    hdr.height = h;
+                    hdr.step = step;
+                    hdr.epoch = tuples[0].epoch;
+                    hdr.cache_version = tuples.iter().map(|t| t.cache_version).max().unwrap_or(0);
+                    hdr.pixel_checksum = pixel_checksum(px);
+                })?;
+                report.batches += 1;
+                report.images += images.len() as u64;
+                report.corrupt += corrupt;
+            }
+            step += 1;
+        }
+    }
+    tx.linger(stop);
+    Ok(report)
+}
+
+/// Decodes image `id` at `w`×`h` into `out` (resizing when the record has another size);
+/// returns false, leaving zeros, when the record is corrupt.
+fn decode_into(store: &Store, id: u64, w: u32, h: u32, scratch: &mut RgbImage, out: &mut [u8]) -> bool {
+    let Ok(e) = store.entry(id) else {
+        tracing::warn!(id, "plan names an image the store does not have");
+        out.fill(0);
+        return false;
+    };
+    if (scratch.width, scratch.height) != (e.width as u32, e.height as u32) {
+        *scratch = RgbImage::new(e.width as u32, e.height as u32);
+    }
+    match store.decode_into(id, scratch) {
+        Ok(()) if (scratch.width, scratch.height) == (w, h) => out.copy_from_slice(&scratch.pixels),
+        Ok(()) => out.copy_from_slice(&codec::resize(scratch, w, h).pixels),
+        Err(err) => {
+            tracing::warn!(id, %err, "corrupt record zero-filled");
+            out.fill(0);
+            return false;
+        }
+    }
+    true
+}

@@ -1,0 +1,177 @@
+//! The miner process: mines its deterministic shard of every epoch's anchors with
+//! `quarry-mining` and publishes one tuple plan per anchor on its own plan service.
+//!
+//! # Layout
+//! - [`MinerConfig`]: store, run id, worker k of K, seed, mining options, optional feature file.
+//! - [`run`]: the loop. Mining batches (of [`quarry_mining::BATCH`] anchors, numbered globally
+//!   across epochs) go round-robin to the K miners: miner k owns batches g with g mod K = k and
+//!   publishes them in order on `plans/<k>`, each batch's last plan flagged. Consumers read the
+//!   miners' services in the same round-robin order, so the tuple stream is the same for any K,
+//!   bounded by the channel depth (back-pressure), with no reorder buffer.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use quarry_features::FeatureCache;
+use quarry_geo::{epoch_anchors, reference_track, EpochMode, GeoError, GeoIndex};
+use quarry_ipc::{plans_qos, Sender};
+use quarry_mining::{CacheView, Miner, MiningConfig, MiningError, BATCH};
+use quarry_proto::{
+    plan_service, TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE, PLAN_LAST_IN_BATCH, PLAN_SKIP,
+};
+use quarry_store::{Split, Store};
+
+/// Settings of one miner.
+#[derive(Clone, Debug)]
+pub struct MinerConfig {
+    /// Store directory.
+    pub store: PathBuf,
+    /// Run id (namespaces the services).
+    pub run_id: String,
+    /// This miner's index k.
+    pub worker: usize,
+    /// Number of miners K.
+    pub workers: usize,
+    /// Number of decoders that consume the plans.
+    pub decoders: usize,
+    /// Seed of the epochs and tuples.
+    pub seed: u64,
+    /// Stop after this many epochs (None: until stopped).
+    pub epochs: Option<u64>,
+    /// Mining options.
+    pub mining: MiningConfig,
+    /// Feature cache file for hard positives/negatives (None: random positives and negatives).
+    pub features: Option<PathBuf>,
+}
+
+/// Why the miner stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum MinerError {
+    /// The store did not open.
+    #[error(transparent)]
+    Store(#[from] quarry_store::StoreOpenError),
+    /// Geometry or mining settings are unusable.
+    #[error(transparent)]
+    Mining(#[from] MiningError),
+    /// Geometry setup failed.
+    #[error(transparent)]
+    Geo(#[from] GeoError),
+    /// The feature file is unusable.
+    #[error(transparent)]
+    Features(#[from] quarry_features::FeatureError),
+    /// The channel failed.
+    #[error(transparent)]
+    Ipc(#[from] quarry_ipc::IpcError),
+    /// Settings are inconsistent.
+    #[error("bad miner settings: {0}")]
+    Config(String),
+}
+
+/// What a miner did.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct MinerReport {
+    /// Tuples published.
+    pub tuples: u64,
+    /// Anchors published as skips.
+    pub skipped: u64,
+    /// Mining batches published.
+    pub batches: u64,
+}
+
+fn plan_of(t: Option<&quarry_mining::Tuple>, geo: &GeoIndex, epoch: u64, index: u64) -> Result<TuplePlan, MiningError> {
+    match t {
+        Some(t) => t.to_plan(geo),
+        None => Ok(TuplePlan {
+            layout_version: LAYOUT_VERSION,
+            n_positives: 0,
+            n_negatives: 0,
+            has_other: 0,
+            flags: PLAN_SKIP,
+            epoch,
+            index,
+            cache_version: 0,
+            anchor: NO_IMAGE,
+            positives: [NO_IMAGE; MAX_POSITIVES],
+            negatives: [NO_IMAGE; MAX_NEGATIVES],
+            other_negative: NO_IMAGE,
+            pos_dist_m: [0.0; MAX_POSITIVES],
+        }),
+    }
+}
+
+/// Mines and publishes until `epochs` are done, `stop` is raised, or the consumers are gone.
+pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerError> {
+    if cfg.workers == 0 || cfg.worker >= cfg.workers {
+        return Err(MinerError::Config(format!("worker {} of {}", cfg.worker, cfg.workers)));
+    }
+    // SAFETY: quarry never modifies a committed store in place.
+    let store = unsafe { Store::open(&cfg.store) }?;
+    let geo = GeoIndex::from_store(&store, Split::Train)?;
+    let track = reference_track(&store);
+    let miner = Miner::new(&geo, cfg.mining)?;
+    let cache = match &cfg.features {
+        // SAFETY: feature files are replaced by rename, never rewritten in place.
+        Some(p) => unsafe { FeatureCache::open(p) }?,
+        None => FeatureCache::new(geo.len(), 1)?,
+    };
+    if cache.len() != geo.len() {
+        return Err(MinerError::Config(format!(
+            "feature file has {} rows, the train split {}",
+            cache.len(),
+            geo.len()
+        )));
+    }
+    let view = CacheView::whole(&cache, 0);
+    let node = quarry_ipc::node(&format!("miner-{}", cfg.worker))?;
+    let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&cfg.run_id, cfg.worker), plans_qos(cfg.decoders))?;
+    tx.wait_for_subscribers(cfg.decoders, Duration::from_secs(60))?;
+    let mut report = MinerReport::default();
+    let mut global_batch = 0u64;
+    let mut epoch = 0u64;
+    while cfg.epochs.is_none_or(|e| epoch < e) {
+        let anchors = epoch_anchors(&geo, &track, EpochMode::ReferenceMetre, cfg.seed, epoch);
+        if anchors.is_empty() {
+            return Err(MinerError::Config(
+                "the epoch has no anchors (no reference traversal in the train split?)".into(),
+            ));
+        }
+        for start in (0..anchors.len()).step_by(BATCH) {
+            let mine = global_batch % cfg.workers as u64 == cfg.worker as u64;
+            global_batch += 1;
+            if !mine {
+                continue;
+            }
+            if stop.load(Ordering::Relaxed) {
+                return Ok(report);
+            }
+            let end = (start + BATCH).min(anchors.len());
+            let results = miner.mine_range(&view, cfg.seed, epoch, &anchors, start..end);
+            for (k, r) in results.into_iter().enumerate() {
+                let index = (start + k) as u64;
+                let tuple = match r {
+                    Ok(t) => t,
+                    Err(MiningError::Geo(GeoError::NoNegative { .. })) => None,
+                    Err(e) => return Err(e.into()),
+                };
+                let mut plan = plan_of(tuple.as_ref(), &geo, epoch, index)?;
+                if start + k + 1 == end {
+                    plan.flags |= PLAN_LAST_IN_BATCH;
+                }
+                if tx.send(plan)? == 0 {
+                    // Every consumer is gone: the run is over downstream.
+                    return Ok(report);
+                }
+                if tuple.is_some() {
+                    report.tuples += 1;
+                } else {
+                    report.skipped += 1;
+                }
+            }
+            report.batches += 1;
+        }
+        epoch += 1;
+    }
+    tx.linger(stop);
+    Ok(report)
+}

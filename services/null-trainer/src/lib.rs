@@ -1,0 +1,163 @@
+//! The null trainer: consumes decoded batches in step order exactly as the real trainer will,
+//! checks what arrived (step, ids, roles, pixel checksum), optionally sleeps a simulated step
+//! time, and measures input stall, so the whole pipeline runs and is tested without libtorch.
+//!
+//! # Layout
+//! - [`TrainerConfig`], [`run`]: step s is read from decoder s mod J's batch service.
+//! - [`TrainerReport`]: steps, images, stall, and a digest of every step's ids (equal digests =
+//!   the same tuple stream, whatever the number of miners and decoders).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use quarry_ipc::{batches_qos, SliceReceiver};
+use quarry_proto::{batch_service, check_version, pixel_checksum, role, BatchHeader, NO_IMAGE};
+use quarry_store::Store;
+
+/// Settings of the null trainer.
+#[derive(Clone, Debug)]
+pub struct TrainerConfig {
+    /// Store directory (to check ids).
+    pub store: PathBuf,
+    /// Run id.
+    pub run_id: String,
+    /// Number of decoders J.
+    pub decoders: usize,
+    /// Steps to run.
+    pub steps: u64,
+    /// Batches queued ahead per decoder.
+    pub prefetch: usize,
+    /// Simulated compute time per step.
+    pub step_time: Duration,
+    /// Give up when no batch arrives for this long.
+    pub timeout: Duration,
+}
+
+/// Why the trainer stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainerError {
+    /// The store did not open.
+    #[error(transparent)]
+    Store(#[from] quarry_store::StoreOpenError),
+    /// The channel failed.
+    #[error(transparent)]
+    Ipc(#[from] quarry_ipc::IpcError),
+    /// A peer speaks another layout.
+    #[error(transparent)]
+    Version(#[from] quarry_proto::VersionMismatch),
+    /// A batch is not what it should be.
+    #[error("step {step}: {detail}")]
+    BadBatch {
+        /// Step.
+        step: u64,
+        /// What is wrong.
+        detail: String,
+    },
+    /// No batch arrived in time.
+    #[error("no batch for step {step} from decoder {decoder} within {timeout:?}: is the decoder running?")]
+    Starved {
+        /// Step.
+        step: u64,
+        /// Decoder expected to deliver it.
+        decoder: usize,
+        /// Timeout.
+        timeout: Duration,
+    },
+}
+
+/// What the trainer saw.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct TrainerReport {
+    /// Steps consumed.
+    pub steps: u64,
+    /// Images consumed.
+    pub images: u64,
+    /// Images flagged missing (corrupt records).
+    pub missing: u64,
+    /// Seconds spent waiting for input.
+    pub stall_s: f64,
+    /// Seconds in total.
+    pub total_s: f64,
+    /// Per step: a digest of its image ids and roles.
+    pub digests: Vec<u64>,
+}
+
+impl TrainerReport {
+    /// Fraction of the run spent waiting for input.
+    pub fn stall_fraction(&self) -> f64 {
+        if self.total_s > 0.0 {
+            self.stall_s / self.total_s
+        } else {
+            0.0
+        }
+    }
+}
+
+fn check(h: &BatchHeader, px: &[u8], step: u64, n_images: usize) -> Result<u64, String> {
+    if h.step != step {
+        return Err(format!("received step {} in its place", h.step));
+    }
+    let len = h.n_images as usize * h.width as usize * h.height as usize * 3;
+    if px.len() != len {
+        return Err(format!("payload of {} bytes for {} images of {}x{}", px.len(), h.n_images, h.width, h.height));
+    }
+    if pixel_checksum(px) != h.pixel_checksum {
+        return Err("pixel checksum mismatch: the batch was changed in flight".into());
+    }
+    let n = h.n_images as usize;
+    if h.ids[..n].iter().any(|&id| id == NO_IMAGE || id as usize >= n_images)
+        || h.ids[n..].iter().any(|&id| id != NO_IMAGE)
+    {
+        return Err("image ids out of range".into());
+    }
+    let per = h.images_per_tuple as usize;
+    if per == 0 || n % per != 0 || (0..n / per).any(|t| h.roles[t * per] & !role::MISSING != role::ANCHOR) {
+        return Err("every tuple must start with its anchor".into());
+    }
+    // A digest of ids and roles: the tuple stream's fingerprint.
+    let mut bytes = Vec::with_capacity(n * 9);
+    for k in 0..n {
+        bytes.extend_from_slice(&h.ids[k].to_le_bytes());
+        bytes.push(h.roles[k]);
+    }
+    Ok(pixel_checksum(&bytes))
+}
+
+/// Consumes `steps` batches in order; fails on the first bad batch or a starved step.
+pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, TrainerError> {
+    // SAFETY: quarry never modifies a committed store in place.
+    let store = unsafe { Store::open(&cfg.store) }?;
+    let node = quarry_ipc::node("null-trainer")?;
+    let rxs: Vec<SliceReceiver<BatchHeader>> = (0..cfg.decoders.max(1))
+        .map(|j| SliceReceiver::open(&node, &batch_service(&cfg.run_id, j), batches_qos(cfg.prefetch)))
+        .collect::<Result<_, _>>()?;
+    let mut report = TrainerReport::default();
+    let t0 = Instant::now();
+    for step in 0..cfg.steps {
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let j = (step % rxs.len() as u64) as usize;
+        let wait = Instant::now();
+        let got = rxs[j].recv_with(cfg.timeout, |h, px| {
+            check_version(&format!("decoder {j}"), h.layout_version)?;
+            let digest = check(h, px, step, store.len()).map_err(|detail| TrainerError::BadBatch { step, detail })?;
+            let missing = h.roles[..h.n_images as usize].iter().filter(|&&r| r & role::MISSING != 0).count();
+            Ok::<_, TrainerError>((digest, h.n_images as u64, missing as u64))
+        })?;
+        // Only the first step's wait includes start-up; it counts as stall like any other wait.
+        report.stall_s += wait.elapsed().as_secs_f64();
+        let (digest, images, missing) =
+            got.ok_or(TrainerError::Starved { step, decoder: j, timeout: cfg.timeout })??;
+        report.digests.push(digest);
+        report.images += images;
+        report.missing += missing;
+        report.steps += 1;
+        if !cfg.step_time.is_zero() {
+            std::thread::sleep(cfg.step_time);
+        }
+    }
+    report.total_s = t0.elapsed().as_secs_f64();
+    Ok(report)
+}

@@ -1,0 +1,164 @@
+//! The process backbone across real OS processes: miners and decoders run as child processes
+//! (this test binary re-executed in a service role, calling the services' `run`), the null
+//! trainer consumes in the test process. Checks that every step arrives once, in order, intact,
+//! that the tuple stream is the same for any number of miners and decoders, and that a corrupt
+//! record is zero-filled and flagged instead of crashing a decoder.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use quarry_store::{BuildOptions, Codec, EncodeOptions};
+use quarry_world::{World, WorldConfig};
+
+const ROLE: &str = "QUARRY_PIPELINE_ROLE";
+
+/// When this process was started as a service, runs it and exits.
+fn serve_if_child() {
+    let Ok(role) = std::env::var(ROLE) else { return };
+    let var = |k: &str| std::env::var(k).unwrap_or_else(|_| panic!("{k} not set"));
+    let num = |k: &str| var(k).parse::<usize>().unwrap();
+    quarry_ipc::quiet_logs();
+    let stop = quarry_ipc::stop_flag();
+    let code = match role.as_str() {
+        "miner" => {
+            let mut mining = quarry_mining::MiningConfig::triplet();
+            mining.negatives = 4;
+            mining.hard_negatives = 2;
+            let cfg = quarry_miner::MinerConfig {
+                store: PathBuf::from(var("STORE")),
+                run_id: var("RUN"),
+                worker: num("WORKER"),
+                workers: num("WORKERS"),
+                decoders: num("DECODERS"),
+                seed: 5,
+                epochs: None,
+                mining,
+                features: None,
+            };
+            quarry_miner::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())
+        }
+        "decoder" => {
+            let cfg = quarry_decoder::DecoderConfig {
+                store: PathBuf::from(var("STORE")),
+                run_id: var("RUN"),
+                worker: num("WORKER"),
+                workers: num("WORKERS"),
+                miners: num("MINERS"),
+                tuples_per_step: 2,
+                steps: num("STEPS") as u64,
+                prefetch: 2,
+                size: None,
+            };
+            quarry_decoder::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())
+        }
+        other => Err(format!("unknown role {other}")),
+    };
+    if let Err(e) = &code {
+        eprintln!("{role} failed: {e}");
+    }
+    std::process::exit(code.is_err() as i32);
+}
+
+fn spawn(test: &str, role: &str, env: &[(&str, String)]) -> Child {
+    let mut c = Command::new(std::env::current_exe().unwrap());
+    c.args(["--exact", test, "--nocapture", "--test-threads=1"]).env(ROLE, role);
+    for (k, v) in env {
+        c.env(k, v);
+    }
+    c.spawn().unwrap()
+}
+
+fn build_store(dir: &Path, codec: Codec) {
+    let world = World::generate(WorldConfig::new(3, 700));
+    let opts = BuildOptions {
+        encode: EncodeOptions { codec, ..Default::default() },
+        metadata_only: false,
+        source: "pipeline test".into(),
+    };
+    world.write_store(dir, opts, false, &|_, _| {}).unwrap();
+}
+
+/// Runs K miners and J decoders as processes and the null trainer here; returns its report.
+fn run_pipeline(
+    test: &str,
+    store: &Path,
+    miners: usize,
+    decoders: usize,
+    steps: u64,
+) -> quarry_null_trainer::TrainerReport {
+    let run = format!("t{}-{test}-{miners}-{decoders}", std::process::id());
+    let common = |w: usize, n: usize| {
+        vec![
+            ("STORE", store.display().to_string()),
+            ("RUN", run.clone()),
+            ("WORKER", w.to_string()),
+            ("WORKERS", n.to_string()),
+            ("MINERS", miners.to_string()),
+            ("DECODERS", decoders.to_string()),
+            ("STEPS", steps.to_string()),
+        ]
+    };
+    let mut children: Vec<Child> = (0..miners).map(|k| spawn(test, "miner", &common(k, miners))).collect();
+    children.extend((0..decoders).map(|j| spawn(test, "decoder", &common(j, decoders))));
+    quarry_ipc::quiet_logs();
+    let cfg = quarry_null_trainer::TrainerConfig {
+        store: store.to_path_buf(),
+        run_id: run,
+        decoders,
+        steps,
+        prefetch: 2,
+        step_time: Duration::ZERO,
+        timeout: Duration::from_secs(60),
+    };
+    let report = quarry_null_trainer::run(&cfg, &AtomicBool::new(false)).expect("the trainer gets every step");
+    // Once the trainer has gone, decoders and then miners see no consumer and exit by themselves.
+    for mut c in children {
+        let status = c.wait().unwrap();
+        assert!(status.success(), "a service process failed: {status}");
+    }
+    report
+}
+
+#[test]
+fn every_step_arrives_once_and_the_stream_does_not_depend_on_worker_counts() {
+    serve_if_child();
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("s");
+    build_store(&store, Codec::Jpeg);
+    let name = "every_step_arrives_once_and_the_stream_does_not_depend_on_worker_counts";
+    let one = run_pipeline(name, &store, 1, 1, 60);
+    assert_eq!(one.steps, 60);
+    assert_eq!(one.missing, 0);
+    assert_eq!(one.images, 60 * 2 * (1 + 12 + 4));
+    let many = run_pipeline(name, &store, 2, 2, 60);
+    assert_eq!(one.digests, many.digests, "the tuple stream must not depend on the number of miners and decoders");
+    assert_eq!(one.digests.iter().collect::<std::collections::HashSet<_>>().len(), 60, "no step delivered twice");
+}
+
+#[test]
+fn a_corrupt_record_is_zero_filled_and_flagged_not_a_crash() {
+    serve_if_child();
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("s");
+    build_store(&store, Codec::Png);
+    // Damage every 40th record's payload.
+    // SAFETY: the store is private to this test and closed again before it is modified.
+    let offsets: Vec<u64> = unsafe { quarry_store::Store::open(&store) }
+        .unwrap()
+        .entries()
+        .iter()
+        .step_by(40)
+        .map(|e| e.offset + 40)
+        .collect();
+    let path = store.join("images.bin");
+    let mut bytes = std::fs::read(&path).unwrap();
+    for o in offsets {
+        bytes[o as usize] ^= 0xA5;
+    }
+    std::fs::write(&path, bytes).unwrap();
+    let report = run_pipeline("a_corrupt_record_is_zero_filled_and_flagged_not_a_crash", &store, 1, 1, 40);
+    assert_eq!(report.steps, 40);
+    assert!(report.missing > 0, "some images of 40 steps must hit a damaged record");
+}
