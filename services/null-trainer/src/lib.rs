@@ -75,16 +75,18 @@ pub struct TrainerReport {
     pub images: u64,
     /// Images flagged missing (corrupt records).
     pub missing: u64,
-    /// Seconds spent waiting for input.
+    /// Seconds spent waiting for the first batch (start-up).
+    pub startup_s: f64,
+    /// Seconds spent waiting for input after the first batch.
     pub stall_s: f64,
-    /// Seconds in total.
+    /// Seconds from the first batch to the end.
     pub total_s: f64,
     /// Per step: a digest of its image ids and roles.
     pub digests: Vec<u64>,
 }
 
 impl TrainerReport {
-    /// Fraction of the run spent waiting for input.
+    /// Fraction of the run (after start-up) spent waiting for input.
     pub fn stall_fraction(&self) -> f64 {
         if self.total_s > 0.0 {
             self.stall_s / self.total_s
@@ -112,7 +114,7 @@ fn check(h: &BatchHeader, px: &[u8], step: u64, n_images: usize) -> Result<u64, 
         return Err("image ids out of range".into());
     }
     let per = h.images_per_tuple as usize;
-    if per == 0 || n % per != 0 || (0..n / per).any(|t| h.roles[t * per] & !role::MISSING != role::ANCHOR) {
+    if per == 0 || !n.is_multiple_of(per) || (0..n / per).any(|t| h.roles[t * per] & !role::MISSING != role::ANCHOR) {
         return Err("every tuple must start with its anchor".into());
     }
     // A digest of ids and roles: the tuple stream's fingerprint.
@@ -146,8 +148,12 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             let missing = h.roles[..h.n_images as usize].iter().filter(|&&r| r & role::MISSING != 0).count();
             Ok::<_, TrainerError>((digest, h.n_images as u64, missing as u64))
         })?;
-        // Only the first step's wait includes start-up; it counts as stall like any other wait.
-        report.stall_s += wait.elapsed().as_secs_f64();
+        // The first batch's wait is start-up (processes starting, indexes building), not stall.
+        if step == 0 {
+            report.startup_s = wait.elapsed().as_secs_f64();
+        } else {
+            report.stall_s += wait.elapsed().as_secs_f64();
+        }
         let (digest, images, missing) =
             got.ok_or(TrainerError::Starved { step, decoder: j, timeout: cfg.timeout })??;
         report.digests.push(digest);
@@ -158,6 +164,6 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             std::thread::sleep(cfg.step_time);
         }
     }
-    report.total_s = t0.elapsed().as_secs_f64();
+    report.total_s = t0.elapsed().as_secs_f64() - report.startup_s;
     Ok(report)
 }

@@ -64,12 +64,13 @@ fn main() -> ExitCode {
                 }
             }
             println!(
-                "null trainer: {} steps, {} images ({} missing), {:.1} steps/s, input stall {:.1}%",
+                "null trainer: {} steps, {} images ({} missing), {:.1} steps/s, input stall {:.1}% (after {:.2}s start-up)",
                 r.steps,
                 r.images,
                 r.missing,
                 r.steps as f64 / r.total_s.max(1e-9),
-                100.0 * r.stall_fraction()
+                100.0 * r.stall_fraction(),
+                r.startup_s
             );
             ExitCode::SUCCESS
         }
