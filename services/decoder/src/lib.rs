@@ -101,7 +101,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
     let plans: Vec<Receiver<TuplePlan>> = (0..cfg.miners)
         .map(|k| Receiver::open(&node, &plan_service(&cfg.run_id, k), plans_qos(cfg.workers)))
         .collect::<Result<_, _>>()?;
-    let tx: SliceSender<BatchHeader> = SliceSender::open(
+    let tx: SliceSender<BatchHeader> = SliceSender::open_slice(
         &node,
         &batch_service(&cfg.run_id, cfg.worker),
         batches_qos(cfg.prefetch),

@@ -132,7 +132,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     let store = unsafe { Store::open(&cfg.store) }?;
     let node = quarry_ipc::node("null-trainer")?;
     let rxs: Vec<SliceReceiver<BatchHeader>> = (0..cfg.decoders.max(1))
-        .map(|j| SliceReceiver::open(&node, &batch_service(&cfg.run_id, j), batches_qos(cfg.prefetch)))
+        .map(|j| SliceReceiver::open_slice(&node, &batch_service(&cfg.run_id, j), batches_qos(cfg.prefetch)))
         .collect::<Result<_, _>>()?;
     let mut report = TrainerReport::default();
     let t0 = Instant::now();

@@ -111,17 +111,73 @@ fn fixed_service<T: Debug + ZeroCopySend + Copy + 'static>(
         .map_err(|e| err("open publish-subscribe service", name)(&e))
 }
 
-/// Producer of fixed-size messages `T`.
-pub struct Sender<T: Debug + ZeroCopySend + Copy + 'static> {
+/// The same for a header plus byte-slice payload (iceoryx2 builds slice services separately).
+fn slice_service<H: Debug + ZeroCopySend + Default + 'static>(
+    node: &Node<Ipc>,
+    name: &str,
+    qos: &Qos,
+) -> Result<PubSubFactory<Ipc, [u8], H>, IpcError> {
+    node.service_builder(&service_name(name)?)
+        .publish_subscribe::<[u8]>()
+        .user_header::<H>()
+        .max_publishers(qos.max_publishers)
+        .max_subscribers(qos.max_subscribers)
+        .subscriber_max_buffer_size(qos.depth)
+        .subscriber_max_borrowed_samples(qos.max_borrowed)
+        .history_size(0)
+        .enable_safe_overflow(false)
+        .open_or_create()
+        .map_err(|e| err("open publish-subscribe service", name)(&e))
+}
+
+/// Producer side of a channel carrying payload `P` (a message type, or `[u8]`) with header `H`.
+pub struct Sender<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static = ()> {
     name: String,
-    service: PubSubFactory<Ipc, T, ()>,
-    publisher: Publisher<Ipc, T, ()>,
+    service: PubSubFactory<Ipc, P, H>,
+    publisher: Publisher<Ipc, P, H>,
     notifier: Notifier<Ipc>,
     _events: EventFactory<Ipc>,
 }
 
+/// Producer of a `#[repr(C)]` header plus a byte payload (decoded batches, feature updates).
+pub type SliceSender<H> = Sender<[u8], H>;
+
+impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> Sender<P, H> {
+    fn with_publisher(
+        node: &Node<Ipc>,
+        name: &str,
+        qos: &Qos,
+        service: PubSubFactory<Ipc, P, H>,
+        publisher: Publisher<Ipc, P, H>,
+    ) -> Result<Self, IpcError> {
+        let ev = events(node, name, qos)?;
+        let notifier = ev.notifier_builder().create().map_err(|e| err("create notifier", name)(&e))?;
+        Ok(Self { name: name.to_string(), service, publisher, notifier, _events: ev })
+    }
+
+    fn subscribers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+
+    /// Waits until `n` consumers are connected (a producer must not run ahead of them: messages
+    /// sent before a consumer connects are not delivered to it).
+    pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> Result<(), IpcError> {
+        wait_for(n, timeout, || self.subscribers(), &self.name)?;
+        self.publisher.update_connections().map_err(|e| err("connect publisher", &self.name)(&e))
+    }
+
+    /// Waits until every consumer has gone (or `stop`): call after the last message.
+    pub fn linger(&self, stop: &std::sync::atomic::AtomicBool) {
+        linger(|| self.subscribers(), stop)
+    }
+
+    fn notify(&self) -> Result<(), IpcError> {
+        self.notifier.notify().map(|_| ()).map_err(|e| err("notify", &self.name)(&e))
+    }
+}
+
 impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
-    /// Opens (or creates) the channel `name` as a producer.
+    /// Opens (or creates) the channel `name` of fixed-size messages as a producer.
     pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
         let service = fixed_service::<T>(node, name, &qos)?;
         let publisher = service
@@ -129,21 +185,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
             .create()
             .map_err(|e| err("create publisher", name)(&e))?;
-        let ev = events(node, name, &qos)?;
-        let notifier = ev.notifier_builder().create().map_err(|e| err("create notifier", name)(&e))?;
-        Ok(Self { name: name.to_string(), service, publisher, notifier, _events: ev })
-    }
-
-    /// Waits until `n` consumers are connected (a producer must not run ahead of them: messages
-    /// sent before a consumer connects are not delivered to it).
-    pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> Result<(), IpcError> {
-        wait_for(n, timeout, || self.service.dynamic_config().number_of_subscribers(), &self.name)?;
-        self.publisher.update_connections().map_err(|e| err("connect publisher", &self.name)(&e))
-    }
-
-    /// Waits until every consumer has gone (or `stop`): call after the last message.
-    pub fn linger(&self, stop: &std::sync::atomic::AtomicBool) {
-        linger(|| self.service.dynamic_config().number_of_subscribers(), stop)
+        Self::with_publisher(node, name, &qos, service, publisher)
     }
 
     /// Sends one message, blocking while a consumer's queue is full; returns consumers reached.
@@ -154,13 +196,58 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
     pub fn send(&self, msg: T) -> Result<usize, IpcError> {
         retry_until_delivered(
             &self.name,
-            || self.service.dynamic_config().number_of_subscribers(),
+            || self.subscribers(),
             || {
                 let n = self.publisher.send_copy(msg).map_err(|e| err("send", &self.name)(&e))?;
-                self.notifier.notify().map_err(|e| err("notify", &self.name)(&e))?;
+                self.notify()?;
                 Ok(n)
             },
         )
+    }
+}
+
+impl<H: Debug + ZeroCopySend + Default + 'static> Sender<[u8], H> {
+    /// Opens (or creates) the channel `name` as a producer of payloads up to `max_len` bytes.
+    pub fn open_slice(node: &Node<Ipc>, name: &str, qos: Qos, max_len: usize) -> Result<Self, IpcError> {
+        let service = slice_service::<H>(node, name, &qos)?;
+        let publisher = service
+            .publisher_builder()
+            .initial_max_slice_len(max_len)
+            .allocation_strategy(AllocationStrategy::Static)
+            .max_loaned_samples(2)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .create()
+            .map_err(|e| err("create publisher", name)(&e))?;
+        Self::with_publisher(node, name, &qos, service, publisher)
+    }
+
+    /// Loans `len` bytes of shared memory, lets `fill` write the header and every payload byte
+    /// in place (the only write of those bytes), then sends. Blocks while consumers are full.
+    /// Until a consumer has connected, `fill` may run again for a fresh loan; returns 0 when no
+    /// consumer is left.
+    pub fn send_with(&self, len: usize, mut fill: impl FnMut(&mut H, &mut [u8])) -> Result<usize, IpcError> {
+        retry_until_delivered(&self.name, || self.subscribers(), || self.send_once(len, &mut fill))
+    }
+
+    fn send_once(&self, len: usize, fill: &mut impl FnMut(&mut H, &mut [u8])) -> Result<usize, IpcError> {
+        let mut sample = self.publisher.loan_slice_uninit(len).map_err(|e| err("loan", &self.name)(&e))?;
+        // Zero-initialise once so `fill` gets a plain `&mut [u8]`: a memset of the loaned chunk
+        // (no copy of pixel data) that keeps the API free of MaybeUninit.
+        let payload = sample.payload_mut();
+        // SAFETY: `payload` is `len` writable bytes of the loaned chunk; writing zeros
+        // initialises all of them, so viewing them as `&mut [u8]` afterwards is sound.
+        let bytes = unsafe {
+            std::ptr::write_bytes(payload.as_mut_ptr(), 0, payload.len());
+            std::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len())
+        };
+        let mut header = H::default();
+        fill(&mut header, bytes);
+        *sample.user_header_mut() = header;
+        // SAFETY: every byte was initialised above.
+        let sample = unsafe { sample.assume_init() };
+        let n = sample.send().map_err(|e| err("send", &self.name)(&e))?;
+        self.notify()?;
+        Ok(n)
     }
 }
 
@@ -211,25 +298,31 @@ fn wait_for(n: usize, timeout: Duration, count: impl Fn() -> usize, name: &str) 
     Ok(())
 }
 
-/// Consumer of fixed-size messages `T`.
-pub struct Receiver<T: Debug + ZeroCopySend + Copy + 'static> {
+/// Consumer side of a channel carrying payload `P` with header `H`.
+pub struct Receiver<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static = ()> {
     name: String,
-    service: PubSubFactory<Ipc, T, ()>,
-    subscriber: Subscriber<Ipc, T, ()>,
+    service: PubSubFactory<Ipc, P, H>,
+    subscriber: Subscriber<Ipc, P, H>,
     listener: Listener<Ipc>,
     _events: EventFactory<Ipc>,
 }
 
-impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
-    /// Opens (or creates) the channel `name` as a consumer.
-    pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
-        let service = fixed_service::<T>(node, name, &qos)?;
+/// Consumer of header + byte payload messages.
+pub type SliceReceiver<H> = Receiver<[u8], H>;
+
+impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> Receiver<P, H> {
+    fn with_service(
+        node: &Node<Ipc>,
+        name: &str,
+        qos: &Qos,
+        service: PubSubFactory<Ipc, P, H>,
+    ) -> Result<Self, IpcError> {
         let subscriber = service
             .subscriber_builder()
             .buffer_size(qos.depth)
             .create()
             .map_err(|e| err("create subscriber", name)(&e))?;
-        let ev = events(node, name, &qos)?;
+        let ev = events(node, name, qos)?;
         let listener = ev.listener_builder().create().map_err(|e| err("create listener", name)(&e))?;
         Ok(Self { name: name.to_string(), service, subscriber, listener, _events: ev })
     }
@@ -239,11 +332,47 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
         self.service.dynamic_config().number_of_publishers()
     }
 
-    /// The next message, waiting up to `timeout` on the channel's event (no busy polling).
-    pub fn recv_timeout(&self, timeout: Duration) -> Result<Option<T>, IpcError> {
+    /// Runs `attempt` (which tries to receive) until it yields, waiting up to `timeout` on the
+    /// channel's event in between (no busy polling); connects to new producers before each try.
+    fn wait_with<R>(
+        &self,
+        timeout: Duration,
+        mut attempt: impl FnMut(&Subscriber<Ipc, P, H>) -> Result<Option<R>, IpcError>,
+    ) -> Result<Option<R>, IpcError> {
         wait_loop(&self.name, &self.listener, timeout, || {
             self.subscriber.update_connections().map_err(|e| err("connect subscriber", &self.name)(&e))?;
-            Ok(self.subscriber.receive().map_err(|e| err("receive", &self.name)(&e))?.map(|s| *s))
+            attempt(&self.subscriber)
+        })
+    }
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
+    /// Opens (or creates) the channel `name` of fixed-size messages as a consumer.
+    pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
+        let service = fixed_service::<T>(node, name, &qos)?;
+        Self::with_service(node, name, &qos, service)
+    }
+
+    /// The next message, waiting up to `timeout`.
+    pub fn recv_timeout(&self, timeout: Duration) -> Result<Option<T>, IpcError> {
+        self.wait_with(timeout, |sub| Ok(sub.receive().map_err(|e| err("receive", &self.name)(&e))?.map(|s| *s)))
+    }
+}
+
+impl<H: Debug + ZeroCopySend + Default + 'static> Receiver<[u8], H> {
+    /// Opens (or creates) the channel `name` of header + bytes messages as a consumer.
+    pub fn open_slice(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
+        let service = slice_service::<H>(node, name, &qos)?;
+        Self::with_service(node, name, &qos, service)
+    }
+
+    /// Hands the next message to `use_it` in place (header and payload borrowed from shared
+    /// memory, released when it returns), waiting up to `timeout`. Returns whether one arrived.
+    pub fn recv_with<R>(&self, timeout: Duration, use_it: impl FnOnce(&H, &[u8]) -> R) -> Result<Option<R>, IpcError> {
+        let mut use_it = Some(use_it);
+        self.wait_with(timeout, |sub| match sub.receive().map_err(|e| err("receive", &self.name)(&e))? {
+            Some(s) => Ok(Some((use_it.take().expect("called once"))(s.user_header(), s.payload()))),
+            None => Ok(None),
         })
     }
 }
@@ -283,136 +412,6 @@ fn wait_loop<R>(
 fn linger(count: impl Fn() -> usize, stop: &std::sync::atomic::AtomicBool) {
     while count() > 0 && !stop.load(std::sync::atomic::Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(5));
-    }
-}
-
-/// Producer of a `#[repr(C)]` header plus a byte payload of up to `max_len` bytes.
-pub struct SliceSender<H: Debug + ZeroCopySend + Default + 'static> {
-    name: String,
-    service: PubSubFactory<Ipc, [u8], H>,
-    publisher: Publisher<Ipc, [u8], H>,
-    notifier: Notifier<Ipc>,
-    _events: EventFactory<Ipc>,
-}
-
-fn slice_service<H: Debug + ZeroCopySend + Default + 'static>(
-    node: &Node<Ipc>,
-    name: &str,
-    qos: &Qos,
-) -> Result<PubSubFactory<Ipc, [u8], H>, IpcError> {
-    node.service_builder(&service_name(name)?)
-        .publish_subscribe::<[u8]>()
-        .user_header::<H>()
-        .max_publishers(qos.max_publishers)
-        .max_subscribers(qos.max_subscribers)
-        .subscriber_max_buffer_size(qos.depth)
-        .subscriber_max_borrowed_samples(qos.max_borrowed)
-        .history_size(0)
-        .enable_safe_overflow(false)
-        .open_or_create()
-        .map_err(|e| err("open publish-subscribe service", name)(&e))
-}
-
-impl<H: Debug + ZeroCopySend + Default + 'static> SliceSender<H> {
-    /// Opens (or creates) the channel `name` as a producer of payloads up to `max_len` bytes.
-    pub fn open(node: &Node<Ipc>, name: &str, qos: Qos, max_len: usize) -> Result<Self, IpcError> {
-        let service = slice_service::<H>(node, name, &qos)?;
-        let publisher = service
-            .publisher_builder()
-            .initial_max_slice_len(max_len)
-            .allocation_strategy(AllocationStrategy::Static)
-            .max_loaned_samples(2)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .create()
-            .map_err(|e| err("create publisher", name)(&e))?;
-        let ev = events(node, name, &qos)?;
-        let notifier = ev.notifier_builder().create().map_err(|e| err("create notifier", name)(&e))?;
-        Ok(Self { name: name.to_string(), service, publisher, notifier, _events: ev })
-    }
-
-    /// Waits until `n` consumers are connected.
-    pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> Result<(), IpcError> {
-        wait_for(n, timeout, || self.service.dynamic_config().number_of_subscribers(), &self.name)?;
-        self.publisher.update_connections().map_err(|e| err("connect publisher", &self.name)(&e))
-    }
-
-    /// Waits until every consumer has gone (or `stop`): call after the last message.
-    pub fn linger(&self, stop: &std::sync::atomic::AtomicBool) {
-        linger(|| self.service.dynamic_config().number_of_subscribers(), stop)
-    }
-
-    /// Loans `len` bytes of shared memory, lets `fill` write the header and every payload byte
-    /// in place (the only write of those bytes), then sends. Blocks while consumers are full.
-    /// Until a consumer has connected, `fill` may run again for a fresh loan.
-    pub fn send_with(&self, len: usize, mut fill: impl FnMut(&mut H, &mut [u8])) -> Result<usize, IpcError> {
-        retry_until_delivered(
-            &self.name,
-            || self.service.dynamic_config().number_of_subscribers(),
-            || self.send_once(len, &mut fill),
-        )
-    }
-
-    fn send_once(&self, len: usize, fill: &mut impl FnMut(&mut H, &mut [u8])) -> Result<usize, IpcError> {
-        let mut sample = self.publisher.loan_slice_uninit(len).map_err(|e| err("loan", &self.name)(&e))?;
-        // Zero-initialise once so `fill` gets a plain `&mut [u8]`; a memset of the loaned chunk
-        // (write-only, no copy of pixel data) that keeps the API free of MaybeUninit.
-        let payload = sample.payload_mut();
-        // SAFETY: `payload` is `len` writable bytes of the loaned chunk; writing zeros
-        // initialises all of them, so viewing them as `&mut [u8]` afterwards is sound.
-        let bytes = unsafe {
-            std::ptr::write_bytes(payload.as_mut_ptr(), 0, payload.len());
-            std::slice::from_raw_parts_mut(payload.as_mut_ptr() as *mut u8, payload.len())
-        };
-        let mut header = H::default();
-        fill(&mut header, bytes);
-        *sample.user_header_mut() = header;
-        // SAFETY: every byte was initialised above.
-        let sample = unsafe { sample.assume_init() };
-        let n = sample.send().map_err(|e| err("send", &self.name)(&e))?;
-        self.notifier.notify().map_err(|e| err("notify", &self.name)(&e))?;
-        Ok(n)
-    }
-}
-
-/// Consumer of header + byte payload messages.
-pub struct SliceReceiver<H: Debug + ZeroCopySend + Default + 'static> {
-    name: String,
-    service: PubSubFactory<Ipc, [u8], H>,
-    subscriber: Subscriber<Ipc, [u8], H>,
-    listener: Listener<Ipc>,
-    _events: EventFactory<Ipc>,
-}
-
-impl<H: Debug + ZeroCopySend + Default + 'static> SliceReceiver<H> {
-    /// Opens (or creates) the channel `name` as a consumer.
-    pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
-        let service = slice_service::<H>(node, name, &qos)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(qos.depth)
-            .create()
-            .map_err(|e| err("create subscriber", name)(&e))?;
-        let ev = events(node, name, &qos)?;
-        let listener = ev.listener_builder().create().map_err(|e| err("create listener", name)(&e))?;
-        Ok(Self { name: name.to_string(), service, subscriber, listener, _events: ev })
-    }
-
-    /// Producers currently connected.
-    pub fn publishers(&self) -> usize {
-        self.service.dynamic_config().number_of_publishers()
-    }
-
-    /// Hands the next message to `use_it` in place (header and payload borrowed from shared
-    /// memory, released when it returns), waiting up to `timeout`. Returns whether one arrived.
-    pub fn recv_with<R>(&self, timeout: Duration, use_it: impl FnOnce(&H, &[u8]) -> R) -> Result<Option<R>, IpcError> {
-        let mut use_it = Some(use_it);
-        wait_loop(&self.name, &self.listener, timeout, || {
-            self.subscriber.update_connections().map_err(|e| err("connect subscriber", &self.name)(&e))?;
-            match self.subscriber.receive().map_err(|e| err("receive", &self.name)(&e))? {
-                Some(s) => Ok(Some((use_it.take().expect("called once"))(s.user_header(), s.payload()))),
-                None => Ok(None),
-            }
-        })
     }
 }
 

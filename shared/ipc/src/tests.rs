@@ -66,11 +66,11 @@ fn slices_are_written_in_place_and_arrive_intact() {
     let len = 50 * 240 * 180 * 3;
     let qos = Qos { depth: 2, ..Qos::default() };
     let node = node("trainer").unwrap();
-    let rx: SliceReceiver<BatchHeader> = SliceReceiver::open(&node, &name, qos).unwrap();
+    let rx: SliceReceiver<BatchHeader> = SliceReceiver::open_slice(&node, &name, qos).unwrap();
     let producer_name = name.clone();
     let producer = std::thread::spawn(move || {
         let node = super::node("decoder").unwrap();
-        let tx: SliceSender<BatchHeader> = SliceSender::open(&node, &producer_name, qos, len).unwrap();
+        let tx: SliceSender<BatchHeader> = SliceSender::open_slice(&node, &producer_name, qos, len).unwrap();
         tx.wait_for_subscribers(1, Duration::from_secs(10)).unwrap();
         for step in 0..4u64 {
             tx.send_with(len, |h, px| {
