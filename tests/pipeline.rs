@@ -162,3 +162,71 @@ fn a_corrupt_record_is_zero_filled_and_flagged_not_a_crash() {
     assert_eq!(report.steps, 40);
     assert!(report.missing > 0, "some images of 40 steps must hit a damaged record");
 }
+
+#[test]
+fn two_runs_at_once_do_not_interfere() {
+    serve_if_child();
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("s");
+    build_store(&store, Codec::Jpeg);
+    let name = "two_runs_at_once_do_not_interfere";
+    // Run ids differ by worker counts in run_pipeline; two threads drive two runs concurrently.
+    let (a, b) = std::thread::scope(|s| {
+        let a = s.spawn(|| run_pipeline(name, &store, 1, 1, 30));
+        let b = s.spawn(|| run_pipeline(name, &store, 2, 1, 30));
+        (a.join().unwrap(), b.join().unwrap())
+    });
+    assert_eq!((a.steps, b.steps), (30, 30));
+    assert_eq!(a.digests, b.digests, "both runs see their own, complete streams");
+}
+
+#[test]
+fn a_peer_with_another_message_layout_is_refused() {
+    serve_if_child();
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("s");
+    build_store(&store, Codec::Jpeg);
+    quarry_ipc::quiet_logs();
+    let run = format!("t{}-mismatch", std::process::id());
+    let node = quarry_ipc::node("mismatch-test").unwrap();
+    // Stand in for the trainer (so the decoder starts) and for a miner of another build.
+    let _batches: quarry_ipc::SliceReceiver<quarry_proto::BatchHeader> =
+        quarry_ipc::SliceReceiver::open_slice(&node, &quarry_proto::batch_service(&run, 0), quarry_ipc::batches_qos(2))
+            .unwrap();
+    let plans: quarry_ipc::Sender<quarry_proto::TuplePlan> =
+        quarry_ipc::Sender::open(&node, &quarry_proto::plan_service(&run, 0), quarry_ipc::plans_qos(1)).unwrap();
+    let cfg = quarry_decoder::DecoderConfig {
+        store: store.clone(),
+        run_id: run,
+        worker: 0,
+        workers: 1,
+        miners: 1,
+        tuples_per_step: 2,
+        steps: 10,
+        prefetch: 2,
+        size: None,
+    };
+    let decoder = std::thread::spawn(move || {
+        quarry_decoder::run(&cfg, &AtomicBool::new(false)).map(|_| ()).map_err(|e| e.to_string())
+    });
+    plans.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
+    let mut plan = quarry_proto::TuplePlan {
+        layout_version: quarry_proto::LAYOUT_VERSION + 1,
+        n_positives: 0,
+        n_negatives: 0,
+        has_other: 0,
+        flags: quarry_proto::PLAN_SKIP,
+        epoch: 0,
+        index: 0,
+        cache_version: 0,
+        anchor: quarry_proto::NO_IMAGE,
+        positives: [quarry_proto::NO_IMAGE; quarry_proto::MAX_POSITIVES],
+        negatives: [quarry_proto::NO_IMAGE; quarry_proto::MAX_NEGATIVES],
+        other_negative: quarry_proto::NO_IMAGE,
+        pos_dist_m: [0.0; quarry_proto::MAX_POSITIVES],
+    };
+    plan.flags |= quarry_proto::PLAN_LAST_IN_BATCH;
+    plans.send(plan).unwrap();
+    let err = decoder.join().unwrap().unwrap_err();
+    assert!(err.contains("miner 0") && err.contains("layout version 2"), "{err}");
+}
