@@ -210,21 +210,8 @@ fn a_peer_with_another_message_layout_is_refused() {
         quarry_decoder::run(&cfg, &AtomicBool::new(false)).map(|_| ()).map_err(|e| e.to_string())
     });
     plans.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
-    let mut plan = quarry_proto::TuplePlan {
-        layout_version: quarry_proto::LAYOUT_VERSION + 1,
-        n_positives: 0,
-        n_negatives: 0,
-        has_other: 0,
-        flags: quarry_proto::PLAN_SKIP,
-        epoch: 0,
-        index: 0,
-        cache_version: 0,
-        anchor: quarry_proto::NO_IMAGE,
-        positives: [quarry_proto::NO_IMAGE; quarry_proto::MAX_POSITIVES],
-        negatives: [quarry_proto::NO_IMAGE; quarry_proto::MAX_NEGATIVES],
-        other_negative: quarry_proto::NO_IMAGE,
-        pos_dist_m: [0.0; quarry_proto::MAX_POSITIVES],
-    };
+    let mut plan = quarry_proto::TuplePlan::skip(0, 0);
+    plan.layout_version = quarry_proto::LAYOUT_VERSION + 1;
     plan.flags |= quarry_proto::PLAN_LAST_IN_BATCH;
     plans.send(plan).unwrap();
     let err = decoder.join().unwrap().unwrap_err();

@@ -59,6 +59,27 @@ pub struct TuplePlan {
     pub pos_dist_m: [f32; MAX_POSITIVES],
 }
 
+impl TuplePlan {
+    /// A plan with no tuple for anchor `index` of `epoch`: flagged [`PLAN_SKIP`], every id slot empty.
+    pub fn skip(epoch: u64, index: u64) -> Self {
+        Self {
+            layout_version: LAYOUT_VERSION,
+            n_positives: 0,
+            n_negatives: 0,
+            has_other: 0,
+            flags: PLAN_SKIP,
+            epoch,
+            index,
+            cache_version: 0,
+            anchor: NO_IMAGE,
+            positives: [NO_IMAGE; MAX_POSITIVES],
+            negatives: [NO_IMAGE; MAX_NEGATIVES],
+            other_negative: NO_IMAGE,
+            pos_dist_m: [0.0; MAX_POSITIVES],
+        }
+    }
+}
+
 /// Plan flag: no tuple for this anchor (no positive, or no room for the negatives); the plan
 /// only keeps the stream complete so every consumer sees every (epoch, index).
 pub const PLAN_SKIP: u8 = 1;

@@ -17,9 +17,7 @@ use quarry_features::FeatureCache;
 use quarry_geo::{epoch_anchors, reference_track, EpochMode, GeoError, GeoIndex};
 use quarry_ipc::{plans_qos, Sender};
 use quarry_mining::{CacheView, Miner, MiningConfig, MiningError, BATCH};
-use quarry_proto::{
-    plan_service, TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE, PLAN_LAST_IN_BATCH, PLAN_SKIP,
-};
+use quarry_proto::{plan_service, TuplePlan, PLAN_LAST_IN_BATCH};
 use quarry_store::{Split, Store};
 
 /// Settings of one miner.
@@ -79,27 +77,6 @@ pub struct MinerReport {
     pub batches: u64,
 }
 
-fn plan_of(t: Option<&quarry_mining::Tuple>, geo: &GeoIndex, epoch: u64, index: u64) -> Result<TuplePlan, MiningError> {
-    match t {
-        Some(t) => t.to_plan(geo),
-        None => Ok(TuplePlan {
-            layout_version: LAYOUT_VERSION,
-            n_positives: 0,
-            n_negatives: 0,
-            has_other: 0,
-            flags: PLAN_SKIP,
-            epoch,
-            index,
-            cache_version: 0,
-            anchor: NO_IMAGE,
-            positives: [NO_IMAGE; MAX_POSITIVES],
-            negatives: [NO_IMAGE; MAX_NEGATIVES],
-            other_negative: NO_IMAGE,
-            pos_dist_m: [0.0; MAX_POSITIVES],
-        }),
-    }
-}
-
 /// Mines and publishes until `epochs` are done, `stop` is raised, or the consumers are gone.
 pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerError> {
     if cfg.workers == 0 || cfg.worker >= cfg.workers {
@@ -154,7 +131,10 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                     Err(MiningError::Geo(GeoError::NoNegative { .. })) => None,
                     Err(e) => return Err(e.into()),
                 };
-                let mut plan = plan_of(tuple.as_ref(), &geo, epoch, index)?;
+                let mut plan = match &tuple {
+                    Some(t) => t.to_plan(&geo)?,
+                    None => TuplePlan::skip(epoch, index),
+                };
                 if start + k + 1 == end {
                     plan.flags |= PLAN_LAST_IN_BATCH;
                 }

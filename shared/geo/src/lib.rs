@@ -42,6 +42,12 @@ impl GeoConfig {
         Self { r1: 1.0, r2: 4.0, ..Self::default() }
     }
 
+    /// cos(max_yaw) when the wrapped heading test can be a dot product of unit headings
+    /// (|Δyaw| < limit ⟺ cos Δyaw > cos limit for limits up to π); None otherwise.
+    pub fn heading_cos(&self) -> Option<f64> {
+        (self.wrap_yaw && self.max_yaw <= std::f64::consts::PI).then(|| self.max_yaw.cos())
+    }
+
     /// Checks the radii make sense (r1 < r2, both positive and finite).
     pub fn validate(&self) -> Result<(), GeoError> {
         if !(self.r1 > 0.0 && self.r2.is_finite() && self.r1 < self.r2 && self.max_yaw > 0.0) {
@@ -254,36 +260,25 @@ impl GeoIndex {
     /// The order is the tree's traversal order: arbitrary but the same on every run and process.
     pub fn positives(&self, a: u32, cfg: &GeoConfig) -> Vec<u32> {
         let near = self.tree.within_unsorted::<SquaredEuclidean>(&self.pos[a as usize], cfg.r1 * cfg.r1);
-        let mut v = Vec::with_capacity(near.len());
-        if cfg.wrap_yaw && cfg.max_yaw <= std::f64::consts::PI {
-            let h = self.heading[a as usize];
-            let min_cos = cfg.max_yaw.cos();
-            v.extend(near.into_iter().map(|n| n.item as u32).filter(|&i| {
-                let g = self.heading[i as usize];
-                i != a && h[0] * g[0] + h[1] * g[1] > min_cos
-            }));
-        } else {
-            let ya = self.yaw[a as usize];
-            v.extend(
-                near.into_iter()
-                    .map(|n| n.item as u32)
-                    .filter(|&i| i != a && yaw_diff(self.yaw[i as usize], ya, cfg.wrap_yaw) < cfg.max_yaw),
-            );
-        }
-        v
+        let cos = cfg.heading_cos();
+        near.into_iter().map(|n| n.item as u32).filter(|&i| i != a && self.heading_ok(a, i, cfg, cos)).collect()
     }
 
     /// True when `i` is a positive of `a` (within r1, heading close, not `a` itself).
     #[inline]
     pub fn is_positive(&self, a: u32, i: u32, cfg: &GeoConfig) -> bool {
-        if i == a || self.dist2(a, i) > cfg.r1 * cfg.r1 {
-            return false;
-        }
-        if cfg.wrap_yaw && cfg.max_yaw <= std::f64::consts::PI {
-            let (h, g) = (self.heading[a as usize], self.heading[i as usize]);
-            h[0] * g[0] + h[1] * g[1] > cfg.max_yaw.cos()
-        } else {
-            yaw_diff(self.yaw[i as usize], self.yaw[a as usize], cfg.wrap_yaw) < cfg.max_yaw
+        i != a && self.dist2(a, i) <= cfg.r1 * cfg.r1 && self.heading_ok(a, i, cfg, cfg.heading_cos())
+    }
+
+    /// The heading test; `cos` is [`GeoConfig::heading_cos`], computed once per query by callers.
+    #[inline]
+    fn heading_ok(&self, a: u32, i: u32, cfg: &GeoConfig, cos: Option<f64>) -> bool {
+        match cos {
+            Some(min_cos) => {
+                let (h, g) = (self.heading[a as usize], self.heading[i as usize]);
+                h[0] * g[0] + h[1] * g[1] > min_cos
+            }
+            None => yaw_diff(self.yaw[i as usize], self.yaw[a as usize], cfg.wrap_yaw) < cfg.max_yaw,
         }
     }
 
