@@ -1,8 +1,8 @@
 //! The process backbone across real OS processes: miners and decoders run as child processes
 //! (this test binary re-executed in a service role, calling the services' `run`), the null
 //! trainer consumes in the test process. Checks that every step arrives once, in order, intact,
-//! that the tuple stream is the same for any number of miners and decoders, and that a corrupt
-//! record is zero-filled and flagged instead of crashing a decoder.
+//! that the tuple stream is the same for any number of miners and decoders, and that a tuple
+//! with a corrupt record is replaced by the next plan instead of crashing a decoder.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
@@ -36,6 +36,7 @@ fn serve_if_child() {
                 epochs: None,
                 mining,
                 features: None,
+                start_batch: 0,
             };
             quarry_miner::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())
         }
@@ -50,6 +51,8 @@ fn serve_if_child() {
                 steps: num("STEPS") as u64,
                 prefetch: 2,
                 size: None,
+                start: (0, 0),
+                publish_from: 0,
             };
             quarry_decoder::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())
         }
@@ -111,6 +114,7 @@ fn run_pipeline(
         prefetch: 2,
         step_time: Duration::ZERO,
         timeout: Duration::from_secs(60),
+        feature_dim: None,
     };
     let report = quarry_null_trainer::run(&cfg, &AtomicBool::new(false)).expect("the trainer gets every step");
     // Once the trainer has gone, decoders and then miners see no consumer and exit by themselves.
@@ -138,11 +142,13 @@ fn every_step_arrives_once_and_the_stream_does_not_depend_on_worker_counts() {
 }
 
 #[test]
-fn a_corrupt_record_is_zero_filled_and_flagged_not_a_crash() {
+fn a_tuple_with_a_corrupt_record_is_replaced_by_the_next_plan_not_a_crash() {
     serve_if_child();
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("s");
     build_store(&store, Codec::Png);
+    let name = "a_tuple_with_a_corrupt_record_is_replaced_by_the_next_plan_not_a_crash";
+    let clean = run_pipeline(name, &store, 1, 1, 40);
     // Damage every 40th record's payload.
     // SAFETY: the store is private to this test and closed again before it is modified.
     let offsets: Vec<u64> = unsafe { quarry_store::Store::open(&store) }
@@ -158,9 +164,10 @@ fn a_corrupt_record_is_zero_filled_and_flagged_not_a_crash() {
         bytes[o as usize] ^= 0xA5;
     }
     std::fs::write(&path, bytes).unwrap();
-    let report = run_pipeline("a_corrupt_record_is_zero_filled_and_flagged_not_a_crash", &store, 1, 1, 40);
-    assert_eq!(report.steps, 40);
-    assert!(report.missing > 0, "some images of 40 steps must hit a damaged record");
+    let report = run_pipeline(name, &store, 1, 1, 40);
+    assert_eq!(report.steps, 40, "every step still arrives");
+    assert_eq!(report.missing, 0, "no image of a damaged record reaches the trainer");
+    assert_ne!(report.digests, clean.digests, "tuples that hit a damaged record were replaced by later plans");
 }
 
 #[test]
@@ -205,15 +212,18 @@ fn a_peer_with_another_message_layout_is_refused() {
         steps: 10,
         prefetch: 2,
         size: None,
+        start: (0, 0),
+        publish_from: 0,
     };
     let decoder = std::thread::spawn(move || {
         quarry_decoder::run(&cfg, &AtomicBool::new(false)).map(|_| ()).map_err(|e| e.to_string())
     });
     plans.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
-    let mut plan = quarry_proto::TuplePlan::skip(0, 0);
+    let mut plan = quarry_proto::TuplePlan::skip(0, 0, 0);
     plan.layout_version = quarry_proto::LAYOUT_VERSION + 1;
     plan.flags |= quarry_proto::PLAN_LAST_IN_BATCH;
     plans.send(plan).unwrap();
     let err = decoder.join().unwrap().unwrap_err();
-    assert!(err.contains("miner 0") && err.contains("layout version 2"), "{err}");
+    let found = format!("layout version {}", quarry_proto::LAYOUT_VERSION + 1);
+    assert!(err.contains("miner 0") && err.contains(&found), "{err}");
 }

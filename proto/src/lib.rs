@@ -17,19 +17,21 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every message layout in this crate.
-pub const LAYOUT_VERSION: u32 = 1;
+pub const LAYOUT_VERSION: u32 = 2;
 /// Most positives a plan carries.
 pub const MAX_POSITIVES: usize = 16;
 /// Most negatives a plan carries.
 pub const MAX_NEGATIVES: usize = 16;
 /// Marks an unused id slot.
 pub const NO_IMAGE: u64 = u64::MAX;
+/// Marks an unset step (no cache row was used).
+pub const NO_STEP: u64 = u64::MAX;
 
 /// One mined tuple: everything a decoder needs to assemble the batch and the trainer needs for
 /// the distance losses. Ids are store image ids.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::TuplePlan::v1")]
+#[type_name("quarry::TuplePlan::v2")]
 pub struct TuplePlan {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -45,8 +47,13 @@ pub struct TuplePlan {
     pub epoch: u64,
     /// Index of the anchor within the epoch.
     pub index: u64,
+    /// Mining batch the tuple belongs to, numbered across epochs (steps never span two, so a
+    /// restarted pipeline can resume at a batch).
+    pub batch: u64,
     /// Version of the feature cache the tuple was mined against.
     pub cache_version: u64,
+    /// Step of the oldest cache row its hard examples came from, [`NO_STEP`] when none was used.
+    pub oldest_row_step: u64,
     /// Anchor image id.
     pub anchor: u64,
     /// Positive image ids (hard ones first), [`NO_IMAGE`] past `n_positives`.
@@ -61,7 +68,7 @@ pub struct TuplePlan {
 
 impl TuplePlan {
     /// A plan with no tuple for anchor `index` of `epoch`: flagged [`PLAN_SKIP`], every id slot empty.
-    pub fn skip(epoch: u64, index: u64) -> Self {
+    pub fn skip(epoch: u64, index: u64, batch: u64) -> Self {
         Self {
             layout_version: LAYOUT_VERSION,
             n_positives: 0,
@@ -70,7 +77,9 @@ impl TuplePlan {
             flags: PLAN_SKIP,
             epoch,
             index,
+            batch,
             cache_version: 0,
+            oldest_row_step: NO_STEP,
             anchor: NO_IMAGE,
             positives: [NO_IMAGE; MAX_POSITIVES],
             negatives: [NO_IMAGE; MAX_NEGATIVES],
@@ -107,7 +116,7 @@ pub mod role {
 /// u8 (HWC RGB), image k at byte `k × height × width × 3`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::BatchHeader::v1")]
+#[type_name("quarry::BatchHeader::v2")]
 pub struct BatchHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -125,8 +134,15 @@ pub struct BatchHeader {
     pub step: u64,
     /// Epoch of its tuples.
     pub epoch: u64,
+    /// Mining batch of its tuples ([`TuplePlan::batch`]).
+    pub batch: u64,
+    /// First training step made from that mining batch: with `batch`, where a restarted
+    /// pipeline resumes.
+    pub batch_first_step: u64,
     /// Cache version the tuples were mined against.
     pub cache_version: u64,
+    /// Step of the oldest cache row used in mining them, [`NO_STEP`] when none was.
+    pub oldest_row_step: u64,
     /// [`pixel_checksum`] of the pixel payload, so a consumer can check what it received.
     pub pixel_checksum: u64,
     /// Image ids, [`NO_IMAGE`] past `n_images`.
@@ -149,7 +165,10 @@ impl Default for BatchHeader {
             width: 0,
             step: 0,
             epoch: 0,
+            batch: 0,
+            batch_first_step: 0,
             cache_version: 0,
+            oldest_row_step: NO_STEP,
             pixel_checksum: 0,
             ids: [NO_IMAGE; MAX_BATCH_IMAGES],
             roles: [0; MAX_BATCH_IMAGES],
@@ -161,11 +180,15 @@ impl Default for BatchHeader {
 /// Most rows in one feature update.
 pub const MAX_UPDATE_ROWS: usize = 64;
 
+/// Largest descriptor dimension a feature update carries (the cache holds projected,
+/// compact embeddings; the paper's 32,768-d NetVLAD is projected down first).
+pub const MAX_FEATURE_DIM: usize = 4096;
+
 /// Header of a feature update; the slice payload holds `n_rows × dim` f16 values (row-major,
 /// little-endian), row k belonging to `ids[k]`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::FeatureUpdateHeader::v1")]
+#[type_name("quarry::FeatureUpdateHeader::v2")]
 pub struct FeatureUpdateHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -196,31 +219,85 @@ impl Default for FeatureUpdateHeader {
 
 /// What a [`Control`] message says.
 pub mod control {
-    /// A process is alive (sent periodically).
+    /// A process is alive and reports its progress (sent about every 200 ms).
     pub const HEARTBEAT: u32 = 0;
-    /// Stop cleanly.
-    pub const STOP: u32 = 1;
     /// A process finished its work.
     pub const DONE: u32 = 2;
 }
 
-/// Control and heartbeat message.
+/// Which kind of process sent a [`Control`] message.
+pub mod process {
+    /// A miner.
+    pub const MINER: u32 = 0;
+    /// A decoder.
+    pub const DECODER: u32 = 1;
+    /// The feature cache.
+    pub const CACHE: u32 = 2;
+    /// The trainer (null or real).
+    pub const TRAINER: u32 = 3;
+}
+
+/// Number of role-specific figures a [`Control`] message carries.
+pub const CONTROL_FIGURES: usize = 8;
+
+/// Heartbeat from a process to the launcher: progress counters for the progress line and the
+/// metrics file, and the trainer's position, from which the launcher restarts the data plane.
+///
+/// Field meaning by sender (`figures` indices in brackets):
+/// - miner: `step` = mining batches published, `count` = tuples; [0] skipped anchors.
+/// - decoder: `step` = last step it published + 1, `count` = images; [0] corrupt records.
+/// - cache: `step` = cache version (newest row's step), `count` = rows computed;
+///   [0] mean row age, [1] max row age (steps).
+/// - trainer: `step` = steps done, `count` = images; `batch`/`batch_first_step` of its last
+///   step; [0] input stall fraction, [1] loss, [2] learning rate, [3] mean age of the rows
+///   its last batch was mined with (steps).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("quarry::Control::v1")]
+#[type_name("quarry::Control::v2")]
 pub struct Control {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
     /// One of the [`control`] constants.
     pub kind: u32,
+    /// One of the [`process`] constants.
+    pub process: u32,
+    /// Sender's index within its kind (e.g. miner 2 of 4).
+    pub worker: u32,
     /// Sender's process id.
     pub pid: u32,
-    /// Sender's role index within its kind (e.g. miner 2 of 4).
-    pub worker: u32,
-    /// Monotonic progress counter of the sender (tuples, batches, ...).
-    pub progress: u64,
+    /// Keeps the u64 fields aligned without hidden padding.
+    pub reserved: u32,
     /// Sender's clock, µs since the Unix epoch.
     pub time_us: u64,
+    /// Main progress counter (see above).
+    pub step: u64,
+    /// Secondary counter (tuples, images, rows).
+    pub count: u64,
+    /// Trainer: mining batch of its last step.
+    pub batch: u64,
+    /// Trainer: first step of that mining batch.
+    pub batch_first_step: u64,
+    /// Role-specific figures (see above).
+    pub figures: [f32; CONTROL_FIGURES],
+}
+
+impl Control {
+    /// A heartbeat of this process, stamped now.
+    pub fn heartbeat(process: u32, worker: usize) -> Self {
+        let time_us = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_micros() as u64)
+            .unwrap_or(0);
+        Self {
+            layout_version: LAYOUT_VERSION,
+            kind: control::HEARTBEAT,
+            process,
+            worker: worker as u32,
+            pid: std::process::id(),
+            time_us,
+            ..Self::default()
+        }
+    }
 }
 
 /// A peer speaks another message layout.
@@ -281,6 +358,16 @@ pub fn batch_service(run_id: &str, decoder: usize) -> String {
     service_name(run_id, &format!("{SERVICE_BATCHES}/{decoder}"))
 }
 
+/// The service of feature updates (trainer → feature cache) of run `run_id`.
+pub fn features_service(run_id: &str) -> String {
+    service_name(run_id, SERVICE_FEATURES)
+}
+
+/// The heartbeat service (every process → launcher) of run `run_id`.
+pub fn control_service(run_id: &str) -> String {
+    service_name(run_id, SERVICE_CONTROL)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -289,20 +376,20 @@ mod tests {
     fn versions_are_checked_and_headers_default_to_this_version() {
         assert!(check_version("miner 0", LAYOUT_VERSION).is_ok());
         let err = check_version("decoder 1", LAYOUT_VERSION + 1).unwrap_err().to_string();
-        assert!(err.contains("decoder 1") && err.contains("layout version 2"), "{err}");
+        assert!(err.contains("decoder 1") && err.contains(&format!("layout version {}", LAYOUT_VERSION + 1)), "{err}");
         assert_eq!(BatchHeader::default().layout_version, LAYOUT_VERSION);
         assert_eq!(FeatureUpdateHeader::default().ids[0], NO_IMAGE);
         assert_ne!(pixel_checksum(b"abcdefgh1"), pixel_checksum(b"abcdefgh2"));
         assert_ne!(pixel_checksum(&[1, 0, 0, 0, 0, 0, 0, 0, 0]), pixel_checksum(&[0, 1, 0, 0, 0, 0, 0, 0, 0]));
         assert_ne!(pixel_checksum(&[0; 16]), pixel_checksum(&[0; 17]));
         // SAFETY: type_name only returns the static string set by the derive.
-        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v1");
+        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v2");
     }
 
     #[test]
     fn layout_is_fixed_and_names_are_namespaced() {
-        // 4 + 4×1 + 4×8 + 16×8 + 16×8 + 8 + 16×4 bytes, no hidden padding.
-        assert_eq!(std::mem::size_of::<TuplePlan>(), 8 + 32 + 128 + 128 + 8 + 64);
+        // 4 + 4×1 + 6×8 + 16×8 + 16×8 + 8 + 16×4 bytes, no hidden padding.
+        assert_eq!(std::mem::size_of::<TuplePlan>(), 8 + 48 + 128 + 128 + 8 + 64);
         assert_eq!(service_name("r1", SERVICE_PLANS), "quarry/r1/plans");
         assert_ne!(service_name("r1", SERVICE_PLANS), service_name("r2", SERVICE_PLANS));
     }

@@ -6,18 +6,22 @@
 //! - [`DecoderConfig`], [`run`].
 //! - Every decoder sees every plan (so all agree on which tuples form step s, skips included);
 //!   only the owner of a step decodes it, and publishes it on `batches/<j>`.
-//! - A corrupt record is counted, logged, zero-filled and flagged [`role::MISSING`] in the
-//!   header, never a crash.
+//! - Steps never span two mining batches (the few tuples left at a batch's end are dropped), so
+//!   a restarted pipeline can resume at a batch boundary with a known step number.
+//! - A tuple with a corrupt record (its store check fails) is dropped and the next plan takes
+//!   its place: every decoder checks every tuple, so all agree. A record that passes the check
+//!   but fails to decode is zero-filled and flagged [`role::MISSING`]. Never a crash.
 
-use std::collections::VecDeque;
+pub mod cli;
+
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use quarry_ipc::{batches_qos, plans_qos, Receiver, SliceSender};
+use quarry_ipc::{batches_qos, plans_qos, Heartbeat, Receiver, SliceSender};
 use quarry_proto::{
-    batch_service, check_version, pixel_checksum, plan_service, role, BatchHeader, TuplePlan, MAX_BATCH_IMAGES,
-    PLAN_LAST_IN_BATCH, PLAN_SKIP,
+    batch_service, check_version, control, pixel_checksum, plan_service, process, role, BatchHeader, TuplePlan,
+    MAX_BATCH_IMAGES, NO_STEP, PLAN_LAST_IN_BATCH, PLAN_SKIP,
 };
 use quarry_store::{codec, RgbImage, Store};
 
@@ -42,6 +46,12 @@ pub struct DecoderConfig {
     pub prefetch: usize,
     /// Output image size (default: the store's first image).
     pub size: Option<(u32, u32)>,
+    /// Where to start: mining batch, and the step number its first step gets (a restarted
+    /// pipeline resumes at the trainer's last batch).
+    pub start: (u64, u64),
+    /// Steps below this are built (to keep the step numbering) but not published: the trainer
+    /// has them already.
+    pub publish_from: u64,
 }
 
 /// Why a decoder stopped with an error.
@@ -68,8 +78,10 @@ pub struct DecoderReport {
     pub batches: u64,
     /// Images decoded.
     pub images: u64,
-    /// Corrupt records zero-filled.
+    /// Records that failed to decode and were zero-filled.
     pub corrupt: u64,
+    /// Tuples dropped for a corrupt record and replaced by the next plan.
+    pub replaced: u64,
 }
 
 fn tuple_images(p: &TuplePlan) -> impl Iterator<Item = (u64, u8, f32)> + '_ {
@@ -108,15 +120,25 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         MAX_BATCH_IMAGES * image_len,
     )?;
     tx.wait_for_subscribers(1, Duration::from_secs(60))?;
+    let mut beat = Heartbeat::open(&node, &cfg.run_id, process::DECODER, cfg.worker)?;
     let mut report = DecoderReport::default();
-    let mut pending: VecDeque<TuplePlan> = VecDeque::new();
-    let (mut batch, mut step) = (0u64, 0u64);
+    let mut pending: Vec<TuplePlan> = Vec::new();
+    let (mut batch, mut step) = cfg.start;
+    let mut batch_first_step = step;
+    let mut published = 0u64;
     let mut scratch = RgbImage::new(1, 1);
     let mut waited = Instant::now();
     while step < cfg.steps {
         if stop.load(Ordering::Relaxed) {
             break;
         }
+        beat.maybe(|c| {
+            c.step = published;
+            c.count = report.images;
+            c.batch = batch;
+            c.figures[0] = report.corrupt as f32;
+            c.figures[1] = report.replaced as f32;
+        });
         let k = (batch % cfg.miners as u64) as usize;
         let Some(plan) = plans[k].recv_timeout(Duration::from_millis(200))? else {
             if plans[k].publishers() == 0 && waited.elapsed() > Duration::from_secs(30) {
@@ -128,15 +150,28 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         };
         waited = Instant::now();
         check_version(&format!("miner {k}"), plan.layout_version)?;
-        if plan.flags & PLAN_LAST_IN_BATCH != 0 {
-            batch += 1;
+        if plan.batch < batch {
+            continue; // left over from before a restart
         }
+        if plan.batch > batch {
+            return Err(DecoderError::Bad(format!(
+                "miner {k} sent mining batch {} while batch {batch} was due: miners and decoders disagree on the run's layout",
+                plan.batch
+            )));
+        }
+        let last_in_batch = plan.flags & PLAN_LAST_IN_BATCH != 0;
         if plan.flags & PLAN_SKIP == 0 {
-            pending.push_back(plan);
+            match tuple_images(&plan).find_map(|(id, _, _)| store.payload(id).err().map(|e| (id, e))) {
+                None => pending.push(plan),
+                Some((id, err)) => {
+                    tracing::warn!(id, %err, epoch = plan.epoch, index = plan.index, "tuple with a corrupt record replaced by the next plan");
+                    report.replaced += 1;
+                }
+            }
         }
         while pending.len() >= cfg.tuples_per_step && step < cfg.steps {
             let tuples: Vec<TuplePlan> = pending.drain(..cfg.tuples_per_step).collect();
-            if step % cfg.workers as u64 == cfg.worker as u64 {
+            if step % cfg.workers as u64 == cfg.worker as u64 && step >= cfg.publish_from {
                 let images: Vec<(u64, u8, f32)> = tuples.iter().flat_map(tuple_images).collect();
                 if images.len() > MAX_BATCH_IMAGES {
                     return Err(DecoderError::Bad(format!(
@@ -145,7 +180,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                     )));
                 }
                 let mut corrupt = 0u64;
-                tx.send_with(images.len() * image_len, |hdr, px| {
+                let sent = tx.send_with(images.len() * image_len, |hdr, px| {
                     corrupt = 0;
                     for (slot, &(id, r, dist)) in images.iter().enumerate() {
                         let out = &mut px[slot * image_len..(slot + 1) * image_len];
@@ -165,16 +200,34 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                     hdr.height = h;
                     hdr.step = step;
                     hdr.epoch = tuples[0].epoch;
+                    hdr.batch = batch;
+                    hdr.batch_first_step = batch_first_step;
                     hdr.cache_version = tuples.iter().map(|t| t.cache_version).max().unwrap_or(0);
+                    hdr.oldest_row_step = tuples.iter().map(|t| t.oldest_row_step).min().unwrap_or(NO_STEP);
                     hdr.pixel_checksum = pixel_checksum(px);
                 })?;
+                if sent == 0 {
+                    // The trainer has gone: the run is over.
+                    return Ok(report);
+                }
                 report.batches += 1;
                 report.images += images.len() as u64;
                 report.corrupt += corrupt;
+                published = step + 1;
             }
             step += 1;
         }
+        if last_in_batch {
+            // Steps never span batches: the remainder (< one step) is dropped.
+            pending.clear();
+            batch += 1;
+            batch_first_step = step;
+        }
     }
+    beat.now(control::DONE, |c| {
+        c.step = published;
+        c.count = report.images;
+    });
     tx.linger(stop);
     Ok(report)
 }

@@ -9,15 +9,17 @@
 //!   miners' services in the same round-robin order, so the tuple stream is the same for any K,
 //!   bounded by the channel depth (back-pressure), with no reorder buffer.
 
-use std::path::PathBuf;
+pub mod cli;
+
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use quarry_features::FeatureCache;
+use quarry_features::{FeatureCache, NEVER};
 use quarry_geo::{epoch_anchors, reference_track, EpochMode, GeoError, GeoIndex};
-use quarry_ipc::{plans_qos, Sender};
+use quarry_ipc::{plans_qos, Heartbeat, Sender};
 use quarry_mining::{CacheView, Miner, MiningConfig, MiningError, BATCH};
-use quarry_proto::{plan_service, TuplePlan, PLAN_LAST_IN_BATCH};
+use quarry_proto::{plan_service, process, TuplePlan, PLAN_LAST_IN_BATCH};
 use quarry_store::{Split, Store};
 
 /// Settings of one miner.
@@ -40,7 +42,11 @@ pub struct MinerConfig {
     /// Mining options.
     pub mining: MiningConfig,
     /// Feature cache file for hard positives/negatives (None: random positives and negatives).
+    /// The feature-cache service replaces it by rename; the miner re-maps it when it changed.
     pub features: Option<PathBuf>,
+    /// First mining batch to publish (a restarted pipeline resumes here; batches are numbered
+    /// across epochs).
+    pub start_batch: u64,
 }
 
 /// Why the miner stopped with an error.
@@ -77,6 +83,47 @@ pub struct MinerReport {
     pub batches: u64,
 }
 
+/// The feature file as last mapped, and how to tell it was replaced.
+struct MappedFeatures {
+    cache: FeatureCache,
+    version: u64,
+    stamp: Option<(u64, std::time::SystemTime)>,
+}
+
+/// (inode, mtime) of a file: changes when the cache service renames a new snapshot into place.
+fn file_stamp(path: &Path) -> Option<(u64, std::time::SystemTime)> {
+    use std::os::unix::fs::MetadataExt;
+    let m = std::fs::metadata(path).ok()?;
+    Some((m.ino(), m.modified().ok()?))
+}
+
+impl MappedFeatures {
+    fn empty(n: usize) -> Result<Self, MinerError> {
+        Ok(Self { cache: FeatureCache::new(n, 1)?, version: 0, stamp: None })
+    }
+
+    /// Re-maps `path` when it was replaced since the last look; returns whether it did.
+    fn refresh(&mut self, path: &Path, rows: usize) -> Result<bool, MinerError> {
+        let stamp = file_stamp(path);
+        if stamp.is_none() || stamp == self.stamp {
+            return Ok(false);
+        }
+        // SAFETY: feature files are replaced by rename, never rewritten in place.
+        let cache = unsafe { FeatureCache::open(path) }?;
+        if cache.len() != rows {
+            return Err(MinerError::Config(format!(
+                "feature file {} has {} rows, the train split {rows}: it belongs to another store",
+                path.display(),
+                cache.len()
+            )));
+        }
+        self.version = cache.versions().iter().copied().max().unwrap_or(NEVER).max(0) as u64;
+        self.cache = cache;
+        self.stamp = stamp;
+        Ok(true)
+    }
+}
+
 /// Mines and publishes until `epochs` are done, `stop` is raised, or the consumers are gone.
 pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerError> {
     if cfg.workers == 0 || cfg.worker >= cfg.workers {
@@ -87,21 +134,13 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     let geo = GeoIndex::from_store(&store, Split::Train)?;
     let track = reference_track(&store);
     let miner = Miner::new(&geo, cfg.mining)?;
-    let cache = match &cfg.features {
-        // SAFETY: feature files are replaced by rename, never rewritten in place.
-        Some(p) => unsafe { FeatureCache::open(p) }?,
-        None => FeatureCache::new(geo.len(), 1)?,
-    };
-    if cache.len() != geo.len() {
-        return Err(MinerError::Config(format!(
-            "feature file has {} rows, the train split {}",
-            cache.len(),
-            geo.len()
-        )));
+    let mut features = MappedFeatures::empty(geo.len())?;
+    if let Some(p) = &cfg.features {
+        features.refresh(p, geo.len())?;
     }
-    let view = CacheView::whole(&cache, 0);
     let node = quarry_ipc::node(&format!("miner-{}", cfg.worker))?;
     let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&cfg.run_id, cfg.worker), plans_qos(cfg.decoders))?;
+    let mut beat = Heartbeat::open(&node, &cfg.run_id, process::MINER, cfg.worker)?;
     tx.wait_for_subscribers(cfg.decoders, Duration::from_secs(60))?;
     let mut report = MinerReport::default();
     let mut global_batch = 0u64;
@@ -114,14 +153,20 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
             ));
         }
         for start in (0..anchors.len()).step_by(BATCH) {
-            let mine = global_batch % cfg.workers as u64 == cfg.worker as u64;
+            let batch = global_batch;
             global_batch += 1;
-            if !mine {
+            if batch < cfg.start_batch || batch % cfg.workers as u64 != cfg.worker as u64 {
                 continue;
             }
             if stop.load(Ordering::Relaxed) {
                 return Ok(report);
             }
+            if let Some(p) = &cfg.features {
+                if features.refresh(p, geo.len())? {
+                    tracing::debug!(version = features.version, "feature snapshot re-mapped");
+                }
+            }
+            let view = CacheView::whole(&features.cache, features.version);
             let end = (start + BATCH).min(anchors.len());
             let results = miner.mine_range(&view, cfg.seed, epoch, &anchors, start..end);
             for (k, r) in results.into_iter().enumerate() {
@@ -132,8 +177,8 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                     Err(e) => return Err(e.into()),
                 };
                 let mut plan = match &tuple {
-                    Some(t) => t.to_plan(&geo)?,
-                    None => TuplePlan::skip(epoch, index),
+                    Some(t) => t.to_plan(&geo, batch)?,
+                    None => TuplePlan::skip(epoch, index, batch),
                 };
                 if start + k + 1 == end {
                     plan.flags |= PLAN_LAST_IN_BATCH;
@@ -147,6 +192,11 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                 } else {
                     report.skipped += 1;
                 }
+                beat.maybe(|c| {
+                    c.step = report.batches;
+                    c.count = report.tuples;
+                    c.figures[0] = report.skipped as f32;
+                });
             }
             report.batches += 1;
         }

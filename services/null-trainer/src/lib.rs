@@ -7,12 +7,17 @@
 //! - [`TrainerReport`]: steps, images, stall, and a digest of every step's ids (equal digests =
 //!   the same tuple stream, whatever the number of miners and decoders).
 
+pub mod cli;
+
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use quarry_ipc::{batches_qos, SliceReceiver};
-use quarry_proto::{batch_service, check_version, pixel_checksum, role, BatchHeader, NO_IMAGE};
+use quarry_ipc::{batches_qos, features_qos, Heartbeat, SliceReceiver, SliceSender};
+use quarry_proto::{
+    batch_service, check_version, control, features_service, pixel_checksum, process, role, BatchHeader,
+    FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_IMAGE, NO_STEP,
+};
 use quarry_store::Store;
 
 /// Settings of the null trainer.
@@ -32,6 +37,9 @@ pub struct TrainerConfig {
     pub step_time: Duration,
     /// Give up when no batch arrives for this long.
     pub timeout: Duration,
+    /// Publish random feature updates of this dimension for every image of every step (None:
+    /// none), so the feature cache and the miners' re-mapping run without a network.
+    pub feature_dim: Option<usize>,
 }
 
 /// Why the trainer stopped with an error.
@@ -83,6 +91,10 @@ pub struct TrainerReport {
     pub total_s: f64,
     /// Per step: a digest of its image ids and roles.
     pub digests: Vec<u64>,
+    /// Batches received twice (re-sent by a restarted decoder) and dropped.
+    pub duplicates: u64,
+    /// Feature rows published to the cache.
+    pub feature_rows: u64,
 }
 
 impl TrainerReport {
@@ -98,7 +110,7 @@ impl TrainerReport {
 
 fn check(h: &BatchHeader, px: &[u8], step: u64, n_images: usize) -> Result<u64, String> {
     if h.step != step {
-        return Err(format!("received step {} in its place", h.step));
+        return Err(format!("received step {} in its place: steps were skipped", h.step));
     }
     let len = h.n_images as usize * h.width as usize * h.height as usize * 3;
     if px.len() != len {
@@ -126,7 +138,18 @@ fn check(h: &BatchHeader, px: &[u8], step: u64, n_images: usize) -> Result<u64, 
     Ok(pixel_checksum(&bytes))
 }
 
-/// Consumes `steps` batches in order; fails on the first bad batch or a starved step.
+/// What the trainer keeps of a received batch.
+struct Received {
+    digest: u64,
+    ids: Vec<u64>,
+    missing: u64,
+    batch: u64,
+    batch_first_step: u64,
+    oldest_row_step: u64,
+}
+
+/// Consumes `steps` batches in order; fails on the first bad batch or a starved step. A batch
+/// for a step it already has (re-sent after a data-plane restart) is dropped.
 pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, TrainerError> {
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
@@ -134,9 +157,23 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     let rxs: Vec<SliceReceiver<BatchHeader>> = (0..cfg.decoders.max(1))
         .map(|j| SliceReceiver::open_slice(&node, &batch_service(&cfg.run_id, j), batches_qos(cfg.prefetch)))
         .collect::<Result<_, _>>()?;
+    let updates = match cfg.feature_dim {
+        Some(d) => Some((
+            d,
+            SliceSender::<FeatureUpdateHeader>::open_slice(
+                &node,
+                &features_service(&cfg.run_id),
+                features_qos(),
+                MAX_UPDATE_ROWS * d * 2,
+            )?,
+        )),
+        None => None,
+    };
+    let mut beat = Heartbeat::open(&node, &cfg.run_id, process::TRAINER, 0)?;
     let mut report = TrainerReport::default();
     let t0 = Instant::now();
-    for step in 0..cfg.steps {
+    let mut step = 0;
+    while step < cfg.steps {
         if stop.load(Ordering::Relaxed) {
             break;
         }
@@ -144,26 +181,88 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         let wait = Instant::now();
         let got = rxs[j].recv_with(cfg.timeout, |h, px| {
             check_version(&format!("decoder {j}"), h.layout_version)?;
+            if h.step < step {
+                return Ok(None);
+            }
             let digest = check(h, px, step, store.len()).map_err(|detail| TrainerError::BadBatch { step, detail })?;
-            let missing = h.roles[..h.n_images as usize].iter().filter(|&&r| r & role::MISSING != 0).count();
-            Ok::<_, TrainerError>((digest, h.n_images as u64, missing as u64))
+            let n = h.n_images as usize;
+            Ok::<_, TrainerError>(Some(Received {
+                digest,
+                ids: h.ids[..n].to_vec(),
+                missing: h.roles[..n].iter().filter(|&&r| r & role::MISSING != 0).count() as u64,
+                batch: h.batch,
+                batch_first_step: h.batch_first_step,
+                oldest_row_step: h.oldest_row_step,
+            }))
         })?;
         // The first batch's wait is start-up (processes starting, indexes building), not stall.
         if step == 0 {
-            report.startup_s = wait.elapsed().as_secs_f64();
+            report.startup_s += wait.elapsed().as_secs_f64();
         } else {
             report.stall_s += wait.elapsed().as_secs_f64();
         }
-        let (digest, images, missing) =
-            got.ok_or(TrainerError::Starved { step, decoder: j, timeout: cfg.timeout })??;
-        report.digests.push(digest);
-        report.images += images;
-        report.missing += missing;
+        let Some(r) = got.ok_or(TrainerError::Starved { step, decoder: j, timeout: cfg.timeout })?? else {
+            report.duplicates += 1;
+            continue;
+        };
+        report.digests.push(r.digest);
+        report.images += r.ids.len() as u64;
+        report.missing += r.missing;
         report.steps += 1;
         if !cfg.step_time.is_zero() {
             std::thread::sleep(cfg.step_time);
         }
+        if let Some((d, tx)) = &updates {
+            report.feature_rows += publish_random_features(tx, *d, step, &r.ids)?;
+        }
+        step += 1;
+        let (batch, first, oldest) = (r.batch, r.batch_first_step, r.oldest_row_step);
+        let elapsed = (t0.elapsed().as_secs_f64() - report.startup_s).max(1e-9);
+        let beat_fill = |c: &mut quarry_proto::Control| {
+            c.step = step;
+            c.count = report.images;
+            c.batch = batch;
+            c.batch_first_step = first;
+            c.figures[3] = if oldest == NO_STEP { -1.0 } else { step.saturating_sub(oldest) as f32 };
+            c.figures[0] = (report.stall_s / elapsed) as f32;
+        };
+        if step == cfg.steps {
+            beat.now(control::DONE, beat_fill);
+        } else {
+            beat.maybe(beat_fill);
+        }
     }
     report.total_s = t0.elapsed().as_secs_f64() - report.startup_s;
     Ok(report)
+}
+
+/// Publishes a random unit-norm f16 embedding (seeded by step and id) for every image of a
+/// step, as the real trainer publishes the embeddings it has just computed.
+fn publish_random_features(
+    tx: &SliceSender<FeatureUpdateHeader>,
+    d: usize,
+    step: u64,
+    ids: &[u64],
+) -> Result<u64, TrainerError> {
+    use rand::{Rng, SeedableRng};
+    let mut rows = 0;
+    for chunk in ids.chunks(MAX_UPDATE_ROWS) {
+        tx.send_with(chunk.len() * d * 2, |h, bytes| {
+            h.n_rows = chunk.len() as u32;
+            h.dim = d as u32;
+            h.step = step;
+            h.ids[..chunk.len()].copy_from_slice(chunk);
+            for (k, &id) in chunk.iter().enumerate() {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(step.wrapping_mul(0x9E37_79B9) ^ id);
+                let v: Vec<f32> = (0..d).map(|_| rng.random::<f32>() - 0.5).collect();
+                let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+                // Byte-wise: the payload has no alignment guarantee for f16.
+                for (o, x) in bytes[k * d * 2..(k + 1) * d * 2].chunks_exact_mut(2).zip(&v) {
+                    o.copy_from_slice(&half::f16::from_f32(x / norm).to_le_bytes());
+                }
+            }
+        })?;
+        rows += chunk.len() as u64;
+    }
+    Ok(rows)
 }

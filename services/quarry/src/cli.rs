@@ -30,6 +30,38 @@ pub enum Command {
     /// Benchmarks: each prints its figures beside the baseline it ran in the same run.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Start a multi-process run from a spec (deploy/*.toml) and supervise it to the end.
+    Launch(LaunchArgs),
+    /// Run one process of a run (what `quarry launch` starts): miner, decoder, feature-cache,
+    /// null-trainer. `quarry serve <role> --help` lists its flags.
+    #[command(hide = true)]
+    Serve(ServeArgs),
+}
+
+/// `quarry launch`.
+#[derive(Debug, Args)]
+pub struct LaunchArgs {
+    /// Launch spec (see deploy/README.md).
+    pub spec: PathBuf,
+    /// Run id (default: the spec's `[run] id`, else its file name); two runs at once need two.
+    #[arg(long)]
+    pub run_id: Option<String>,
+    /// Directory of the process logs and metrics.jsonl (default: runs/launch/<run id>).
+    #[arg(long)]
+    pub log_dir: Option<PathBuf>,
+    /// Plain progress lines instead of the live bar.
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+/// `quarry serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// Which process.
+    pub role: String,
+    /// Its flags.
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+    pub args: Vec<std::ffi::OsString>,
 }
 
 /// Size presets.

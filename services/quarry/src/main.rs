@@ -6,6 +6,11 @@ use std::process::ExitCode;
 use clap::Parser;
 
 fn main() -> ExitCode {
+    // `quarry serve <role> ...` runs one process of a launch with that service's own flags.
+    let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if args.get(1).is_some_and(|a| a == "serve") {
+        return quarry::launch::serve(&args[2..]);
+    }
     let cli = quarry::cli::Cli::parse();
     quarry::init_logging(cli.verbose);
     match quarry::run(cli) {

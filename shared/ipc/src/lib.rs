@@ -12,6 +12,7 @@
 //! Service names come from [`quarry_proto::service_name`], namespaced by the run id.
 
 use std::fmt::Debug;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
@@ -22,6 +23,7 @@ use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+use quarry_proto::{control, control_service, Control};
 
 /// The iceoryx2 service variant quarry uses between processes.
 pub type Ipc = ipc::Service;
@@ -53,24 +55,40 @@ pub struct Qos {
     pub depth: usize,
     /// Samples a consumer may hold at once.
     pub max_borrowed: usize,
+    /// Lossy channel: a full queue drops its oldest message instead of blocking the producer
+    /// (heartbeats, where only the newest matters and nobody may be listening).
+    pub lossy: bool,
 }
 
 impl Default for Qos {
     fn default() -> Self {
-        Self { max_publishers: 4, max_subscribers: 4, depth: 4, max_borrowed: 2 }
+        Self { max_publishers: 4, max_subscribers: 4, depth: 4, max_borrowed: 2, lossy: false }
     }
 }
 
 /// Channel settings of the plan services (miner → decoders); every process of a run uses these.
 /// Plans are small, so the queue is deep: miners run well ahead of decoding.
 pub fn plans_qos(decoders: usize) -> Qos {
-    Qos { max_publishers: 1, max_subscribers: decoders.max(1), depth: 1024, max_borrowed: 2 }
+    Qos { max_publishers: 1, max_subscribers: decoders.max(1), depth: 1024, max_borrowed: 2, lossy: false }
 }
 
 /// Channel settings of the batch services (decoder → trainer): `prefetch` decoded batches may
 /// wait ahead of the trainer per decoder; that bounds the shared memory a run uses.
 pub fn batches_qos(prefetch: usize) -> Qos {
-    Qos { max_publishers: 1, max_subscribers: 1, depth: prefetch.max(1), max_borrowed: 2 }
+    Qos { max_publishers: 1, max_subscribers: 1, depth: prefetch.max(1), max_borrowed: 2, lossy: false }
+}
+
+/// Channel settings of the feature-update service (trainer → feature cache): a few updates in
+/// flight; the trainer waits rather than drop embeddings.
+pub fn features_qos() -> Qos {
+    Qos { max_publishers: 1, max_subscribers: 1, depth: 8, max_borrowed: 2, lossy: false }
+}
+
+/// Channel settings of the heartbeat service (every process → launcher): lossy, so a process
+/// never waits on the launcher, and wide enough for restarted processes while the dead ones'
+/// ports are being cleaned up.
+pub fn control_qos() -> Qos {
+    Qos { max_publishers: 64, max_subscribers: 2, depth: 256, max_borrowed: 2, lossy: true }
 }
 
 /// Creates this process's iceoryx2 node (one per process; the name shows in diagnostics).
@@ -106,7 +124,7 @@ fn fixed_service<T: Debug + ZeroCopySend + Copy + 'static>(
         .subscriber_max_buffer_size(qos.depth)
         .subscriber_max_borrowed_samples(qos.max_borrowed)
         .history_size(0)
-        .enable_safe_overflow(false)
+        .enable_safe_overflow(qos.lossy)
         .open_or_create()
         .map_err(|e| err("open publish-subscribe service", name)(&e))
 }
@@ -186,6 +204,16 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
             .create()
             .map_err(|e| err("create publisher", name)(&e))?;
         Self::with_publisher(node, name, &qos, service, publisher)
+    }
+
+    /// Sends one message on a lossy channel ([`Qos::lossy`]) without ever waiting: returns the
+    /// consumers reached (0 when nobody listens).
+    pub fn publish(&self, msg: T) -> Result<usize, IpcError> {
+        let n = self.publisher.send_copy(msg).map_err(|e| err("send", &self.name)(&e))?;
+        if n > 0 {
+            self.notify()?;
+        }
+        Ok(n)
     }
 
     /// Sends one message, blocking while a consumer's queue is full; returns consumers reached.
@@ -419,6 +447,85 @@ fn linger(count: impl Fn() -> usize, stop: &std::sync::atomic::AtomicBool) {
 /// on every start otherwise).
 pub fn quiet_logs() {
     set_log_level(LogLevel::Error);
+}
+
+/// How often [`Heartbeat::maybe`] actually sends.
+pub const HEARTBEAT_PERIOD: Duration = Duration::from_millis(200);
+
+/// A process's heartbeat to the launcher: progress counters on the run's lossy control
+/// service, at most every [`HEARTBEAT_PERIOD`], never blocking.
+pub struct Heartbeat {
+    tx: Sender<Control>,
+    process: u32,
+    worker: usize,
+    last: Option<Instant>,
+}
+
+impl Heartbeat {
+    /// Opens the control service of run `run_id` for process kind `process` ([`quarry_proto::process`]).
+    pub fn open(node: &Node<Ipc>, run_id: &str, process: u32, worker: usize) -> Result<Self, IpcError> {
+        let tx = Sender::open(node, &control_service(run_id), control_qos())?;
+        Ok(Self { tx, process, worker, last: None })
+    }
+
+    /// Sends a heartbeat filled by `fill` when the period has passed since the last one.
+    pub fn maybe(&mut self, fill: impl FnOnce(&mut Control)) {
+        if self.last.is_none_or(|t| t.elapsed() >= HEARTBEAT_PERIOD) {
+            self.now(control::HEARTBEAT, fill);
+        }
+    }
+
+    /// Sends a message of `kind` now (e.g. [`control::DONE`] at the end).
+    pub fn now(&mut self, kind: u32, fill: impl FnOnce(&mut Control)) {
+        let mut c = Control::heartbeat(self.process, self.worker);
+        c.kind = kind;
+        fill(&mut c);
+        // A lost heartbeat only delays a progress figure: never fail a process over it.
+        if let Err(e) = self.tx.publish(c) {
+            eprintln!("warning: heartbeat: {e}");
+        }
+        self.last = Some(Instant::now());
+    }
+}
+
+/// Removes the shared-memory resources of every dead iceoryx2 node of this user (processes
+/// killed without cleaning up); returns (cleaned, failed). Safe to call any time: live nodes
+/// are left alone (liveness is a file lock held by the owning process).
+pub fn cleanup_dead_nodes() -> (usize, usize) {
+    let (mut cleaned, mut failed) = (0, 0);
+    let listed = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::<Ipc>::Dead(view) = state {
+            match view.try_remove_stale_resources() {
+                Ok(()) => cleaned += 1,
+                Err(_) => failed += 1,
+            }
+        }
+        CallbackProgression::Continue
+    });
+    if listed.is_err() {
+        failed += 1;
+    }
+    (cleaned, failed)
+}
+
+/// The private directory of run `run_id` in shared memory (`/dev/shm/quarry-<uid>-<run>`, mode
+/// 0700: only the user who launched the run can enter it). Holds the feature snapshots and the
+/// launcher's pid file.
+pub fn run_dir(run_id: &str) -> PathBuf {
+    // SAFETY: getuid cannot fail and has no preconditions.
+    let uid = unsafe { libc::getuid() };
+    let base = Path::new("/dev/shm");
+    let base = if base.is_dir() { base.to_path_buf() } else { std::env::temp_dir() };
+    base.join(format!("quarry-{uid}-{run_id}"))
+}
+
+/// Creates [`run_dir`] (owner-only) if needed and returns it.
+pub fn create_run_dir(run_id: &str) -> std::io::Result<PathBuf> {
+    use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
+    let dir = run_dir(run_id);
+    std::fs::DirBuilder::new().recursive(true).mode(0o700).create(&dir)?;
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700))?;
+    Ok(dir)
 }
 
 #[cfg(test)]

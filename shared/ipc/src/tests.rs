@@ -22,6 +22,8 @@ fn plan(i: u64) -> TuplePlan {
         flags: 0,
         epoch: 0,
         index: i,
+        batch: i / 8,
+        oldest_row_step: 3,
         cache_version: 7,
         anchor: i * 3,
         positives: [i; MAX_POSITIVES],

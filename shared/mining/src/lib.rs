@@ -23,7 +23,7 @@ use rayon::prelude::*;
 use quarry_features::search::{search, search_with_lists, Lists, Neighbour, Rows, SearchOrder};
 use quarry_features::FeatureCache;
 use quarry_geo::{GeoConfig, GeoError, GeoIndex, PointSet};
-use quarry_proto::{TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE};
+use quarry_proto::{TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE, NO_STEP};
 
 /// Anchors whose feature searches are batched into one GEMM.
 pub const BATCH: usize = 512;
@@ -152,7 +152,8 @@ pub struct Tuple {
 
 impl Tuple {
     /// The wire form of the tuple, with store image ids.
-    pub fn to_plan(&self, geo: &GeoIndex) -> Result<TuplePlan, MiningError> {
+    /// `batch` is the mining batch it belongs to, numbered across epochs.
+    pub fn to_plan(&self, geo: &GeoIndex, batch: u64) -> Result<TuplePlan, MiningError> {
         if self.positives.len() > MAX_POSITIVES || self.negatives.len() > MAX_NEGATIVES {
             return Err(MiningError::BadConfig(format!(
                 "a plan holds at most {MAX_POSITIVES} positives and {MAX_NEGATIVES} negatives, the tuple has {} and {}",
@@ -168,7 +169,9 @@ impl Tuple {
             flags: 0,
             epoch: self.epoch,
             index: self.index,
+            batch,
             cache_version: self.cache_version,
+            oldest_row_step: self.oldest_row_step.map(|s| s.max(0) as u64).unwrap_or(NO_STEP),
             anchor: geo.image_id(self.anchor),
             positives: [NO_IMAGE; MAX_POSITIVES],
             negatives: [NO_IMAGE; MAX_NEGATIVES],

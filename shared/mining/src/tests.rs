@@ -171,7 +171,7 @@ proptest! {
             match r {
                 Ok(Some(t)) => {
                     check_tuple(&geo, &view, &cfg, &t)?;
-                    let plan = t.to_plan(&geo).unwrap();
+                    let plan = t.to_plan(&geo, 3).unwrap();
                     prop_assert_eq!(plan.n_positives as usize, cfg.positives);
                     prop_assert_eq!(plan.anchor, geo.image_id(t.anchor));
                     prop_assert_eq!(plan.negatives[cfg.negatives - 1], geo.image_id(t.negatives[cfg.negatives - 1]));

@@ -37,7 +37,7 @@ fn meta(i: u64) -> ImageMeta {
 #[test]
 fn version_1_fixture_still_opens() {
     // SAFETY: the committed fixture is never modified.
-    let s = unsafe { Store::open(&fixture()) }.expect("the v1 fixture opens");
+    let s = unsafe { Store::open(&fixture()) }.unwrap_or_else(|e| panic!("the v1 fixture must open: {e}"));
     assert_eq!(s.len(), 4);
     assert_eq!(s.manifest().format_version, 1);
     for i in 0..4 {

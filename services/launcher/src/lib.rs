@@ -1,0 +1,517 @@
+//! The launcher behind `quarry launch deploy/<spec>.toml`: starts every process of a run
+//! (feature cache, trainer, decoders, miners) as `quarry serve <role>`, wires them by run id,
+//! supervises them, shows progress and writes a metrics file, and cleans up shared memory.
+//!
+//! # Layout
+//! - [`spec`]: the TOML spec, validated into [`Launch`] before anything starts.
+//! - [`proc`]: child processes (spawn into a log file, CPU time, terminate).
+//! - [`run`]: the supervision loop. Every process sends heartbeats on the run's lossy control
+//!   service; the trainer's carries its position (steps done, the mining batch of its last
+//!   step and that batch's first step).
+//!
+//! # Restarts
+//! Miners and decoders hold only soft state: the plans and batches queued in their shared
+//! memory. When one of them dies, the launcher restarts the whole data plane (every miner and
+//! decoder) from the trainer's last reported position: miners start at that mining batch,
+//! decoders number its steps from its first step and publish from the trainer's next step.
+//! The trainer drops a batch it already has, so a late heartbeat costs a little repeated work,
+//! never a duplicate or a gap. A crashed feature cache is restarted alone; a crashed trainer
+//! ends the run (its last checkpoint is what it wrote last).
+//!
+//! # Shared memory and trust
+//! iceoryx2 creates its files owner-read-write only (`/dev/shm/iox2_*`, `/tmp/iceoryx2`), and
+//! the run's own directory (feature snapshots, pid file) is `/dev/shm/quarry-<uid>-<run>`,
+//! mode 0700: other users cannot attach to the run's services, read pixels, or inject plans
+//! or features. A run left behind by `kill -9` is detected by its pid file and cleaned at
+//! the next start, together with the dead processes' iceoryx2 resources.
+
+pub mod proc;
+pub mod spec;
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use quarry_ipc::{control_qos, Receiver};
+use quarry_proto::{check_version, control_service, process, Control};
+
+pub use proc::{Child, Role};
+pub use spec::{Launch, Spec, SpecError, TrainerKind};
+
+/// Why a launch failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    /// The spec is unusable.
+    #[error(transparent)]
+    Spec(#[from] SpecError),
+    /// The store named by the spec does not open.
+    #[error("store of {spec}: {source}")]
+    Store {
+        /// Spec file.
+        spec: PathBuf,
+        /// Why.
+        source: quarry_store::StoreOpenError,
+    },
+    /// The same run id is running now.
+    #[error("run `{run_id}` is already running (launcher pid {pid}); pick another id with --run-id")]
+    AlreadyRunning {
+        /// Run id.
+        run_id: String,
+        /// Its launcher's pid.
+        pid: u32,
+    },
+    /// A file or process operation failed.
+    #[error("{what}: {source}")]
+    Io {
+        /// What was being done.
+        what: String,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// The control channel failed.
+    #[error(transparent)]
+    Ipc(#[from] quarry_ipc::IpcError),
+    /// A peer speaks another layout.
+    #[error(transparent)]
+    Version(#[from] quarry_proto::VersionMismatch),
+    /// The trainer failed: the run is over.
+    #[error("the trainer failed ({status}); its log: {log}")]
+    TrainerFailed {
+        /// Exit status.
+        status: String,
+        /// Its log file.
+        log: PathBuf,
+    },
+    /// Too many restarts.
+    #[error("{role} failed {restarts} times ({status}); giving up. Its log: {log}")]
+    TooManyRestarts {
+        /// Which process.
+        role: String,
+        /// Restarts made.
+        restarts: u32,
+        /// Last exit status.
+        status: String,
+        /// Its log file.
+        log: PathBuf,
+    },
+    /// Ctrl-C or SIGTERM.
+    #[error("interrupted: every process of the run was stopped and its shared memory removed")]
+    Interrupted,
+}
+
+fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> LaunchError {
+    let what = what.into();
+    move |source| LaunchError::Io { what, source }
+}
+
+/// Runtime knobs of a launch (the spec says what runs; these say how it is shown and logged).
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// The `quarry` executable to start services with (`<exe> serve <role> ...`).
+    pub exe: PathBuf,
+    /// Directory of the process logs and the metrics file.
+    pub log_dir: PathBuf,
+    /// Live progress bar (off: a plain line every 5 s).
+    pub progress: bool,
+}
+
+/// The run's outcome.
+#[derive(Clone, Debug, Default)]
+pub struct Summary {
+    /// Run id.
+    pub run_id: String,
+    /// Steps the trainer finished.
+    pub steps: u64,
+    /// Tuples trained on.
+    pub tuples: u64,
+    /// Seconds from launch to the end.
+    pub wall_s: f64,
+    /// Seconds from the trainer's first step to the end.
+    pub train_s: f64,
+    /// Trainer's input-stall fraction.
+    pub stall: f64,
+    /// Data-plane restarts.
+    pub restarts: u32,
+    /// Feature-cache restarts.
+    pub cache_restarts: u32,
+    /// CPU seconds per role.
+    pub cpu_s: Vec<(String, f64)>,
+    /// Metrics file.
+    pub metrics: PathBuf,
+    /// Shared-memory resources of dead processes cleaned at start.
+    pub cleaned_at_start: usize,
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "run {}: {} steps, {} tuples in {:.1} s", self.run_id, self.steps, self.tuples, self.wall_s)?;
+        writeln!(
+            f,
+            "  training: {:.1} tuples/s, {:.2} steps/s, input stall {:.1}%",
+            self.tuples as f64 / self.train_s.max(1e-9),
+            self.steps as f64 / self.train_s.max(1e-9),
+            100.0 * self.stall
+        )?;
+        writeln!(f, "  restarts: data plane {}, feature cache {}", self.restarts, self.cache_restarts)?;
+        let cpu: Vec<String> = self.cpu_s.iter().map(|(r, s)| format!("{r} {s:.1}")).collect();
+        writeln!(f, "  CPU seconds: {}", cpu.join(", "))?;
+        write!(f, "  metrics: {}", self.metrics.display())
+    }
+}
+
+/// What the launcher knows of the run from heartbeats.
+#[derive(Default)]
+struct State {
+    trainer: Option<Control>,
+    decoders: HashMap<u32, Control>,
+    miners: HashMap<u32, Control>,
+    cache: Option<Control>,
+    first_step_at: Option<Instant>,
+}
+
+impl State {
+    fn absorb(&mut self, c: Control) {
+        match c.process {
+            process::TRAINER => {
+                if self.first_step_at.is_none() && c.step > 0 {
+                    self.first_step_at = Some(Instant::now());
+                }
+                // Keep the furthest position: heartbeats from one sender arrive in order, but a
+                // restarted trainer never exists, so this only guards against reordering.
+                if self.trainer.is_none_or(|t| c.step >= t.step) {
+                    self.trainer = Some(c);
+                }
+            }
+            process::DECODER => {
+                self.decoders.insert(c.worker, c);
+            }
+            process::MINER => {
+                self.miners.insert(c.worker, c);
+            }
+            process::CACHE => self.cache = Some(c),
+            _ => {}
+        }
+    }
+
+    /// Where a restarted data plane resumes: (mining batch, its first step, next step).
+    fn resume_point(&self) -> (u64, u64, u64) {
+        match self.trainer {
+            Some(t) if t.step > 0 => (t.batch, t.batch_first_step, t.step),
+            _ => (0, 0, 0),
+        }
+    }
+
+    fn steps(&self) -> u64 {
+        self.trainer.map_or(0, |t| t.step)
+    }
+}
+
+/// Removes what a killed run with this id left behind (its directory in shared memory and
+/// the dead processes' iceoryx2 resources); refuses when that run is still alive.
+pub fn clean_stale_run(run_id: &str) -> Result<usize, LaunchError> {
+    let dir = quarry_ipc::run_dir(run_id);
+    let pid_file = dir.join("launcher.pid");
+    if let Ok(text) = std::fs::read_to_string(&pid_file) {
+        if let Ok(pid) = text.trim().parse::<u32>() {
+            if pid != std::process::id() && proc::alive(pid) {
+                return Err(LaunchError::AlreadyRunning { run_id: run_id.to_string(), pid });
+            }
+        }
+    }
+    let mut cleaned = 0;
+    if dir.exists() {
+        tracing::warn!(dir = %dir.display(), "removing shared memory left by a killed run");
+        std::fs::remove_dir_all(&dir).map_err(io(format!("removing {}", dir.display())))?;
+        cleaned += 1;
+    }
+    let (nodes, failed) = quarry_ipc::cleanup_dead_nodes();
+    if failed > 0 {
+        tracing::warn!(failed, "some dead iceoryx2 nodes could not be cleaned (another user's?)");
+    }
+    Ok(cleaned + nodes)
+}
+
+/// Process logs of the run go here.
+fn log_path(dir: &Path, name: &str) -> PathBuf {
+    dir.join(format!("{name}.log"))
+}
+
+/// The running processes of a run.
+struct Fleet<'a> {
+    launch: &'a Launch,
+    opts: &'a Options,
+    snapshot: PathBuf,
+    trainer: Child,
+    cache: Option<Child>,
+    data: Vec<Child>,
+    /// CPU seconds of processes that have exited, per role name.
+    cpu_done: HashMap<&'static str, f64>,
+}
+
+impl<'a> Fleet<'a> {
+    fn spawn(&self, role: Role, resume: (u64, u64, u64)) -> Result<Child, LaunchError> {
+        let args = proc::service_args(self.launch, role, &self.snapshot, &self.opts.log_dir, resume);
+        Child::spawn(&self.opts.exe, role, &args, &log_path(&self.opts.log_dir, &role.name()))
+    }
+
+    fn spawn_data_plane(&mut self, resume: (u64, u64, u64)) -> Result<(), LaunchError> {
+        let s = &self.launch.spec;
+        let roles: Vec<Role> =
+            (0..s.decoders.count).map(Role::Decoder).chain((0..s.miners.count).map(Role::Miner)).collect();
+        for r in roles {
+            let c = self.spawn(r, resume)?;
+            self.data.push(c);
+        }
+        Ok(())
+    }
+
+    fn retire(&mut self, c: &mut Child) {
+        *self.cpu_done.entry(c.role.kind()).or_default() += c.cpu_s();
+    }
+
+    fn stop_data_plane(&mut self) {
+        let mut data = std::mem::take(&mut self.data);
+        proc::terminate_all(&mut data);
+        for c in &mut data {
+            self.retire(c);
+        }
+    }
+
+    fn cpu_by_kind(&mut self) -> Vec<(String, f64)> {
+        let mut by: HashMap<&'static str, f64> = self.cpu_done.clone();
+        for c in self.data.iter_mut().chain(self.cache.iter_mut()).chain(std::iter::once(&mut self.trainer)) {
+            *by.entry(c.role.kind()).or_default() += c.cpu_s();
+        }
+        let mut v: Vec<(String, f64)> = by.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    fn shutdown(&mut self) {
+        self.stop_data_plane();
+        let mut rest: Vec<Child> = self.cache.take().into_iter().collect();
+        proc::terminate_all(&mut rest);
+        for c in &mut rest {
+            self.retire(c);
+        }
+        proc::terminate_all(std::slice::from_mut(&mut self.trainer));
+    }
+}
+
+/// Launches the run and supervises it to the end (trainer done), a fatal failure, or `stop`.
+pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary, LaunchError> {
+    let t0 = Instant::now();
+    let spec = &launch.spec;
+    // SAFETY: quarry never modifies a committed store in place; opened only to check it.
+    unsafe { quarry_store::Store::open(&spec.run.store) }
+        .map_err(|source| LaunchError::Store { spec: launch.spec_path.clone(), source })?;
+    let cleaned_at_start = clean_stale_run(&launch.run_id)?;
+    let dir = quarry_ipc::create_run_dir(&launch.run_id).map_err(io("creating the run's shared-memory directory"))?;
+    let _dir_guard = RunDirGuard(dir.clone());
+    std::fs::write(dir.join("launcher.pid"), std::process::id().to_string()).map_err(io("writing the pid file"))?;
+    std::fs::create_dir_all(&opts.log_dir).map_err(io(format!("creating {}", opts.log_dir.display())))?;
+    let metrics_path = opts.log_dir.join("metrics.jsonl");
+    let mut metrics = std::io::BufWriter::new(
+        std::fs::File::create(&metrics_path).map_err(io(format!("creating {}", metrics_path.display())))?,
+    );
+    let node = quarry_ipc::node("launcher")?;
+    let heartbeats: Receiver<Control> = Receiver::open(&node, &control_service(&launch.run_id), control_qos())?;
+
+    let snapshot = dir.join("features.bin");
+    let mut fleet = Fleet {
+        launch,
+        opts,
+        snapshot,
+        trainer: Child::placeholder(),
+        cache: None,
+        data: Vec::new(),
+        cpu_done: HashMap::new(),
+    };
+    let result = supervise(&mut fleet, &heartbeats, &mut metrics, stop, t0);
+    fleet.shutdown();
+    let _ = metrics.flush();
+    drop(heartbeats);
+    drop(node);
+    quarry_ipc::cleanup_dead_nodes();
+    let (state, restarts, cache_restarts) = result?;
+    let steps = state.steps();
+    let stall = state.trainer.map_or(0.0, |t| t.figures[0] as f64);
+    Ok(Summary {
+        run_id: launch.run_id.clone(),
+        steps,
+        tuples: steps * spec.run.tuples_per_step as u64,
+        wall_s: t0.elapsed().as_secs_f64(),
+        train_s: state.first_step_at.map_or(0.0, |t| t.elapsed().as_secs_f64()),
+        stall,
+        restarts,
+        cache_restarts,
+        cpu_s: fleet.cpu_by_kind(),
+        metrics: metrics_path,
+        cleaned_at_start,
+    })
+}
+
+/// Removes the run's shared-memory directory however the launch ends.
+struct RunDirGuard(PathBuf);
+
+impl Drop for RunDirGuard {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// Heartbeats older than this mark a process as silent in the progress line.
+const PROGRESS_PERIOD: Duration = Duration::from_secs(1);
+
+fn supervise(
+    fleet: &mut Fleet<'_>,
+    heartbeats: &Receiver<Control>,
+    metrics: &mut impl Write,
+    stop: &AtomicBool,
+    t0: Instant,
+) -> Result<(State, u32, u32), LaunchError> {
+    let spec = &fleet.launch.spec;
+    let mut state = State::default();
+    fleet.cache = Some(fleet.spawn(Role::Cache, (0, 0, 0))?);
+    fleet.trainer = fleet.spawn(Role::Trainer, (0, 0, 0))?;
+    fleet.spawn_data_plane((0, 0, 0))?;
+    let (mut restarts, mut cache_restarts) = (0u32, 0u32);
+    let bar = progress::Bar::new(spec.run.steps, fleet.opts.progress);
+    let mut last_tick = Instant::now();
+    let mut last_steps = (Instant::now(), 0u64);
+    loop {
+        while let Some(c) = heartbeats.recv_timeout(Duration::from_millis(50))? {
+            check_version("a process of the run", c.layout_version)?;
+            state.absorb(c);
+        }
+        if stop.load(Ordering::Relaxed) {
+            bar.finish("interrupted");
+            return Err(LaunchError::Interrupted);
+        }
+        if let Some(status) = fleet.trainer.exited() {
+            // Read what the trainer said last before judging.
+            while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
+                state.absorb(c);
+            }
+            if status.success() {
+                let line = progress::Line::new(&state, 0.0, restarts, &fleet.cpu_percent());
+                let json = line.json(t0.elapsed().as_secs_f64(), state.steps());
+                writeln!(metrics, "{json}").map_err(io("writing the metrics file"))?;
+                bar.finish("done");
+                return Ok((state, restarts, cache_restarts));
+            }
+            bar.finish("trainer failed");
+            return Err(LaunchError::TrainerFailed { status: status.to_string(), log: fleet.trainer.log.clone() });
+        }
+        if let Some(c) = fleet.cache.as_mut() {
+            if let Some(status) = c.exited().filter(|s| !s.success()) {
+                cache_restarts += 1;
+                check_restarts(cache_restarts, spec.supervise.max_restarts, c, &status)?;
+                tracing::warn!(%status, "feature cache died; restarting it");
+                let mut old = fleet.cache.take().expect("present");
+                fleet.retire(&mut old);
+                std::thread::sleep(backoff(spec.supervise.backoff_ms, cache_restarts));
+                fleet.cache = Some(fleet.spawn(Role::Cache, (0, 0, 0))?);
+            }
+        }
+        let failed =
+            fleet.data.iter_mut().find_map(|c| c.exited().filter(|s| !s.success()).map(|s| (c.role, s, c.log.clone())));
+        if let Some((role, status, log)) = failed {
+            restarts += 1;
+            if restarts > spec.supervise.max_restarts {
+                return Err(LaunchError::TooManyRestarts {
+                    role: role.name(),
+                    restarts,
+                    status: status.to_string(),
+                    log,
+                });
+            }
+            fleet.stop_data_plane();
+            // The dead process's ports hold slots in the services until cleaned.
+            quarry_ipc::cleanup_dead_nodes();
+            while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
+                state.absorb(c);
+            }
+            let resume = state.resume_point();
+            bar.println(&format!(
+                "{} died ({status}); restarting miners and decoders at mining batch {}, step {} (restart {restarts})",
+                role.name(),
+                resume.0,
+                resume.2
+            ));
+            state.decoders.clear();
+            state.miners.clear();
+            std::thread::sleep(backoff(spec.supervise.backoff_ms, restarts));
+            fleet.spawn_data_plane(resume)?;
+        }
+        if last_tick.elapsed() >= PROGRESS_PERIOD {
+            last_tick = Instant::now();
+            let steps = state.steps();
+            let dt = last_steps.0.elapsed().as_secs_f64().max(1e-9);
+            let rate = (steps - last_steps.1.min(steps)) as f64 / dt * spec.run.tuples_per_step as f64;
+            last_steps = (Instant::now(), steps);
+            let cpu = fleet.cpu_percent();
+            let line = progress::Line::new(&state, rate, restarts, &cpu);
+            bar.update(steps, &line.text());
+            let json = line.json(t0.elapsed().as_secs_f64(), steps);
+            writeln!(metrics, "{json}").map_err(io("writing the metrics file"))?;
+            metrics.flush().map_err(io("writing the metrics file"))?;
+        }
+    }
+}
+
+fn check_restarts(n: u32, max: u32, c: &Child, status: &std::process::ExitStatus) -> Result<(), LaunchError> {
+    if n > max {
+        return Err(LaunchError::TooManyRestarts {
+            role: c.role.name(),
+            restarts: n,
+            status: status.to_string(),
+            log: c.log.clone(),
+        });
+    }
+    Ok(())
+}
+
+/// Restart delay: `base` doubled per restart, at most 10 s.
+fn backoff(base_ms: u64, restarts: u32) -> Duration {
+    Duration::from_millis(base_ms.saturating_mul(1 << restarts.saturating_sub(1).min(16)).min(10_000))
+}
+
+impl Fleet<'_> {
+    /// CPU use per role kind since the last call, percent of one core.
+    fn cpu_percent(&mut self) -> Vec<(&'static str, f64)> {
+        let mut by: Vec<(&'static str, f64)> = Vec::new();
+        for c in self.data.iter_mut().chain(self.cache.iter_mut()).chain(std::iter::once(&mut self.trainer)) {
+            let p = c.cpu_percent();
+            match by.iter_mut().find(|(k, _)| *k == c.role.kind()) {
+                Some((_, v)) => *v += p,
+                None => by.push((c.role.kind(), p)),
+            }
+        }
+        by
+    }
+}
+
+mod progress;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_resume_point_is_the_trainers_last_batch_and_backoff_doubles() {
+        let mut s = State::default();
+        assert_eq!(s.resume_point(), (0, 0, 0));
+        let mut c = Control::heartbeat(process::TRAINER, 0);
+        (c.step, c.batch, c.batch_first_step) = (17, 3, 12);
+        s.absorb(c);
+        (c.step, c.batch) = (15, 2);
+        s.absorb(c);
+        assert_eq!(s.resume_point(), (3, 12, 17), "an older heartbeat never moves the position back");
+        assert_eq!(backoff(250, 1), Duration::from_millis(250));
+        assert_eq!(backoff(250, 3), Duration::from_millis(1000));
+        assert_eq!(backoff(250, 30), Duration::from_secs(10));
+    }
+}

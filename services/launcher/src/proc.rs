@@ -1,0 +1,318 @@
+//! Child processes of a run: each is `quarry serve <role> <flags>`, its stdout and stderr
+//! appended to a log file, its CPU time read from `/proc`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use crate::spec::{Launch, TrainerKind};
+use crate::LaunchError;
+
+/// What a child process does.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    /// Miner k.
+    Miner(usize),
+    /// Decoder j.
+    Decoder(usize),
+    /// The feature cache.
+    Cache,
+    /// The trainer.
+    Trainer,
+    /// Not started yet.
+    None,
+}
+
+impl Role {
+    /// Kind name (for CPU totals).
+    pub fn kind(self) -> &'static str {
+        match self {
+            Role::Miner(_) => "miners",
+            Role::Decoder(_) => "decoders",
+            Role::Cache => "cache",
+            Role::Trainer => "trainer",
+            Role::None => "none",
+        }
+    }
+
+    /// Process name, e.g. `miner-1` (also the log file's name).
+    pub fn name(self) -> String {
+        match self {
+            Role::Miner(k) => format!("miner-{k}"),
+            Role::Decoder(j) => format!("decoder-{j}"),
+            Role::Cache => "feature-cache".into(),
+            Role::Trainer => "trainer".into(),
+            Role::None => "none".into(),
+        }
+    }
+}
+
+/// One supervised process.
+pub struct Child {
+    /// What it does.
+    pub role: Role,
+    /// Its log file.
+    pub log: PathBuf,
+    child: Option<std::process::Child>,
+    status: Option<ExitStatus>,
+    cpu_last: (f64, Instant),
+    cpu_final: f64,
+}
+
+/// Clock ticks per second of `/proc/<pid>/stat` times.
+fn ticks_per_s() -> f64 {
+    // SAFETY: sysconf has no preconditions.
+    let t = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    if t > 0 {
+        t as f64
+    } else {
+        100.0
+    }
+}
+
+/// CPU seconds (user + system) of a live process, from `/proc/<pid>/stat`.
+fn cpu_of(pid: u32) -> Option<f64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) may hold spaces; fields after its closing ')' are fixed.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split(' ').collect();
+    let (u, s) = (f.get(11)?.parse::<f64>().ok()?, f.get(12)?.parse::<f64>().ok()?);
+    Some((u + s) / ticks_per_s())
+}
+
+/// True when process `pid` exists (and is not a zombie).
+pub fn alive(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(s) => s.rfind(')').and_then(|i| s.get(i + 2..i + 3)).is_some_and(|st| st != "Z"),
+        Err(_) => false,
+    }
+}
+
+impl Child {
+    /// A slot for a process not started yet.
+    pub fn placeholder() -> Self {
+        Self {
+            role: Role::None,
+            log: PathBuf::new(),
+            child: None,
+            status: None,
+            cpu_last: (0.0, Instant::now()),
+            cpu_final: 0.0,
+        }
+    }
+
+    /// Starts `exe serve <role> args`, output appended to `log`.
+    pub fn spawn(exe: &Path, role: Role, args: &[String], log: &Path) -> Result<Self, LaunchError> {
+        let what = || format!("starting {} ({} serve ...)", role.name(), exe.display());
+        let out = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .map_err(|source| LaunchError::Io { what: format!("opening log {}", log.display()), source })?;
+        let err = out.try_clone().map_err(|source| LaunchError::Io { what: what(), source })?;
+        let child = Command::new(exe)
+            .arg("serve")
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(out)
+            .stderr(err)
+            // libgomp's busy-waiting threads would steal the other processes' cores.
+            .env("OMP_WAIT_POLICY", "PASSIVE")
+            .spawn()
+            .map_err(|source| LaunchError::Io { what: what(), source })?;
+        tracing::debug!(role = role.name(), pid = child.id(), "started");
+        Ok(Self {
+            role,
+            log: log.to_path_buf(),
+            child: Some(child),
+            status: None,
+            cpu_last: (0.0, Instant::now()),
+            cpu_final: 0.0,
+        })
+    }
+
+    /// Its pid while running.
+    pub fn pid(&self) -> Option<u32> {
+        self.child.as_ref().filter(|_| self.status.is_none()).map(|c| c.id())
+    }
+
+    /// The exit status once it has exited (reaped), else None.
+    pub fn exited(&mut self) -> Option<ExitStatus> {
+        if self.status.is_none() {
+            let pid = self.pid();
+            if let Some(c) = self.child.as_mut() {
+                let cpu = pid.and_then(cpu_of);
+                if let Ok(Some(st)) = c.try_wait() {
+                    self.cpu_final = cpu.unwrap_or(self.cpu_last.0);
+                    self.status = Some(st);
+                }
+            }
+        }
+        self.status
+    }
+
+    /// CPU seconds used so far.
+    pub fn cpu_s(&mut self) -> f64 {
+        if self.exited().is_some() {
+            return self.cpu_final;
+        }
+        self.pid().and_then(cpu_of).unwrap_or(self.cpu_final)
+    }
+
+    /// CPU use since the last call, percent of one core.
+    pub fn cpu_percent(&mut self) -> f64 {
+        let now = self.cpu_s();
+        let (prev, t) = self.cpu_last;
+        self.cpu_last = (now, Instant::now());
+        let dt = t.elapsed().as_secs_f64();
+        if dt > 0.0 {
+            100.0 * (now - prev).max(0.0) / dt
+        } else {
+            0.0
+        }
+    }
+
+    fn signal(&self, sig: libc::c_int) {
+        if let Some(pid) = self.pid() {
+            // SAFETY: kill has no memory preconditions; the pid is our unreaped child.
+            unsafe { libc::kill(pid as libc::pid_t, sig) };
+        }
+    }
+}
+
+/// How long processes get to exit after SIGTERM before SIGKILL.
+const GRACE: Duration = Duration::from_secs(3);
+
+/// Stops every process: SIGTERM, then SIGKILL after a grace period; reaps them all.
+pub fn terminate_all(children: &mut [Child]) {
+    for c in children.iter_mut() {
+        if c.exited().is_none() {
+            c.signal(libc::SIGTERM);
+        }
+    }
+    let t = Instant::now();
+    while children.iter_mut().any(|c| c.child.is_some() && c.exited().is_none()) && t.elapsed() < GRACE {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    for c in children.iter_mut() {
+        if c.child.is_some() && c.exited().is_none() {
+            tracing::warn!(role = c.role.name(), "did not stop within {GRACE:?}; killing it");
+            c.signal(libc::SIGKILL);
+            if let Some(ch) = c.child.as_mut() {
+                c.status = ch.wait().ok();
+            }
+        }
+    }
+}
+
+/// The `serve` arguments of `role` for this launch; `resume` = (mining batch, its first step,
+/// next step) for a restarted data plane.
+pub fn service_args(
+    launch: &Launch,
+    role: Role,
+    snapshot: &Path,
+    log_dir: &Path,
+    resume: (u64, u64, u64),
+) -> Vec<String> {
+    let s = &launch.spec;
+    let (batch, first, next) = resume;
+    let mut flags: Vec<(&str, String)> =
+        vec![("store", s.run.store.display().to_string()), ("run-id", launch.run_id.clone())];
+    let mut switches: Vec<&str> = Vec::new();
+    let name = match role {
+        Role::Miner(k) => {
+            flags.extend([
+                ("worker", k.to_string()),
+                ("workers", s.miners.count.to_string()),
+                ("decoders", s.decoders.count.to_string()),
+                ("seed", s.run.seed.to_string()),
+                ("positives", s.mining.positives.to_string()),
+                ("hard-positives", s.mining.hard_positives.to_string()),
+                ("negatives", s.mining.negatives.to_string()),
+                ("hard-negatives", s.mining.hard_negatives.to_string()),
+                ("start-batch", batch.to_string()),
+            ]);
+            if s.mining.use_cache {
+                flags.push(("features", snapshot.display().to_string()));
+            }
+            let m = &s.mining;
+            for (on, sw) in
+                [(!m.hp, "--no-hp"), (!m.pn, "--no-pn"), (m.quadruplet, "--quadruplet"), (m.compat, "--compat")]
+            {
+                if on {
+                    switches.push(sw);
+                }
+            }
+            "miner"
+        }
+        Role::Decoder(j) => {
+            flags.extend([
+                ("worker", j.to_string()),
+                ("workers", s.decoders.count.to_string()),
+                ("miners", s.miners.count.to_string()),
+                ("tuples-per-step", s.run.tuples_per_step.to_string()),
+                ("steps", s.run.steps.to_string()),
+                ("prefetch", s.decoders.prefetch.to_string()),
+                ("start-batch", batch.to_string()),
+                ("start-step", first.to_string()),
+                ("publish-from", next.to_string()),
+            ]);
+            if let Some([w, h]) = s.decoders.size {
+                flags.push(("size", format!("{w}x{h}")));
+            }
+            "decoder"
+        }
+        Role::Cache => {
+            flags.extend([
+                ("dim", s.cache.dim.to_string()),
+                ("snapshot", snapshot.display().to_string()),
+                ("publish-ms", s.cache.publish_ms.to_string()),
+            ]);
+            "feature-cache"
+        }
+        Role::Trainer => match launch.trainer {
+            TrainerKind::Null => {
+                flags.extend([
+                    ("decoders", s.decoders.count.to_string()),
+                    ("steps", s.run.steps.to_string()),
+                    ("prefetch", s.decoders.prefetch.to_string()),
+                    ("step-ms", s.trainer.step_ms.to_string()),
+                    ("timeout-s", s.trainer.timeout_s.to_string()),
+                    ("feature-dim", s.cache.dim.to_string()),
+                    ("log", log_dir.join("steps.jsonl").display().to_string()),
+                ]);
+                "null-trainer"
+            }
+        },
+        Role::None => return Vec::new(),
+    };
+    let mut args = vec![name.to_string()];
+    for (k, v) in flags {
+        args.push(format!("--{k}"));
+        args.push(v);
+    }
+    args.extend(switches.into_iter().map(String::from));
+    args
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn service_arguments_follow_the_spec_and_the_resume_point() {
+        let text = "[run]\nstore = \"s\"\nsteps = 9\n[mining]\npn = false\nnegatives = 4\nhard_negatives = 2\n[miners]\ncount = 3\n";
+        let l = Launch::from_str(Path::new("t.toml"), text, None).unwrap();
+        let a = service_args(&l, Role::Miner(2), Path::new("/f"), Path::new("/l"), (5, 40, 43)).join(" ");
+        assert!(a.starts_with("miner --store s --run-id t --worker 2 --workers 3"), "{a}");
+        assert!(
+            a.contains("--negatives 4 --hard-negatives 2") && a.contains("--start-batch 5") && a.ends_with("--no-pn"),
+            "{a}"
+        );
+        assert!(a.contains("--features /f"), "{a}");
+        let d = service_args(&l, Role::Decoder(0), Path::new("/f"), Path::new("/l"), (5, 40, 43)).join(" ");
+        assert!(d.contains("--miners 3") && d.contains("--start-batch 5 --start-step 40 --publish-from 43"), "{d}");
+        assert!(alive(std::process::id()) && !alive(u32::MAX - 1));
+        assert!(cpu_of(std::process::id()).is_some());
+    }
+}

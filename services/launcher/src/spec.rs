@@ -1,0 +1,363 @@
+//! Launch specs (`deploy/*.toml`): what a run is (store, steps, services and their counts,
+//! mining, trainer). Parsed strictly (unknown keys are errors) and validated once into
+//! [`Launch`], so a bad spec fails before any process starts.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// Why a spec is unusable.
+#[derive(Debug, thiserror::Error)]
+pub enum SpecError {
+    /// The file could not be read.
+    #[error("reading launch spec {path}: {source}")]
+    Read {
+        /// Spec file.
+        path: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// The TOML is malformed or has unknown or mistyped keys.
+    #[error("launch spec {path}: {detail}")]
+    Parse {
+        /// Spec file.
+        path: PathBuf,
+        /// toml's message (with line and column).
+        detail: String,
+    },
+    /// A value is out of range or inconsistent.
+    #[error("launch spec {path}: {detail}")]
+    Invalid {
+        /// Spec file.
+        path: PathBuf,
+        /// What is wrong and what to change.
+        detail: String,
+    },
+}
+
+/// A launch spec as written.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Spec {
+    /// The run: store, length, seed.
+    pub run: RunSpec,
+    /// How tuples are mined.
+    #[serde(default)]
+    pub mining: MiningSpec,
+    /// Miner processes.
+    #[serde(default)]
+    pub miners: MinersSpec,
+    /// Decoder processes.
+    #[serde(default)]
+    pub decoders: DecodersSpec,
+    /// The feature cache.
+    #[serde(default)]
+    pub cache: CacheSpec,
+    /// The trainer.
+    #[serde(default)]
+    pub trainer: TrainerSpec,
+    /// Restart policy.
+    #[serde(default)]
+    pub supervise: SuperviseSpec,
+}
+
+/// `[run]`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSpec {
+    /// Run id (namespaces shared memory; two runs at once need two ids). Default: the spec's
+    /// file name.
+    pub id: Option<String>,
+    /// Store directory, relative to the current directory.
+    pub store: PathBuf,
+    /// Synthetic-world preset to build into `store` when it does not exist yet.
+    pub synth: Option<String>,
+    /// Training steps.
+    pub steps: u64,
+    /// Seed of epochs and tuples.
+    #[serde(default = "one")]
+    pub seed: u64,
+    /// Tuples per training step (the paper: 2).
+    #[serde(default = "two")]
+    pub tuples_per_step: usize,
+}
+
+fn one() -> u64 {
+    1
+}
+fn two() -> usize {
+    2
+}
+
+/// `[mining]`: the paper's defaults unless set.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MiningSpec {
+    /// Positives per tuple.
+    pub positives: usize,
+    /// Of which hard.
+    pub hard_positives: usize,
+    /// Negatives per tuple.
+    pub negatives: usize,
+    /// Of which hard.
+    pub hard_negatives: usize,
+    /// Hard positives.
+    pub hp: bool,
+    /// Pairwise negatives.
+    pub pn: bool,
+    /// Also mine the quadruplet's other negative.
+    pub quadruplet: bool,
+    /// The released code's mining.
+    pub compat: bool,
+    /// Mine against the feature cache (hard examples); off: random positives and negatives.
+    pub use_cache: bool,
+}
+
+impl Default for MiningSpec {
+    fn default() -> Self {
+        Self {
+            positives: 12,
+            hard_positives: 6,
+            negatives: 12,
+            hard_negatives: 6,
+            hp: true,
+            pn: true,
+            quadruplet: false,
+            compat: false,
+            use_cache: true,
+        }
+    }
+}
+
+/// `[miners]`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MinersSpec {
+    /// Miner processes.
+    pub count: usize,
+}
+
+impl Default for MinersSpec {
+    fn default() -> Self {
+        Self { count: 1 }
+    }
+}
+
+/// `[decoders]`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DecodersSpec {
+    /// Decoder processes.
+    pub count: usize,
+    /// Batches each decoder may hold ready ahead of the trainer.
+    pub prefetch: usize,
+    /// Output size `[width, height]` (default: the store's).
+    pub size: Option<[u32; 2]>,
+}
+
+impl Default for DecodersSpec {
+    fn default() -> Self {
+        Self { count: 1, prefetch: 4, size: None }
+    }
+}
+
+/// `[cache]`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CacheSpec {
+    /// Descriptor dimension of the cached rows.
+    pub dim: usize,
+    /// Publish a changed matrix at most this often, ms.
+    pub publish_ms: u64,
+}
+
+impl Default for CacheSpec {
+    fn default() -> Self {
+        Self { dim: 256, publish_ms: 1000 }
+    }
+}
+
+/// `[trainer]`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainerSpec {
+    /// `"null"`: checks batches and publishes random features (no libtorch).
+    pub kind: String,
+    /// Null trainer: simulated compute time per step, ms.
+    pub step_ms: u64,
+    /// Give up when a step's batch does not arrive within this many seconds.
+    pub timeout_s: u64,
+}
+
+impl Default for TrainerSpec {
+    fn default() -> Self {
+        Self { kind: "null".into(), step_ms: 0, timeout_s: 60 }
+    }
+}
+
+/// `[supervise]`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SuperviseSpec {
+    /// Data-plane restarts allowed before the run is given up.
+    pub max_restarts: u32,
+    /// First restart delay, ms; doubles with each restart up to 10 s.
+    pub backoff_ms: u64,
+}
+
+impl Default for SuperviseSpec {
+    fn default() -> Self {
+        Self { max_restarts: 10, backoff_ms: 250 }
+    }
+}
+
+/// Trainers the launcher can start.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TrainerKind {
+    /// `quarry serve null-trainer`.
+    Null,
+}
+
+/// A validated spec, ready to launch.
+#[derive(Clone, Debug)]
+pub struct Launch {
+    /// Spec file it came from.
+    pub spec_path: PathBuf,
+    /// The spec.
+    pub spec: Spec,
+    /// Run id.
+    pub run_id: String,
+    /// Trainer to start.
+    pub trainer: TrainerKind,
+}
+
+impl Launch {
+    /// Reads and validates the spec at `path`; `run_id` overrides the spec's.
+    pub fn from_file(path: &Path, run_id: Option<&str>) -> Result<Self, SpecError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| SpecError::Read { path: path.to_path_buf(), source })?;
+        Self::from_str(path, &text, run_id)
+    }
+
+    /// Parses and validates spec text (`path` names it in errors).
+    pub fn from_str(path: &Path, text: &str, run_id: Option<&str>) -> Result<Self, SpecError> {
+        let spec: Spec =
+            toml::from_str(text).map_err(|e| SpecError::Parse { path: path.to_path_buf(), detail: e.to_string() })?;
+        let invalid = |detail: String| SpecError::Invalid { path: path.to_path_buf(), detail };
+        let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "run".into());
+        let run_id = run_id.map(str::to_string).or(spec.run.id.clone()).unwrap_or(stem);
+        if run_id.is_empty()
+            || run_id.len() > 48
+            || !run_id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            return Err(invalid(format!("run id `{run_id}`: use 1-48 characters of letters, digits, `-` and `_`")));
+        }
+        let m = &spec.mining;
+        if m.positives == 0 || m.negatives == 0 || m.hard_positives > m.positives || m.hard_negatives > m.negatives {
+            return Err(invalid(format!(
+                "[mining] needs 1+ positives and negatives and hard counts within them (positives {}, hard {}, negatives {}, hard {})",
+                m.positives, m.hard_positives, m.negatives, m.hard_negatives
+            )));
+        }
+        if m.positives > quarry_proto::MAX_POSITIVES || m.negatives > quarry_proto::MAX_NEGATIVES {
+            return Err(invalid(format!(
+                "[mining] a plan holds at most {} positives and {} negatives",
+                quarry_proto::MAX_POSITIVES,
+                quarry_proto::MAX_NEGATIVES
+            )));
+        }
+        let per_tuple = 1 + m.positives + m.negatives + m.quadruplet as usize;
+        if spec.run.tuples_per_step == 0 || spec.run.tuples_per_step * per_tuple > quarry_proto::MAX_BATCH_IMAGES {
+            return Err(invalid(format!(
+                "[run] tuples_per_step = {} with {per_tuple} images per tuple: a batch holds 1..={} images",
+                spec.run.tuples_per_step,
+                quarry_proto::MAX_BATCH_IMAGES
+            )));
+        }
+        if spec.run.steps == 0 {
+            return Err(invalid("[run] steps must be at least 1".into()));
+        }
+        for (what, n) in [("[miners] count", spec.miners.count), ("[decoders] count", spec.decoders.count)] {
+            if !(1..=16).contains(&n) {
+                return Err(invalid(format!("{what} = {n}: use 1..=16")));
+            }
+        }
+        if spec.decoders.prefetch == 0 || spec.decoders.prefetch > 64 {
+            return Err(invalid(format!("[decoders] prefetch = {}: use 1..=64", spec.decoders.prefetch)));
+        }
+        if spec.cache.dim == 0 || spec.cache.dim > quarry_proto::MAX_FEATURE_DIM {
+            return Err(invalid(format!(
+                "[cache] dim = {}: use 1..={}",
+                spec.cache.dim,
+                quarry_proto::MAX_FEATURE_DIM
+            )));
+        }
+        let trainer = match spec.trainer.kind.as_str() {
+            "null" => TrainerKind::Null,
+            other => return Err(invalid(format!("[trainer] kind = \"{other}\": known kinds are \"null\""))),
+        };
+        if spec.trainer.timeout_s == 0 {
+            return Err(invalid("[trainer] timeout_s must be at least 1".into()));
+        }
+        if let Some(p) = &spec.run.synth {
+            if !["tiny", "small", "full"].contains(&p.as_str()) {
+                return Err(invalid(format!("[run] synth = \"{p}\": presets are tiny, small, full")));
+            }
+        }
+        Ok(Self { spec_path: path.to_path_buf(), spec, run_id, trainer })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = "[run]\nstore = \"runs/tiny\"\nsteps = 10\n";
+
+    fn parse(text: &str) -> Result<Launch, SpecError> {
+        Launch::from_str(Path::new("deploy/x.toml"), text, None)
+    }
+
+    #[test]
+    fn a_minimal_spec_gets_the_papers_defaults_and_the_file_name_as_run_id() {
+        let l = parse(GOOD).unwrap();
+        assert_eq!(l.run_id, "x");
+        assert_eq!((l.spec.mining.positives, l.spec.mining.negatives), (12, 12));
+        assert!(l.spec.mining.hp && l.spec.mining.pn);
+        assert_eq!(l.spec.run.tuples_per_step, 2);
+        assert_eq!(l.trainer, TrainerKind::Null);
+        assert_eq!(Launch::from_str(Path::new("a.toml"), GOOD, Some("other")).unwrap().run_id, "other");
+    }
+
+    #[test]
+    fn bad_specs_name_the_file_and_the_key() {
+        let cases = [
+            (format!("{GOOD}[miners]\ncout = 2\n"), "cout"),
+            ("[run]\nstore = \"s\"\n".to_string(), "steps"),
+            (format!("{GOOD}[miners]\ncount = 0\n"), "[miners] count = 0"),
+            (format!("{GOOD}[trainer]\nkind = \"gpu\"\n"), "known kinds"),
+            (format!("{GOOD}[mining]\npositives = 30\n"), "at most"),
+            (format!("{GOOD}[run2]\n"), "run2"),
+            ("[run]\nstore = \"s\"\nsteps = 1\ntuples_per_step = 3\n".to_string(), "a batch holds"),
+            ("[run]\nid = \"a b\"\nstore = \"s\"\nsteps = 1\n".to_string(), "run id"),
+        ];
+        for (text, needle) in cases {
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(e.contains("deploy/x.toml") && e.contains(needle), "{needle}: {e}");
+        }
+    }
+
+    #[test]
+    fn the_shipped_specs_are_valid() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                Launch::from_file(&p, None).unwrap_or_else(|e| panic!("{e}"));
+                n += 1;
+            }
+        }
+        assert!(n >= 3, "deploy/ ships the tiny, demo and bench specs");
+    }
+}

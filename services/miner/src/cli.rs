@@ -1,0 +1,105 @@
+//! Command line of the process: parses its flags and calls [`crate::run`]; the binary and
+//! `quarry serve miner` both enter here.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+
+/// Mines tuple plans for one shard of every epoch and publishes them over shared memory.
+#[derive(Debug, Parser)]
+#[command(name = "quarry-miner", version)]
+struct Args {
+    /// Store directory.
+    #[arg(long)]
+    store: PathBuf,
+    /// Run id shared by every process of the run.
+    #[arg(long)]
+    run_id: String,
+    /// This miner's index.
+    #[arg(long, default_value_t = 0)]
+    worker: usize,
+    /// Number of miners.
+    #[arg(long, default_value_t = 1)]
+    workers: usize,
+    /// Number of decoders consuming the plans.
+    #[arg(long, default_value_t = 1)]
+    decoders: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Stop after this many epochs (default: until stopped).
+    #[arg(long)]
+    epochs: Option<u64>,
+    /// Positives per tuple.
+    #[arg(long, default_value_t = 12)]
+    positives: usize,
+    /// Negatives per tuple.
+    #[arg(long, default_value_t = 12)]
+    negatives: usize,
+    /// Pairwise negatives off.
+    #[arg(long)]
+    no_pn: bool,
+    /// Of the positives, hard ones (farthest in feature space).
+    #[arg(long, default_value_t = 6)]
+    hard_positives: usize,
+    /// Of the negatives, hard ones (nearest in feature space).
+    #[arg(long, default_value_t = 6)]
+    hard_negatives: usize,
+    /// Hard positives off (all positives random).
+    #[arg(long)]
+    no_hp: bool,
+    /// Mine the quadruplet's other negative too.
+    #[arg(long)]
+    quadruplet: bool,
+    /// Reproduce the released code's mining (see `quarry bench mining --help`).
+    #[arg(long)]
+    compat: bool,
+    /// Feature snapshot for hard examples, re-mapped whenever the feature cache replaces it
+    /// (default: none, random positives and negatives).
+    #[arg(long)]
+    features: Option<PathBuf>,
+    /// First mining batch to publish (resume after a restart).
+    #[arg(long, default_value_t = 0)]
+    start_batch: u64,
+}
+
+/// Runs the process with command-line `args` (program name first), as its binary does.
+pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode {
+    let a = Args::parse_from(args);
+    let _ = tracing_subscriber::fmt().with_writer(std::io::stderr).with_ansi(false).try_init();
+    quarry_ipc::quiet_logs();
+    let mut mining = quarry_mining::MiningConfig::triplet();
+    mining.positives = a.positives;
+    mining.hard_positives = a.hard_positives.min(a.positives);
+    mining.negatives = a.negatives;
+    mining.hard_negatives = a.hard_negatives.min(a.negatives);
+    mining.other_negative = a.quadruplet;
+    mining.hp = !a.no_hp;
+    mining.pn = !a.no_pn;
+    if a.compat {
+        mining = mining.compat();
+    }
+    let cfg = crate::MinerConfig {
+        store: a.store,
+        run_id: a.run_id,
+        worker: a.worker,
+        workers: a.workers,
+        decoders: a.decoders,
+        seed: a.seed,
+        epochs: a.epochs,
+        mining,
+        features: a.features,
+        start_batch: a.start_batch,
+    };
+    match crate::run(&cfg, quarry_ipc::stop_flag()) {
+        Ok(r) => {
+            println!("miner {}: {} tuples, {} skipped anchors, {} batches", cfg.worker, r.tuples, r.skipped, r.batches);
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: miner {}: {e}", cfg.worker);
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,74 @@
+//! `quarry launch SPEC`: validates the spec, builds its synthetic store when asked and missing,
+//! and hands over to the launcher; `quarry serve <role>` runs one of the processes it starts.
+
+use std::ffi::OsString;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+
+use crate::cli::{CodecArg, EncodeArgs, LaunchArgs, PresetArg, SynthArgs};
+
+/// `quarry serve <role> <flags>`: enters the service's own command line.
+pub fn serve(args: &[OsString]) -> ExitCode {
+    let Some(role) = args.first().and_then(|r| r.to_str()) else {
+        eprintln!("error: quarry serve <miner|decoder|feature-cache|null-trainer> [flags]");
+        return ExitCode::FAILURE;
+    };
+    let argv = std::iter::once(OsString::from(format!("quarry serve {role}"))).chain(args[1..].iter().cloned());
+    match role {
+        "miner" => quarry_miner::cli::main_from(argv),
+        "decoder" => quarry_decoder::cli::main_from(argv),
+        "feature-cache" => quarry_feature_cache::cli::main_from(argv),
+        "null-trainer" => quarry_null_trainer::cli::main_from(argv),
+        other => {
+            eprintln!("error: quarry serve: unknown role `{other}` (miner, decoder, feature-cache, null-trainer)");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// `quarry launch`.
+pub fn run(args: &LaunchArgs) -> Result<()> {
+    quarry_ipc::quiet_logs();
+    let launch = quarry_launcher::Launch::from_file(&args.spec, args.run_id.as_deref())?;
+    let run = &launch.spec.run;
+    if let Some(preset) = &run.synth {
+        if !run.store.join("manifest.toml").exists() {
+            let preset = match preset.as_str() {
+                "tiny" => PresetArg::Tiny,
+                "small" => PresetArg::Small,
+                _ => PresetArg::Full,
+            };
+            eprintln!("building the {preset:?} synthetic world into {} (once)", run.store.display());
+            crate::synth::run(&SynthArgs {
+                out: run.store.clone(),
+                preset,
+                images: None,
+                seed: run.seed,
+                metadata_only: false,
+                width: 240,
+                encode: EncodeArgs { codec: CodecArg::Jpeg, quality: 90, zstd_level: 3, resume: true },
+            })?;
+        }
+    }
+    let exe = std::env::current_exe().context("locating the quarry executable")?;
+    let opts = quarry_launcher::Options {
+        exe,
+        log_dir: args.log_dir.clone().unwrap_or_else(|| std::path::Path::new("runs/launch").join(&launch.run_id)),
+        progress: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+    };
+    eprintln!(
+        "launching run `{}`: {} miner(s), {} decoder(s), feature cache, {} trainer; logs in {}",
+        launch.run_id,
+        launch.spec.miners.count,
+        launch.spec.decoders.count,
+        launch.spec.trainer.kind,
+        opts.log_dir.display()
+    );
+    let summary = quarry_launcher::run(&launch, &opts, quarry_ipc::stop_flag())?;
+    if summary.cleaned_at_start > 0 {
+        eprintln!("(cleaned {} shared-memory leftovers of a killed run at start)", summary.cleaned_at_start);
+    }
+    println!("{summary}");
+    Ok(())
+}
