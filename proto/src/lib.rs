@@ -249,8 +249,8 @@ pub const CONTROL_FIGURES: usize = 8;
 /// - cache: `step` = cache version (newest row's step), `count` = rows computed;
 ///   [0] mean row age, [1] max row age (steps).
 /// - trainer: `step` = steps done, `count` = images; `batch`/`batch_first_step` of its last
-///   step; [0] input stall fraction, [1] loss, [2] learning rate, [3] mean age of the rows
-///   its last batch was mined with (steps).
+///   step; [0] input stall fraction, [1] loss, [2] learning rate, [3] age of the oldest row
+///   its last batch was mined with (steps, −1: none), [4] steps/s since its first batch.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("quarry::Control::v2")]
@@ -319,17 +319,27 @@ pub fn check_version(peer: &str, found: u32) -> Result<(), VersionMismatch> {
     }
 }
 
-/// Checksum of a batch's pixels (8 bytes a step, multiply-rotate mixing): cheap next to
-/// decoding, the same in every process, and sensitive to any changed or moved byte.
+/// Checksum of a batch's pixels: four independent multiply-rotate lanes over 32-byte blocks
+/// (so the CPU runs them in parallel: several GB/s, cheap next to decoding), the same in every
+/// process, and sensitive to any changed or moved byte.
 pub fn pixel_checksum(bytes: &[u8]) -> u64 {
-    let mut h: u64 = 0x9E37_79B9_7F4A_7C15 ^ bytes.len() as u64;
-    let mut words = bytes.chunks_exact(8);
-    for w in &mut words {
-        let v = u64::from_le_bytes(w.try_into().expect("8 bytes"));
-        h = (h ^ v).wrapping_mul(0x0000_0100_0000_01B3).rotate_left(23);
+    const K: u64 = 0x0000_0100_0000_01B3;
+    let mut lanes = [
+        0x9E37_79B9_7F4A_7C15 ^ bytes.len() as u64,
+        0xC2B2_AE3D_27D4_EB4F,
+        0x1656_67B1_9E37_79F9,
+        0x27D4_EB2F_1656_67C5,
+    ];
+    let mut blocks = bytes.chunks_exact(32);
+    for b in &mut blocks {
+        for (l, w) in lanes.iter_mut().zip(b.chunks_exact(8)) {
+            let v = u64::from_le_bytes(w.try_into().expect("8 bytes"));
+            *l = (*l ^ v).wrapping_mul(K).rotate_left(23);
+        }
     }
-    for &b in words.remainder() {
-        h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3);
+    let mut h = lanes.iter().fold(0u64, |h, &l| (h ^ l).wrapping_mul(K).rotate_left(29));
+    for &b in blocks.remainder() {
+        h = (h ^ b as u64).wrapping_mul(K);
     }
     h
 }
@@ -382,6 +392,14 @@ mod tests {
         assert_ne!(pixel_checksum(b"abcdefgh1"), pixel_checksum(b"abcdefgh2"));
         assert_ne!(pixel_checksum(&[1, 0, 0, 0, 0, 0, 0, 0, 0]), pixel_checksum(&[0, 1, 0, 0, 0, 0, 0, 0, 0]));
         assert_ne!(pixel_checksum(&[0; 16]), pixel_checksum(&[0; 17]));
+        // Moved bytes: two 32-byte blocks swapped, two words of one block swapped.
+        let a: Vec<u8> = (0..64u8).collect();
+        let mut b = a.clone();
+        b.rotate_left(32);
+        assert_ne!(pixel_checksum(&a), pixel_checksum(&b));
+        let mut c = a.clone();
+        c[..16].rotate_left(8);
+        assert_ne!(pixel_checksum(&a), pixel_checksum(&c));
         // SAFETY: type_name only returns the static string set by the derive.
         assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v2");
     }

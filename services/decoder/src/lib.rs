@@ -240,17 +240,18 @@ fn decode_into(store: &Store, id: u64, w: u32, h: u32, scratch: &mut RgbImage, o
         out.fill(0);
         return false;
     };
-    if (scratch.width, scratch.height) != (e.width as u32, e.height as u32) {
-        *scratch = RgbImage::new(e.width as u32, e.height as u32);
-    }
-    match store.decode_into(id, scratch) {
-        Ok(()) if (scratch.width, scratch.height) == (w, h) => out.copy_from_slice(&scratch.pixels),
-        Ok(()) => out.copy_from_slice(&codec::resize(scratch, w, h).pixels),
-        Err(err) => {
-            tracing::warn!(id, %err, "corrupt record zero-filled");
-            out.fill(0);
-            return false;
+    let result = if (e.width as u32, e.height as u32) == (w, h) {
+        store.decode_to_slice(id, w, h, out)
+    } else {
+        if (scratch.width, scratch.height) != (e.width as u32, e.height as u32) {
+            *scratch = RgbImage::new(e.width as u32, e.height as u32);
         }
+        store.decode_into(id, scratch).map(|()| out.copy_from_slice(&codec::resize(scratch, w, h).pixels))
+    };
+    if let Err(err) = result {
+        tracing::warn!(id, %err, "corrupt record zero-filled");
+        out.fill(0);
+        return false;
     }
     true
 }

@@ -128,10 +128,10 @@ pub struct Summary {
     pub tuples: u64,
     /// Seconds from launch to the end.
     pub wall_s: f64,
-    /// Seconds from the trainer's first step to the end.
-    pub train_s: f64,
     /// Trainer's input-stall fraction.
     pub stall: f64,
+    /// Steps per second as the trainer measured them (from its first batch on).
+    pub trainer_steps_per_s: f64,
     /// Data-plane restarts.
     pub restarts: u32,
     /// Feature-cache restarts.
@@ -149,9 +149,9 @@ impl std::fmt::Display for Summary {
         writeln!(f, "run {}: {} steps, {} tuples in {:.1} s", self.run_id, self.steps, self.tuples, self.wall_s)?;
         writeln!(
             f,
-            "  training: {:.1} tuples/s, {:.2} steps/s, input stall {:.1}%",
-            self.tuples as f64 / self.train_s.max(1e-9),
-            self.steps as f64 / self.train_s.max(1e-9),
+            "  training: {:.1} tuples/s, {:.2} steps/s (trainer's clock), input stall {:.1}%",
+            self.trainer_steps_per_s * self.tuples as f64 / self.steps.max(1) as f64,
+            self.trainer_steps_per_s,
             100.0 * self.stall
         )?;
         writeln!(f, "  restarts: data plane {}, feature cache {}", self.restarts, self.cache_restarts)?;
@@ -168,16 +168,12 @@ struct State {
     decoders: HashMap<u32, Control>,
     miners: HashMap<u32, Control>,
     cache: Option<Control>,
-    first_step_at: Option<Instant>,
 }
 
 impl State {
     fn absorb(&mut self, c: Control) {
         match c.process {
             process::TRAINER => {
-                if self.first_step_at.is_none() && c.step > 0 {
-                    self.first_step_at = Some(Instant::now());
-                }
                 // Keep the furthest position: heartbeats from one sender arrive in order, but a
                 // restarted trainer never exists, so this only guards against reordering.
                 if self.trainer.is_none_or(|t| c.step >= t.step) {
@@ -253,7 +249,11 @@ struct Fleet<'a> {
 impl<'a> Fleet<'a> {
     fn spawn(&self, role: Role, resume: (u64, u64, u64)) -> Result<Child, LaunchError> {
         let args = proc::service_args(self.launch, role, &self.snapshot, &self.opts.log_dir, resume);
-        Child::spawn(&self.opts.exe, role, &args, &log_path(&self.opts.log_dir, &role.name()))
+        let threads = match role {
+            Role::Miner(_) => self.launch.spec.miners.threads,
+            _ => 1,
+        };
+        Child::spawn(&self.opts.exe, role, &args, threads, &log_path(&self.opts.log_dir, &role.name()))
     }
 
     fn spawn_data_plane(&mut self, resume: (u64, u64, u64)) -> Result<(), LaunchError> {
@@ -343,8 +343,8 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
         steps,
         tuples: steps * spec.run.tuples_per_step as u64,
         wall_s: t0.elapsed().as_secs_f64(),
-        train_s: state.first_step_at.map_or(0.0, |t| t.elapsed().as_secs_f64()),
         stall,
+        trainer_steps_per_s: state.trainer.map_or(0.0, |t| t.figures[4] as f64),
         restarts,
         cache_restarts,
         cpu_s: fleet.cpu_by_kind(),

@@ -102,7 +102,7 @@ impl Child {
     }
 
     /// Starts `exe serve <role> args`, output appended to `log`.
-    pub fn spawn(exe: &Path, role: Role, args: &[String], log: &Path) -> Result<Self, LaunchError> {
+    pub fn spawn(exe: &Path, role: Role, args: &[String], threads: usize, log: &Path) -> Result<Self, LaunchError> {
         let what = || format!("starting {} ({} serve ...)", role.name(), exe.display());
         let out = std::fs::OpenOptions::new()
             .create(true)
@@ -118,6 +118,9 @@ impl Child {
             .stderr(err)
             // libgomp's busy-waiting threads would steal the other processes' cores.
             .env("OMP_WAIT_POLICY", "PASSIVE")
+            // One thread per process unless the spec says otherwise: processes, not thread
+            // pools, are the unit of scaling, so workers do not fight over cores in bursts.
+            .env("RAYON_NUM_THREADS", threads.to_string())
             .spawn()
             .map_err(|source| LaunchError::Io { what: what(), source })?;
         tracing::debug!(role = role.name(), pid = child.id(), "started");

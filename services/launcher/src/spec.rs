@@ -135,11 +135,13 @@ impl Default for MiningSpec {
 pub struct MinersSpec {
     /// Miner processes.
     pub count: usize,
+    /// Threads of each miner's search (default 1: scale with processes).
+    pub threads: usize,
 }
 
 impl Default for MinersSpec {
     fn default() -> Self {
-        Self { count: 1 }
+        Self { count: 1, threads: 1 }
     }
 }
 
@@ -281,6 +283,9 @@ impl Launch {
             if !(1..=16).contains(&n) {
                 return Err(invalid(format!("{what} = {n}: use 1..=16")));
             }
+        }
+        if !(1..=64).contains(&spec.miners.threads) {
+            return Err(invalid(format!("[miners] threads = {}: use 1..=64", spec.miners.threads)));
         }
         if spec.decoders.prefetch == 0 || spec.decoders.prefetch > 64 {
             return Err(invalid(format!("[decoders] prefetch = {}: use 1..=64", spec.decoders.prefetch)));

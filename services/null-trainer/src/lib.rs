@@ -179,7 +179,10 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         }
         let j = (step % rxs.len() as u64) as usize;
         let wait = Instant::now();
+        let mut arrived = None;
         let got = rxs[j].recv_with(cfg.timeout, |h, px| {
+            // Stall is the wait for the batch, not the time spent checking it.
+            arrived = Some(Instant::now());
             check_version(&format!("decoder {j}"), h.layout_version)?;
             if h.step < step {
                 return Ok(None);
@@ -196,10 +199,11 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             }))
         })?;
         // The first batch's wait is start-up (processes starting, indexes building), not stall.
+        let waited = arrived.unwrap_or_else(Instant::now).duration_since(wait).as_secs_f64();
         if step == 0 {
-            report.startup_s += wait.elapsed().as_secs_f64();
+            report.startup_s += waited;
         } else {
-            report.stall_s += wait.elapsed().as_secs_f64();
+            report.stall_s += waited;
         }
         let Some(r) = got.ok_or(TrainerError::Starved { step, decoder: j, timeout: cfg.timeout })?? else {
             report.duplicates += 1;
@@ -225,6 +229,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             c.batch_first_step = first;
             c.figures[3] = if oldest == NO_STEP { -1.0 } else { step.saturating_sub(oldest) as f32 };
             c.figures[0] = (report.stall_s / elapsed) as f32;
+            c.figures[4] = (step as f64 / elapsed) as f32;
         };
         if step == cfg.steps {
             beat.now(control::DONE, beat_fill);

@@ -58,20 +58,7 @@ fn build(args: &BenchMiningArgs, n: u64) -> Result<Data> {
     let anchors = epoch_anchors(&geo, &track, EpochMode::ReferenceMetre, args.seed, 0);
     ensure!(!anchors.is_empty(), "the epoch has no anchors (is there a reference traversal in the train split?)");
     let d = args.dim;
-    let mut cache = FeatureCache::new(geo.len(), d)?;
-    let rows: Vec<Vec<f32>> = (0..geo.len())
-        .into_par_iter()
-        .map(|i| {
-            let mut rng = ChaCha8Rng::seed_from_u64(args.seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            let mut v: Vec<f32> = (0..d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-            v.iter_mut().for_each(|x| *x /= norm);
-            v
-        })
-        .collect();
-    for (i, v) in rows.iter().enumerate() {
-        cache.set_row(i, v, 0)?;
-    }
+    let cache = random_unit_cache(geo.len(), d, args.seed)?;
     log(&format!(
         "N = {}: index, {} epoch anchors and {d}-d random unit features ready in {:.1}s",
         geo.len(),
@@ -352,4 +339,24 @@ fn yes(ok: bool) -> &'static str {
     } else {
         "MISSED"
     }
+}
+
+/// A cache of `n` random unit rows of dimension `d` (seeded), every row at step 0: stands in for
+/// trained embeddings where only the cost of mining matters.
+pub fn random_unit_cache(n: usize, d: usize, seed: u64) -> Result<FeatureCache> {
+    let mut cache = FeatureCache::new(n, d)?;
+    let rows: Vec<Vec<f32>> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut v: Vec<f32> = (0..d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            v.iter_mut().for_each(|x| *x /= norm);
+            v
+        })
+        .collect();
+    for (i, v) in rows.iter().enumerate() {
+        cache.set_row(i, v, 0)?;
+    }
+    Ok(cache)
 }

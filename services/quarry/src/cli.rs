@@ -280,6 +280,44 @@ pub enum BenchCommand {
     Store(BenchStoreArgs),
     /// Mining throughput: quarry (paper cache, whole cache) against the reference algorithm.
     Mining(BenchMiningArgs),
+    /// Tuples/s the multi-process pipeline delivers, beside the decode-only limit, inline
+    /// mining + decoding, and a copying transport; worker scaling and input stall.
+    Pipeline(BenchPipelineArgs),
+}
+
+/// `quarry bench pipeline`.
+#[derive(Debug, Args)]
+pub struct BenchPipelineArgs {
+    /// Store to decode (build it with `quarry synth --preset small --out runs/demo/small`).
+    #[arg(long, default_value = "runs/demo/small")]
+    pub store: PathBuf,
+    /// Process layouts to launch, MINERSxDECODERS, comma-separated.
+    #[arg(long, default_value = "1x1,1x2,2x2")]
+    pub layouts: String,
+    /// Training steps per launched run (2 tuples each).
+    #[arg(long, default_value_t = 300)]
+    pub steps: u64,
+    /// Negatives per tuple (the paper: 12, so 25 images a tuple).
+    #[arg(long, default_value_t = 12)]
+    pub negatives: usize,
+    /// Batches each decoder may hold ready.
+    #[arg(long, default_value_t = 4)]
+    pub prefetch: usize,
+    /// Feature-cache dimension.
+    #[arg(long, default_value_t = 256)]
+    pub dim: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Images decoded for the decode-only limit.
+    #[arg(long, default_value_t = 1500)]
+    pub decode_images: usize,
+    /// Batches sent per transport measurement.
+    #[arg(long, default_value_t = 300)]
+    pub transport_batches: usize,
+    /// Output directory (pipeline.json, pipeline.png, the runs' logs).
+    #[arg(long, default_value = "runs/bench")]
+    pub out: PathBuf,
 }
 
 /// `quarry bench mining`.

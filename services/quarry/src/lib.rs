@@ -4,11 +4,12 @@
 //! - [`cli`]: argument syntax (clap derive).
 //! - [`synth`]: `quarry synth`.
 //! - [`store_cmd`]: `quarry store inspect|verify|import`.
-//! - [`bench_store`], [`bench_mining`]: `quarry bench store|mining`.
+//! - [`bench_store`], [`bench_mining`], [`bench_pipeline`]: `quarry bench store|mining|pipeline`.
 //! - [`launch`]: `quarry launch` and `quarry serve <role>` (the processes it starts).
 //! - [`progress`]: progress bars shared by long jobs.
 
 pub mod bench_mining;
+pub mod bench_pipeline;
 pub mod bench_store;
 pub mod cli;
 pub mod import_cmd;
@@ -53,6 +54,7 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::Store(StoreCommand::Import(cmd)) => store_cmd::import(cmd),
         Command::Bench(BenchCommand::Store(args)) => bench_store::run(&args),
         Command::Bench(BenchCommand::Mining(args)) => bench_mining::run(&args),
+        Command::Bench(BenchCommand::Pipeline(args)) => bench_pipeline::run(&args),
         Command::Launch(args) => launch::run(&args),
         Command::Serve(_) => anyhow::bail!("`quarry serve` is handled before argument parsing"),
     }

@@ -125,15 +125,30 @@ pub fn decode(codec: Codec, payload: &[u8], width: u32, height: u32) -> Result<R
 ///
 /// zstd output is capped at the expected size (a corrupt or hostile record cannot make it allocate more).
 pub fn decode_into(codec: Codec, payload: &[u8], out: &mut RgbImage) -> Result<(), CodecError> {
-    let (want_w, want_h) = (out.width, out.height);
+    decode_to_slice(codec, payload, out.width, out.height, &mut out.pixels)
+}
+
+/// Decodes a payload of a `width`×`height` image straight into `out` (HWC RGB u8, exactly
+/// `width × height × 3` bytes): a decoder writes pixels into shared memory with no extra copy.
+pub fn decode_to_slice(
+    codec: Codec,
+    payload: &[u8],
+    want_w: u32,
+    want_h: u32,
+    out: &mut [u8],
+) -> Result<(), CodecError> {
+    let want = want_w as usize * want_h as usize * 3;
+    if out.len() != want {
+        return Err(CodecError::BadBuffer { got: out.len(), want, width: want_w, height: want_h });
+    }
     let format = match codec {
         Codec::None => return Err(CodecError::NoPixels),
         Codec::RawZstd => {
             let n = zstd::bulk::Decompressor::new()
-                .and_then(|mut d| d.decompress_to_buffer(payload, &mut out.pixels[..]))
+                .and_then(|mut d| d.decompress_to_buffer(payload, &mut out[..]))
                 .map_err(|source| CodecError::Zstd { op: "decode", source })?;
-            if n != out.pixels.len() {
-                return Err(CodecError::BadBuffer { got: n, want: out.pixels.len(), width: want_w, height: want_h });
+            if n != out.len() {
+                return Err(CodecError::BadBuffer { got: n, want: out.len(), width: want_w, height: want_h });
             }
             return Ok(());
         }
@@ -143,14 +158,25 @@ pub fn decode_into(codec: Codec, payload: &[u8], out: &mut RgbImage) -> Result<(
     let name = if format == ImageFormat::Jpeg { "jpeg" } else { "png" };
     let mut reader = image::ImageReader::with_format(Cursor::new(payload), format);
     reader.limits(image::Limits::default());
-    let dynimg = reader.decode().map_err(|source| CodecError::Image { codec: name, op: "decode", source })?;
-    if dynimg.width() != want_w || dynimg.height() != want_h {
-        return Err(CodecError::SizeMismatch { got_w: dynimg.width(), got_h: dynimg.height(), want_w, want_h });
+    let decoder = reader.into_decoder().map_err(|source| CodecError::Image { codec: name, op: "decode", source })?;
+    let (w, h) = image::ImageDecoder::dimensions(&decoder);
+    if (w, h) != (want_w, want_h) {
+        return Err(CodecError::SizeMismatch { got_w: w, got_h: h, want_w, want_h });
     }
-    match dynimg {
-        image::DynamicImage::ImageRgb8(buf) => out.pixels.copy_from_slice(buf.as_raw()),
-        other => out.pixels.copy_from_slice(other.to_rgb8().as_raw()),
+    if image::ImageDecoder::color_type(&decoder) == image::ColorType::Rgb8 {
+        // Straight into the caller's buffer: no intermediate image.
+        return image::ImageDecoder::read_image(decoder, out).map_err(|source| CodecError::Image {
+            codec: name,
+            op: "decode",
+            source,
+        });
     }
+    let dynimg = image::DynamicImage::from_decoder(decoder).map_err(|source| CodecError::Image {
+        codec: name,
+        op: "decode",
+        source,
+    })?;
+    out.copy_from_slice(dynimg.to_rgb8().as_raw());
     Ok(())
 }
 

@@ -290,10 +290,16 @@ impl Store {
 
     /// Decodes image `id` into `out`, which must have the stored size (buffers can be reused).
     pub fn decode_into(&self, id: u64, out: &mut RgbImage) -> Result<(), RecordError> {
+        let (w, h) = (out.width, out.height);
+        self.decode_to_slice(id, w, h, &mut out.pixels)
+    }
+
+    /// Decodes image `id`, which must be `width`×`height`, straight into `out` (HWC RGB u8).
+    pub fn decode_to_slice(&self, id: u64, width: u32, height: u32, out: &mut [u8]) -> Result<(), RecordError> {
         let payload = self.payload(id)?;
         let e = self.entry(id)?;
         let codec = Codec::from_u8(e.codec).expect("checked on open");
-        codec::decode_into(codec, payload, out).map_err(|source| RecordError::Decode {
+        codec::decode_to_slice(codec, payload, width, height, out).map_err(|source| RecordError::Decode {
             path: self.dir.join(IMAGES_FILE),
             id,
             source: Box::new(source),
