@@ -115,6 +115,8 @@ pub struct Options {
     pub log_dir: PathBuf,
     /// Live progress bar (off: a plain line every 5 s).
     pub progress: bool,
+    /// Continue from the trainer's latest checkpoint (weights, optimizer, data position).
+    pub resume: bool,
 }
 
 /// The run's outcome.
@@ -168,6 +170,8 @@ struct State {
     decoders: HashMap<u32, Control>,
     miners: HashMap<u32, Control>,
     cache: Option<Control>,
+    /// Position the run started from (a resumed checkpoint's), until the trainer reports.
+    start: (u64, u64, u64),
 }
 
 impl State {
@@ -194,8 +198,8 @@ impl State {
     /// Where a restarted data plane resumes: (mining batch, its first step, next step).
     fn resume_point(&self) -> (u64, u64, u64) {
         match self.trainer {
-            Some(t) if t.step > 0 => (t.batch, t.batch_first_step, t.step),
-            _ => (0, 0, 0),
+            Some(t) if t.step > self.start.2 => (t.batch, t.batch_first_step, t.step),
+            _ => self.start,
         }
     }
 
@@ -373,10 +377,17 @@ fn supervise(
     t0: Instant,
 ) -> Result<(State, u32, u32), LaunchError> {
     let spec = &fleet.launch.spec;
-    let mut state = State::default();
+    let start = if fleet.opts.resume {
+        let p = proc::checkpoint_position(&proc::checkpoint_dir(fleet.launch, &fleet.opts.log_dir))?;
+        tracing::info!(step = p.2, batch = p.0, "resuming from the latest checkpoint");
+        p
+    } else {
+        (0, 0, 0)
+    };
+    let mut state = State { start, ..State::default() };
     fleet.cache = Some(fleet.spawn(Role::Cache, (0, 0, 0))?);
-    fleet.trainer = fleet.spawn(Role::Trainer, (0, 0, 0))?;
-    fleet.spawn_data_plane((0, 0, 0))?;
+    fleet.trainer = fleet.spawn(Role::Trainer, start)?;
+    fleet.spawn_data_plane(start)?;
     let (mut restarts, mut cache_restarts) = (0u32, 0u32);
     let bar = progress::Bar::new(spec.run.steps, fleet.opts.progress);
     let mut last_tick = Instant::now();

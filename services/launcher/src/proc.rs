@@ -208,6 +208,28 @@ pub fn terminate_all(children: &mut [Child]) {
     }
 }
 
+/// The trainer's checkpoint directory: the spec's, else `<log dir>/checkpoints`.
+pub fn checkpoint_dir(launch: &Launch, log_dir: &Path) -> PathBuf {
+    launch.spec.trainer.checkpoint_dir.clone().unwrap_or_else(|| log_dir.join("checkpoints"))
+}
+
+/// Where a run resumes from the latest checkpoint in `dir`: (mining batch, its first step,
+/// next step), read from the checkpoint's `state.json`.
+pub fn checkpoint_position(dir: &Path) -> Result<(u64, u64, u64), LaunchError> {
+    let bad = |what: String| LaunchError::Io { what, source: std::io::Error::other("unreadable") };
+    let name = std::fs::read_to_string(dir.join("latest")).map_err(|source| LaunchError::Io {
+        what: format!("--resume: no checkpoint in {} (latest)", dir.display()),
+        source,
+    })?;
+    let state_path = dir.join(name.trim()).join("state.json");
+    let text = std::fs::read_to_string(&state_path)
+        .map_err(|source| LaunchError::Io { what: format!("--resume: reading {}", state_path.display()), source })?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(format!("--resume: {}: {e}", state_path.display())))?;
+    let get = |k: &str| v[k].as_u64().ok_or_else(|| bad(format!("--resume: {} has no `{k}`", state_path.display())));
+    Ok((get("batch")?, get("batch_first_step")?, get("step")?))
+}
+
 /// The `serve` arguments of `role` for this launch; `resume` = (mining batch, its first step,
 /// next step) for a restarted data plane.
 pub fn service_args(
@@ -285,6 +307,34 @@ pub fn service_args(
                     ("log", log_dir.join("steps.jsonl").display().to_string()),
                 ]);
                 "null-trainer"
+            }
+            TrainerKind::Torch => {
+                let t = &s.trainer;
+                let ckpt = checkpoint_dir(launch, log_dir);
+                flags.extend([
+                    ("decoders", s.decoders.count.to_string()),
+                    ("steps", s.run.steps.to_string()),
+                    ("prefetch", s.decoders.prefetch.to_string()),
+                    ("timeout-s", s.trainer.timeout_s.to_string()),
+                    ("arch", t.arch.clone()),
+                    ("loss", t.loss.clone()),
+                    ("volume-form", t.volume_form.clone()),
+                    ("lr", t.lr.to_string()),
+                    ("lr-decay", t.lr_decay.to_string()),
+                    ("seed", s.run.seed.to_string()),
+                    ("cache-dim", s.cache.dim.to_string()),
+                    ("device", t.device.clone()),
+                    ("threads", t.threads.to_string()),
+                    ("checkpoint-dir", ckpt.display().to_string()),
+                    ("checkpoint-every", t.checkpoint_every.to_string()),
+                ]);
+                if let Some(w) = &t.weights {
+                    flags.push(("weights", w.display().to_string()));
+                }
+                if next > 0 {
+                    switches.push("--resume");
+                }
+                "trainer"
             }
         },
         Role::None => return Vec::new(),

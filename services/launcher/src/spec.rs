@@ -183,17 +183,52 @@ impl Default for CacheSpec {
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainerSpec {
-    /// `"null"`: checks batches and publishes random features (no libtorch).
+    /// `"null"`: checks batches and publishes random features (no libtorch); `"torch"`: the
+    /// real trainer.
     pub kind: String,
     /// Null trainer: simulated compute time per step, ms.
     pub step_ms: u64,
     /// Give up when a step's batch does not arrive within this many seconds.
     pub timeout_s: u64,
+    /// Torch: network (small, vgg16-netvlad, vgg16-flat).
+    pub arch: String,
+    /// Torch: loss (triplet, quadruplet, lazy-*, evil-*, triplet-distance, triplet-huber, volume).
+    pub loss: String,
+    /// Torch: volume loss form (plain, log, hinged).
+    pub volume_form: String,
+    /// Torch: learning rate of epoch 0.
+    pub lr: f64,
+    /// Torch: learning-rate factor per epoch.
+    pub lr_decay: f64,
+    /// Torch: cpu, cuda or auto.
+    pub device: String,
+    /// Torch: libtorch CPU threads.
+    pub threads: usize,
+    /// Torch: ImageNet weights (torchvision naming, safetensors).
+    pub weights: Option<PathBuf>,
+    /// Torch: checkpoint directory (default: `<log dir>/checkpoints`).
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Torch: checkpoint every this many steps (and at the end).
+    pub checkpoint_every: u64,
 }
 
 impl Default for TrainerSpec {
     fn default() -> Self {
-        Self { kind: "null".into(), step_ms: 0, timeout_s: 60 }
+        Self {
+            kind: "null".into(),
+            step_ms: 0,
+            timeout_s: 60,
+            arch: "small".into(),
+            loss: "triplet".into(),
+            volume_form: "plain".into(),
+            lr: 5e-6,
+            lr_decay: 0.5,
+            device: "auto".into(),
+            threads: 1,
+            weights: None,
+            checkpoint_dir: None,
+            checkpoint_every: 200,
+        }
     }
 }
 
@@ -218,6 +253,8 @@ impl Default for SuperviseSpec {
 pub enum TrainerKind {
     /// `quarry serve null-trainer`.
     Null,
+    /// `quarry serve trainer` (libtorch).
+    Torch,
 }
 
 /// A validated spec, ready to launch.
@@ -299,8 +336,39 @@ impl Launch {
         }
         let trainer = match spec.trainer.kind.as_str() {
             "null" => TrainerKind::Null,
-            other => return Err(invalid(format!("[trainer] kind = \"{other}\": known kinds are \"null\""))),
+            "torch" => TrainerKind::Torch,
+            other => {
+                return Err(invalid(format!("[trainer] kind = \"{other}\": known kinds are \"null\" and \"torch\"")))
+            }
         };
+        const ARCHS: [&str; 3] = ["small", "vgg16-netvlad", "vgg16-flat"];
+        const LOSSES: [&str; 9] = [
+            "triplet",
+            "quadruplet",
+            "lazy-triplet",
+            "lazy-quadruplet",
+            "evil-triplet",
+            "evil-quadruplet",
+            "triplet-distance",
+            "triplet-huber",
+            "volume",
+        ];
+        let t = &spec.trainer;
+        if !ARCHS.contains(&t.arch.as_str()) {
+            return Err(invalid(format!("[trainer] arch = \"{}\": use one of {}", t.arch, ARCHS.join(", "))));
+        }
+        if !LOSSES.contains(&t.loss.as_str()) {
+            return Err(invalid(format!("[trainer] loss = \"{}\": use one of {}", t.loss, LOSSES.join(", "))));
+        }
+        if t.loss.contains("quadruplet") && !spec.mining.quadruplet {
+            return Err(invalid(format!("[trainer] loss = \"{}\" needs [mining] quadruplet = true", t.loss)));
+        }
+        if !(t.lr > 0.0 && t.lr.is_finite()) || !(t.lr_decay > 0.0 && t.lr_decay <= 1.0) {
+            return Err(invalid(format!(
+                "[trainer] lr = {} and lr_decay = {}: lr > 0, 0 < lr_decay <= 1",
+                t.lr, t.lr_decay
+            )));
+        }
         if spec.trainer.timeout_s == 0 {
             return Err(invalid("[trainer] timeout_s must be at least 1".into()));
         }

@@ -89,6 +89,7 @@ fn launch(
         exe: std::env::current_exe().context("locating the quarry executable")?,
         log_dir: args.out.join("logs").join(&name),
         progress: false,
+        resume: false,
     };
     let summary = quarry_launcher::run(&launch, &opts, &AtomicBool::new(false))?;
     let _ = std::fs::remove_file(&spec_path);

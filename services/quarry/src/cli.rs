@@ -52,6 +52,9 @@ pub struct LaunchArgs {
     /// Plain progress lines instead of the live bar.
     #[arg(long)]
     pub no_progress: bool,
+    /// Continue from the trainer's latest checkpoint (same spec, same --log-dir or checkpoint_dir).
+    #[arg(long)]
+    pub resume: bool,
 }
 
 /// `quarry serve`.

@@ -11,7 +11,7 @@ use crate::cli::{CodecArg, EncodeArgs, LaunchArgs, PresetArg, SynthArgs};
 /// `quarry serve <role> <flags>`: enters the service's own command line.
 pub fn serve(args: &[OsString]) -> ExitCode {
     let Some(role) = args.first().and_then(|r| r.to_str()) else {
-        eprintln!("error: quarry serve <miner|decoder|feature-cache|null-trainer> [flags]");
+        eprintln!("error: quarry serve <miner|decoder|feature-cache|null-trainer|trainer> [flags]");
         return ExitCode::FAILURE;
     };
     let argv = std::iter::once(OsString::from(format!("quarry serve {role}"))).chain(args[1..].iter().cloned());
@@ -20,8 +20,11 @@ pub fn serve(args: &[OsString]) -> ExitCode {
         "decoder" => quarry_decoder::cli::main_from(argv),
         "feature-cache" => quarry_feature_cache::cli::main_from(argv),
         "null-trainer" => quarry_null_trainer::cli::main_from(argv),
+        "trainer" => quarry_trainer::cli::main_from(argv),
         other => {
-            eprintln!("error: quarry serve: unknown role `{other}` (miner, decoder, feature-cache, null-trainer)");
+            eprintln!(
+                "error: quarry serve: unknown role `{other}` (miner, decoder, feature-cache, null-trainer, trainer)"
+            );
             ExitCode::FAILURE
         }
     }
@@ -56,6 +59,7 @@ pub fn run(args: &LaunchArgs) -> Result<()> {
         exe,
         log_dir: args.log_dir.clone().unwrap_or_else(|| std::path::Path::new("runs/launch").join(&launch.run_id)),
         progress: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        resume: args.resume,
     };
     eprintln!(
         "launching run `{}`: {} miner(s), {} decoder(s), feature cache, {} trainer; logs in {}",

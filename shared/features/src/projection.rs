@@ -56,6 +56,11 @@ impl Projection {
         Ok(Self { input, output, w })
     }
 
+    /// The D × d matrix, row-major (for applying it on a GPU).
+    pub fn matrix(&self) -> &[f32] {
+        &self.w
+    }
+
     /// Projects a batch of descriptors (rows of `x`, `input` wide) to rows `output` wide.
     pub fn apply(&self, x: &[f32]) -> Vec<f32> {
         assert_eq!(x.len() % self.input, 0, "input is not a multiple of {}", self.input);

@@ -1,0 +1,172 @@
+//! Command line of the trainer process: parses its flags and calls [`crate::run`]; the binary
+//! and `quarry serve trainer` both enter here.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::Parser;
+
+use crate::{Arch, LossConfig, LossKind, TrainSetup, TrainerConfig, VolumeForm};
+
+/// Trains the network on the decoders' batches and publishes embeddings to the feature cache.
+#[derive(Debug, Parser)]
+#[command(name = "quarry-trainer", version)]
+struct Args {
+    /// Store directory.
+    #[arg(long)]
+    store: PathBuf,
+    /// Run id shared by every process of the run.
+    #[arg(long)]
+    run_id: String,
+    /// Number of decoders.
+    #[arg(long, default_value_t = 1)]
+    decoders: usize,
+    /// Steps of the run (in total, including those before a resume).
+    #[arg(long)]
+    steps: u64,
+    /// Batches queued ahead per decoder.
+    #[arg(long, default_value_t = 4)]
+    prefetch: usize,
+    /// Give up when a batch does not arrive within this many seconds.
+    #[arg(long, default_value_t = 120)]
+    timeout_s: u64,
+    /// Network: small, vgg16-netvlad, vgg16-flat.
+    #[arg(long, default_value = "small")]
+    arch: String,
+    /// Loss: triplet, quadruplet, lazy-triplet, lazy-quadruplet, evil-triplet, evil-quadruplet,
+    /// triplet-distance, triplet-huber, volume.
+    #[arg(long, default_value = "triplet")]
+    loss: String,
+    /// Volume loss form: plain (as released), log, hinged.
+    #[arg(long, default_value = "plain")]
+    volume_form: String,
+    /// Learning rate of the first epoch.
+    #[arg(long, default_value_t = 5e-6)]
+    lr: f64,
+    /// Learning-rate factor per epoch.
+    #[arg(long, default_value_t = 0.5)]
+    lr_decay: f64,
+    /// Seed of the initialisation.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Dimension of the embeddings published to the feature cache.
+    #[arg(long, default_value_t = 256)]
+    cache_dim: usize,
+    /// Do not publish embeddings to the feature cache.
+    #[arg(long)]
+    no_publish: bool,
+    /// ImageNet weights in torchvision naming (safetensors; see the README).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// cpu, cuda or auto.
+    #[arg(long, default_value = "auto")]
+    device: String,
+    /// libtorch threads (CPU).
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    /// Checkpoint directory.
+    #[arg(long)]
+    checkpoint_dir: PathBuf,
+    /// Checkpoint every this many steps (and at the end).
+    #[arg(long, default_value_t = 200)]
+    checkpoint_every: u64,
+    /// Continue from the latest checkpoint in --checkpoint-dir.
+    #[arg(long)]
+    resume: bool,
+    /// Continue from this checkpoint directory (`.../step-<N>`).
+    #[arg(long)]
+    resume_from: Option<PathBuf>,
+}
+
+fn config(a: Args) -> Result<TrainerConfig, String> {
+    let arch =
+        Arch::parse(&a.arch).ok_or_else(|| format!("--arch {}: use small, vgg16-netvlad or vgg16-flat", a.arch))?;
+    let loss = LossKind::parse(&a.loss).ok_or_else(|| {
+        let names: Vec<&str> = LossKind::ALL.iter().map(|k| k.name()).collect();
+        format!("--loss {}: use one of {}", a.loss, names.join(", "))
+    })?;
+    let volume_form = match a.volume_form.as_str() {
+        "plain" => VolumeForm::Plain,
+        "log" => VolumeForm::Log,
+        "hinged" => VolumeForm::Hinged,
+        other => return Err(format!("--volume-form {other}: use plain, log or hinged")),
+    };
+    if !(a.lr > 0.0 && a.lr.is_finite()) {
+        return Err(format!("--lr {}: must be positive", a.lr));
+    }
+    tch::set_num_threads(a.threads.max(1));
+    let device = crate::device::choose(&a.device)?;
+    let resume = match (a.resume, a.resume_from) {
+        (_, Some(p)) => Some(Some(p)),
+        (true, None) => Some(None),
+        (false, None) => None,
+    };
+    Ok(TrainerConfig {
+        store: a.store,
+        run_id: a.run_id,
+        decoders: a.decoders,
+        steps: a.steps,
+        prefetch: a.prefetch,
+        timeout: Duration::from_secs(a.timeout_s),
+        setup: TrainSetup {
+            arch,
+            loss,
+            loss_cfg: LossConfig { volume_form, ..LossConfig::default() },
+            lr: a.lr,
+            lr_decay: a.lr_decay,
+            seed: a.seed,
+            cache_dim: a.cache_dim,
+            weights: a.weights,
+            device,
+        },
+        checkpoint_dir: a.checkpoint_dir,
+        checkpoint_every: a.checkpoint_every,
+        resume,
+        publish_features: !a.no_publish,
+    })
+}
+
+/// Runs the process with command-line `args` (program name first), as its binary does.
+pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode {
+    let a = Args::parse_from(args);
+    let _ = tracing_subscriber::fmt().with_writer(std::io::stderr).with_ansi(false).try_init();
+    quarry_ipc::quiet_logs();
+    let cfg = match config(a) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: trainer: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    println!(
+        "trainer: {} on {:?}, loss {}, lr {:e}, checkpoints in {}",
+        cfg.setup.arch.name(),
+        cfg.setup.device,
+        cfg.setup.loss.name(),
+        cfg.setup.lr,
+        cfg.checkpoint_dir.display()
+    );
+    match crate::run(&cfg, quarry_ipc::stop_flag()) {
+        Ok(r) => {
+            let n = (r.steps - r.first_step).max(1) as f64;
+            println!(
+                "trainer: steps {}..{}, loss {:.5} (last 50: {:.5}), {:.3} steps/s, compute {:.3} s/step, input stall {:.1}%, {} checkpoints, {} duplicate batches",
+                r.first_step,
+                r.steps,
+                r.last_loss,
+                r.recent_loss,
+                n / r.total_s.max(1e-9),
+                r.compute_s / n,
+                100.0 * r.stall_s / r.total_s.max(1e-9),
+                r.checkpoints,
+                r.duplicates
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: trainer: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}

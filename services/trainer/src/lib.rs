@@ -1,0 +1,464 @@
+//! The trainer process (tch / libtorch): consumes decoded batches in step order from the
+//! decoders' shared memory, computes the paper's losses on the network's descriptors, takes
+//! Adam steps, publishes the embeddings it has just computed to the feature cache (no extra
+//! forward pass), reports loss and throughput to the launcher, and checkpoints.
+//!
+//! # Layout
+//! - [`model`]: VGG16 + NetVLAD, flattened VGG16, small CNN + NetVLAD (torchvision names).
+//! - [`loss`]: every loss of the paper.
+//! - [`adam`]: Adam with exportable moments; [`checkpoint`]: atomic checkpoints and resume.
+//! - [`Trainer`]: one gradient step on a batch (used by the service loop, the tests and eval).
+//! - [`run`]: the service loop, like the null trainer's (step s from decoder s mod J).
+//! - [`extract`]: descriptors of store images for evaluation.
+//! - [`device`]: CPU or CUDA (libtorch_cuda is loaded explicitly, see there).
+
+pub mod adam;
+pub mod checkpoint;
+pub mod cli;
+pub mod device;
+pub mod extract;
+pub mod loss;
+pub mod model;
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use tch::{Device, Kind, Tensor};
+
+use quarry_ipc::{batches_qos, features_qos, Heartbeat, SliceReceiver, SliceSender};
+use quarry_proto::{
+    batch_service, check_version, control, features_service, process, role, BatchHeader, FeatureUpdateHeader,
+    MAX_UPDATE_ROWS, NO_STEP,
+};
+
+pub use adam::Adam;
+pub use checkpoint::{CheckpointError, TrainState};
+pub use loss::{LossConfig, LossKind, Tuples, VolumeForm};
+pub use model::{Arch, Network};
+
+/// What the network is trained with.
+#[derive(Clone, Debug)]
+pub struct TrainSetup {
+    /// Network.
+    pub arch: Arch,
+    /// Loss.
+    pub loss: LossKind,
+    /// Loss constants.
+    pub loss_cfg: LossConfig,
+    /// Learning rate of epoch 0.
+    pub lr: f64,
+    /// Factor applied to the learning rate each epoch (the paper: 0.5).
+    pub lr_decay: f64,
+    /// Seed of the initialisation and the projection.
+    pub seed: u64,
+    /// Dimension of the embeddings published to the cache.
+    pub cache_dim: usize,
+    /// ImageNet weights (torchvision naming, safetensors) to start from.
+    pub weights: Option<PathBuf>,
+    /// Where the parameters live.
+    pub device: Device,
+}
+
+/// How a batch's images form tuples (from the decoder's roles).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Layout {
+    /// Tuples.
+    pub tuples: i64,
+    /// Positives per tuple.
+    pub positives: i64,
+    /// Negatives per tuple.
+    pub negatives: i64,
+    /// Whether each tuple ends with the other negative.
+    pub other: bool,
+}
+
+impl Layout {
+    /// Reads the layout from a batch header; errors when tuples are not uniform.
+    pub fn of(h: &BatchHeader) -> Result<Self, String> {
+        let per = h.images_per_tuple as usize;
+        let n = h.n_images as usize;
+        if per == 0 || n % per != 0 {
+            return Err(format!("{n} images do not split into tuples of {per}"));
+        }
+        let roles: Vec<u8> = h.roles[..per].iter().map(|r| r & !role::MISSING).collect();
+        let count = |r: u8| roles.iter().filter(|&&x| x == r).count() as i64;
+        let l = Self {
+            tuples: (n / per) as i64,
+            positives: count(role::POSITIVE),
+            negatives: count(role::NEGATIVE),
+            other: count(role::OTHER) == 1,
+        };
+        if roles[0] != role::ANCHOR || l.positives == 0 || l.negatives == 0 {
+            return Err("a tuple needs an anchor first, positives and negatives".into());
+        }
+        Ok(l)
+    }
+}
+
+/// What one step produced.
+pub struct StepOut {
+    /// Loss value.
+    pub loss: f64,
+    /// Projected, L2-normalised embeddings of the batch's images (n × cache_dim), on the CPU.
+    pub embeddings: Tensor,
+}
+
+/// The network, its optimizer and what a step needs.
+pub struct Trainer {
+    /// Network.
+    pub net: Network,
+    /// Optimizer state.
+    pub adam: Adam,
+    /// Setup.
+    pub setup: TrainSetup,
+    projection: Tensor,
+}
+
+/// Why the trainer could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainerError {
+    /// Settings are unusable.
+    #[error("trainer: {0}")]
+    Config(String),
+    /// A checkpoint failed.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// libtorch failed.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// The store did not open.
+    #[error(transparent)]
+    Store(#[from] quarry_store::StoreOpenError),
+    /// A channel failed.
+    #[error(transparent)]
+    Ipc(#[from] quarry_ipc::IpcError),
+    /// A peer speaks another layout.
+    #[error(transparent)]
+    Version(#[from] quarry_proto::VersionMismatch),
+    /// A batch is unusable.
+    #[error("step {step}: {detail}")]
+    BadBatch {
+        /// Step.
+        step: u64,
+        /// Why.
+        detail: String,
+    },
+    /// No batch arrived in time.
+    #[error("no batch for step {step} from decoder {decoder} within {timeout:?}: is the decoder running?")]
+    Starved {
+        /// Step.
+        step: u64,
+        /// Decoder.
+        decoder: usize,
+        /// Timeout.
+        timeout: Duration,
+    },
+}
+
+impl Trainer {
+    /// A fresh network (seeded) with optional ImageNet weights, and fresh Adam moments.
+    pub fn new(setup: TrainSetup) -> Result<Self, TrainerError> {
+        tch::manual_seed(setup.seed as i64);
+        let mut net = Network::new(setup.arch, setup.device);
+        if let Some(w) = &setup.weights {
+            let missing =
+                net.load_weights(w).map_err(|e| TrainerError::Config(format!("weights {}: {e}", w.display())))?;
+            let convs_missing = missing.iter().filter(|m| m.starts_with("features.")).count();
+            if convs_missing > 0 {
+                return Err(TrainerError::Config(format!(
+                    "weights {} lack {convs_missing} conv parameters of {} (e.g. {}): export torchvision's VGG16 state dict",
+                    w.display(),
+                    setup.arch.name(),
+                    missing[0]
+                )));
+            }
+        }
+        let d = net.dim(180, 240) as usize;
+        if setup.cache_dim == 0 || setup.cache_dim > d {
+            return Err(TrainerError::Config(format!("cache dimension {} for {d}-d descriptors", setup.cache_dim)));
+        }
+        let p = quarry_features::projection::Projection::random(d, setup.cache_dim, setup.seed ^ 0x5EED)
+            .map_err(|e| TrainerError::Config(e.to_string()))?;
+        let projection =
+            Tensor::from_slice(p.matrix()).view([d as i64, setup.cache_dim as i64]).to_device(setup.device);
+        let adam = Adam::new(&net.vs);
+        Ok(Self { net, adam, setup, projection })
+    }
+
+    /// Learning rate in `epoch`.
+    pub fn lr_at(&self, epoch: u64) -> f64 {
+        self.setup.lr * self.setup.lr_decay.powi(epoch.min(1000) as i32)
+    }
+
+    /// Projects descriptors to the cache's embeddings (L2-normalised, CPU f32).
+    pub fn embed(&self, desc: &Tensor) -> Tensor {
+        let e = desc.matmul(&self.projection);
+        (&e / e.norm_scalaropt_dim(2, [1i64], true).clamp_min(1e-12)).to_device(Device::Cpu).to_kind(Kind::Float)
+    }
+
+    /// One Adam step on a batch: `x` preprocessed images (n, 3, H, W) laid out as `layout`,
+    /// `dist_m` (tuples, positives) anchor–positive distances in metres.
+    pub fn step(&mut self, x: &Tensor, layout: Layout, dist_m: &Tensor, epoch: u64) -> StepOut {
+        let desc = self.net.forward_preprocessed(x);
+        let (a, p, n, o) = loss::split_tuples(&desc, layout.tuples, layout.positives, layout.negatives, layout.other);
+        let dist = dist_m.to_device(desc.device()).to_kind(desc.kind());
+        let t = Tuples { a: &a, p: &p, n: &n, o: o.as_ref(), dist_m: &dist };
+        let l = loss::loss(self.setup.loss, &t, &self.setup.loss_cfg);
+        l.backward();
+        let lr = self.lr_at(epoch);
+        self.adam.step(&self.net.vs, lr);
+        let embeddings = tch::no_grad(|| self.embed(&desc.detach()));
+        StepOut { loss: l.double_value(&[]), embeddings }
+    }
+}
+
+/// Settings of the trainer process.
+#[derive(Clone, Debug)]
+pub struct TrainerConfig {
+    /// Store (to check ids).
+    pub store: PathBuf,
+    /// Run id.
+    pub run_id: String,
+    /// Decoders J.
+    pub decoders: usize,
+    /// Steps of the run (total, counting those of a resumed checkpoint).
+    pub steps: u64,
+    /// Batches queued ahead per decoder.
+    pub prefetch: usize,
+    /// Give up when a batch does not come for this long.
+    pub timeout: Duration,
+    /// Network, loss, optimiser.
+    pub setup: TrainSetup,
+    /// Checkpoint directory.
+    pub checkpoint_dir: PathBuf,
+    /// Checkpoint every this many steps (and at the end).
+    pub checkpoint_every: u64,
+    /// Continue from the latest checkpoint in `checkpoint_dir`, or from this one.
+    pub resume: Option<Option<PathBuf>>,
+    /// Publish embeddings to the feature cache.
+    pub publish_features: bool,
+}
+
+/// What the trainer did.
+#[derive(Debug, Default, Clone)]
+pub struct TrainerReport {
+    /// First step of this process (> 0 after a resume).
+    pub first_step: u64,
+    /// Steps done in total.
+    pub steps: u64,
+    /// Loss of the last step.
+    pub last_loss: f64,
+    /// Mean loss of the last 50 steps.
+    pub recent_loss: f64,
+    /// Seconds waiting for input after the first batch.
+    pub stall_s: f64,
+    /// Seconds from the first batch on.
+    pub total_s: f64,
+    /// Seconds of the forward/backward/update work.
+    pub compute_s: f64,
+    /// Duplicate batches dropped.
+    pub duplicates: u64,
+    /// Checkpoints written.
+    pub checkpoints: u64,
+}
+
+/// A received batch, converted on the device.
+struct Received {
+    x: Tensor,
+    layout: Layout,
+    dist: Tensor,
+    ids: Vec<u64>,
+    epoch: u64,
+    batch: u64,
+    batch_first_step: u64,
+    oldest_row_step: u64,
+}
+
+fn receive(
+    net: &Network,
+    h: &BatchHeader,
+    px: &[u8],
+    step: u64,
+    n_store: usize,
+) -> Result<Option<Received>, TrainerError> {
+    check_version("decoder", h.layout_version)?;
+    if h.step < step {
+        return Ok(None);
+    }
+    let bad = |detail: String| TrainerError::BadBatch { step, detail };
+    if h.step != step {
+        return Err(bad(format!("received step {} in its place: steps were skipped", h.step)));
+    }
+    let layout = Layout::of(h).map_err(bad)?;
+    let (n, hh, ww) = (h.n_images as i64, h.height as i64, h.width as i64);
+    if px.len() as i64 != n * hh * ww * 3 {
+        return Err(bad(format!("payload of {} bytes for {n} images of {ww}x{hh}", px.len())));
+    }
+    let ids = h.ids[..n as usize].to_vec();
+    if ids.iter().any(|&id| id as usize >= n_store) {
+        return Err(bad("image ids out of range".into()));
+    }
+    // SAFETY: `px` lives until this function returns; the tensor is only used to compute the
+    // preprocessed copy below (the u8 → f32 conversion on the device), then dropped.
+    let raw = unsafe { Tensor::from_blob(px.as_ptr(), &[n, hh, ww, 3], &[], Kind::Uint8, Device::Cpu) };
+    let x = net.preprocess(&raw);
+    drop(raw);
+    let per = h.images_per_tuple as usize;
+    let mut dist = Vec::with_capacity((layout.tuples * layout.positives) as usize);
+    for t in 0..layout.tuples as usize {
+        dist.extend_from_slice(&h.dist_m[t * per + 1..t * per + 1 + layout.positives as usize]);
+    }
+    let dist = Tensor::from_slice(&dist).view([layout.tuples, layout.positives]);
+    Ok(Some(Received {
+        x,
+        layout,
+        dist,
+        ids,
+        epoch: h.epoch,
+        batch: h.batch,
+        batch_first_step: h.batch_first_step,
+        oldest_row_step: h.oldest_row_step,
+    }))
+}
+
+/// Publishes embeddings (n × d, CPU f32) of `ids` computed at `step` to the feature cache.
+fn publish(tx: &SliceSender<FeatureUpdateHeader>, step: u64, ids: &[u64], emb: &Tensor) -> Result<(), TrainerError> {
+    let d = emb.size()[1] as usize;
+    let rows: Vec<f32> = Vec::<f32>::try_from(emb.flatten(0, 1)).map_err(TrainerError::Torch)?;
+    for (c, chunk) in ids.chunks(MAX_UPDATE_ROWS).enumerate() {
+        let base = c * MAX_UPDATE_ROWS;
+        tx.send_with(chunk.len() * d * 2, |h, bytes| {
+            h.n_rows = chunk.len() as u32;
+            h.dim = d as u32;
+            h.step = step;
+            h.ids[..chunk.len()].copy_from_slice(chunk);
+            // Byte-wise: the payload has no alignment guarantee for f16.
+            for (o, v) in bytes.chunks_exact_mut(2).zip(&rows[base * d..(base + chunk.len()) * d]) {
+                o.copy_from_slice(&half::f16::from_f32(*v).to_le_bytes());
+            }
+        })?;
+    }
+    Ok(())
+}
+
+/// Trains until `cfg.steps` are done or `stop`; checkpoints every `checkpoint_every` and at the end.
+pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, TrainerError> {
+    // SAFETY: quarry never modifies a committed store in place.
+    let store = unsafe { quarry_store::Store::open(&cfg.store) }?;
+    let mut trainer = Trainer::new(cfg.setup.clone())?;
+    let mut report = TrainerReport::default();
+    let mut position = (0u64, 0u64, 0u64, 0u64); // (epoch, batch, batch_first_step, oldest_row_step)
+    if let Some(from) = &cfg.resume {
+        let ckpt = match from {
+            Some(p) => p.clone(),
+            None => checkpoint::latest(&cfg.checkpoint_dir)?,
+        };
+        let s = checkpoint::load(&ckpt, &mut trainer.net, &mut trainer.adam)?;
+        tracing::info!(step = s.step, ckpt = %ckpt.display(), "resumed");
+        report.first_step = s.step;
+        report.last_loss = s.last_loss;
+        position = (s.epoch, s.batch, s.batch_first_step, NO_STEP);
+    }
+    let node = quarry_ipc::node("trainer")?;
+    let rxs: Vec<SliceReceiver<BatchHeader>> = (0..cfg.decoders.max(1))
+        .map(|j| SliceReceiver::open_slice(&node, &batch_service(&cfg.run_id, j), batches_qos(cfg.prefetch)))
+        .collect::<Result<_, _>>()?;
+    let updates = if cfg.publish_features {
+        Some(SliceSender::<FeatureUpdateHeader>::open_slice(
+            &node,
+            &features_service(&cfg.run_id),
+            features_qos(),
+            MAX_UPDATE_ROWS * cfg.setup.cache_dim * 2,
+        )?)
+    } else {
+        None
+    };
+    let mut beat = Heartbeat::open(&node, &cfg.run_id, process::TRAINER, 0)?;
+    let save = |trainer: &Trainer, step: u64, loss: f64, pos: (u64, u64, u64, u64)| {
+        let state = TrainState {
+            format: 1,
+            step,
+            epoch: pos.0,
+            batch: pos.1,
+            batch_first_step: pos.2,
+            adam_t: trainer.adam.t,
+            lr: trainer.lr_at(pos.0),
+            seed: trainer.setup.seed,
+            arch: trainer.setup.arch,
+            loss: trainer.setup.loss.name().to_string(),
+            last_loss: loss,
+        };
+        checkpoint::save(&cfg.checkpoint_dir, &trainer.net, &trainer.adam, &state)
+    };
+    let mut recent: std::collections::VecDeque<f64> = std::collections::VecDeque::new();
+    let mut step = report.first_step;
+    let mut t0: Option<Instant> = None;
+    while step < cfg.steps && !stop.load(Ordering::Relaxed) {
+        let j = (step % rxs.len() as u64) as usize;
+        let wait = Instant::now();
+        let mut arrived = None;
+        let got = rxs[j].recv_with(cfg.timeout, |h, px| {
+            arrived = Some(Instant::now());
+            receive(&trainer.net, h, px, step, store.len())
+        })?;
+        let waited = arrived.unwrap_or_else(Instant::now).duration_since(wait).as_secs_f64();
+        match t0 {
+            None => t0 = Some(Instant::now()),
+            Some(_) => report.stall_s += waited,
+        }
+        let Some(r) = got.ok_or(TrainerError::Starved { step, decoder: j, timeout: cfg.timeout })?? else {
+            report.duplicates += 1;
+            continue;
+        };
+        let tc = Instant::now();
+        let out = trainer.step(&r.x, r.layout, &r.dist, r.epoch);
+        report.compute_s += tc.elapsed().as_secs_f64();
+        if !out.loss.is_finite() {
+            return Err(TrainerError::BadBatch {
+                step,
+                detail: format!("loss is {} (lower the learning rate?)", out.loss),
+            });
+        }
+        if let Some(tx) = &updates {
+            publish(tx, step, &r.ids, &out.embeddings)?;
+        }
+        step += 1;
+        position = (r.epoch, r.batch, r.batch_first_step, r.oldest_row_step);
+        report.last_loss = out.loss;
+        recent.push_back(out.loss);
+        if recent.len() > 50 {
+            recent.pop_front();
+        }
+        if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < cfg.steps {
+            save(&trainer, step, out.loss, position)?;
+            report.checkpoints += 1;
+        }
+        let elapsed = t0.map_or(1e-9, |t| t.elapsed().as_secs_f64()).max(1e-9);
+        let lr = trainer.lr_at(r.epoch);
+        let fill = |c: &mut quarry_proto::Control| {
+            c.step = step;
+            c.count = (step - report.first_step) * r.layout.tuples as u64;
+            c.batch = position.1;
+            c.batch_first_step = position.2;
+            c.figures[0] = (report.stall_s / elapsed) as f32;
+            c.figures[1] = out.loss as f32;
+            c.figures[2] = lr as f32;
+            c.figures[3] = if position.3 == NO_STEP { -1.0 } else { step.saturating_sub(position.3) as f32 };
+            c.figures[4] = ((step - report.first_step) as f64 / elapsed) as f32;
+        };
+        if step == cfg.steps {
+            beat.now(control::DONE, fill);
+        } else {
+            beat.maybe(fill);
+        }
+    }
+    report.steps = step;
+    report.recent_loss = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
+    report.total_s = t0.map_or(0.0, |t| t.elapsed().as_secs_f64());
+    if step > report.first_step {
+        save(&trainer, step, report.last_loss, position)?;
+        report.checkpoints += 1;
+    }
+    Ok(report)
+}

@@ -1,0 +1,219 @@
+//! Every loss of the paper, on L2-normalised descriptors with squared Euclidean distances.
+//! Inputs per batch of T tuples: anchors `a` (T, D), positives `p` (T, P, D), negatives `n`
+//! (T, N, D), the quadruplet's other negative `o` (T, D), and the anchor–positive metric
+//! distances `dist_m` (T, P). Each loss is the mean over the tuples of the batch.
+
+use tch::{Kind, Reduction, Tensor};
+
+/// Which loss.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LossKind {
+    /// Closest positive; sum of hinges over negatives.
+    Triplet,
+    /// Triplet plus the second margin against the other negative.
+    Quadruplet,
+    /// Triplet with the max over negatives.
+    LazyTriplet,
+    /// Quadruplet with the max in both terms.
+    LazyQuadruplet,
+    /// Hausdorff ("evil") triplet: the farthest positive.
+    EvilTriplet,
+    /// Hausdorff quadruplet.
+    EvilQuadruplet,
+    /// Triplet plus λ × the squared feature-vs-metric distance term.
+    TripletDistance,
+    /// Triplet plus λ × a Huber loss on the same term.
+    TripletHuber,
+    /// Product of the top-r singular values of P − a minus that of N − a, plus the margin.
+    Volume,
+}
+
+impl LossKind {
+    /// Every loss, in the order tables show them.
+    pub const ALL: [LossKind; 9] = [
+        Self::Triplet,
+        Self::Quadruplet,
+        Self::LazyTriplet,
+        Self::LazyQuadruplet,
+        Self::EvilTriplet,
+        Self::EvilQuadruplet,
+        Self::TripletDistance,
+        Self::TripletHuber,
+        Self::Volume,
+    ];
+
+    /// The spec/CLI name (kebab-case).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Triplet => "triplet",
+            Self::Quadruplet => "quadruplet",
+            Self::LazyTriplet => "lazy-triplet",
+            Self::LazyQuadruplet => "lazy-quadruplet",
+            Self::EvilTriplet => "evil-triplet",
+            Self::EvilQuadruplet => "evil-quadruplet",
+            Self::TripletDistance => "triplet-distance",
+            Self::TripletHuber => "triplet-huber",
+            Self::Volume => "volume",
+        }
+    }
+
+    /// Parses a name.
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == s)
+    }
+
+    /// Whether the tuples need the other negative.
+    pub fn needs_other(self) -> bool {
+        matches!(self, Self::Quadruplet | Self::LazyQuadruplet | Self::EvilQuadruplet)
+    }
+}
+
+/// How the volume loss is formed.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VolumeForm {
+    /// As released: Π σ⁺ − Π σ⁻ + margin (unbounded below).
+    Plain,
+    /// In the log domain: Σ log σ⁺ − Σ log σ⁻ + margin (scale-free; σ clamped at 1e-12).
+    Log,
+    /// Hinged: max(0, Π σ⁺ − Π σ⁻ + margin).
+    Hinged,
+}
+
+/// Loss constants (the paper's defaults).
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LossConfig {
+    /// First margin (triplet terms).
+    pub m1: f64,
+    /// Second margin (quadruplet's other-negative terms).
+    pub m2: f64,
+    /// Weight of the distance term.
+    pub lambda: f64,
+    /// Largest squared feature distance (2 for unit vectors): feature term = ‖f_p − f_a‖² / this.
+    pub f_max2: f64,
+    /// Metric distance that maps to f_max², metres.
+    pub d_max_m: f64,
+    /// Huber threshold of the Huber distance term.
+    pub huber_delta: f64,
+    /// Singular values in the volume products.
+    pub rank: i64,
+    /// Margin of the volume loss.
+    pub volume_margin: f64,
+    /// Form of the volume loss.
+    pub volume_form: VolumeForm,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            m1: 0.1,
+            m2: 0.2,
+            lambda: 0.5,
+            f_max2: 2.0,
+            d_max_m: 10.0,
+            huber_delta: 0.1,
+            rank: 10,
+            volume_margin: 0.1,
+            volume_form: VolumeForm::Plain,
+        }
+    }
+}
+
+/// The embedded tuples of one batch.
+pub struct Tuples<'a> {
+    /// Anchors (T, D).
+    pub a: &'a Tensor,
+    /// Positives (T, P, D).
+    pub p: &'a Tensor,
+    /// Negatives (T, N, D).
+    pub n: &'a Tensor,
+    /// Other negatives (T, D), for the quadruplet losses.
+    pub o: Option<&'a Tensor>,
+    /// Anchor–positive metric distances (T, P), metres.
+    pub dist_m: &'a Tensor,
+}
+
+/// Squared distances of each row of `x` (T, K, D) to `y` (T, D): (T, K).
+fn sqdist(x: &Tensor, y: &Tensor) -> Tensor {
+    (x - y.unsqueeze(1)).square().sum_dim_intlist(2i64, false, None::<Kind>)
+}
+
+/// Sum or max over the last dimension.
+fn reduce(h: &Tensor, lazy: bool) -> Tensor {
+    if lazy {
+        h.amax([1i64], false)
+    } else {
+        h.sum_dim_intlist(1i64, false, None::<Kind>)
+    }
+}
+
+/// Product (or, in the log form, sum of logs) of the top-`rank` singular values of each (K, D)
+/// matrix in `s` (T, K, D). Only the singular values are differentiated, whose gradient
+/// U diag(g) Vᵀ stays finite for repeated or zero values (rank-deficient tuples).
+fn top_singular(s: &Tensor, rank: i64, log: bool) -> Tensor {
+    let (_, sv, _) = s.svd(true, true);
+    let r = rank.min(sv.size()[1]);
+    let top = sv.narrow(-1, 0, r);
+    if log {
+        top.clamp_min(1e-12).log().sum_dim_intlist(-1i64, false, None::<Kind>)
+    } else {
+        top.prod_dim_int(-1, false, None::<Kind>)
+    }
+}
+
+/// The loss `kind` of a batch (a scalar tensor with gradient).
+pub fn loss(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
+    use LossKind::*;
+    let need_other = || t.o.expect("quadruplet losses need the other negative (mine with quadruplet = true)");
+    if kind == Volume {
+        let plus = top_singular(&(t.p - t.a.unsqueeze(1)), c.rank, c.volume_form == VolumeForm::Log);
+        let minus = top_singular(&(t.n - t.a.unsqueeze(1)), c.rank, c.volume_form == VolumeForm::Log);
+        let v = plus - minus + c.volume_margin;
+        let v = if c.volume_form == VolumeForm::Hinged { v.clamp_min(0.0) } else { v };
+        return v.mean(None::<Kind>);
+    }
+    let dp = sqdist(t.p, t.a); // (T, P)
+    let dn = sqdist(t.n, t.a); // (T, N)
+    let d_plus = match kind {
+        EvilTriplet | EvilQuadruplet => dp.amax([1i64], true),
+        _ => dp.amin([1i64], true),
+    };
+    let lazy = matches!(kind, LazyTriplet | LazyQuadruplet);
+    let mut per_tuple = reduce(&(d_plus.shallow_clone() + c.m1 - &dn).clamp_min(0.0), lazy);
+    if kind.needs_other() {
+        let dno = sqdist(t.n, need_other()); // (T, N): each negative to the other negative
+        per_tuple = per_tuple + reduce(&(d_plus + c.m2 - dno).clamp_min(0.0), lazy);
+    }
+    let mut l = per_tuple.mean(None::<Kind>);
+    if matches!(kind, TripletDistance | TripletHuber) {
+        let f = &dp / c.f_max2;
+        let m = t.dist_m.square() / (c.d_max_m * c.d_max_m);
+        let term = match kind {
+            TripletDistance => (f - m).square().mean(None::<Kind>),
+            _ => f.huber_loss(&m, Reduction::Mean, c.huber_delta),
+        };
+        l = l + term * c.lambda;
+    }
+    l
+}
+
+/// Splits a batch's descriptors (T × per_tuple, D) into the tensors of [`Tuples`]; the layout is
+/// the decoder's: per tuple the anchor, `n_pos` positives, `n_neg` negatives, then the other
+/// negative when `other`.
+pub fn split_tuples(
+    desc: &Tensor,
+    tuples: i64,
+    n_pos: i64,
+    n_neg: i64,
+    other: bool,
+) -> (Tensor, Tensor, Tensor, Option<Tensor>) {
+    let per = 1 + n_pos + n_neg + other as i64;
+    let d = desc.size()[1];
+    let x = desc.view([tuples, per, d]);
+    let a = x.select(1, 0);
+    let p = x.narrow(1, 1, n_pos);
+    let n = x.narrow(1, 1 + n_pos, n_neg);
+    let o = other.then(|| x.select(1, 1 + n_pos + n_neg));
+    (a, p, n, o)
+}

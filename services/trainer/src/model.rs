@@ -1,0 +1,240 @@
+//! The networks: VGG16 cropped after conv5_3 (no final ReLU) + NetVLAD, the paper's flattened
+//! VGG16 variant, and a small CNN + NetVLAD that trains on two CPU cores. Parameter names
+//! follow torchvision's VGG16 (`features.<i>.weight`), so ImageNet weights exported from
+//! python torch load directly.
+
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+/// Which network.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Arch {
+    /// VGG16 to conv5_3 + NetVLAD (64 clusters × 512 = 32,768-d).
+    Vgg16Netvlad,
+    /// VGG16 to conv5_3, flattened (input centre-cropped/scaled to 180 × 240: 11 × 15 × 512).
+    Vgg16Flat,
+    /// conv 3-32-64-64-64 with two max-pools at half resolution + NetVLAD (64 × 64 = 4096-d).
+    Small,
+}
+
+impl Arch {
+    /// Parses the CLI/spec name.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "vgg16-netvlad" => Some(Self::Vgg16Netvlad),
+            "vgg16-flat" => Some(Self::Vgg16Flat),
+            "small" => Some(Self::Small),
+            _ => None,
+        }
+    }
+
+    /// The CLI/spec name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Vgg16Netvlad => "vgg16-netvlad",
+            Self::Vgg16Flat => "vgg16-flat",
+            Self::Small => "small",
+        }
+    }
+}
+
+/// NetVLAD clusters.
+pub const CLUSTERS: i64 = 64;
+
+/// torchvision's VGG16 `features` up to conv5_3: (index, in, out) of each conv; max-pools sit
+/// at indices 4, 9, 16, 23; ReLUs follow every conv but the last.
+pub const VGG16_CONVS: [(usize, i64, i64); 13] = [
+    (0, 3, 64),
+    (2, 64, 64),
+    (5, 64, 128),
+    (7, 128, 128),
+    (10, 128, 256),
+    (12, 256, 256),
+    (14, 256, 256),
+    (17, 256, 512),
+    (19, 512, 512),
+    (21, 512, 512),
+    (24, 512, 512),
+    (26, 512, 512),
+    (28, 512, 512),
+];
+const VGG16_POOL_AFTER: [usize; 4] = [2, 7, 14, 21];
+
+/// The small CNN's convs (same naming scheme): pools after indices 0 and 2.
+const SMALL_CONVS: [(usize, i64, i64); 4] = [(0, 3, 32), (3, 32, 64), (6, 64, 64), (8, 64, 64)];
+const SMALL_POOL_AFTER: [usize; 2] = [0, 3];
+
+/// A conv stack (VGG-style 3 × 3, padding 1) with ReLUs and max-pools, no ReLU after the last.
+#[derive(Debug)]
+struct ConvStack {
+    convs: Vec<(usize, nn::Conv2D)>,
+    pool_after: Vec<usize>,
+}
+
+impl ConvStack {
+    fn new(p: &nn::Path<'_>, convs: &[(usize, i64, i64)], pool_after: &[usize]) -> Self {
+        let cfg = nn::ConvConfig { padding: 1, ..Default::default() };
+        let convs =
+            convs.iter().map(|&(i, cin, cout)| (i, nn::conv2d(p / "features" / i, cin, cout, 3, cfg))).collect();
+        Self { convs, pool_after: pool_after.to_vec() }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let mut x = x.shallow_clone();
+        let last = self.convs.len() - 1;
+        for (k, (i, conv)) in self.convs.iter().enumerate() {
+            x = conv.forward(&x);
+            if k != last {
+                x = x.relu();
+            }
+            if self.pool_after.contains(i) {
+                x = x.max_pool2d_default(2);
+            }
+        }
+        x
+    }
+}
+
+/// NetVLAD: soft-assignment of L2-normalised local descriptors to K centroids, residual sums,
+/// intra-normalisation, flattening, L2-normalisation.
+#[derive(Debug)]
+pub struct NetVlad {
+    assign: nn::Conv2D,
+    centroids: Tensor,
+}
+
+fn l2n(x: &Tensor, dim: i64) -> Tensor {
+    x / x.norm_scalaropt_dim(2, [dim], true).clamp_min(1e-12)
+}
+
+impl NetVlad {
+    /// K clusters over D-dimensional local features; centroids random unit vectors, assignment
+    /// initialised as the soft nearest centroid (weights 2αc, bias −α‖c‖², α = 10).
+    pub fn new(p: &nn::Path<'_>, d: i64, k: i64) -> Self {
+        let mut centroids = p.var("centroids", &[k, d], nn::Init::Randn { mean: 0.0, stdev: 1.0 });
+        tch::no_grad(|| {
+            let unit = l2n(&centroids, 1);
+            centroids.copy_(&unit);
+        });
+        let cfg = nn::ConvConfig { bias: true, ..Default::default() };
+        let mut assign = nn::conv2d(p / "assign", d, k, 1, cfg);
+        tch::no_grad(|| {
+            let alpha = 10.0;
+            assign.ws.copy_(&(&centroids * (2.0 * alpha)).view([k, d, 1, 1]));
+            if let Some(b) = assign.bs.as_mut() {
+                b.copy_(&(centroids.square().sum_dim_intlist(1i64, false, Kind::Float) * -alpha));
+            }
+        });
+        Self { assign, centroids }
+    }
+
+    /// (B, D, H, W) → (B, K·D).
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let x = l2n(x, 1);
+        let (b, d) = (x.size()[0], x.size()[1]);
+        let a = self.assign.forward(&x).flatten(2, 3).softmax(1, Kind::Float); // (B, K, N)
+        let xf = x.flatten(2, 3); // (B, D, N)
+        let weighted = a.bmm(&xf.transpose(1, 2)); // (B, K, D)
+        let mass = a.sum_dim_intlist(2i64, true, Kind::Float); // (B, K, 1)
+        let vlad = weighted - mass * self.centroids.unsqueeze(0);
+        let vlad = l2n(&vlad, 2).reshape([b, -1]);
+        let _ = d;
+        l2n(&vlad, 1)
+    }
+}
+
+/// A network with its parameters.
+pub struct Network {
+    /// The parameters (names in torchvision's scheme; NetVLAD under `netvlad.`).
+    pub vs: nn::VarStore,
+    /// Which network.
+    pub arch: Arch,
+    body: ConvStack,
+    vlad: Option<NetVlad>,
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl Network {
+    /// A randomly initialised network on `device` (seeded by the caller via `tch::manual_seed`).
+    pub fn new(arch: Arch, device: Device) -> Self {
+        let vs = nn::VarStore::new(device);
+        let root = vs.root();
+        let (body, vlad) = match arch {
+            Arch::Vgg16Netvlad => (
+                ConvStack::new(&root, &VGG16_CONVS, &VGG16_POOL_AFTER),
+                Some(NetVlad::new(&(&root / "netvlad"), 512, CLUSTERS)),
+            ),
+            Arch::Vgg16Flat => (ConvStack::new(&root, &VGG16_CONVS, &VGG16_POOL_AFTER), None),
+            Arch::Small => (
+                ConvStack::new(&root, &SMALL_CONVS, &SMALL_POOL_AFTER),
+                Some(NetVlad::new(&(&root / "netvlad"), 64, CLUSTERS)),
+            ),
+        };
+        // ImageNet statistics, as torchvision's VGG16 expects.
+        let mean = Tensor::from_slice(&[0.485f32, 0.456, 0.406]).view([1, 3, 1, 1]).to_device(device);
+        let std = Tensor::from_slice(&[0.229f32, 0.224, 0.225]).view([1, 3, 1, 1]).to_device(device);
+        Self { vs, arch, body, vlad, mean, std }
+    }
+
+    /// Device of the parameters.
+    pub fn device(&self) -> Device {
+        self.vs.device()
+    }
+
+    /// u8 HWC images (N, H, W, 3), on any device, to the network's normalised f32 NCHW input,
+    /// as tensor ops on the network's device.
+    pub fn preprocess(&self, images: &Tensor) -> Tensor {
+        let x = images.to_device(self.device()).permute([0, 3, 1, 2]).to_kind(Kind::Float) / 255.0;
+        let x = (x - &self.mean) / &self.std;
+        match self.arch {
+            // Half resolution: the small CNN is the CPU-sized network.
+            Arch::Small => x.avg_pool2d_default(2),
+            Arch::Vgg16Flat => {
+                let (h, w) = (x.size()[2], x.size()[3]);
+                if (h, w) == (180, 240) {
+                    x
+                } else {
+                    x.upsample_bilinear2d([180, 240], false, None, None)
+                }
+            }
+            Arch::Vgg16Netvlad => x,
+        }
+    }
+
+    /// The conv stack's output on preprocessed input (for the torchvision comparison).
+    pub fn features(&self, x: &Tensor) -> Tensor {
+        self.body.forward(x)
+    }
+
+    /// Global descriptors (N, dim), L2-normalised, from u8 HWC images.
+    pub fn forward(&self, images: &Tensor) -> Tensor {
+        self.forward_preprocessed(&self.preprocess(images))
+    }
+
+    /// Global descriptors from [`Network::preprocess`]ed input.
+    pub fn forward_preprocessed(&self, x: &Tensor) -> Tensor {
+        let f = self.body.forward(x);
+        match &self.vlad {
+            Some(v) => v.forward(&f),
+            None => l2n(&f.flatten(1, 3), 1),
+        }
+    }
+
+    /// Descriptor size for `height` × `width` input.
+    pub fn dim(&self, height: i64, width: i64) -> i64 {
+        let _ = (height, width);
+        match self.arch {
+            Arch::Vgg16Netvlad => CLUSTERS * 512,
+            Arch::Small => CLUSTERS * 64,
+            Arch::Vgg16Flat => 11 * 15 * 512,
+        }
+    }
+
+    /// Loads weights in torchvision naming from a safetensors file; returns the names of this
+    /// network's parameters the file did not have (they keep their initialisation).
+    pub fn load_weights(&mut self, path: &std::path::Path) -> Result<Vec<String>, tch::TchError> {
+        self.vs.load_partial(path)
+    }
+}
