@@ -54,12 +54,18 @@ impl Fixture {
         Self { tmp }
     }
 
+    /// A spec with the null trainer at `step_ms`; `extra` goes into `[mining]`.
     fn spec(&self, name: &str, steps: u64, step_ms: u64, extra: &str) -> PathBuf {
+        self.spec_with(name, steps, extra, &format!("kind = \"null\"\nstep_ms = {step_ms}\n"))
+    }
+
+    /// A spec with `trainer` as the body of its `[trainer]` section.
+    fn spec_with(&self, name: &str, steps: u64, extra: &str, trainer: &str) -> PathBuf {
         let store = self.tmp.path().join("store");
         let text = format!(
             "[run]\nstore = \"{}\"\nsteps = {steps}\n\n[mining]\nnegatives = 4\nhard_negatives = 2\n{extra}\n\
              [miners]\ncount = 2\n\n[decoders]\ncount = 2\nprefetch = 2\n\n[cache]\ndim = 16\npublish_ms = 200\n\n\
-             [trainer]\nkind = \"null\"\nstep_ms = {step_ms}\n\n[supervise]\nbackoff_ms = 50\n",
+             [trainer]\n{trainer}\n[supervise]\nbackoff_ms = 50\n",
             store.display()
         );
         let p = self.tmp.path().join(format!("{name}.toml"));
@@ -291,6 +297,54 @@ fn a_run_killed_outright_is_cleaned_at_the_next_start() {
     assert!(t.contains("cleaned") && t.contains("killed run"), "{t}");
     let left: Vec<String> = shm_files().difference(&before).cloned().collect();
     assert!(left.is_empty(), "shared memory left: {left:?}");
+}
+
+#[test]
+fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let torch = "kind = \"torch\"\narch = \"small\"\nlr = 1e-4\ncheckpoint_every = 3\nrefresh_per_step = 4\n";
+    let spec_for = |steps: u64| fx.spec_with(&format!("torch-{steps}"), steps, "", torch);
+    let run = unique("torch");
+    let o = output(fx.launch(&spec_for(6), &run));
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    let logs = fx.logs(&run);
+    let trainer = std::fs::read_to_string(logs.join("trainer.log")).unwrap();
+    assert!(trainer.contains("steps 0..6"), "{trainer}");
+    let ckpts = logs.join("checkpoints");
+    assert_eq!(std::fs::read_to_string(ckpts.join("latest")).unwrap().trim(), "step-00000006");
+    let cache = std::fs::read_to_string(logs.join("feature-cache.log")).unwrap();
+    assert!(
+        cache.contains("rows written") && !cache.contains(" 0 rows written"),
+        "embeddings reached the cache: {cache}"
+    );
+    // Resume: the same run id and log directory, more steps.
+    let mut c = fx.launch(&spec_for(9), &run);
+    c.arg("--resume");
+    let o = output(c);
+    assert!(o.status.success(), "{}", text(&o));
+    let trainer = std::fs::read_to_string(logs.join("trainer.log")).unwrap();
+    assert!(trainer.contains("steps 6..9"), "the resumed trainer continues at step 6: {trainer}");
+    // Evaluation of the untrained and the trained network beside raw pixels.
+    let out_dir = fx.tmp.path().join("eval");
+    let mut e = quarry();
+    e.args(["eval", "--untrained", "small", "--pca-images", "150", "--max-queries", "40", "--threads", "1", "--store"])
+        .arg(fx.tmp.path().join("store"))
+        .arg("--checkpoint")
+        .arg(&ckpts)
+        .arg("--out")
+        .arg(&out_dir);
+    let o = output(e);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    for row in ["raw pixels", "untrained small", "trained small", "upper bound", "mean (cross)"] {
+        assert!(t.contains(row), "eval prints the {row} row: {t}");
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(json["table"]["rows"].as_array().unwrap().len(), 4);
+    assert!(out_dir.join("eval.png").exists());
 }
 
 /// Re-executed as another user: try to attach to the run's plan service.

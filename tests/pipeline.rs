@@ -53,6 +53,7 @@ fn serve_if_child() {
                 size: None,
                 start: (0, 0),
                 publish_from: 0,
+                augment: 0.0,
             };
             quarry_decoder::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())
         }
@@ -214,6 +215,7 @@ fn a_peer_with_another_message_layout_is_refused() {
         size: None,
         start: (0, 0),
         publish_from: 0,
+        augment: 0.0,
     };
     let decoder = std::thread::spawn(move || {
         quarry_decoder::run(&cfg, &AtomicBool::new(false)).map(|_| ()).map_err(|e| e.to_string())

@@ -43,6 +43,9 @@ struct Args {
     /// Do not publish steps below this one (the trainer has them).
     #[arg(long, default_value_t = 0)]
     publish_from: u64,
+    /// Photometric augmentation strength (brightness/contrast jitter fraction; 0: off).
+    #[arg(long, default_value_t = 0.0)]
+    augment: f32,
     /// Output image size WxH (default: the store's).
     #[arg(long, value_parser = parse_size)]
     size: Option<(u32, u32)>,
@@ -71,6 +74,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         size: a.size,
         start: (a.start_batch, a.start_step),
         publish_from: a.publish_from,
+        augment: a.augment,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {

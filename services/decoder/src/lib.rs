@@ -52,6 +52,9 @@ pub struct DecoderConfig {
     /// Steps below this are built (to keep the step numbering) but not published: the trainer
     /// has them already.
     pub publish_from: u64,
+    /// Photometric augmentation: each image's brightness and contrast jittered by up to this
+    /// fraction (0: off), seeded by (step, slot) so a re-sent batch is the same.
+    pub augment: f32,
 }
 
 /// Why a decoder stopped with an error.
@@ -188,6 +191,8 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                         if !decode_into(&store, id, w, h, &mut scratch, out) {
                             corrupt += 1;
                             r |= role::MISSING;
+                        } else if cfg.augment > 0.0 {
+                            jitter(out, cfg.augment, step, slot as u64);
                         }
                         hdr.ids[slot] = id;
                         hdr.roles[slot] = r;
@@ -232,6 +237,19 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
     Ok(report)
 }
 
+/// Brightness and contrast jitter in place: v ← (v − 128)·c + 128 + b with c ∈ [1 − a, 1 + a] and
+/// b ∈ [−128a, 128a], drawn from a hash of (step, slot) (deterministic, no shared state).
+fn jitter(px: &mut [u8], a: f32, step: u64, slot: u64) {
+    let mut h = quarry_proto::pixel_checksum(&[step.to_le_bytes(), slot.to_le_bytes()].concat());
+    let mut unit = || {
+        h = h.wrapping_mul(0x9E37_79B9_7F4A_7C15).rotate_left(17);
+        (h >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    };
+    let (c, b) = (1.0 + a * unit(), 128.0 * a * unit());
+    let lut: Vec<u8> = (0..256).map(|v| ((v as f32 - 128.0) * c + 128.0 + b).clamp(0.0, 255.0) as u8).collect();
+    px.iter_mut().for_each(|v| *v = lut[*v as usize]);
+}
+
 /// Decodes image `id` at `w`×`h` into `out` (resizing when the record has another size);
 /// returns false, leaving zeros, when the record is corrupt.
 fn decode_into(store: &Store, id: u64, w: u32, h: u32, scratch: &mut RgbImage, out: &mut [u8]) -> bool {
@@ -254,4 +272,22 @@ fn decode_into(store: &Store, id: u64, w: u32, h: u32, scratch: &mut RgbImage, o
         return false;
     }
     true
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn jitter_is_deterministic_bounded_and_changes_pixels() {
+        let base: Vec<u8> = (0..=255u8).collect();
+        let (mut a, mut b) = (base.clone(), base.clone());
+        super::jitter(&mut a, 0.2, 7, 3);
+        super::jitter(&mut b, 0.2, 7, 3);
+        assert_eq!(a, b, "the same (step, slot) gives the same jitter");
+        assert_ne!(a, base);
+        let mut c = base.clone();
+        super::jitter(&mut c, 0.2, 8, 3);
+        assert_ne!(a, c, "another step, another jitter");
+        // Monotone: the order of intensities is kept (an affine map with positive contrast).
+        assert!(a.windows(2).all(|w| w[0] <= w[1]));
+    }
 }

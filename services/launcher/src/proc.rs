@@ -285,6 +285,9 @@ pub fn service_args(
             if let Some([w, h]) = s.decoders.size {
                 flags.push(("size", format!("{w}x{h}")));
             }
+            if s.decoders.augment > 0.0 {
+                flags.push(("augment", s.decoders.augment.to_string()));
+            }
             "decoder"
         }
         Role::Cache => {
@@ -327,7 +330,11 @@ pub fn service_args(
                     ("threads", t.threads.to_string()),
                     ("checkpoint-dir", ckpt.display().to_string()),
                     ("checkpoint-every", t.checkpoint_every.to_string()),
+                    ("refresh-per-step", t.refresh_per_step.to_string()),
                 ]);
+                if let Some(m) = t.max_minutes {
+                    flags.push(("max-minutes", m.to_string()));
+                }
                 if let Some(w) = &t.weights {
                     flags.push(("weights", w.display().to_string()));
                 }

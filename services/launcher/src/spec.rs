@@ -155,11 +155,13 @@ pub struct DecodersSpec {
     pub prefetch: usize,
     /// Output size `[width, height]` (default: the store's).
     pub size: Option<[u32; 2]>,
+    /// Photometric augmentation strength (brightness/contrast jitter fraction; 0: off).
+    pub augment: f32,
 }
 
 impl Default for DecodersSpec {
     fn default() -> Self {
-        Self { count: 1, prefetch: 4, size: None }
+        Self { count: 1, prefetch: 4, size: None, augment: 0.0 }
     }
 }
 
@@ -210,6 +212,10 @@ pub struct TrainerSpec {
     pub checkpoint_dir: Option<PathBuf>,
     /// Torch: checkpoint every this many steps (and at the end).
     pub checkpoint_every: u64,
+    /// Torch: stop cleanly after this many minutes (the run's time budget).
+    pub max_minutes: Option<f64>,
+    /// Torch: extra train images embedded and published per step (cache refresh).
+    pub refresh_per_step: usize,
 }
 
 impl Default for TrainerSpec {
@@ -228,6 +234,8 @@ impl Default for TrainerSpec {
             weights: None,
             checkpoint_dir: None,
             checkpoint_every: 200,
+            max_minutes: None,
+            refresh_per_step: 10,
         }
     }
 }
@@ -323,6 +331,9 @@ impl Launch {
         }
         if !(1..=64).contains(&spec.miners.threads) {
             return Err(invalid(format!("[miners] threads = {}: use 1..=64", spec.miners.threads)));
+        }
+        if !(0.0..=1.0).contains(&spec.decoders.augment) {
+            return Err(invalid(format!("[decoders] augment = {}: use 0..=1", spec.decoders.augment)));
         }
         if spec.decoders.prefetch == 0 || spec.decoders.prefetch > 64 {
             return Err(invalid(format!("[decoders] prefetch = {}: use 1..=64", spec.decoders.prefetch)));

@@ -32,10 +32,59 @@ pub enum Command {
     Bench(BenchCommand),
     /// Start a multi-process run from a spec (deploy/*.toml) and supervise it to the end.
     Launch(LaunchArgs),
+    /// The paper's retrieval table for a store: raw pixels, untrained and trained networks.
+    Eval(EvalArgs),
     /// Run one process of a run (what `quarry launch` starts): miner, decoder, feature-cache,
     /// null-trainer. `quarry serve <role> --help` lists its flags.
     #[command(hide = true)]
     Serve(ServeArgs),
+}
+
+/// `quarry eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Store with reference and query traversals.
+    #[arg(long)]
+    pub store: PathBuf,
+    /// Checkpoints to evaluate (a checkpoint directory, or a directory with `latest`); repeat.
+    #[arg(long)]
+    pub checkpoint: Vec<PathBuf>,
+    /// Row names of the checkpoints, in order (default: "trained <arch>").
+    #[arg(long = "name")]
+    pub names: Vec<String>,
+    /// Add a row for a randomly initialised network: small, vgg16-netvlad, vgg16-flat.
+    #[arg(long)]
+    pub untrained: Option<String>,
+    /// Seed of the untrained network.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Leave out the raw-pixel row.
+    #[arg(long)]
+    pub no_raw_pixels: bool,
+    /// PCA-whitened dimension.
+    #[arg(long, default_value_t = 256)]
+    pub dim: usize,
+    /// Train images the PCA is fitted on (the paper: 5000).
+    #[arg(long, default_value_t = 5000)]
+    pub pca_images: usize,
+    /// Queries per condition (evenly subsampled).
+    #[arg(long, default_value_t = 1500)]
+    pub max_queries: usize,
+    /// Thresholds in metres, comma-separated (default 5,10,15; 0.5,1,1.5 for COLD stores).
+    #[arg(long)]
+    pub thresholds: Option<String>,
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// cpu, cuda or auto.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Where eval.json and eval.png go.
+    #[arg(long, default_value = "runs/eval")]
+    pub out: PathBuf,
 }
 
 /// `quarry launch`.
@@ -118,6 +167,15 @@ pub struct DemoArgs {
     /// Seed of the world.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Launch spec of the training run (its store is replaced by the demo's).
+    #[arg(long, default_value = "deploy/demo.toml")]
+    pub spec: PathBuf,
+    /// Training budget in minutes (default: the spec's `max_minutes`).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Train images the evaluation's PCA is fitted on.
+    #[arg(long, default_value_t = 5000)]
+    pub pca_images: usize,
 }
 
 /// `quarry synth`.

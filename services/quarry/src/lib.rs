@@ -5,6 +5,7 @@
 //! - [`synth`]: `quarry synth`.
 //! - [`store_cmd`]: `quarry store inspect|verify|import`.
 //! - [`bench_store`], [`bench_mining`], [`bench_pipeline`]: `quarry bench store|mining|pipeline`.
+//! - [`eval_cmd`]: `quarry eval` (the paper's table; PCA-whitening).
 //! - [`launch`]: `quarry launch` and `quarry serve <role>` (the processes it starts).
 //! - [`progress`]: progress bars shared by long jobs.
 
@@ -12,6 +13,7 @@ pub mod bench_mining;
 pub mod bench_pipeline;
 pub mod bench_store;
 pub mod cli;
+pub mod eval_cmd;
 pub mod import_cmd;
 pub mod launch;
 pub mod progress;
@@ -56,11 +58,15 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::Bench(BenchCommand::Mining(args)) => bench_mining::run(&args),
         Command::Bench(BenchCommand::Pipeline(args)) => bench_pipeline::run(&args),
         Command::Launch(args) => launch::run(&args),
+        Command::Eval(args) => eval_cmd::run(&args),
         Command::Serve(_) => anyhow::bail!("`quarry serve` is handled before argument parsing"),
     }
 }
 
-/// `quarry demo`: synth (unless the same world is already built), then inspect.
+/// `quarry demo`: the main job. Builds the synthetic world (reused when already built), prints
+/// the retrieval table before training (raw pixels, the untrained network), runs a real
+/// multi-process training launch for the spec's time budget, and prints the table again with
+/// the trained network.
 fn demo(args: &cli::DemoArgs) -> Result<()> {
     let name = format!("{:?}", args.preset).to_lowercase();
     let store = args.dir.join(&name);
@@ -82,12 +88,70 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
         std::fs::create_dir_all(&args.dir).with_context(|| format!("creating {}", args.dir.display()))?;
         synth::run(&synth_args)?;
     }
-    store_cmd::inspect(&cli::InspectArgs {
-        store,
-        sheet: None,
-        no_baseline: false,
-        json: Some(args.dir.join(format!("{name}-inspect.json"))),
-    })
+    let mut launch = quarry_launcher::Launch::from_file(&args.spec, Some("demo"))?;
+    launch.spec.run.store = store.clone();
+    if let Some(m) = args.minutes {
+        launch.spec.trainer.max_minutes = Some(m);
+    }
+    let arch = launch.spec.trainer.arch.clone();
+    let eval_args =
+        |untrained: Option<String>, checkpoint: Vec<std::path::PathBuf>, names: Vec<String>| cli::EvalArgs {
+            store: store.clone(),
+            checkpoint,
+            names,
+            untrained,
+            seed: launch.spec.run.seed,
+            no_raw_pixels: false,
+            dim: 256,
+            pca_images: args.pca_images,
+            max_queries: 1500,
+            thresholds: None,
+            batch: 32,
+            device: launch.spec.trainer.device.clone(),
+            threads: 2,
+            out: args.dir.join("eval"),
+        };
+    println!("\n== before training: raw pixels and the untrained {arch} network (PCA-whitened to 256-d)");
+    let before = eval_cmd::evaluate(&eval_args(Some(arch.clone()), vec![], vec![]))?;
+    println!("{before}");
+
+    let log_dir = args.dir.join("launch");
+    // A new demo trains from scratch: the previous run's checkpoints would be resumed otherwise.
+    let _ = std::fs::remove_dir_all(log_dir.join("checkpoints"));
+    let minutes = launch.spec.trainer.max_minutes.map_or("its step budget".to_string(), |m| format!("{m} minutes"));
+    println!(
+        "== training: {} miner(s), {} decoder(s), feature cache, {} trainer ({arch}, {} loss), for {minutes}; logs in {}",
+        launch.spec.miners.count,
+        launch.spec.decoders.count,
+        launch.spec.trainer.kind,
+        launch.spec.trainer.loss,
+        log_dir.display()
+    );
+    let opts = quarry_launcher::Options {
+        exe: std::env::current_exe().context("locating the quarry executable")?,
+        log_dir: log_dir.clone(),
+        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        resume: false,
+    };
+    quarry_ipc::quiet_logs();
+    let summary = quarry_launcher::run(&launch, &opts, quarry_ipc::stop_flag())?;
+    println!("{summary}");
+
+    let mining = if launch.spec.mining.hp && launch.spec.mining.pn { ", HP+PN" } else { "" };
+    let trained_name = format!("trained {arch} ({}{mining})", launch.spec.trainer.loss);
+    let mut ev = eval_args(None, vec![log_dir.join("checkpoints")], vec![trained_name]);
+    ev.no_raw_pixels = true;
+    let after = eval_cmd::evaluate(&ev)?;
+    let mut table = before.clone();
+    let upper = table.rows.pop();
+    table.rows.extend(after.rows.into_iter().filter(|r| r.name != "upper bound"));
+    table.rows.extend(upper);
+    println!("\n== after {} training steps ({} tuples)", summary.steps, summary.tuples);
+    println!("{table}");
+    let (json, png) = eval_cmd::write_outputs(&table, &args.dir.join("eval"))?;
+    println!("{}", eval_cmd::verdict(&table, 10.0, &["night", "snow", "sun"]));
+    println!("wrote {} and {}", json.display(), png.display());
+    Ok(())
 }
 
 /// Resolves the encoding flags.

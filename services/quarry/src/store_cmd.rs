@@ -178,67 +178,139 @@ fn subsample(mut ids: Vec<u64>, max: usize) -> Vec<u64> {
     ids
 }
 
+/// The evaluation's images: every reference, and per column the queries (same-condition
+/// queries of the test split as a control column, then the query split per condition).
+pub struct QuerySet {
+    /// Reference image ids.
+    pub refs: Vec<u64>,
+    /// (column name, query ids), same-condition control first.
+    pub columns: Vec<(String, Vec<u64>)>,
+}
+
+impl QuerySet {
+    /// The set of `store`, at most `max_queries` per column (evenly subsampled); None without
+    /// references or queries.
+    pub fn of(store: &Store, max_queries: usize) -> Option<Self> {
+        let entries = store.entries();
+        let refs: Vec<u64> = entries.iter().filter(|e| e.split == Split::Reference as u8).map(|e| e.image_id).collect();
+        let ref_cond = entries[*refs.first()? as usize].condition;
+        let mut columns: Vec<(String, Vec<u64>)> = Vec::new();
+        let same: Vec<u64> = entries
+            .iter()
+            .filter(|e| e.split == Split::Test as u8 && e.condition == ref_cond)
+            .map(|e| e.image_id)
+            .collect();
+        if !same.is_empty() {
+            columns.push((format!("{SAME_PREFIX}{}", store.condition_name(ref_cond)), subsample(same, max_queries)));
+        }
+        for c in 0..store.manifest().conditions.len() as u8 {
+            let q: Vec<u64> = entries
+                .iter()
+                .filter(|e| e.split == Split::Query as u8 && e.condition == c)
+                .map(|e| e.image_id)
+                .collect();
+            if !q.is_empty() {
+                columns.push((store.condition_name(c).to_string(), subsample(q, max_queries)));
+            }
+        }
+        (!columns.is_empty()).then_some(Self { refs, columns })
+    }
+
+    /// Query ids in column order.
+    pub fn queries(&self) -> Vec<u64> {
+        self.columns.iter().flat_map(|c| c.1.iter().copied()).collect()
+    }
+
+    /// The empty table (thresholds in metres) with the cross-condition mean.
+    pub fn table(
+        &self,
+        store: &Store,
+        thresholds: &[f64],
+    ) -> (AccuracyTable, Vec<[f64; 2]>, Vec<[f64; 2]>, Vec<usize>) {
+        let ref_pos: Vec<[f64; 2]> = self.refs.iter().map(|&id| pos(store, id)).collect();
+        let mut qpos = Vec::new();
+        let mut qcond = Vec::new();
+        for (c, (_, ids)) in self.columns.iter().enumerate() {
+            for &id in ids {
+                qpos.push(pos(store, id));
+                qcond.push(c);
+            }
+        }
+        let set = EvalSet {
+            refs: &ref_pos,
+            queries: &qpos,
+            query_condition: &qcond,
+            conditions: self.columns.iter().map(|c| c.0.clone()).collect(),
+            thresholds: thresholds.to_vec(),
+        };
+        let mut table = set.table();
+        // The mean is over the cross-condition columns, as in the paper; the same-condition column is a control.
+        for (c, (name, _)) in self.columns.iter().enumerate() {
+            table.in_mean[c] = !name.starts_with(SAME_PREFIX);
+        }
+        (table, ref_pos, qpos, qcond)
+    }
+
+    /// Adds the row `name` for descriptors of the references and of the queries (in
+    /// [`QuerySet::queries`] order), `dim` wide, compared by inner product.
+    pub fn add_row(
+        &self,
+        store: &Store,
+        table: &mut AccuracyTable,
+        name: &str,
+        refs: &[f32],
+        queries: &[f32],
+        dim: usize,
+    ) {
+        let (_, ref_pos, qpos, qcond) = self.table(store, &table.thresholds);
+        let set = EvalSet {
+            refs: &ref_pos,
+            queries: &qpos,
+            query_condition: &qcond,
+            conditions: table.conditions.clone(),
+            thresholds: table.thresholds.clone(),
+        };
+        let top = quarry_eval::top1(refs, queries, dim);
+        table.rows.push(set.retrieval_row(name, &top));
+    }
+
+    /// Adds the ground-truth upper bound row.
+    pub fn add_upper_bound(&self, store: &Store, table: &mut AccuracyTable) {
+        let (_, ref_pos, qpos, qcond) = self.table(store, &table.thresholds);
+        let set = EvalSet {
+            refs: &ref_pos,
+            queries: &qpos,
+            query_condition: &qcond,
+            conditions: table.conditions.clone(),
+            thresholds: table.thresholds.clone(),
+        };
+        table.rows.push(set.upper_bound_row());
+    }
+}
+
+/// Raw-pixel descriptors of `ids` (a corrupt record gives a zero descriptor, so rows align).
+pub fn raw_pixel_descriptors(store: &Store, ids: &[u64]) -> Vec<f32> {
+    let d: Vec<Vec<f32>> = ids
+        .par_iter()
+        .map(|&id| store.decode_lenient(id).map(|img: RgbImage| raw_pixel_descriptor(&img)))
+        .map(|d| d.unwrap_or_default())
+        .collect();
+    let dim = d.iter().map(|x| x.len()).max().unwrap_or(0);
+    d.into_iter().flat_map(|x| if x.is_empty() { vec![0.0; dim] } else { x }).collect()
+}
+
 /// Top-1 retrieval with raw pixels: same-condition queries (test split, reference condition) and
 /// cross-condition queries (query split, per condition) against the reference split.
 pub fn raw_pixel_baseline(store: &Store) -> Result<Option<AccuracyTable>> {
-    let entries = store.entries();
-    let refs: Vec<u64> = entries.iter().filter(|e| e.split == Split::Reference as u8).map(|e| e.image_id).collect();
-    if refs.is_empty() {
-        return Ok(None);
+    let Some(set) = QuerySet::of(store, BASELINE_MAX_QUERIES) else { return Ok(None) };
+    let (mut table, ..) = set.table(store, &[5.0, 10.0, 15.0]);
+    let refs = raw_pixel_descriptors(store, &set.refs);
+    let dim = refs.len() / set.refs.len();
+    if dim == 0 {
+        bail!("no reference image of {} decodes", store.dir().display());
     }
-    let ref_cond = entries[refs[0] as usize].condition;
-    let mut columns: Vec<(String, Vec<u64>)> = Vec::new();
-    let same: Vec<u64> = entries
-        .iter()
-        .filter(|e| e.split == Split::Test as u8 && e.condition == ref_cond)
-        .map(|e| e.image_id)
-        .collect();
-    if !same.is_empty() {
-        columns
-            .push((format!("{SAME_PREFIX}{}", store.condition_name(ref_cond)), subsample(same, BASELINE_MAX_QUERIES)));
-    }
-    for c in 0..store.manifest().conditions.len() as u8 {
-        let q: Vec<u64> =
-            entries.iter().filter(|e| e.split == Split::Query as u8 && e.condition == c).map(|e| e.image_id).collect();
-        if !q.is_empty() {
-            columns.push((store.condition_name(c).to_string(), subsample(q, BASELINE_MAX_QUERIES)));
-        }
-    }
-    if columns.is_empty() {
-        return Ok(None);
-    }
-    let describe = |ids: &[u64]| -> Vec<(u64, Vec<f32>)> {
-        ids.par_iter()
-            .filter_map(|&id| store.decode_lenient(id).map(|img: RgbImage| (id, raw_pixel_descriptor(&img))))
-            .collect()
-    };
-    let r = describe(&refs);
-    let dim = r.first().map(|x| x.1.len()).context("no reference image decodes")?;
-    let ref_pos: Vec<[f64; 2]> = r.iter().map(|(id, _)| pos(store, *id)).collect();
-    let ref_desc: Vec<f32> = r.iter().flat_map(|x| x.1.iter().copied()).collect();
-    let (mut qpos, mut qcond, mut qdesc) = (Vec::new(), Vec::new(), Vec::new());
-    for (c, (_, ids)) in columns.iter().enumerate() {
-        for (id, d) in describe(ids) {
-            qpos.push(pos(store, id));
-            qcond.push(c);
-            qdesc.extend(d);
-        }
-    }
-    let set = EvalSet {
-        refs: &ref_pos,
-        queries: &qpos,
-        query_condition: &qcond,
-        conditions: columns.iter().map(|c| c.0.clone()).collect(),
-        thresholds: vec![5.0, 10.0, 15.0],
-    };
-    let top = quarry_eval::top1(&ref_desc, &qdesc, dim);
-    let mut table = set.table();
-    // The mean is over the cross-condition columns, as in the paper; the same-condition column is a control.
-    for (c, (name, _)) in columns.iter().enumerate() {
-        table.in_mean[c] = !name.starts_with(SAME_PREFIX);
-    }
-    table.rows.push(set.retrieval_row("raw pixels", &top));
-    table.rows.push(set.upper_bound_row());
+    set.add_row(store, &mut table, "raw pixels", &refs, &raw_pixel_descriptors(store, &set.queries()), dim);
+    set.add_upper_bound(store, &mut table);
     Ok(Some(table))
 }
 

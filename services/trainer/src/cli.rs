@@ -77,6 +77,12 @@ struct Args {
     /// Continue from this checkpoint directory (`.../step-<N>`).
     #[arg(long)]
     resume_from: Option<PathBuf>,
+    /// Extra train images embedded and published per step (cache refresh; the paper's rate is 10).
+    #[arg(long, default_value_t = 10)]
+    refresh_per_step: usize,
+    /// Stop cleanly with a checkpoint after this many minutes.
+    #[arg(long)]
+    max_minutes: Option<f64>,
 }
 
 fn config(a: Args) -> Result<TrainerConfig, String> {
@@ -124,6 +130,8 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
         checkpoint_every: a.checkpoint_every,
         resume,
         publish_features: !a.no_publish,
+        refresh_per_step: a.refresh_per_step,
+        max_time: a.max_minutes.map(|m| Duration::from_secs_f64(m.max(0.0) * 60.0)),
     })
 }
 

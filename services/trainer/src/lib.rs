@@ -238,6 +238,12 @@ pub struct TrainerConfig {
     pub resume: Option<Option<PathBuf>>,
     /// Publish embeddings to the feature cache.
     pub publish_features: bool,
+    /// Extra train images forwarded (no gradient) and published each step, round-robin over
+    /// the train split, so cache rows of images not in recent tuples stay fresh (the paper's
+    /// cache refreshes 1250 rows every 125 batches: 10 a step).
+    pub refresh_per_step: usize,
+    /// Stop (cleanly, with a checkpoint) after this long.
+    pub max_time: Option<Duration>,
 }
 
 /// What the trainer did.
@@ -342,6 +348,28 @@ fn publish(tx: &SliceSender<FeatureUpdateHeader>, step: u64, ids: &[u64], emb: &
     Ok(())
 }
 
+/// Embeddings of `ids` decoded from the store, forwarded without gradients.
+fn refresh(
+    trainer: &Trainer,
+    store: &quarry_store::Store,
+    ids: &[u64],
+    img: &mut quarry_store::RgbImage,
+) -> Result<Tensor, TrainerError> {
+    let e = store.entry(ids[0]).map_err(|e| TrainerError::Config(e.to_string()))?;
+    if (img.width, img.height) != (e.width as u32, e.height as u32) {
+        *img = quarry_store::RgbImage::new(e.width as u32, e.height as u32);
+    }
+    let mut px = Vec::with_capacity(ids.len() * img.pixels.len());
+    for &id in ids {
+        match store.decode_into(id, img) {
+            Ok(()) => px.extend_from_slice(&img.pixels),
+            Err(_) => px.resize(px.len() + img.pixels.len(), 0),
+        }
+    }
+    let t = Tensor::from_slice(&px).view([ids.len() as i64, img.height as i64, img.width as i64, 3]);
+    Ok(tch::no_grad(|| trainer.embed(&trainer.net.forward(&t))))
+}
+
 /// Trains until `cfg.steps` are done or `stop`; checkpoints every `checkpoint_every` and at the end.
 pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, TrainerError> {
     // SAFETY: quarry never modifies a committed store in place.
@@ -394,7 +422,15 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     let mut recent: std::collections::VecDeque<f64> = std::collections::VecDeque::new();
     let mut step = report.first_step;
     let mut t0: Option<Instant> = None;
+    let started = Instant::now();
+    let train_ids: Vec<u64> =
+        store.entries().iter().filter(|e| e.split == quarry_store::Split::Train as u8).map(|e| e.image_id).collect();
+    let mut refresh_img = quarry_store::RgbImage::new(1, 1);
     while step < cfg.steps && !stop.load(Ordering::Relaxed) {
+        if cfg.max_time.is_some_and(|m| started.elapsed() >= m) {
+            tracing::info!(step, "time budget reached; stopping with a checkpoint");
+            break;
+        }
         let j = (step % rxs.len() as u64) as usize;
         let wait = Instant::now();
         let mut arrived = None;
@@ -422,6 +458,13 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         }
         if let Some(tx) = &updates {
             publish(tx, step, &r.ids, &out.embeddings)?;
+            if cfg.refresh_per_step > 0 && !train_ids.is_empty() {
+                let ids: Vec<u64> = (0..cfg.refresh_per_step)
+                    .map(|k| train_ids[(step as usize * cfg.refresh_per_step + k) % train_ids.len()])
+                    .collect();
+                let emb = refresh(&trainer, &store, &ids, &mut refresh_img)?;
+                publish(tx, step, &ids, &emb)?;
+            }
         }
         step += 1;
         position = (r.epoch, r.batch, r.batch_first_step, r.oldest_row_step);

@@ -139,10 +139,11 @@ fn sqdist(x: &Tensor, y: &Tensor) -> Tensor {
     (x - y.unsqueeze(1)).square().sum_dim_intlist(2i64, false, None::<Kind>)
 }
 
-/// Sum or max over the last dimension.
+/// Sum or max over the last dimension. The max is ATen's `max(dim)`: with ties the gradient
+/// goes to one element, as in the released code and in python torch.
 fn reduce(h: &Tensor, lazy: bool) -> Tensor {
     if lazy {
-        h.amax([1i64], false)
+        h.max_dim(1, false).0
     } else {
         h.sum_dim_intlist(1i64, false, None::<Kind>)
     }
@@ -176,8 +177,8 @@ pub fn loss(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     let dp = sqdist(t.p, t.a); // (T, P)
     let dn = sqdist(t.n, t.a); // (T, N)
     let d_plus = match kind {
-        EvilTriplet | EvilQuadruplet => dp.amax([1i64], true),
-        _ => dp.amin([1i64], true),
+        EvilTriplet | EvilQuadruplet => dp.max_dim(1, true).0,
+        _ => dp.min_dim(1, true).0,
     };
     let lazy = matches!(kind, LazyTriplet | LazyQuadruplet);
     let mut per_tuple = reduce(&(d_plus.shallow_clone() + c.m1 - &dn).clamp_min(0.0), lazy);

@@ -1,0 +1,241 @@
+//! `quarry eval`: the paper's table for a store. Extracts descriptors of the reference and
+//! query traversals, PCA-whitens network descriptors to 256-d (fitted on up to 5000 train
+//! images, then L2-normalised), retrieves with exact nearest neighbour and prints % of queries
+//! whose top-1 reference is within 5 / 10 / 15 m (0.5 / 1 / 1.5 m for COLD-like stores) per
+//! query condition, the cross-condition mean and the ground-truth upper bound. Rows for raw
+//! pixels, an untrained network and any number of checkpoints sit side by side. Writes the
+//! table as JSON and an accuracy-versus-threshold plot.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use tch::{Device, Kind, Tensor};
+
+use crate::cli::EvalArgs;
+use crate::store_cmd::{raw_pixel_descriptors, QuerySet};
+use quarry_eval::AccuracyTable;
+use quarry_store::{Split, Store};
+use quarry_trainer::{Arch, Network};
+
+/// A PCA-whitening fitted on training descriptors.
+pub struct Whitening {
+    mean: Tensor,
+    w: Tensor,
+}
+
+impl Whitening {
+    /// Fits `k` components on rows of `x` (n × D, f32): the covariance's eigenvectors when
+    /// D ≤ n, else the Gram matrix's (the same components, at n × n cost).
+    pub fn fit(x: &Tensor, k: i64) -> Result<Self> {
+        let x = x.to_kind(Kind::Double);
+        let (n, d) = (x.size()[0], x.size()[1]);
+        if n < 2 {
+            bail!("PCA needs at least 2 training descriptors, got {n}");
+        }
+        let k = k.min(d).min(n - 1);
+        let mean = x.mean_dim(0i64, true, Kind::Double);
+        let xc = &x - &mean;
+        let eps = 1e-9;
+        let w = if d <= n {
+            let cov = xc.transpose(0, 1).matmul(&xc) / (n - 1) as f64;
+            let (evals, evecs) = cov.linalg_eigh("L");
+            let (ev, vecs) = (evals.narrow(0, d - k, k), evecs.narrow(1, d - k, k));
+            vecs / (ev.clamp_min(0.0) + eps).sqrt().unsqueeze(0)
+        } else {
+            let gram = xc.matmul(&xc.transpose(0, 1)) / (n - 1) as f64;
+            let (evals, evecs) = gram.linalg_eigh("L");
+            let (ev, u) = (evals.narrow(0, n - k, k).clamp_min(eps), evecs.narrow(1, n - k, k));
+            // Covariance eigenvectors: Xcᵀ u / sqrt((n − 1) λ); whitening divides by sqrt(λ) again.
+            let v = xc.transpose(0, 1).matmul(&u) / (&ev * (n - 1) as f64).sqrt().unsqueeze(0);
+            v / (&ev + eps).sqrt().unsqueeze(0)
+        };
+        Ok(Self { mean: mean.to_kind(Kind::Float), w: w.to_kind(Kind::Float) })
+    }
+
+    /// Whitened, L2-normalised rows.
+    pub fn apply(&self, x: &Tensor) -> Tensor {
+        let y = (x - &self.mean).matmul(&self.w);
+        &y / y.norm_scalaropt_dim(2, [1i64], true).clamp_min(1e-12)
+    }
+}
+
+fn to_tensor(v: Vec<f32>, n: usize) -> Tensor {
+    let d = v.len() / n.max(1);
+    Tensor::from_slice(&v).view([n as i64, d as i64])
+}
+
+fn to_vec(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, 1)).expect("f32 tensor")
+}
+
+/// Evenly spaced train images, at most `max`.
+fn pca_ids(store: &Store, max: usize) -> Vec<u64> {
+    let train: Vec<u64> =
+        store.entries().iter().filter(|e| e.split == Split::Train as u8).map(|e| e.image_id).collect();
+    let step = (train.len() as f64 / max.max(1) as f64).max(1.0);
+    (0..train.len().min(max)).map(|k| train[(k as f64 * step) as usize]).collect()
+}
+
+/// A network's row: descriptors of refs, queries and the PCA set, whitened.
+fn network_row(
+    net: &Network,
+    store: &Store,
+    set: &QuerySet,
+    table: &mut AccuracyTable,
+    name: &str,
+    args: &EvalArgs,
+) -> Result<()> {
+    let queries = set.queries();
+    let pca = pca_ids(store, args.pca_images);
+    let total = (set.refs.len() + queries.len() + pca.len()) as u64;
+    let pb = crate::progress::bar(total, "extracting");
+    let extract = |ids: &[u64], offset: u64| -> Result<Tensor> {
+        let v = quarry_trainer::extract::extract(net, store, ids, args.batch, &|n| pb.set_position(offset + n as u64))
+            .map_err(|e| anyhow::anyhow!("extracting {name} descriptors: {e}"))?;
+        Ok(to_tensor(v, ids.len()))
+    };
+    let p = extract(&pca, 0)?;
+    let r = extract(&set.refs, pca.len() as u64)?;
+    let q = extract(&queries, (pca.len() + set.refs.len()) as u64)?;
+    pb.finish_and_clear();
+    let white = Whitening::fit(&p, args.dim as i64)?;
+    let (r, q) = (white.apply(&r), white.apply(&q));
+    let dim = r.size()[1] as usize;
+    set.add_row(store, table, name, &to_vec(&r), &to_vec(&q), dim);
+    Ok(())
+}
+
+/// Loads a checkpoint's network (its `state.json` names the architecture).
+fn load_checkpoint(path: &Path, device: Device) -> Result<Network> {
+    let ckpt =
+        if path.join("latest").exists() { quarry_trainer::checkpoint::latest(path)? } else { path.to_path_buf() };
+    let state = quarry_trainer::checkpoint::read_state(&ckpt)?;
+    let mut net = Network::new(state.arch, device);
+    let w = ckpt.join("weights.safetensors");
+    net.vs.load(&w).with_context(|| format!("loading {}", w.display()))?;
+    Ok(net)
+}
+
+/// The table for `args` (also used by the demo).
+pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
+    let store = crate::open_store(&args.store)?;
+    let set = QuerySet::of(&store, args.max_queries)
+        .with_context(|| format!("{} has no reference traversal or no queries to evaluate", args.store.display()))?;
+    let thresholds = match args.thresholds.as_deref() {
+        Some(t) => t
+            .split(',')
+            .map(|x| x.trim().parse::<f64>().with_context(|| format!("threshold `{x}`")))
+            .collect::<Result<Vec<_>>>()?,
+        // COLD stores (indoor, metres apart) use the paper's tenfold smaller thresholds.
+        None if store.manifest().source.contains("import cold") => vec![0.5, 1.0, 1.5],
+        None => vec![5.0, 10.0, 15.0],
+    };
+    let (mut table, ..) = set.table(&store, &thresholds);
+    tch::set_num_threads(args.threads.max(1) as i32);
+    let device = quarry_trainer::device::choose(&args.device).map_err(anyhow::Error::msg)?;
+    if !args.no_raw_pixels {
+        let refs = raw_pixel_descriptors(&store, &set.refs);
+        let dim = refs.len() / set.refs.len().max(1);
+        set.add_row(&store, &mut table, "raw pixels", &refs, &raw_pixel_descriptors(&store, &set.queries()), dim);
+    }
+    if let Some(arch) = &args.untrained {
+        let arch =
+            Arch::parse(arch).with_context(|| format!("--untrained {arch}: use small, vgg16-netvlad or vgg16-flat"))?;
+        tch::manual_seed(args.seed as i64);
+        let net = Network::new(arch, device);
+        network_row(&net, &store, &set, &mut table, &format!("untrained {}", arch.name()), args)?;
+    }
+    for (i, c) in args.checkpoint.iter().enumerate() {
+        let net = load_checkpoint(c, device)?;
+        let name = args.names.get(i).cloned().unwrap_or_else(|| format!("trained {}", net.arch.name()));
+        network_row(&net, &store, &set, &mut table, &name, args)?;
+    }
+    set.add_upper_bound(&store, &mut table);
+    Ok(table)
+}
+
+/// Writes the table as JSON and the accuracy-versus-threshold plot (one curve per condition
+/// and row, and the upper bound), next to each other under `out`.
+pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, PathBuf)> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let json = out.join("eval.json");
+    let means: Vec<serde_json::Value> =
+        table.rows.iter().map(|r| serde_json::json!({ "name": r.name, "mean": table.mean(r) })).collect();
+    let v = serde_json::json!({ "table": table, "means": means });
+    quarry_store::writer::write_atomic(&json, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    let mut series = Vec::new();
+    for r in &table.rows {
+        for (c, name) in table.conditions.iter().enumerate() {
+            if table.counts[c] == 0 || !table.in_mean[c] {
+                continue;
+            }
+            let points = table.thresholds.iter().zip(&r.acc[c]).map(|(&t, &a)| (t, 100.0 * a)).collect();
+            series.push(quarry_plot::Series { name: format!("{} / {name}", r.name), points });
+        }
+    }
+    let png = out.join("eval.png");
+    quarry_plot::Chart {
+        title: "% queries with top-1 reference within d".into(),
+        x_label: "threshold d (m)".into(),
+        y_label: "% correct".into(),
+        series,
+        hlines: vec![],
+        y_from_zero: true,
+        integer_x: false,
+    }
+    .save_png(&png)?;
+    Ok((json, png))
+}
+
+/// One line per condition comparing the last network row with the untrained and raw-pixel
+/// rows at threshold `at` metres.
+pub fn verdict(table: &AccuracyTable, at: f64, conditions: &[&str]) -> String {
+    let Some(k) = table.thresholds.iter().position(|&t| (t - at).abs() < 1e-9) else {
+        return format!("(no {at} m column)");
+    };
+    let row = |prefix: &str| table.rows.iter().find(|r| r.name.starts_with(prefix));
+    let (Some(trained), Some(untrained), Some(raw)) = (row("trained"), row("untrained"), row("raw pixels")) else {
+        return "(the table lacks a trained, untrained or raw-pixel row)".into();
+    };
+    let mut out = vec![format!("cross-condition top-1 within {at} m: trained vs untrained vs raw pixels")];
+    for name in conditions {
+        let Some(c) = table.conditions.iter().position(|x| x == name) else { continue };
+        let (t, u, r) = (100.0 * trained.acc[c][k], 100.0 * untrained.acc[c][k], 100.0 * raw.acc[c][k]);
+        let word = if t > u + 2.0 && t > r + 2.0 { "above both" } else { "NOT clearly above both" };
+        out.push(format!("  {name:<10} {t:5.1} vs {u:5.1} vs {r:5.1}  ({word})"));
+    }
+    out.join("\n")
+}
+
+/// `quarry eval`.
+pub fn run(args: &EvalArgs) -> Result<()> {
+    let table = evaluate(args)?;
+    println!("{table}");
+    let (json, png) = write_outputs(&table, &args.out)?;
+    println!("wrote {} and {}", json.display(), png.display());
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn whitening_decorrelates_and_both_routes_agree() {
+        tch::manual_seed(4);
+        let mix = Tensor::randn([6, 6], (Kind::Float, Device::Cpu));
+        let x = Tensor::randn([400, 6], (Kind::Float, Device::Cpu)).matmul(&mix);
+        let w = Whitening::fit(&x, 4).unwrap();
+        let y = (&x - &w.mean).matmul(&w.w);
+        let cov = y.transpose(0, 1).matmul(&y) / 399.0;
+        let err = (cov - Tensor::eye(4, (Kind::Float, Device::Cpu))).abs().max().double_value(&[]);
+        assert!(err < 1e-3, "whitened covariance is the identity (err {err})");
+        // Fewer samples than dimensions: the Gram route.
+        let few = x.narrow(0, 0, 5);
+        let g = Whitening::fit(&few, 3).unwrap();
+        let yg = (&few - &g.mean).matmul(&g.w);
+        let cg = yg.transpose(0, 1).matmul(&yg) / 4.0;
+        let err = (cg - Tensor::eye(3, (Kind::Float, Device::Cpu))).abs().max().double_value(&[]);
+        assert!(err < 1e-3, "Gram route whitens too (err {err})");
+    }
+}
