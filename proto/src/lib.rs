@@ -319,29 +319,11 @@ pub fn check_version(peer: &str, found: u32) -> Result<(), VersionMismatch> {
     }
 }
 
-/// Checksum of a batch's pixels: four independent multiply-rotate lanes over 32-byte blocks
-/// (so the CPU runs them in parallel: several GB/s, cheap next to decoding), the same in every
-/// process, and sensitive to any changed or moved byte.
+/// Checksum of a batch's pixels: CRC32C (hardware-accelerated, tens of GB/s, so checking a
+/// 6.5 MB batch costs well under a millisecond) in the low 32 bits and the length in the high
+/// 32: the same in every process, and sensitive to any changed or moved byte.
 pub fn pixel_checksum(bytes: &[u8]) -> u64 {
-    const K: u64 = 0x0000_0100_0000_01B3;
-    let mut lanes = [
-        0x9E37_79B9_7F4A_7C15 ^ bytes.len() as u64,
-        0xC2B2_AE3D_27D4_EB4F,
-        0x1656_67B1_9E37_79F9,
-        0x27D4_EB2F_1656_67C5,
-    ];
-    let mut blocks = bytes.chunks_exact(32);
-    for b in &mut blocks {
-        for (l, w) in lanes.iter_mut().zip(b.chunks_exact(8)) {
-            let v = u64::from_le_bytes(w.try_into().expect("8 bytes"));
-            *l = (*l ^ v).wrapping_mul(K).rotate_left(23);
-        }
-    }
-    let mut h = lanes.iter().fold(0u64, |h, &l| (h ^ l).wrapping_mul(K).rotate_left(29));
-    for &b in blocks.remainder() {
-        h = (h ^ b as u64).wrapping_mul(K);
-    }
-    h
+    ((bytes.len() as u64 & 0xFFFF_FFFF) << 32) | crc32c::crc32c(bytes) as u64
 }
 
 /// Service of tuple plans (miners → decoders).

@@ -77,6 +77,7 @@ pub struct Line {
     restarts: u32,
     cpu: Vec<(&'static str, f64)>,
     loss: Option<f64>,
+    lr: Option<f64>,
 }
 
 impl Line {
@@ -98,13 +99,18 @@ impl Line {
             restarts,
             cpu: cpu.to_vec(),
             loss: t.filter(|t| t.figures[1] != 0.0).map(|t| t.figures[1] as f64),
+            lr: t.filter(|t| t.figures[2] != 0.0).map(|t| t.figures[2] as f64),
         }
     }
 
     /// The terminal text.
     pub fn text(&self) -> String {
         let cpu: Vec<String> = self.cpu.iter().map(|(k, v)| format!("{k} {v:.0}%")).collect();
-        let loss = self.loss.map(|l| format!("loss {l:.4} | ")).unwrap_or_default();
+        let loss = match (self.loss, self.lr) {
+            (Some(l), Some(lr)) => format!("loss {l:.4} lr {lr:.1e} | "),
+            (Some(l), None) => format!("loss {l:.4} | "),
+            _ => String::new(),
+        };
         format!(
             "{loss}{:.1} tuples/s | stall {:.1}% | ahead {} | mined {} | cache v{} ({} rows, age {:.0}) | CPU {} | restarts {}",
             self.tuples_per_s,
@@ -138,6 +144,7 @@ impl Line {
             "restarts": self.restarts,
             "cpu_percent": cpu,
             "loss": self.loss,
+            "lr": self.lr,
         })
     }
 }

@@ -11,12 +11,12 @@ pub mod cli;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use quarry_ipc::{batches_qos, features_qos, Heartbeat, SliceReceiver, SliceSender};
+use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepReader};
 use quarry_proto::{
-    batch_service, check_version, control, features_service, pixel_checksum, process, role, BatchHeader,
-    FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_IMAGE, NO_STEP,
+    control, features_service, pixel_checksum, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS,
+    NO_IMAGE, NO_STEP,
 };
 use quarry_store::Store;
 
@@ -51,9 +51,6 @@ pub enum TrainerError {
     /// The channel failed.
     #[error(transparent)]
     Ipc(#[from] quarry_ipc::IpcError),
-    /// A peer speaks another layout.
-    #[error(transparent)]
-    Version(#[from] quarry_proto::VersionMismatch),
     /// A batch is not what it should be.
     #[error("step {step}: {detail}")]
     BadBatch {
@@ -62,16 +59,9 @@ pub enum TrainerError {
         /// What is wrong.
         detail: String,
     },
-    /// No batch arrived in time.
-    #[error("no batch for step {step} from decoder {decoder} within {timeout:?}: is the decoder running?")]
-    Starved {
-        /// Step.
-        step: u64,
-        /// Decoder expected to deliver it.
-        decoder: usize,
-        /// Timeout.
-        timeout: Duration,
-    },
+    /// Reading a step failed (channel, layout, starvation).
+    #[error(transparent)]
+    Step(#[from] quarry_ipc::StepError),
 }
 
 /// What the trainer saw.
@@ -154,9 +144,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
     let node = quarry_ipc::node("null-trainer")?;
-    let rxs: Vec<SliceReceiver<BatchHeader>> = (0..cfg.decoders.max(1))
-        .map(|j| SliceReceiver::open_slice(&node, &batch_service(&cfg.run_id, j), batches_qos(cfg.prefetch)))
-        .collect::<Result<_, _>>()?;
+    let mut input = StepReader::open(&node, &cfg.run_id, cfg.decoders, cfg.prefetch, cfg.timeout)?;
     let updates = match cfg.feature_dim {
         Some(d) => Some((
             d,
@@ -171,44 +159,23 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     };
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::TRAINER, 0)?;
     let mut report = TrainerReport::default();
-    let t0 = Instant::now();
     let mut step = 0;
     while step < cfg.steps {
         if stop.load(Ordering::Relaxed) {
             break;
         }
-        let j = (step % rxs.len() as u64) as usize;
-        let wait = Instant::now();
-        let mut arrived = None;
-        let got = rxs[j].recv_with(cfg.timeout, |h, px| {
-            // Stall is the wait for the batch, not the time spent checking it.
-            arrived = Some(Instant::now());
-            check_version(&format!("decoder {j}"), h.layout_version)?;
-            if h.step < step {
-                return Ok(None);
-            }
+        let r = input.next(step, |h, px| {
             let digest = check(h, px, step, store.len()).map_err(|detail| TrainerError::BadBatch { step, detail })?;
             let n = h.n_images as usize;
-            Ok::<_, TrainerError>(Some(Received {
+            Ok::<_, TrainerError>(Received {
                 digest,
                 ids: h.ids[..n].to_vec(),
                 missing: h.roles[..n].iter().filter(|&&r| r & role::MISSING != 0).count() as u64,
                 batch: h.batch,
                 batch_first_step: h.batch_first_step,
                 oldest_row_step: h.oldest_row_step,
-            }))
-        })?;
-        // The first batch's wait is start-up (processes starting, indexes building), not stall.
-        let waited = arrived.unwrap_or_else(Instant::now).duration_since(wait).as_secs_f64();
-        if step == 0 {
-            report.startup_s += waited;
-        } else {
-            report.stall_s += waited;
-        }
-        let Some(r) = got.ok_or(TrainerError::Starved { step, decoder: j, timeout: cfg.timeout })?? else {
-            report.duplicates += 1;
-            continue;
-        };
+            })
+        })??;
         report.digests.push(r.digest);
         report.images += r.ids.len() as u64;
         report.missing += r.missing;
@@ -221,14 +188,14 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         }
         step += 1;
         let (batch, first, oldest) = (r.batch, r.batch_first_step, r.oldest_row_step);
-        let elapsed = (t0.elapsed().as_secs_f64() - report.startup_s).max(1e-9);
+        let elapsed = input.elapsed_s().max(1e-9);
         let beat_fill = |c: &mut quarry_proto::Control| {
             c.step = step;
             c.count = report.images;
             c.batch = batch;
             c.batch_first_step = first;
             c.figures[3] = if oldest == NO_STEP { -1.0 } else { step.saturating_sub(oldest) as f32 };
-            c.figures[0] = (report.stall_s / elapsed) as f32;
+            c.figures[0] = input.stall_fraction() as f32;
             c.figures[4] = (step as f64 / elapsed) as f32;
         };
         if step == cfg.steps {
@@ -237,7 +204,10 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             beat.maybe(beat_fill);
         }
     }
-    report.total_s = t0.elapsed().as_secs_f64() - report.startup_s;
+    report.total_s = input.elapsed_s();
+    report.startup_s = input.startup_s;
+    report.stall_s = input.stall_s;
+    report.duplicates = input.duplicates;
     Ok(report)
 }
 

@@ -73,6 +73,10 @@ pub struct EvalArgs {
     /// Thresholds in metres, comma-separated (default 5,10,15; 0.5,1,1.5 for COLD stores).
     #[arg(long)]
     pub thresholds: Option<String>,
+    /// Reference spacing L in metres: references closer than this to the previous kept one
+    /// are dropped (the paper: 0, all references).
+    #[arg(long, default_value_t = 0.0)]
+    pub spacing: f64,
     /// Images per forward pass.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
@@ -356,7 +360,7 @@ pub struct BenchPipelineArgs {
     #[arg(long, default_value = "1x1,1x2,2x2")]
     pub layouts: String,
     /// Training steps per launched run (2 tuples each).
-    #[arg(long, default_value_t = 300)]
+    #[arg(long, default_value_t = 600)]
     pub steps: u64,
     /// Negatives per tuple (the paper: 12, so 25 images a tuple).
     #[arg(long, default_value_t = 12)]

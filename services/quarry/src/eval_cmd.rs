@@ -120,7 +120,8 @@ fn load_checkpoint(path: &Path, device: Device) -> Result<Network> {
 pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
     let store = crate::open_store(&args.store)?;
     let set = QuerySet::of(&store, args.max_queries)
-        .with_context(|| format!("{} has no reference traversal or no queries to evaluate", args.store.display()))?;
+        .with_context(|| format!("{} has no reference traversal or no queries to evaluate", args.store.display()))?
+        .with_spacing(&store, args.spacing);
     let thresholds = match args.thresholds.as_deref() {
         Some(t) => t
             .split(',')

@@ -106,6 +106,7 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
             pca_images: args.pca_images,
             max_queries: 1500,
             thresholds: None,
+            spacing: 0.0,
             batch: 32,
             device: launch.spec.trainer.device.clone(),
             threads: 2,

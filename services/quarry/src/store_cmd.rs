@@ -216,6 +216,23 @@ impl QuerySet {
         (!columns.is_empty()).then_some(Self { refs, columns })
     }
 
+    /// Keeps references at least `spacing` metres apart along each reference sequence (the
+    /// paper's reference spacing L; 0 keeps all).
+    pub fn with_spacing(mut self, store: &Store, spacing: f64) -> Self {
+        if spacing > 0.0 {
+            let mut last: Option<[f64; 2]> = None;
+            self.refs.retain(|&id| {
+                let p = pos(store, id);
+                let keep = last.is_none_or(|l| ((p[0] - l[0]).powi(2) + (p[1] - l[1]).powi(2)).sqrt() >= spacing);
+                if keep {
+                    last = Some(p);
+                }
+                keep
+            });
+        }
+        self
+    }
+
     /// Query ids in column order.
     pub fn queries(&self) -> Vec<u64> {
         self.columns.iter().flat_map(|c| c.1.iter().copied()).collect()
@@ -262,29 +279,26 @@ impl QuerySet {
         queries: &[f32],
         dim: usize,
     ) {
-        let (_, ref_pos, qpos, qcond) = self.table(store, &table.thresholds);
-        let set = EvalSet {
-            refs: &ref_pos,
-            queries: &qpos,
-            query_condition: &qcond,
-            conditions: table.conditions.clone(),
-            thresholds: table.thresholds.clone(),
-        };
         let top = quarry_eval::top1(refs, queries, dim);
-        table.rows.push(set.retrieval_row(name, &top));
+        let row = self.with_eval_set(store, table, |set| set.retrieval_row(name, &top));
+        table.rows.push(row);
     }
 
     /// Adds the ground-truth upper bound row.
     pub fn add_upper_bound(&self, store: &Store, table: &mut AccuracyTable) {
+        let row = self.with_eval_set(store, table, |set| set.upper_bound_row());
+        table.rows.push(row);
+    }
+
+    fn with_eval_set<R>(&self, store: &Store, table: &AccuracyTable, f: impl FnOnce(&EvalSet<'_>) -> R) -> R {
         let (_, ref_pos, qpos, qcond) = self.table(store, &table.thresholds);
-        let set = EvalSet {
+        f(&EvalSet {
             refs: &ref_pos,
             queries: &qpos,
             query_condition: &qcond,
             conditions: table.conditions.clone(),
             thresholds: table.thresholds.clone(),
-        };
-        table.rows.push(set.upper_bound_row());
+        })
     }
 }
 

@@ -26,10 +26,9 @@ use std::time::{Duration, Instant};
 
 use tch::{Device, Kind, Tensor};
 
-use quarry_ipc::{batches_qos, features_qos, Heartbeat, SliceReceiver, SliceSender};
+use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepReader};
 use quarry_proto::{
-    batch_service, check_version, control, features_service, process, role, BatchHeader, FeatureUpdateHeader,
-    MAX_UPDATE_ROWS, NO_STEP,
+    control, features_service, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_STEP,
 };
 
 pub use adam::Adam;
@@ -133,9 +132,9 @@ pub enum TrainerError {
     /// A channel failed.
     #[error(transparent)]
     Ipc(#[from] quarry_ipc::IpcError),
-    /// A peer speaks another layout.
+    /// Reading a step failed (channel, layout, starvation).
     #[error(transparent)]
-    Version(#[from] quarry_proto::VersionMismatch),
+    Step(#[from] quarry_ipc::StepError),
     /// A batch is unusable.
     #[error("step {step}: {detail}")]
     BadBatch {
@@ -143,16 +142,6 @@ pub enum TrainerError {
         step: u64,
         /// Why.
         detail: String,
-    },
-    /// No batch arrived in time.
-    #[error("no batch for step {step} from decoder {decoder} within {timeout:?}: is the decoder running?")]
-    Starved {
-        /// Step.
-        step: u64,
-        /// Decoder.
-        decoder: usize,
-        /// Timeout.
-        timeout: Duration,
     },
 }
 
@@ -281,17 +270,7 @@ struct Received {
     oldest_row_step: u64,
 }
 
-fn receive(
-    net: &Network,
-    h: &BatchHeader,
-    px: &[u8],
-    step: u64,
-    n_store: usize,
-) -> Result<Option<Received>, TrainerError> {
-    check_version("decoder", h.layout_version)?;
-    if h.step < step {
-        return Ok(None);
-    }
+fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize) -> Result<Received, TrainerError> {
     let bad = |detail: String| TrainerError::BadBatch { step, detail };
     if h.step != step {
         return Err(bad(format!("received step {} in its place: steps were skipped", h.step)));
@@ -316,7 +295,7 @@ fn receive(
         dist.extend_from_slice(&h.dist_m[t * per + 1..t * per + 1 + layout.positives as usize]);
     }
     let dist = Tensor::from_slice(&dist).view([layout.tuples, layout.positives]);
-    Ok(Some(Received {
+    Ok(Received {
         x,
         layout,
         dist,
@@ -325,7 +304,7 @@ fn receive(
         batch: h.batch,
         batch_first_step: h.batch_first_step,
         oldest_row_step: h.oldest_row_step,
-    }))
+    })
 }
 
 /// Publishes embeddings (n × d, CPU f32) of `ids` computed at `step` to the feature cache.
@@ -389,9 +368,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         position = (s.epoch, s.batch, s.batch_first_step, NO_STEP);
     }
     let node = quarry_ipc::node("trainer")?;
-    let rxs: Vec<SliceReceiver<BatchHeader>> = (0..cfg.decoders.max(1))
-        .map(|j| SliceReceiver::open_slice(&node, &batch_service(&cfg.run_id, j), batches_qos(cfg.prefetch)))
-        .collect::<Result<_, _>>()?;
+    let mut input = StepReader::open(&node, &cfg.run_id, cfg.decoders, cfg.prefetch, cfg.timeout)?;
     let updates = if cfg.publish_features {
         Some(SliceSender::<FeatureUpdateHeader>::open_slice(
             &node,
@@ -421,7 +398,6 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     };
     let mut recent: std::collections::VecDeque<f64> = std::collections::VecDeque::new();
     let mut step = report.first_step;
-    let mut t0: Option<Instant> = None;
     let started = Instant::now();
     let train_ids: Vec<u64> =
         store.entries().iter().filter(|e| e.split == quarry_store::Split::Train as u8).map(|e| e.image_id).collect();
@@ -431,22 +407,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             tracing::info!(step, "time budget reached; stopping with a checkpoint");
             break;
         }
-        let j = (step % rxs.len() as u64) as usize;
-        let wait = Instant::now();
-        let mut arrived = None;
-        let got = rxs[j].recv_with(cfg.timeout, |h, px| {
-            arrived = Some(Instant::now());
-            receive(&trainer.net, h, px, step, store.len())
-        })?;
-        let waited = arrived.unwrap_or_else(Instant::now).duration_since(wait).as_secs_f64();
-        match t0 {
-            None => t0 = Some(Instant::now()),
-            Some(_) => report.stall_s += waited,
-        }
-        let Some(r) = got.ok_or(TrainerError::Starved { step, decoder: j, timeout: cfg.timeout })?? else {
-            report.duplicates += 1;
-            continue;
-        };
+        let r = input.next(step, |h, px| receive(&trainer.net, h, px, step, store.len()))??;
         let tc = Instant::now();
         let out = trainer.step(&r.x, r.layout, &r.dist, r.epoch);
         report.compute_s += tc.elapsed().as_secs_f64();
@@ -477,14 +438,14 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             save(&trainer, step, out.loss, position)?;
             report.checkpoints += 1;
         }
-        let elapsed = t0.map_or(1e-9, |t| t.elapsed().as_secs_f64()).max(1e-9);
+        let elapsed = input.elapsed_s().max(1e-9);
         let lr = trainer.lr_at(r.epoch);
         let fill = |c: &mut quarry_proto::Control| {
             c.step = step;
             c.count = (step - report.first_step) * r.layout.tuples as u64;
             c.batch = position.1;
             c.batch_first_step = position.2;
-            c.figures[0] = (report.stall_s / elapsed) as f32;
+            c.figures[0] = input.stall_fraction() as f32;
             c.figures[1] = out.loss as f32;
             c.figures[2] = lr as f32;
             c.figures[3] = if position.3 == NO_STEP { -1.0 } else { step.saturating_sub(position.3) as f32 };
@@ -498,7 +459,9 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     }
     report.steps = step;
     report.recent_loss = recent.iter().sum::<f64>() / recent.len().max(1) as f64;
-    report.total_s = t0.map_or(0.0, |t| t.elapsed().as_secs_f64());
+    report.total_s = input.elapsed_s();
+    report.stall_s = input.stall_s;
+    report.duplicates = input.duplicates;
     if step > report.first_step {
         save(&trainer, step, report.last_loss, position)?;
         report.checkpoints += 1;

@@ -11,6 +11,14 @@ use tch::{Device, Kind, Tensor};
 
 use quarry_trainer::{loss, Arch, Layout, LossConfig, LossKind, Network, TrainSetup, Trainer, Tuples, VolumeForm};
 
+/// libtorch's random generator is process-global: tests that seed it and draw from it must not
+/// interleave (the resume test would see another test's draws between its seed and its init).
+static TORCH_RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    TORCH_RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn python() -> PathBuf {
     let p = std::env::var_os("QUARRY_PYTHON")
         .map(PathBuf::from)
@@ -93,16 +101,19 @@ fn check_losses(inputs: [(String, Tensor); 5], what: &str) {
 
 #[test]
 fn every_loss_and_gradient_matches_python_torch_on_random_tuples() {
+    let _rng = rng_lock();
     check_losses(tuples(3, 12, 12, 32, 7, false), "random");
 }
 
 #[test]
 fn every_loss_and_gradient_matches_python_torch_on_degenerate_tuples() {
+    let _rng = rng_lock();
     check_losses(tuples(2, 12, 12, 16, 9, true), "degenerate");
 }
 
 #[test]
 fn a_torchvision_vgg16_loads_by_name_and_gives_the_same_conv5_3() {
+    let _rng = rng_lock();
     let tmp = tempfile::tempdir().unwrap();
     run_python(&[&script("vgg16.py"), tmp.path()]);
     let mut net = Network::new(Arch::Vgg16Netvlad, Device::Cpu);
@@ -171,6 +182,7 @@ fn state(tr: &Trainer, step: u64) -> quarry_trainer::TrainState {
 
 #[test]
 fn a_resumed_run_gives_the_same_weights_as_an_uninterrupted_one() {
+    let _rng = rng_lock();
     tch::set_num_threads(1);
     let tmp = tempfile::tempdir().unwrap();
     let mut straight = Trainer::new(setup(tmp.path())).unwrap();
@@ -200,6 +212,7 @@ fn a_resumed_run_gives_the_same_weights_as_an_uninterrupted_one() {
 
 #[test]
 fn a_damaged_checkpoint_is_a_clear_error_and_the_older_one_stays() {
+    let _rng = rng_lock();
     tch::set_num_threads(1);
     let tmp = tempfile::tempdir().unwrap();
     let mut tr = Trainer::new(setup(tmp.path())).unwrap();
@@ -223,6 +236,7 @@ fn a_damaged_checkpoint_is_a_clear_error_and_the_older_one_stays() {
 
 #[test]
 fn netvlad_descriptors_are_unit_length_and_sized_as_documented() {
+    let _rng = rng_lock();
     tch::manual_seed(1);
     let net = Network::new(Arch::Small, Device::Cpu);
     let img = Tensor::randint(256, [3, 36, 48, 3], (Kind::Uint8, Device::Cpu));

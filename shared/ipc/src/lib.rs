@@ -9,6 +9,8 @@
 //! - [`SliceSender`] / [`SliceReceiver`]: a `#[repr(C)]` header plus a byte payload (decoded
 //!   batches, feature updates); the producer writes straight into the loaned shared memory.
 //!
+//! - [`StepReader`]: the trainers' in-order reader of decoded batches.
+//!
 //! Service names come from [`quarry_proto::service_name`], namespaced by the run id.
 
 use std::fmt::Debug;
@@ -527,6 +529,9 @@ pub fn create_run_dir(run_id: &str) -> std::io::Result<PathBuf> {
     std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700))?;
     Ok(dir)
 }
+
+mod steps;
+pub use steps::{StepError, StepReader};
 
 #[cfg(test)]
 mod tests;

@@ -1,0 +1,108 @@
+//! The trainer side of the batch services: step s comes from decoder s mod J, in order; a
+//! batch re-sent after a data-plane restart (an older step) is dropped; the wait for each batch
+//! is accounted as start-up (the first) or input stall (the rest). Both trainers (null and
+//! torch) read their input through [`StepReader`].
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use quarry_proto::{batch_service, check_version, BatchHeader, VersionMismatch};
+
+use crate::{batches_qos, Ipc, IpcError, SliceReceiver};
+
+/// Why a step could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum StepError {
+    /// The channel failed.
+    #[error(transparent)]
+    Ipc(#[from] IpcError),
+    /// A decoder speaks another layout.
+    #[error(transparent)]
+    Version(#[from] VersionMismatch),
+    /// No batch arrived in time.
+    #[error("no batch for step {step} from decoder {decoder} within {timeout:?}: is the decoder running?")]
+    Starved {
+        /// Step.
+        step: u64,
+        /// Decoder expected to deliver it.
+        decoder: usize,
+        /// Timeout.
+        timeout: Duration,
+    },
+}
+
+/// Reads the run's batches in step order.
+pub struct StepReader {
+    rxs: Vec<SliceReceiver<BatchHeader>>,
+    timeout: Duration,
+    first_at: Option<Instant>,
+    /// Seconds waiting for the first batch (processes starting, indexes building).
+    pub startup_s: f64,
+    /// Seconds waiting for later batches.
+    pub stall_s: f64,
+    /// Re-sent batches dropped.
+    pub duplicates: u64,
+}
+
+impl StepReader {
+    /// Opens the batch services of `decoders` decoders of run `run_id`.
+    pub fn open(
+        node: &Node<Ipc>,
+        run_id: &str,
+        decoders: usize,
+        prefetch: usize,
+        timeout: Duration,
+    ) -> Result<Self, IpcError> {
+        let rxs = (0..decoders.max(1))
+            .map(|j| SliceReceiver::open_slice(node, &batch_service(run_id, j), batches_qos(prefetch)))
+            .collect::<Result<_, _>>()?;
+        Ok(Self { rxs, timeout, first_at: None, startup_s: 0.0, stall_s: 0.0, duplicates: 0 })
+    }
+
+    /// Hands the batch of `step` (header, pixels, in shared memory) to `use_it` and returns
+    /// what it returns. Batches of older steps are dropped; a newer step is handed over too
+    /// (`use_it` decides it is an error).
+    pub fn next<R>(&mut self, step: u64, mut use_it: impl FnMut(&BatchHeader, &[u8]) -> R) -> Result<R, StepError> {
+        let j = (step % self.rxs.len() as u64) as usize;
+        let wait = Instant::now();
+        let deadline = wait + self.timeout;
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let mut arrived = None;
+            let got = self.rxs[j].recv_with(left, |h, px| {
+                // Stall is the wait for the batch, not the time spent using it.
+                arrived = Some(Instant::now());
+                check_version(&format!("decoder {j}"), h.layout_version)?;
+                Ok::<_, StepError>((h.step >= step).then(|| use_it(h, px)))
+            })?;
+            match got {
+                None => return Err(StepError::Starved { step, decoder: j, timeout: self.timeout }),
+                Some(r) => {
+                    let Some(r) = r? else {
+                        self.duplicates += 1;
+                        continue;
+                    };
+                    let waited = arrived.unwrap_or_else(Instant::now).duration_since(wait).as_secs_f64();
+                    match self.first_at {
+                        None => {
+                            self.startup_s += waited;
+                            self.first_at = Some(Instant::now());
+                        }
+                        Some(_) => self.stall_s += waited,
+                    }
+                    return Ok(r);
+                }
+            }
+        }
+    }
+
+    /// Seconds since the first batch arrived.
+    pub fn elapsed_s(&self) -> f64 {
+        self.first_at.map_or(0.0, |t| t.elapsed().as_secs_f64())
+    }
+
+    /// Fraction of the time since the first batch spent waiting for input.
+    pub fn stall_fraction(&self) -> f64 {
+        self.stall_s / self.elapsed_s().max(1e-9)
+    }
+}
