@@ -177,13 +177,9 @@ struct State {
 impl State {
     fn absorb(&mut self, c: Control) {
         match c.process {
-            process::TRAINER => {
-                // Keep the furthest position: heartbeats from one sender arrive in order, but a
-                // restarted trainer never exists, so this only guards against reordering.
-                if self.trainer.is_none_or(|t| c.step >= t.step) {
-                    self.trainer = Some(c);
-                }
-            }
+            // Keep the furthest position: an older heartbeat never moves it back.
+            process::TRAINER if self.trainer.is_none_or(|t| c.step >= t.step) => self.trainer = Some(c),
+            process::TRAINER => {}
             process::DECODER => {
                 self.decoders.insert(c.worker, c);
             }

@@ -374,7 +374,7 @@ impl Launch {
         if t.loss.contains("quadruplet") && !spec.mining.quadruplet {
             return Err(invalid(format!("[trainer] loss = \"{}\" needs [mining] quadruplet = true", t.loss)));
         }
-        if !(t.lr > 0.0 && t.lr.is_finite()) || !(t.lr_decay > 0.0 && t.lr_decay <= 1.0) {
+        if !(t.lr > 0.0 && t.lr.is_finite() && t.lr_decay > 0.0 && t.lr_decay <= 1.0) {
             return Err(invalid(format!(
                 "[trainer] lr = {} and lr_decay = {}: lr > 0, 0 < lr_decay <= 1",
                 t.lr, t.lr_decay

@@ -187,6 +187,10 @@ pub struct QuerySet {
     pub columns: Vec<(String, Vec<u64>)>,
 }
 
+/// A table with the positions it is computed from: (table, reference positions, query
+/// positions, query columns).
+pub type PreparedTable = (AccuracyTable, Vec<[f64; 2]>, Vec<[f64; 2]>, Vec<usize>);
+
 impl QuerySet {
     /// The set of `store`, at most `max_queries` per column (evenly subsampled); None without
     /// references or queries.
@@ -238,12 +242,9 @@ impl QuerySet {
         self.columns.iter().flat_map(|c| c.1.iter().copied()).collect()
     }
 
-    /// The empty table (thresholds in metres) with the cross-condition mean.
-    pub fn table(
-        &self,
-        store: &Store,
-        thresholds: &[f64],
-    ) -> (AccuracyTable, Vec<[f64; 2]>, Vec<[f64; 2]>, Vec<usize>) {
+    /// The empty table (thresholds in metres) with the cross-condition mean, and the positions
+    /// it is computed from.
+    pub fn table(&self, store: &Store, thresholds: &[f64]) -> PreparedTable {
         let ref_pos: Vec<[f64; 2]> = self.refs.iter().map(|&id| pos(store, id)).collect();
         let mut qpos = Vec::new();
         let mut qcond = Vec::new();

@@ -77,7 +77,7 @@ impl Layout {
     pub fn of(h: &BatchHeader) -> Result<Self, String> {
         let per = h.images_per_tuple as usize;
         let n = h.n_images as usize;
-        if per == 0 || n % per != 0 {
+        if per == 0 || !n.is_multiple_of(per) {
             return Err(format!("{n} images do not split into tuples of {per}"));
         }
         let roles: Vec<u8> = h.roles[..per].iter().map(|r| r & !role::MISSING).collect();

@@ -184,7 +184,7 @@ pub fn loss(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     let mut per_tuple = reduce(&(d_plus.shallow_clone() + c.m1 - &dn).clamp_min(0.0), lazy);
     if kind.needs_other() {
         let dno = sqdist(t.n, need_other()); // (T, N): each negative to the other negative
-        per_tuple = per_tuple + reduce(&(d_plus + c.m2 - dno).clamp_min(0.0), lazy);
+        per_tuple += reduce(&(d_plus + c.m2 - dno).clamp_min(0.0), lazy);
     }
     let mut l = per_tuple.mean(None::<Kind>);
     if matches!(kind, TripletDistance | TripletHuber) {
@@ -194,7 +194,7 @@ pub fn loss(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
             TripletDistance => (f - m).square().mean(None::<Kind>),
             _ => f.huber_loss(&m, Reduction::Mean, c.huber_delta),
         };
-        l = l + term * c.lambda;
+        l += term * c.lambda;
     }
     l
 }

@@ -53,9 +53,9 @@ fn tuples(t: i64, p: i64, n: i64, d: i64, seed: i64, degenerate: bool) -> [(Stri
         // are equal, and positive 0 equals the anchor.
         let two = pp.narrow(1, 0, 2).repeat([1, p / 2, 1]);
         pp = two.copy();
-        let _ = pp.select(1, 0).copy_(&a);
+        pp.select(1, 0).copy_(&a);
         let first = nn.select(1, 0).copy();
-        let _ = nn.select(1, 1).copy_(&first);
+        nn.select(1, 1).copy_(&first);
     }
     let other = unit(o(&[t, d]));
     let dist = Tensor::rand([t, p], (Kind::Double, Device::Cpu)) * 10.0;
