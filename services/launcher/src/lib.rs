@@ -313,9 +313,15 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     std::fs::write(dir.join("launcher.pid"), std::process::id().to_string()).map_err(io("writing the pid file"))?;
     std::fs::create_dir_all(&opts.log_dir).map_err(io(format!("creating {}", opts.log_dir.display())))?;
     let metrics_path = opts.log_dir.join("metrics.jsonl");
-    let mut metrics = std::io::BufWriter::new(
-        std::fs::File::create(&metrics_path).map_err(io(format!("creating {}", metrics_path.display())))?,
-    );
+    // A resumed run appends to its metrics; a new one starts the file afresh.
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(opts.resume)
+        .truncate(!opts.resume)
+        .open(&metrics_path)
+        .map_err(io(format!("creating {}", metrics_path.display())))?;
+    let mut metrics = std::io::BufWriter::new(file);
     let node = quarry_ipc::node("launcher")?;
     let heartbeats: Receiver<Control> = Receiver::open(&node, &control_service(&launch.run_id), control_qos())?;
 

@@ -163,7 +163,7 @@ impl Trainer {
                 )));
             }
         }
-        let d = net.dim(180, 240) as usize;
+        let d = net.dim() as usize;
         if setup.cache_dim == 0 || setup.cache_dim > d {
             return Err(TrainerError::Config(format!("cache dimension {} for {d}-d descriptors", setup.cache_dim)));
         }

@@ -132,14 +132,13 @@ impl NetVlad {
     /// (B, D, H, W) → (B, K·D).
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let x = l2n(x, 1);
-        let (b, d) = (x.size()[0], x.size()[1]);
+        let b = x.size()[0];
         let a = self.assign.forward(&x).flatten(2, 3).softmax(1, Kind::Float); // (B, K, N)
         let xf = x.flatten(2, 3); // (B, D, N)
         let weighted = a.bmm(&xf.transpose(1, 2)); // (B, K, D)
         let mass = a.sum_dim_intlist(2i64, true, Kind::Float); // (B, K, 1)
         let vlad = weighted - mass * self.centroids.unsqueeze(0);
         let vlad = l2n(&vlad, 2).reshape([b, -1]);
-        let _ = d;
         l2n(&vlad, 1)
     }
 }
@@ -222,9 +221,9 @@ impl Network {
         }
     }
 
-    /// Descriptor size for `height` × `width` input.
-    pub fn dim(&self, height: i64, width: i64) -> i64 {
-        let _ = (height, width);
+    /// Descriptor size (fixed: NetVLAD's is independent of the input size, the flattened variant
+    /// rescales its input to 180 × 240).
+    pub fn dim(&self) -> i64 {
         match self.arch {
             Arch::Vgg16Netvlad => CLUSTERS * 512,
             Arch::Small => CLUSTERS * 64,

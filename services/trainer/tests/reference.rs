@@ -131,8 +131,7 @@ fn a_torchvision_vgg16_loads_by_name_and_gives_the_same_conv5_3() {
     assert!(err <= 1e-4 * scale.max(1.0), "conv5_3 differs by {err} (scale {scale})");
 }
 
-fn setup(dir: &Path) -> TrainSetup {
-    let _ = dir;
+fn setup() -> TrainSetup {
     TrainSetup {
         arch: Arch::Small,
         loss: LossKind::Triplet,
@@ -185,15 +184,15 @@ fn a_resumed_run_gives_the_same_weights_as_an_uninterrupted_one() {
     let _rng = rng_lock();
     tch::set_num_threads(1);
     let tmp = tempfile::tempdir().unwrap();
-    let mut straight = Trainer::new(setup(tmp.path())).unwrap();
+    let mut straight = Trainer::new(setup()).unwrap();
     let l_straight = train(&mut straight, 0..6);
 
-    let mut first = Trainer::new(setup(tmp.path())).unwrap();
+    let mut first = Trainer::new(setup()).unwrap();
     let mut l_resumed = train(&mut first, 0..3);
     let ckpt = quarry_trainer::checkpoint::save(tmp.path(), &first.net, &first.adam, &state(&first, 3)).unwrap();
     drop(first);
     // A different seed proves the weights come from the checkpoint, not the initialisation.
-    let mut second = Trainer::new(TrainSetup { seed: 99, ..setup(tmp.path()) }).unwrap();
+    let mut second = Trainer::new(TrainSetup { seed: 99, ..setup() }).unwrap();
     let s = quarry_trainer::checkpoint::load(
         &quarry_trainer::checkpoint::latest(tmp.path()).unwrap(),
         &mut second.net,
@@ -215,7 +214,7 @@ fn a_damaged_checkpoint_is_a_clear_error_and_the_older_one_stays() {
     let _rng = rng_lock();
     tch::set_num_threads(1);
     let tmp = tempfile::tempdir().unwrap();
-    let mut tr = Trainer::new(setup(tmp.path())).unwrap();
+    let mut tr = Trainer::new(setup()).unwrap();
     train(&mut tr, 0..1);
     let old = quarry_trainer::checkpoint::save(tmp.path(), &tr.net, &tr.adam, &state(&tr, 1)).unwrap();
     train(&mut tr, 1..2);
@@ -223,7 +222,7 @@ fn a_damaged_checkpoint_is_a_clear_error_and_the_older_one_stays() {
     let w = new.join("weights.safetensors");
     let bytes = std::fs::read(&w).unwrap();
     std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
-    let mut fresh = Trainer::new(setup(tmp.path())).unwrap();
+    let mut fresh = Trainer::new(setup()).unwrap();
     let err = quarry_trainer::checkpoint::load(&new, &mut fresh.net, &mut fresh.adam).unwrap_err().to_string();
     assert!(err.contains("weights.safetensors") && err.contains("older checkpoints"), "{err}");
     assert!(old.exists(), "the older checkpoint is kept");
