@@ -364,3 +364,29 @@ pub fn verify(args: &VerifyArgs) -> Result<()> {
 pub fn import(cmd: ImportCommand) -> Result<()> {
     crate::import_cmd::run(cmd)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quarry_store::BuildOptions;
+    use quarry_world::{World, WorldConfig};
+
+    #[test]
+    fn reference_spacing_keeps_references_that_far_apart() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("s");
+        let opts = BuildOptions { encode: Default::default(), metadata_only: true, source: "test".into() };
+        World::generate(WorldConfig::new(3, 700)).write_store(&dir, opts, false, &|_, _| {}).unwrap();
+        let store = crate::open_store(&dir).unwrap();
+        let all = QuerySet::of(&store, 100).expect("the world has references and queries");
+        let n = all.refs.len();
+        assert_eq!(QuerySet::of(&store, 100).unwrap().with_spacing(&store, 0.0).refs.len(), n, "L = 0 keeps all");
+        let spaced = QuerySet::of(&store, 100).unwrap().with_spacing(&store, 5.0);
+        assert!(spaced.refs.len() < n && !spaced.refs.is_empty(), "{} of {n}", spaced.refs.len());
+        for w in spaced.refs.windows(2) {
+            let (a, b) = (pos(&store, w[0]), pos(&store, w[1]));
+            assert!(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() >= 5.0);
+        }
+        assert!(all.columns.iter().all(|c| c.1.len() <= 100), "queries are capped per column");
+    }
+}
