@@ -188,8 +188,15 @@ impl Network {
         let x = images.to_device(self.device()).permute([0, 3, 1, 2]).to_kind(Kind::Float) / 255.0;
         let x = (x - &self.mean) / &self.std;
         match self.arch {
-            // Half resolution: the small CNN is the CPU-sized network.
-            Arch::Small => x.avg_pool2d_default(2),
+            // Half resolution: the small CNN is the CPU-sized network. Each image is also
+            // standardised per channel (zero mean, unit variance): a from-scratch network gets
+            // invariance to global brightness and contrast (night, snow, low sun) for free.
+            Arch::Small => {
+                let x = x.avg_pool2d_default(2);
+                let mean = x.mean_dim([2i64, 3].as_slice(), true, Kind::Float);
+                let std = x.std_dim([2i64, 3].as_slice(), true, true).clamp_min(1e-3);
+                (x - mean) / std
+            }
             Arch::Vgg16Flat => {
                 let (h, w) = (x.size()[2], x.size()[3]);
                 if (h, w) == (180, 240) {
