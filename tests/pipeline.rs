@@ -108,13 +108,15 @@ fn run_pipeline(
     children.extend((0..decoders).map(|j| spawn(test, "decoder", &common(j, decoders))));
     quarry_ipc::quiet_logs();
     let cfg = quarry_null_trainer::TrainerConfig {
-        store: store.to_path_buf(),
-        run_id: run,
-        decoders,
-        steps,
-        prefetch: 2,
+        input: quarry_ipc::StepInput {
+            store: store.to_path_buf(),
+            run_id: run,
+            decoders,
+            steps,
+            prefetch: 2,
+            timeout_s: 60,
+        },
         step_time: Duration::ZERO,
-        timeout: Duration::from_secs(60),
         feature_dim: None,
     };
     let report = quarry_null_trainer::run(&cfg, &AtomicBool::new(false)).expect("the trainer gets every step");

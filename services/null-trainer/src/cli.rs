@@ -11,27 +11,11 @@ use clap::Parser;
 #[derive(Debug, Parser)]
 #[command(name = "quarry-null-trainer", version)]
 struct Args {
-    /// Store directory.
-    #[arg(long)]
-    store: PathBuf,
-    /// Run id shared by every process of the run.
-    #[arg(long)]
-    run_id: String,
-    /// Number of decoders.
-    #[arg(long, default_value_t = 1)]
-    decoders: usize,
-    /// Steps to run.
-    #[arg(long)]
-    steps: u64,
-    /// Batches queued ahead per decoder.
-    #[arg(long, default_value_t = 4)]
-    prefetch: usize,
+    #[command(flatten)]
+    input: quarry_ipc::StepInput,
     /// Simulated step time, milliseconds.
     #[arg(long, default_value_t = 0)]
     step_ms: u64,
-    /// Give up when a batch does not arrive within this many seconds.
-    #[arg(long, default_value_t = 60)]
-    timeout_s: u64,
     /// Write one JSON line per step (step, digest) here at the end.
     #[arg(long)]
     log: Option<PathBuf>,
@@ -46,13 +30,8 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
     let _ = tracing_subscriber::fmt().with_writer(std::io::stderr).with_ansi(false).try_init();
     quarry_ipc::quiet_logs();
     let cfg = crate::TrainerConfig {
-        store: a.store,
-        run_id: a.run_id,
-        decoders: a.decoders,
-        steps: a.steps,
-        prefetch: a.prefetch,
+        input: a.input,
         step_time: Duration::from_millis(a.step_ms),
-        timeout: Duration::from_secs(a.timeout_s),
         feature_dim: a.feature_dim,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {

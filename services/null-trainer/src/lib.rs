@@ -9,11 +9,10 @@
 
 pub mod cli;
 
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepReader};
+use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepInput, StepReader};
 use quarry_proto::{
     control, features_service, pixel_checksum, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS,
     NO_IMAGE, NO_STEP,
@@ -23,20 +22,10 @@ use quarry_store::Store;
 /// Settings of the null trainer.
 #[derive(Clone, Debug)]
 pub struct TrainerConfig {
-    /// Store directory (to check ids).
-    pub store: PathBuf,
-    /// Run id.
-    pub run_id: String,
-    /// Number of decoders J.
-    pub decoders: usize,
-    /// Steps to run.
-    pub steps: u64,
-    /// Batches queued ahead per decoder.
-    pub prefetch: usize,
+    /// Store, run, decoders, steps (in total, counting those before a resume), prefetch, timeout.
+    pub input: StepInput,
     /// Simulated compute time per step.
     pub step_time: Duration,
-    /// Give up when no batch arrives for this long.
-    pub timeout: Duration,
     /// Publish random feature updates of this dimension for every image of every step (None:
     /// none), so the feature cache and the miners' re-mapping run without a network.
     pub feature_dim: Option<usize>,
@@ -142,25 +131,25 @@ struct Received {
 /// for a step it already has (re-sent after a data-plane restart) is dropped.
 pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, TrainerError> {
     // SAFETY: quarry never modifies a committed store in place.
-    let store = unsafe { Store::open(&cfg.store) }?;
+    let store = unsafe { Store::open(&cfg.input.store) }?;
     let node = quarry_ipc::node("null-trainer")?;
-    let mut input = StepReader::open(&node, &cfg.run_id, cfg.decoders, cfg.prefetch, cfg.timeout)?;
+    let mut input = StepReader::open(&node, &cfg.input)?;
     let updates = match cfg.feature_dim {
         Some(d) => Some((
             d,
             SliceSender::<FeatureUpdateHeader>::open_slice(
                 &node,
-                &features_service(&cfg.run_id),
+                &features_service(&cfg.input.run_id),
                 features_qos(),
                 MAX_UPDATE_ROWS * d * 2,
             )?,
         )),
         None => None,
     };
-    let mut beat = Heartbeat::open(&node, &cfg.run_id, process::TRAINER, 0)?;
+    let mut beat = Heartbeat::open(&node, &cfg.input.run_id, process::TRAINER, 0)?;
     let mut report = TrainerReport::default();
     let mut step = 0;
-    while step < cfg.steps {
+    while step < cfg.input.steps {
         if stop.load(Ordering::Relaxed) {
             break;
         }
@@ -198,7 +187,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             c.figures[0] = input.stall_fraction() as f32;
             c.figures[4] = (step as f64 / elapsed) as f32;
         };
-        if step == cfg.steps {
+        if step == cfg.input.steps {
             beat.now(control::DONE, beat_fill);
         } else {
             beat.maybe(beat_fill);

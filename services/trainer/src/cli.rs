@@ -13,24 +13,8 @@ use crate::{Arch, LossConfig, LossKind, TrainSetup, TrainerConfig, VolumeForm};
 #[derive(Debug, Parser)]
 #[command(name = "quarry-trainer", version)]
 struct Args {
-    /// Store directory.
-    #[arg(long)]
-    store: PathBuf,
-    /// Run id shared by every process of the run.
-    #[arg(long)]
-    run_id: String,
-    /// Number of decoders.
-    #[arg(long, default_value_t = 1)]
-    decoders: usize,
-    /// Steps of the run (in total, including those before a resume).
-    #[arg(long)]
-    steps: u64,
-    /// Batches queued ahead per decoder.
-    #[arg(long, default_value_t = 4)]
-    prefetch: usize,
-    /// Give up when a batch does not arrive within this many seconds.
-    #[arg(long, default_value_t = 120)]
-    timeout_s: u64,
+    #[command(flatten)]
+    input: quarry_ipc::StepInput,
     /// Network: small, vgg16-netvlad, vgg16-flat.
     #[arg(long, default_value = "small")]
     arch: String,
@@ -109,12 +93,7 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
         (false, None) => None,
     };
     Ok(TrainerConfig {
-        store: a.store,
-        run_id: a.run_id,
-        decoders: a.decoders,
-        steps: a.steps,
-        prefetch: a.prefetch,
-        timeout: Duration::from_secs(a.timeout_s),
+        input: a.input,
         setup: TrainSetup {
             arch,
             loss,

@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 
 use tch::{Device, Kind, Tensor};
 
-use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepReader};
+use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepInput, StepReader};
 use quarry_proto::{
     control, features_service, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_STEP,
 };
@@ -205,18 +205,8 @@ impl Trainer {
 /// Settings of the trainer process.
 #[derive(Clone, Debug)]
 pub struct TrainerConfig {
-    /// Store (to check ids).
-    pub store: PathBuf,
-    /// Run id.
-    pub run_id: String,
-    /// Decoders J.
-    pub decoders: usize,
-    /// Steps of the run (total, counting those of a resumed checkpoint).
-    pub steps: u64,
-    /// Batches queued ahead per decoder.
-    pub prefetch: usize,
-    /// Give up when a batch does not come for this long.
-    pub timeout: Duration,
+    /// Store, run, decoders, steps (in total, counting those before a resume), prefetch, timeout.
+    pub input: StepInput,
     /// Network, loss, optimiser.
     pub setup: TrainSetup,
     /// Checkpoint directory.
@@ -349,10 +339,10 @@ fn refresh(
     Ok(tch::no_grad(|| trainer.embed(&trainer.net.forward(&t))))
 }
 
-/// Trains until `cfg.steps` are done or `stop`; checkpoints every `checkpoint_every` and at the end.
+/// Trains until `cfg.input.steps` are done or `stop`; checkpoints every `checkpoint_every` and at the end.
 pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, TrainerError> {
     // SAFETY: quarry never modifies a committed store in place.
-    let store = unsafe { quarry_store::Store::open(&cfg.store) }?;
+    let store = unsafe { quarry_store::Store::open(&cfg.input.store) }?;
     let mut trainer = Trainer::new(cfg.setup.clone())?;
     let mut report = TrainerReport::default();
     let mut position = (0u64, 0u64, 0u64, 0u64); // (epoch, batch, batch_first_step, oldest_row_step)
@@ -368,18 +358,18 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         position = (s.epoch, s.batch, s.batch_first_step, NO_STEP);
     }
     let node = quarry_ipc::node("trainer")?;
-    let mut input = StepReader::open(&node, &cfg.run_id, cfg.decoders, cfg.prefetch, cfg.timeout)?;
+    let mut input = StepReader::open(&node, &cfg.input)?;
     let updates = if cfg.publish_features {
         Some(SliceSender::<FeatureUpdateHeader>::open_slice(
             &node,
-            &features_service(&cfg.run_id),
+            &features_service(&cfg.input.run_id),
             features_qos(),
             MAX_UPDATE_ROWS * cfg.setup.cache_dim * 2,
         )?)
     } else {
         None
     };
-    let mut beat = Heartbeat::open(&node, &cfg.run_id, process::TRAINER, 0)?;
+    let mut beat = Heartbeat::open(&node, &cfg.input.run_id, process::TRAINER, 0)?;
     let save = |trainer: &Trainer, step: u64, loss: f64, pos: (u64, u64, u64, u64)| {
         let state = TrainState {
             format: 1,
@@ -402,7 +392,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     let train_ids: Vec<u64> =
         store.entries().iter().filter(|e| e.split == quarry_store::Split::Train as u8).map(|e| e.image_id).collect();
     let mut refresh_img = quarry_store::RgbImage::new(1, 1);
-    while step < cfg.steps && !stop.load(Ordering::Relaxed) {
+    while step < cfg.input.steps && !stop.load(Ordering::Relaxed) {
         if cfg.max_time.is_some_and(|m| started.elapsed() >= m) {
             tracing::info!(step, "time budget reached; stopping with a checkpoint");
             break;
@@ -434,7 +424,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         if recent.len() > 50 {
             recent.pop_front();
         }
-        if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < cfg.steps {
+        if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < cfg.input.steps {
             save(&trainer, step, out.loss, position)?;
             report.checkpoints += 1;
         }
@@ -451,7 +441,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             c.figures[3] = if position.3 == NO_STEP { -1.0 } else { step.saturating_sub(position.3) as f32 };
             c.figures[4] = ((step - report.first_step) as f64 / elapsed) as f32;
         };
-        if step == cfg.steps {
+        if step == cfg.input.steps {
             beat.now(control::DONE, fill);
         } else {
             beat.maybe(fill);

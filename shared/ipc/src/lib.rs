@@ -531,7 +531,7 @@ pub fn create_run_dir(run_id: &str) -> std::io::Result<PathBuf> {
 }
 
 mod steps;
-pub use steps::{StepError, StepReader};
+pub use steps::{StepError, StepInput, StepReader};
 
 #[cfg(test)]
 mod tests;

@@ -3,6 +3,7 @@
 //! is accounted as start-up (the first) or input stall (the rest). Both trainers (null and
 //! torch) read their input through [`StepReader`].
 
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
@@ -31,6 +32,29 @@ pub enum StepError {
     },
 }
 
+/// What both trainers read and how long they wait: their shared command-line flags and settings.
+#[derive(Clone, Debug, clap::Args)]
+pub struct StepInput {
+    /// Store directory (batch ids are checked against it).
+    #[arg(long)]
+    pub store: PathBuf,
+    /// Run id shared by every process of the run.
+    #[arg(long)]
+    pub run_id: String,
+    /// Number of decoders.
+    #[arg(long, default_value_t = 1)]
+    pub decoders: usize,
+    /// Steps of the run (in total, counting those before a resume).
+    #[arg(long)]
+    pub steps: u64,
+    /// Batches queued ahead per decoder.
+    #[arg(long, default_value_t = 4)]
+    pub prefetch: usize,
+    /// Give up when a batch does not arrive within this many seconds.
+    #[arg(long, default_value_t = 60)]
+    pub timeout_s: u64,
+}
+
 /// Reads the run's batches in step order.
 pub struct StepReader {
     rxs: Vec<SliceReceiver<BatchHeader>>,
@@ -45,17 +69,12 @@ pub struct StepReader {
 }
 
 impl StepReader {
-    /// Opens the batch services of `decoders` decoders of run `run_id`.
-    pub fn open(
-        node: &Node<Ipc>,
-        run_id: &str,
-        decoders: usize,
-        prefetch: usize,
-        timeout: Duration,
-    ) -> Result<Self, IpcError> {
-        let rxs = (0..decoders.max(1))
-            .map(|j| SliceReceiver::open_slice(node, &batch_service(run_id, j), batches_qos(prefetch)))
+    /// Opens the batch services of the run's decoders.
+    pub fn open(node: &Node<Ipc>, input: &StepInput) -> Result<Self, IpcError> {
+        let rxs = (0..input.decoders.max(1))
+            .map(|j| SliceReceiver::open_slice(node, &batch_service(&input.run_id, j), batches_qos(input.prefetch)))
             .collect::<Result<_, _>>()?;
+        let timeout = Duration::from_secs(input.timeout_s);
         Ok(Self { rxs, timeout, first_at: None, startup_s: 0.0, stall_s: 0.0, duplicates: 0 })
     }
 
