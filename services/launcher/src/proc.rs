@@ -261,9 +261,13 @@ pub fn service_args(
                 flags.push(("features", snapshot.display().to_string()));
             }
             let m = &s.mining;
-            for (on, sw) in
-                [(!m.hp, "--no-hp"), (!m.pn, "--no-pn"), (m.quadruplet, "--quadruplet"), (m.compat, "--compat")]
-            {
+            for (on, sw) in [
+                (!m.hp, "--no-hp"),
+                (!m.pn, "--no-pn"),
+                (m.other_traversal, "--other-traversal"),
+                (m.quadruplet, "--quadruplet"),
+                (m.compat, "--compat"),
+            ] {
                 if on {
                     switches.push(sw);
                 }
@@ -361,12 +365,14 @@ mod tests {
 
     #[test]
     fn service_arguments_follow_the_spec_and_the_resume_point() {
-        let text = "[run]\nstore = \"s\"\nsteps = 9\n[mining]\npn = false\nnegatives = 4\nhard_negatives = 2\n[miners]\ncount = 3\n";
+        let text = "[run]\nstore = \"s\"\nsteps = 9\n[mining]\npn = false\nother_traversal = true\nnegatives = 4\nhard_negatives = 2\n[miners]\ncount = 3\n";
         let l = Launch::from_str(Path::new("t.toml"), text, None).unwrap();
         let a = service_args(&l, Role::Miner(2), Path::new("/f"), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(a.starts_with("miner --store s --run-id t --worker 2 --workers 3"), "{a}");
         assert!(
-            a.contains("--negatives 4 --hard-negatives 2") && a.contains("--start-batch 5") && a.ends_with("--no-pn"),
+            a.contains("--negatives 4 --hard-negatives 2")
+                && a.contains("--start-batch 5")
+                && a.ends_with("--no-pn --other-traversal"),
             "{a}"
         );
         assert!(a.contains("--features /f"), "{a}");

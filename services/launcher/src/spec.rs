@@ -105,6 +105,8 @@ pub struct MiningSpec {
     pub hp: bool,
     /// Pairwise negatives.
     pub pn: bool,
+    /// Positives only from other traversals than the anchor's (the paper: any image within r1).
+    pub other_traversal: bool,
     /// Also mine the quadruplet's other negative.
     pub quadruplet: bool,
     /// The released code's mining.
@@ -122,6 +124,7 @@ impl Default for MiningSpec {
             hard_negatives: 6,
             hp: true,
             pn: true,
+            other_traversal: false,
             quadruplet: false,
             compat: false,
             use_cache: true,
@@ -433,7 +436,10 @@ mod tests {
 
     #[test]
     fn the_shipped_specs_are_valid() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy");
+        // The run-time variable: a test binary reused after the clone moved keeps the old path.
+        let dir = std::env::var_os("CARGO_MANIFEST_DIR")
+            .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+            .join("../../deploy");
         let mut n = 0;
         for e in std::fs::read_dir(&dir).unwrap() {
             let p = e.unwrap().path();

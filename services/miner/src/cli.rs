@@ -49,6 +49,10 @@ struct Args {
     /// Hard positives off (all positives random).
     #[arg(long)]
     no_hp: bool,
+    /// Positives only from other traversals than the anchor's (default: any image within r1,
+    /// as the paper; the anchor's own neighbours are same-condition near-duplicates).
+    #[arg(long)]
+    other_traversal: bool,
     /// Mine the quadruplet's other negative too.
     #[arg(long)]
     quadruplet: bool,
@@ -77,6 +81,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
     mining.other_negative = a.quadruplet;
     mining.hp = !a.no_hp;
     mining.pn = !a.no_pn;
+    mining.geo.other_traversal = a.other_traversal;
     if a.compat {
         mining = mining.compat();
     }

@@ -28,11 +28,15 @@ pub struct GeoConfig {
     pub max_yaw: f64,
     /// Take the heading difference with wrap-around (off only in the reference-code compatibility mode).
     pub wrap_yaw: bool,
+    /// Positives only from other traversals than the anchor's. The paper takes any image within
+    /// r1; at ~1 m spacing that includes the anchor's own neighbours, near-duplicates under the
+    /// same condition, which the closest-positive losses then pick and learn no invariance from.
+    pub other_traversal: bool,
 }
 
 impl Default for GeoConfig {
     fn default() -> Self {
-        Self { r1: 10.0, r2: 25.0, max_yaw: 30f64.to_radians(), wrap_yaw: true }
+        Self { r1: 10.0, r2: 25.0, max_yaw: 30f64.to_radians(), wrap_yaw: true, other_traversal: false }
     }
 }
 
@@ -115,6 +119,9 @@ pub struct GeoIndex {
     /// Unit heading vectors: with wrap-around, |Δyaw| < limit ⟺ cos Δyaw > cos limit, one dot product.
     heading: Vec<[f64; 2]>,
     ids: Vec<u64>,
+    /// Traversal (store sequence) of each point, for [`GeoConfig::other_traversal`]; without
+    /// them every image counts as its own traversal.
+    traversal: Option<Vec<u32>>,
     tree: ImmutableKdTree<f64, 2>,
     /// Uniform grid of [`GRID_CELL`] cells over the points, for drawing random positives without
     /// enumerating all of them.
@@ -200,7 +207,14 @@ impl GeoIndex {
         let tree = ImmutableKdTree::new_from_slice(&pos);
         let heading = yaw.iter().map(|y| [y.cos(), y.sin()]).collect();
         let grid = Grid::new(&pos);
-        Ok(Self { pos, yaw, heading, ids, tree, grid })
+        Ok(Self { pos, yaw, heading, ids, traversal: None, tree, grid })
+    }
+
+    /// Sets the traversal of every point (the store's sequence numbers).
+    pub fn with_traversals(mut self, traversal: Vec<u32>) -> Self {
+        assert_eq!(traversal.len(), self.pos.len(), "one traversal per point");
+        self.traversal = Some(traversal);
+        self
     }
 
     /// The index over a store's images of `split`.
@@ -209,11 +223,12 @@ impl GeoIndex {
         if sel.is_empty() {
             return Err(GeoError::Empty(split.name()));
         }
-        Self::new(
+        Ok(Self::new(
             sel.iter().map(|e| e.image_id).collect(),
             sel.iter().map(|e| [e.easting, e.northing]).collect(),
             sel.iter().map(|e| e.yaw).collect(),
-        )
+        )?
+        .with_traversals(sel.iter().map(|e| e.sequence).collect()))
     }
 
     /// Number of indexed images.
@@ -261,13 +276,29 @@ impl GeoIndex {
     pub fn positives(&self, a: u32, cfg: &GeoConfig) -> Vec<u32> {
         let near = self.tree.within_unsorted::<SquaredEuclidean>(&self.pos[a as usize], cfg.r1 * cfg.r1);
         let cos = cfg.heading_cos();
-        near.into_iter().map(|n| n.item as u32).filter(|&i| i != a && self.heading_ok(a, i, cfg, cos)).collect()
+        near.into_iter()
+            .map(|n| n.item as u32)
+            .filter(|&i| i != a && self.traversal_ok(a, i, cfg) && self.heading_ok(a, i, cfg, cos))
+            .collect()
     }
 
-    /// True when `i` is a positive of `a` (within r1, heading close, not `a` itself).
+    /// True when `i` is a positive of `a` (within r1, heading close, not `a` itself, and of
+    /// another traversal when [`GeoConfig::other_traversal`]).
     #[inline]
     pub fn is_positive(&self, a: u32, i: u32, cfg: &GeoConfig) -> bool {
-        i != a && self.dist2(a, i) <= cfg.r1 * cfg.r1 && self.heading_ok(a, i, cfg, cfg.heading_cos())
+        i != a
+            && self.traversal_ok(a, i, cfg)
+            && self.dist2(a, i) <= cfg.r1 * cfg.r1
+            && self.heading_ok(a, i, cfg, cfg.heading_cos())
+    }
+
+    /// The traversal test of positives.
+    #[inline]
+    fn traversal_ok(&self, a: u32, i: u32, cfg: &GeoConfig) -> bool {
+        match (&self.traversal, cfg.other_traversal) {
+            (Some(t), true) => t[a as usize] != t[i as usize],
+            _ => true,
+        }
     }
 
     /// The heading test; `cos` is [`GeoConfig::heading_cos`], computed once per query by callers.
@@ -500,6 +531,22 @@ mod tests {
                 .filter(|&i| i != a && g.dist2(a, i) <= cfg.r1 * cfg.r1 && yaw_diff(g.yaw(i), g.yaw(a), true) < cfg.max_yaw)
                 .collect();
             prop_assert_eq!(got, want);
+        }
+
+        #[test]
+        fn other_traversal_positives_skip_the_anchors_traversal(n in 2usize..600, lanes in 1u32..5, a in 0usize..600) {
+            let g = grid(n, 1.0).with_traversals((0..n as u32).map(|i| i % lanes).collect());
+            let a = (a % n) as u32;
+            let any = GeoConfig::default();
+            let other = GeoConfig { other_traversal: true, ..any };
+            let got = g.positives(a, &other);
+            let want: Vec<u32> = g.positives(a, &any).into_iter().filter(|&i| i % lanes != a % lanes).collect();
+            prop_assert_eq!(&got, &want);
+            prop_assert!(got.iter().all(|&i| g.is_positive(a, i, &other)));
+            let mut rng = ChaCha8Rng::seed_from_u64(a as u64);
+            if let Some(drawn) = g.sample_positives(a, &other, got.len().min(3), &[], &mut rng) {
+                prop_assert!(drawn.iter().all(|i| got.contains(i)));
+            }
         }
 
         #[test]
