@@ -190,6 +190,12 @@ impl Trainer {
     /// `dist_m` (tuples, positives) anchor–positive distances in metres.
     pub fn step(&mut self, x: &Tensor, layout: Layout, dist_m: &Tensor, epoch: u64) -> StepOut {
         let desc = self.net.forward_preprocessed(x);
+        // A diverged network gives non-finite descriptors, on which the volume loss's SVD would
+        // abort; report it as a non-finite loss (the caller's clear error) without a step.
+        if desc.isfinite().all().int64_value(&[]) == 0 {
+            let embeddings = tch::no_grad(|| self.embed(&desc.detach()));
+            return StepOut { loss: f64::NAN, embeddings };
+        }
         let (a, p, n, o) = loss::split_tuples(&desc, layout.tuples, layout.positives, layout.negatives, layout.other);
         let dist = dist_m.to_device(desc.device()).to_kind(desc.kind());
         let t = Tuples { a: &a, p: &p, n: &n, o: o.as_ref(), dist_m: &dist };

@@ -14,7 +14,8 @@ pub enum Arch {
     Vgg16Netvlad,
     /// VGG16 to conv5_3, flattened (input centre-cropped/scaled to 180 × 240: 11 × 15 × 512).
     Vgg16Flat,
-    /// conv 3-32-64-64-64 with two max-pools at half resolution + NetVLAD (64 × 64 = 4096-d).
+    /// conv 3-32-64-64-64 (|·| after the first) with two max-pools at quarter resolution, each
+    /// image standardised, + NetVLAD (64 × 64 = 4096-d).
     Small,
 }
 
@@ -70,6 +71,10 @@ const SMALL_POOL_AFTER: [usize; 2] = [0, 3];
 struct ConvStack {
     convs: Vec<(usize, nn::Conv2D)>,
     pool_after: Vec<usize>,
+    /// Rectify the first conv with |·| instead of a ReLU (the small CNN): its filters then
+    /// answer edges of either contrast polarity alike, as lit windows at night against dark
+    /// glass by day, a dark sky against a bright one, a white road under snow.
+    abs_first: bool,
 }
 
 impl ConvStack {
@@ -77,7 +82,7 @@ impl ConvStack {
         let cfg = nn::ConvConfig { padding: 1, ..Default::default() };
         let convs =
             convs.iter().map(|&(i, cin, cout)| (i, nn::conv2d(p / "features" / i, cin, cout, 3, cfg))).collect();
-        Self { convs, pool_after: pool_after.to_vec() }
+        Self { convs, pool_after: pool_after.to_vec(), abs_first: false }
     }
 
     fn forward(&self, x: &Tensor) -> Tensor {
@@ -85,7 +90,9 @@ impl ConvStack {
         let last = self.convs.len() - 1;
         for (k, (i, conv)) in self.convs.iter().enumerate() {
             x = conv.forward(&x);
-            if k != last {
+            if k == 0 && self.abs_first {
+                x = x.abs();
+            } else if k != last {
                 x = x.relu();
             }
             if self.pool_after.contains(i) {
@@ -167,7 +174,7 @@ impl Network {
             ),
             Arch::Vgg16Flat => (ConvStack::new(&root, &VGG16_CONVS, &VGG16_POOL_AFTER), None),
             Arch::Small => (
-                ConvStack::new(&root, &SMALL_CONVS, &SMALL_POOL_AFTER),
+                ConvStack { abs_first: true, ..ConvStack::new(&root, &SMALL_CONVS, &SMALL_POOL_AFTER) },
                 Some(NetVlad::new(&(&root / "netvlad"), 64, CLUSTERS)),
             ),
         };
@@ -188,11 +195,13 @@ impl Network {
         let x = images.to_device(self.device()).permute([0, 3, 1, 2]).to_kind(Kind::Float) / 255.0;
         let x = (x - &self.mean) / &self.std;
         match self.arch {
-            // Half resolution: the small CNN is the CPU-sized network. Each image is also
-            // standardised per channel (zero mean, unit variance): a from-scratch network gets
-            // invariance to global brightness and contrast (night, snow, low sun) for free.
+            // Quarter resolution (60 × 45 from 240 × 180): the small CNN is the CPU-sized
+            // network, and on 2 cores this takes 3.0-3.5× the steps of half resolution in the
+            // same time, which retrieval gained more from (sun, snow) than it lost in detail. Each
+            // image is also standardised per channel (zero mean, unit variance): a from-scratch
+            // network gets invariance to global brightness and contrast (night, snow, low sun).
             Arch::Small => {
-                let x = x.avg_pool2d_default(2);
+                let x = x.avg_pool2d_default(4);
                 let mean = x.mean_dim([2i64, 3].as_slice(), true, Kind::Float);
                 let std = x.std_dim([2i64, 3].as_slice(), true, true).clamp_min(1e-3);
                 (x - mean) / std
@@ -242,5 +251,27 @@ impl Network {
     /// network's parameters the file did not have (they keep their initialisation).
     pub fn load_weights(&mut self, path: &std::path::Path) -> Result<Vec<String>, tch::TchError> {
         self.vs.load_partial(path)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_abs_first_layer_answers_both_contrast_polarities_alike() {
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut stack = ConvStack::new(&vs.root(), &[(0, 3, 8), (2, 8, 4)], &[0]);
+        tch::no_grad(|| {
+            for (_, c) in &mut stack.convs {
+                c.bs.as_mut().unwrap().zero_();
+            }
+        });
+        let x = Tensor::randn([2, 3, 12, 16], (Kind::Float, Device::Cpu));
+        let gap = |s: &ConvStack| (s.forward(&x) - s.forward(&-&x)).abs().max().double_value(&[]);
+        assert!(gap(&stack) > 1e-3, "a ReLU stack tells x from -x");
+        stack.abs_first = true;
+        assert!(gap(&stack) < 1e-5, "with |·| first, -x looks like x");
     }
 }

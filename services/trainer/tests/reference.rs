@@ -28,7 +28,12 @@ fn python() -> PathBuf {
 }
 
 fn script(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/py").join(name)
+    // The run-time variable: cargo hashes path packages relative to the workspace, so a clone
+    // moved to another path can reuse a test binary whose compile-time value names the old one.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+        .join("tests/py")
+        .join(name)
 }
 
 fn run_python(args: &[&Path]) {
@@ -243,4 +248,22 @@ fn netvlad_descriptors_are_unit_length_and_sized_as_documented() {
     assert_eq!(d.size(), vec![3, 64 * 64]);
     let norms = d.norm_scalaropt_dim(2, [1i64], false);
     assert!((norms - 1.0).abs().max().double_value(&[]) < 1e-5);
+}
+
+#[test]
+fn a_diverged_network_reports_a_non_finite_loss_instead_of_aborting_in_the_svd() {
+    let _rng = rng_lock();
+    let mut tr = Trainer::new(TrainSetup { loss: LossKind::Volume, ..setup() }).unwrap();
+    let (img, layout, dist) = batch(0);
+    let x = tr.net.preprocess(&img);
+    let before: Vec<f64> =
+        tr.net.vs.trainable_variables().iter().map(|v| v.sum(Kind::Double).double_value(&[])).collect();
+    let bad = x.fill(f64::NAN);
+    let out = tr.step(&bad, layout, &dist, 0);
+    assert!(out.loss.is_nan(), "loss {}", out.loss);
+    let after: Vec<f64> =
+        tr.net.vs.trainable_variables().iter().map(|v| v.sum(Kind::Double).double_value(&[])).collect();
+    assert_eq!(before, after, "no step is taken on a diverged batch");
+    // A finite batch still trains.
+    assert!(tr.step(&x, layout, &dist, 0).loss.is_finite());
 }
