@@ -345,6 +345,7 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
         serde_json::from_str(&std::fs::read_to_string(out_dir.join("eval.json")).unwrap()).unwrap();
     assert_eq!(json["table"]["rows"].as_array().unwrap().len(), 4);
     assert!(out_dir.join("eval.png").exists());
+    assert!(out_dir.join("eval-1-raw-pixels.png").exists(), "one chart per row");
 }
 
 /// Re-executed as another user: try to attach to the run's plan service.

@@ -86,7 +86,7 @@ pub struct EvalArgs {
     /// libtorch threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
-    /// Where eval.json and eval.png go.
+    /// Where eval.json and the charts go (eval-<k>-<row>.png per row; eval.png is the last row).
     #[arg(long, default_value = "runs/eval")]
     pub out: PathBuf,
 }

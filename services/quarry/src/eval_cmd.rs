@@ -155,8 +155,10 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
     Ok(table)
 }
 
-/// Writes the table as JSON and the accuracy-versus-threshold plot (one curve per condition
-/// and row, and the upper bound), next to each other under `out`.
+/// Writes the table as JSON and an accuracy-versus-threshold plot per row (one curve per query
+/// condition and the mean upper bound), under `out`: `eval-<k>-<row>.png` for every row, and
+/// `eval.png` for the last one (the network being evaluated). One chart per row keeps each
+/// legend to a few entries. Returns the JSON and `eval.png`.
 pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, PathBuf)> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let json = out.join("eval.json");
@@ -164,28 +166,42 @@ pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, Path
         table.rows.iter().map(|r| serde_json::json!({ "name": r.name, "mean": table.mean(r) })).collect();
     let v = serde_json::json!({ "table": table, "means": means });
     quarry_store::writer::write_atomic(&json, serde_json::to_string_pretty(&v)?.as_bytes())?;
-    let mut series = Vec::new();
-    for r in &table.rows {
-        for (c, name) in table.conditions.iter().enumerate() {
-            if table.counts[c] == 0 || !table.in_mean[c] {
-                continue;
-            }
-            let points = table.thresholds.iter().zip(&r.acc[c]).map(|(&t, &a)| (t, 100.0 * a)).collect();
-            series.push(quarry_plot::Series { name: format!("{} / {name}", r.name), points });
+    let upper = table.rows.iter().find(|r| r.name == "upper bound");
+    let rows: Vec<_> = table.rows.iter().filter(|r| r.name != "upper bound").collect();
+    anyhow::ensure!(!rows.is_empty(), "nothing to plot: the table has only the upper bound row");
+    let main = out.join("eval.png");
+    for (k, r) in rows.iter().enumerate() {
+        let mut series: Vec<quarry_plot::Series> = table
+            .conditions
+            .iter()
+            .enumerate()
+            .filter(|&(c, _)| table.counts[c] > 0 && table.in_mean[c])
+            .map(|(c, name)| quarry_plot::Series {
+                name: name.clone(),
+                points: table.thresholds.iter().zip(&r.acc[c]).map(|(&t, &a)| (t, 100.0 * a)).collect(),
+            })
+            .collect();
+        if let Some(u) = upper {
+            let points = table.thresholds.iter().zip(table.mean(u)).map(|(&t, a)| (t, 100.0 * a)).collect();
+            series.push(quarry_plot::Series { name: "upper bound (mean)".into(), points });
+        }
+        let chart = quarry_plot::Chart {
+            title: format!("{}: % queries with top-1 reference within d", r.name),
+            x_label: "threshold d (m)".into(),
+            y_label: "% correct".into(),
+            series,
+            hlines: vec![],
+            y_from_zero: true,
+            integer_x: false,
+        };
+        let slug: String =
+            r.name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect();
+        chart.save_png(&out.join(format!("eval-{}-{}.png", k + 1, slug.trim_matches('-'))))?;
+        if k + 1 == rows.len() {
+            chart.save_png(&main)?;
         }
     }
-    let png = out.join("eval.png");
-    quarry_plot::Chart {
-        title: "% queries with top-1 reference within d".into(),
-        x_label: "threshold d (m)".into(),
-        y_label: "% correct".into(),
-        series,
-        hlines: vec![],
-        y_from_zero: true,
-        integer_x: false,
-    }
-    .save_png(&png)?;
-    Ok((json, png))
+    Ok((json, main))
 }
 
 /// One line per condition comparing the last network row with the untrained and raw-pixel
