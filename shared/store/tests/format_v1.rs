@@ -9,7 +9,11 @@ use quarry_store::{
 };
 
 fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/v1")
+    // The run-time variable: cargo hashes path packages relative to the workspace, so a clone
+    // moved to another path can reuse a test binary whose compile-time value names the old one.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+        .join("tests/fixtures/v1")
 }
 
 fn image(i: u64) -> RgbImage {
