@@ -265,7 +265,7 @@ mod tests {
         let mut stack = ConvStack::new(&vs.root(), &[(0, 3, 8), (2, 8, 4)], &[0]);
         tch::no_grad(|| {
             for (_, c) in &mut stack.convs {
-                c.bs.as_mut().unwrap().zero_();
+                let _ = c.bs.as_mut().unwrap().zero_();
             }
         });
         let x = Tensor::randn([2, 3, 12, 16], (Kind::Float, Device::Cpu));

@@ -1,7 +1,7 @@
 //! A store written by format version 1, committed under `tests/fixtures/v1`, must keep opening
 //! and decoding to the same pixels and metadata in every later version.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use quarry_store::{
     codec, BuildOptions, Codec, EncodeOptions, Frame, ImageMeta, ManifestParts, RgbImage, SequenceInfo, Split, Store,
