@@ -198,21 +198,16 @@ impl QuerySet {
         let entries = store.entries();
         let refs: Vec<u64> = entries.iter().filter(|e| e.split == Split::Reference as u8).map(|e| e.image_id).collect();
         let ref_cond = entries[*refs.first()? as usize].condition;
+        let ids = |split: Split, c: u8| -> Vec<u64> {
+            entries.iter().filter(|e| e.split == split as u8 && e.condition == c).map(|e| e.image_id).collect()
+        };
         let mut columns: Vec<(String, Vec<u64>)> = Vec::new();
-        let same: Vec<u64> = entries
-            .iter()
-            .filter(|e| e.split == Split::Test as u8 && e.condition == ref_cond)
-            .map(|e| e.image_id)
-            .collect();
+        let same = ids(Split::Test, ref_cond);
         if !same.is_empty() {
             columns.push((format!("{SAME_PREFIX}{}", store.condition_name(ref_cond)), subsample(same, max_queries)));
         }
         for c in 0..store.manifest().conditions.len() as u8 {
-            let q: Vec<u64> = entries
-                .iter()
-                .filter(|e| e.split == Split::Query as u8 && e.condition == c)
-                .map(|e| e.image_id)
-                .collect();
+            let q = ids(Split::Query, c);
             if !q.is_empty() {
                 columns.push((store.condition_name(c).to_string(), subsample(q, max_queries)));
             }
