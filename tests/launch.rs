@@ -1,7 +1,10 @@
 //! `quarry launch` end to end through the real binary: a tiny run with every service; `kill -9`
 //! of a miner and of a decoder mid-run (the run finishes with the same steps as an
 //! uninterrupted one); two runs at once; bad specs; Ctrl-C leaves no shared memory; a run
-//! killed outright is cleaned at the next start; another user cannot attach to a run.
+//! whose launcher is killed outright dies with it and is cleaned at the next start; a second
+//! launcher is refused while the run lives; a slow trainer holds its producers back without
+//! killing them; hung processes are restarted; another user runs beside a run and cannot
+//! touch it.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -133,7 +136,7 @@ fn pids_of(run: &str, role: &str, worker: usize) -> Vec<i32> {
         if args.get(1).is_some_and(|a| a == "serve")
             && args.get(2).is_some_and(|a| a == role)
             && has("--run-id", run)
-            && has("--worker", &worker.to_string())
+            && (has("--worker", &worker.to_string()) || (worker == 0 && !args.iter().any(|a| a == "--worker")))
         {
             out.push(pid);
         }
@@ -150,6 +153,30 @@ fn kill9(run: &str, role: &str, worker: usize) {
 
 fn shm_files() -> BTreeSet<String> {
     std::fs::read_dir("/dev/shm").unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect()
+}
+
+/// /dev/shm before a run. iceoryx2 creates a global management file at the first use of a
+/// namespace on a host and keeps it; on a fresh machine that first use would otherwise fall
+/// inside the test's before/after window, so the namespace is used once here first.
+fn shm_before() -> BTreeSet<String> {
+    quarry_ipc::quiet_logs();
+    drop(quarry_ipc::node("baseline").expect("a node in this user's namespace"));
+    shm_files()
+}
+
+/// Waits (at most `limit`) until no process of run `run` is left; returns the ones left.
+fn wait_until_gone(run: &str, limit: Duration) -> Vec<i32> {
+    let t = Instant::now();
+    loop {
+        let left: Vec<i32> = ["miner", "decoder", "feature-cache", "null-trainer", "trainer"]
+            .iter()
+            .flat_map(|r| (0..4).flat_map(move |w| pids_of(run, r, w)))
+            .collect();
+        if left.is_empty() || t.elapsed() > limit {
+            return left;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 #[test]
@@ -255,7 +282,7 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     let fx = Fixture::new();
     let run = unique("ctrlc");
     let spec = fx.spec("ctrlc", 100_000, 20, "");
-    let before = shm_files();
+    let before = shm_before();
     let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let logs = fx.logs(&run);
     wait_for_step(&logs, &mut child, 5);
@@ -274,21 +301,21 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
 }
 
 #[test]
-fn a_run_killed_outright_is_cleaned_at_the_next_start() {
+fn a_launcher_killed_outright_takes_its_run_with_it_and_the_next_start_is_clean() {
     let _g = exclusive();
     let fx = Fixture::new();
     let run = unique("stale");
     let spec = fx.spec("stale", 100_000, 20, "");
-    let before = shm_files();
-    let mut c = fx.launch(&spec, &run);
-    std::os::unix::process::CommandExt::process_group(&mut c, 0);
-    let mut child = c.stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let before = shm_before();
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
     wait_for_step(&fx.logs(&run), &mut child, 5);
-    // SAFETY: kill(2) of the process group this test created: the launcher and its children.
-    unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) };
+    assert!(!pids_of(&run, "decoder", 0).is_empty(), "the run is up");
+    // SAFETY: kill(2) of the launcher this test started; its children are left to themselves.
+    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
     child.wait().unwrap();
-    std::thread::sleep(Duration::from_millis(500));
-    assert!(quarry_ipc::run_dir(&run).exists(), "a killed run leaves its directory");
+    let left = wait_until_gone(&run, Duration::from_secs(2));
+    assert!(left.is_empty(), "processes of the run outlived their launcher by 2 s: {left:?}");
+    assert!(quarry_ipc::run_dir(&run).exists(), "a killed launcher leaves its directory");
     assert!(shm_files().len() > before.len(), "and iceoryx2 files");
     let short = fx.spec("stale2", 10, 0, "");
     let o = output(fx.launch(&short, &run));
@@ -297,6 +324,84 @@ fn a_run_killed_outright_is_cleaned_at_the_next_start() {
     assert!(t.contains("cleaned") && t.contains("killed run"), "{t}");
     let left: Vec<String> = shm_files().difference(&before).cloned().collect();
     assert!(left.is_empty(), "shared memory left: {left:?}");
+}
+
+#[test]
+fn a_second_launcher_is_refused_while_the_runs_processes_live() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("locked");
+    let spec = fx.spec("locked", 100_000, 20, "use_cache = false\n");
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    wait_for_step(&fx.logs(&run), &mut child, 3);
+    // The launcher is stopped (not dead): its children live on and hold the run's lock.
+    // SAFETY: kill(2) of the launcher this test started.
+    unsafe { libc::kill(child.id() as i32, libc::SIGSTOP) };
+    let o = output(fx.launch(&fx.spec("locked2", 5, 0, ""), &run));
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("already running"), "{t}");
+    assert!(!t.contains("removing shared memory"), "nothing of a live run is cleaned: {t}");
+    assert!(!pids_of(&run, "miner", 0).is_empty(), "the refused launch left the live run alone");
+    // SAFETY: as above.
+    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+    child.wait().unwrap();
+    assert!(wait_until_gone(&run, Duration::from_secs(2)).is_empty());
+}
+
+#[test]
+fn a_slow_trainer_holds_the_producers_back_without_killing_them() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("slow");
+    // Two 40 s steps: miners and decoders wait on full queues far longer than the hang limit,
+    // and must keep beating (and be left alone) all the while.
+    let spec = fx.spec_with("slow", 2, "use_cache = false\n", "kind = \"null\"\nstep_ms = 40000\ntimeout_s = 120\n");
+    supervise(&spec, "hang_s = 5");
+    let o = output(fx.launch(&spec, &run));
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("restarts: data plane 0, feature cache 0") && !t.contains("hung"), "{t}");
+    assert_eq!(digests(&fx.logs(&run)).len(), 2);
+}
+
+/// Adds `line` to the `[supervise]` table of the spec at `spec` (the table ends the file).
+fn supervise(spec: &Path, line: &str) {
+    let text = std::fs::read_to_string(spec).unwrap();
+    assert!(text.contains("[supervise]"), "{text}");
+    std::fs::write(spec, format!("{text}{line}\n")).unwrap();
+}
+
+fn stop_signal(pid: i32) {
+    // SAFETY: kill(2) of a process of a run this test started.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+}
+
+#[test]
+fn hung_decoder_and_cache_are_killed_and_restarted_and_every_step_arrives_once() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let spec = fx.spec("hang", 150, 25, "use_cache = false\n");
+    supervise(&spec, "hang_s = 2");
+    let clean = unique("hang-clean");
+    let o = output(fx.launch(&spec, &clean));
+    assert!(o.status.success(), "{}", text(&o));
+    let run = unique("hang");
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 20);
+    let decoder = pids_of(&run, "decoder", 1);
+    assert_eq!(decoder.len(), 1);
+    stop_signal(decoder[0]);
+    wait_for_step(&logs, &mut child, 80);
+    let cache = pids_of(&run, "feature-cache", 0);
+    assert_eq!(cache.len(), 1);
+    stop_signal(cache[0]);
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("decoder-1 (pid") && t.contains("feature-cache (pid") && t.contains("hung"), "{t}");
+    assert!(t.contains("restarts: data plane 1, feature cache 1"), "{t}");
+    assert_eq!(digests(&logs), digests(&fx.logs(&clean)), "the same steps, each once, in order");
 }
 
 #[test]
@@ -348,44 +453,89 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     assert!(out_dir.join("eval-1-raw-pixels.png").exists(), "one chart per row");
 }
 
-/// Re-executed as another user: try to attach to the run's plan service.
+/// Re-executed as user nobody beside a live run of root's: runs a channel of its own in its
+/// own namespace, then tries root's namespace and every file of root's run. Prints one line per
+/// attempt; exits 0 when its own channel worked and every attempt on root's run was refused
+/// with a permission error, 3 otherwise.
 fn intruder_if_child() {
     let Ok(run) = std::env::var(ROLE) else { return };
     quarry_ipc::quiet_logs();
-    let attached = quarry_ipc::node("intruder").and_then(|node| {
-        quarry_ipc::Receiver::<quarry_proto::TuplePlan>::open(
-            &node,
-            &quarry_proto::plan_service(&run, 0),
-            quarry_ipc::plans_qos(1),
-        )
-        .map(|_| ())
-    });
-    match attached {
-        Ok(()) => {
-            println!("ATTACHED");
-            std::process::exit(0)
-        }
-        Err(e) => {
-            println!("REFUSED: {e}");
-            std::process::exit(3)
+    let mut ok = true;
+    // Its own pipeline: a plan sent and received in nobody's namespace (what a fresh user on a
+    // host where root ran first could not do before: iceoryx2's shared root was root's, 0750).
+    let own = (|| -> Result<u64, quarry_ipc::IpcError> {
+        let node = quarry_ipc::node("nobody")?;
+        let name = quarry_proto::plan_service(&format!("{run}-own"), 0);
+        let rx = quarry_ipc::Receiver::<quarry_proto::TuplePlan>::open(&node, &name, quarry_ipc::plans_qos(1))?;
+        let tx = quarry_ipc::Sender::<quarry_proto::TuplePlan>::open(&node, &name, quarry_ipc::plans_qos(1))?;
+        rx.recv_timeout(Duration::from_millis(10))?; // connects to the producer
+        tx.send(quarry_proto::TuplePlan::skip(0, 41, 0))?;
+        Ok(rx.recv_timeout(Duration::from_secs(5))?.map_or(0, |p| p.index))
+    })();
+    match own {
+        Ok(41) => println!("OWN: a plan went through nobody's own namespace"),
+        other => {
+            println!("OWN FAILED: {other:?}");
+            ok = false
         }
     }
+    // Root's namespace: its directory is root's, mode 0700, so the OS refuses it (iceoryx2
+    // reports that refusal as an internal error of its own, hence the direct check first).
+    match std::fs::read_dir(quarry_ipc::user_dir(0)) {
+        Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => {}
+        other => {
+            println!("NAMESPACE DIRECTORY NOT REFUSED: {:?}", other.map(|_| ()));
+            ok = false
+        }
+    }
+    let root_ns = quarry_ipc::namespace_of(0).expect("a namespace config");
+    match quarry_ipc::node_in(&root_ns, "intruder") {
+        Ok(_) => {
+            println!("NAMESPACE OPENED: root's iceoryx2 namespace took a node");
+            ok = false
+        }
+        Err(e) => println!("NAMESPACE refused: {e}"),
+    }
+    // Every file of root's run: iceoryx2's shared memory (plans, batches, features, control
+    // services) and the run's own directory (feature snapshot, pid file).
+    let mut files: Vec<PathBuf> = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("iox2_q0_")))
+        .collect();
+    files.push(PathBuf::from(format!("/dev/shm/quarry-0-{run}/launcher.pid")));
+    files.push(quarry_ipc::user_dir(0).join("iceoryx2"));
+    println!("FILES: {}", files.len());
+    for f in &files {
+        let r = std::fs::OpenOptions::new().read(true).open(f).and_then(|f| {
+            // A file that opens must also refuse a shared mapping.
+            // SAFETY: the map is dropped at once and never read.
+            unsafe { memmap2::Mmap::map(&f) }.map(drop)
+        });
+        match r {
+            Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => {}
+            other => {
+                println!("FILE {} NOT REFUSED: {other:?}", f.display());
+                ok = false
+            }
+        }
+    }
+    std::process::exit(if ok { 0 } else { 3 })
 }
 
 #[test]
-fn another_user_cannot_attach_to_a_run() {
+#[cfg_attr(quarry_not_root, ignore = "switching to user nobody needs root")]
+fn another_user_runs_beside_a_run_and_cannot_touch_it() {
     intruder_if_child();
     let _g = shared();
     // SAFETY: getuid has no preconditions.
-    if unsafe { libc::getuid() } != 0 {
-        eprintln!("skipped: switching to a second user needs root");
-        return;
-    }
-    quarry_ipc::quiet_logs();
+    assert_eq!(unsafe { libc::getuid() }, 0, "built as root (see build.rs), so run as root");
+    let fx = Fixture::new();
     let run = unique("trust");
-    let node = quarry_ipc::node("owner").unwrap();
-    let _plans: quarry_ipc::Sender<quarry_proto::TuplePlan> =
-        quarry_ipc::Sender::open(&node, &quarry_proto::plan_service(&run, 0), quarry_ipc::plans_qos(1)).unwrap();
+    let spec = fx.spec("trust", 200, 20, "");
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&fx.logs(&run), &mut child, 5);
     // The test binary lives under root's home; a copy in a world-readable directory lets the
     // second user execute it.
     let dir = tempfile::Builder::new().prefix("quarry-trust").tempdir_in("/tmp").unwrap();
@@ -394,20 +544,19 @@ fn another_user_cannot_attach_to_a_run() {
     use std::os::unix::fs::PermissionsExt;
     std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
     std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).unwrap();
-    let attempt = |uid: Option<u32>| {
-        let mut c = Command::new(&exe);
-        c.args(["--exact", "another_user_cannot_attach_to_a_run", "--nocapture", "--test-threads=1"]).env(ROLE, &run);
-        if let Some(u) = uid {
-            std::os::unix::process::CommandExt::uid(&mut c, u);
-            std::os::unix::process::CommandExt::gid(&mut c, u);
-        }
-        let o = c.output().unwrap();
-        (o.status.code(), String::from_utf8_lossy(&o.stdout).into_owned())
-    };
-    // The same probe as the owner attaches: the refusal below is about the user, not the probe.
-    let (code, out) = attempt(None);
-    assert_eq!(code, Some(0), "the owner attaches: {out}");
-    let (code, out) = attempt(Some(65534));
-    assert_eq!(code, Some(3), "user nobody must be refused: {out}");
-    assert!(out.contains("REFUSED"), "{out}");
+    let mut c = Command::new(&exe);
+    c.args(["--exact", "another_user_runs_beside_a_run_and_cannot_touch_it", "--nocapture", "--test-threads=1"])
+        .args(["--include-ignored"])
+        .env(ROLE, &run)
+        .env("TMPDIR", "/tmp");
+    std::os::unix::process::CommandExt::uid(&mut c, 65534);
+    std::os::unix::process::CommandExt::gid(&mut c, 65534);
+    let o = c.output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert_eq!(o.status.code(), Some(0), "nobody: {out}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.contains("OWN: a plan went through") && out.contains("NAMESPACE refused"), "{out}");
+    let n: usize = out.lines().find_map(|l| l.strip_prefix("FILES: ")).unwrap().parse().unwrap();
+    assert!(n >= 6, "root's run has shared-memory files to try: {out}");
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "root's run finishes beside nobody's: {}", text(&o));
 }

@@ -49,6 +49,26 @@ fn synth_inspect_verify_and_bench_store() {
 }
 
 #[test]
+fn a_closed_stdout_ends_a_command_quietly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("w");
+    synth(&dir, 200, &[]);
+    // The reader end is closed before quarry writes: its first line hits a broken pipe.
+    let mut child = quarry()
+        .args(["store", "inspect", dir.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    use std::os::unix::process::ExitStatusExt;
+    assert!(o.status.success() || o.status.signal() == Some(libc::SIGPIPE), "{:?}: {err}", o.status);
+    assert!(!err.contains("panicked") && !err.contains("Broken pipe"), "{err}");
+}
+
+#[test]
 fn corrupt_and_truncated_stores_are_reported_by_file_and_record() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("w");

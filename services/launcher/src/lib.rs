@@ -19,11 +19,14 @@
 //! ends the run (its last checkpoint is what it wrote last).
 //!
 //! # Shared memory and trust
-//! iceoryx2 creates its files owner-read-write only (`/dev/shm/iox2_*`, `/tmp/iceoryx2`), and
+//! Each user's runs live in that user's own iceoryx2 namespace (`quarry_ipc::namespace`: root
+//! path `/tmp/quarry-<uid>/iceoryx2`, mode 0700, file prefix `iox2_q<uid>_`); iceoryx2 creates
+//! its files owner-read-write only, and
 //! the run's own directory (feature snapshots, pid file) is `/dev/shm/quarry-<uid>-<run>`,
 //! mode 0700: other users cannot attach to the run's services, read pixels, or inject plans
-//! or features. A run left behind by `kill -9` is detected by its pid file and cleaned at
-//! the next start, together with the dead processes' iceoryx2 resources.
+//! or features. Every process of a run dies with its launcher (`PR_SET_PDEATHSIG`), even
+//! when the launcher is killed with `kill -9`; the run's pid file stays locked while any of
+//! them lives, and what they leave is cleaned at the next start with that id.
 
 pub mod proc;
 pub mod spec;
@@ -85,12 +88,14 @@ pub enum LaunchError {
         log: PathBuf,
     },
     /// Too many restarts.
-    #[error("{role} failed {restarts} times ({status}); giving up. Its log: {log}")]
+    #[error("{role} failed {restarts} times within {window_s} s ({status}); giving up. Its log: {log}")]
     TooManyRestarts {
         /// Which process.
         role: String,
-        /// Restarts made.
+        /// Restarts made within the window.
         restarts: u32,
+        /// The window, seconds ([supervise] restart_window_s).
+        window_s: u64,
         /// Last exit status.
         status: String,
         /// Its log file.
@@ -172,10 +177,13 @@ struct State {
     cache: Option<Control>,
     /// Position the run started from (a resumed checkpoint's), until the trainer reports.
     start: (u64, u64, u64),
+    /// When each process (by pid) was last heard from: a silent one is hung.
+    last_seen: HashMap<u32, Instant>,
 }
 
 impl State {
     fn absorb(&mut self, c: Control) {
+        self.last_seen.insert(c.pid, Instant::now());
         match c.process {
             // Keep the furthest position: an older heartbeat never moves it back.
             process::TRAINER if self.trainer.is_none_or(|t| c.step >= t.step) => self.trainer = Some(c),
@@ -204,29 +212,68 @@ impl State {
     }
 }
 
-/// Removes what a killed run with this id left behind (its directory in shared memory and
-/// the dead processes' iceoryx2 resources); refuses when that run is still alive.
-pub fn clean_stale_run(run_id: &str) -> Result<usize, LaunchError> {
-    let dir = quarry_ipc::run_dir(run_id);
-    let pid_file = dir.join("launcher.pid");
-    if let Ok(text) = std::fs::read_to_string(&pid_file) {
-        if let Ok(pid) = text.trim().parse::<u32>() {
-            if pid != std::process::id() && proc::alive(pid) {
-                return Err(LaunchError::AlreadyRunning { run_id: run_id.to_string(), pid });
+/// The name of the run's pid file in its shared-memory directory, locked for the run's life.
+const PID_FILE: &str = "launcher.pid";
+
+/// Takes the run id `run_id`: creates its shared-memory directory and locks its pid file
+/// (`flock`) for as long as any process of the run lives (the lock's descriptor is inherited by
+/// every process the launcher starts). Refuses while another launcher or any process of an
+/// earlier run with this id is alive. With the lock, removes what a killed run left behind
+/// (its files, the dead processes' iceoryx2 resources); returns the lock and what was cleaned.
+pub fn lock_run(run_id: &str) -> Result<(std::fs::File, usize), LaunchError> {
+    use std::io::{Read, Seek};
+    use std::os::fd::AsRawFd;
+    let dir = quarry_ipc::create_run_dir(run_id).map_err(io("creating the run's shared-memory directory"))?;
+    let pid_path = dir.join(PID_FILE);
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&pid_path)
+        .map_err(io(format!("opening {}", pid_path.display())))?;
+    let mut text = String::new();
+    let _ = file.read_to_string(&mut text);
+    let old_pid = text.trim().parse::<u32>().ok();
+    // SAFETY: flock on a descriptor this function owns.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        let pid = old_pid.unwrap_or(0);
+        return Err(if proc::alive(pid) {
+            LaunchError::AlreadyRunning { run_id: run_id.to_string(), pid }
+        } else {
+            LaunchError::Io {
+                what: format!(
+                    "run `{run_id}` is already running: its launcher (pid {pid}) is gone but some of its processes are \
+                     still alive and dying with it; try again in a few seconds, or pick another id with --run-id"
+                ),
+                source: std::io::Error::from(std::io::ErrorKind::WouldBlock),
             }
-        }
+        });
     }
     let mut cleaned = 0;
-    if dir.exists() {
+    // A pid in an unlocked file: that launcher was killed before it could clean up.
+    if old_pid.is_some() {
         tracing::warn!(dir = %dir.display(), "removing shared memory left by a killed run");
-        std::fs::remove_dir_all(&dir).map_err(io(format!("removing {}", dir.display())))?;
         cleaned += 1;
+    }
+    for e in std::fs::read_dir(&dir).map_err(io(format!("reading {}", dir.display())))?.flatten() {
+        if e.file_name() != PID_FILE {
+            let p = e.path();
+            let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+            r.map_err(io(format!("removing {}", p.display())))?;
+        }
     }
     let (nodes, failed) = quarry_ipc::cleanup_dead_nodes();
     if failed > 0 {
-        tracing::warn!(failed, "some dead iceoryx2 nodes could not be cleaned (another user's?)");
+        tracing::warn!(failed, "some dead iceoryx2 nodes could not be cleaned");
     }
-    Ok(cleaned + nodes)
+    file.set_len(0).map_err(io("writing the pid file"))?;
+    file.rewind().map_err(io("writing the pid file"))?;
+    file.write_all(std::process::id().to_string().as_bytes()).map_err(io("writing the pid file"))?;
+    // Children inherit the locked descriptor: the lock lasts while any process of the run does.
+    // SAFETY: fcntl on a descriptor this function owns.
+    unsafe { libc::fcntl(file.as_raw_fd(), libc::F_SETFD, 0) };
+    Ok((file, cleaned + nodes))
 }
 
 /// Process logs of the run go here.
@@ -307,10 +354,9 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     // SAFETY: quarry never modifies a committed store in place; opened only to check it.
     unsafe { quarry_store::Store::open(&spec.run.store) }
         .map_err(|source| LaunchError::Store { spec: launch.spec_path.clone(), source })?;
-    let cleaned_at_start = clean_stale_run(&launch.run_id)?;
-    let dir = quarry_ipc::create_run_dir(&launch.run_id).map_err(io("creating the run's shared-memory directory"))?;
-    let _dir_guard = RunDirGuard(dir.clone());
-    std::fs::write(dir.join("launcher.pid"), std::process::id().to_string()).map_err(io("writing the pid file"))?;
+    let (lock, cleaned_at_start) = lock_run(&launch.run_id)?;
+    let dir = quarry_ipc::run_dir(&launch.run_id);
+    let _dir_guard = RunDirGuard(dir.clone(), lock);
     std::fs::create_dir_all(&opts.log_dir).map_err(io(format!("creating {}", opts.log_dir.display())))?;
     let metrics_path = opts.log_dir.join("metrics.jsonl");
     // A resumed run appends to its metrics; a new one starts the file afresh.
@@ -359,8 +405,8 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     })
 }
 
-/// Removes the run's shared-memory directory however the launch ends.
-struct RunDirGuard(PathBuf);
+/// Removes the run's shared-memory directory however the launch ends (then drops the lock).
+struct RunDirGuard(PathBuf, #[allow(dead_code)] std::fs::File);
 
 impl Drop for RunDirGuard {
     fn drop(&mut self) {
@@ -391,6 +437,11 @@ fn supervise(
     fleet.trainer = fleet.spawn(Role::Trainer, start)?;
     fleet.spawn_data_plane(start)?;
     let (mut restarts, mut cache_restarts) = (0u32, 0u32);
+    let window = Duration::from_secs(spec.supervise.restart_window_s);
+    let (mut data_budget, mut cache_budget) = (
+        RestartBudget::new(spec.supervise.max_restarts, window),
+        RestartBudget::new(spec.supervise.max_restarts, window),
+    );
     let bar = progress::Bar::new(spec.run.steps, fleet.opts.progress);
     let mut last_tick = Instant::now();
     let mut last_steps = (Instant::now(), 0u64);
@@ -421,7 +472,9 @@ fn supervise(
         if let Some(c) = fleet.cache.as_mut() {
             if let Some(status) = c.exited().filter(|s| !s.success()) {
                 cache_restarts += 1;
-                check_restarts(cache_restarts, spec.supervise.max_restarts, c, &status)?;
+                if !cache_budget.allow() {
+                    return Err(too_many(c, &cache_budget, &status));
+                }
                 tracing::warn!(%status, "feature cache died; restarting it");
                 let mut old = fleet.cache.take().expect("present");
                 fleet.retire(&mut old);
@@ -429,17 +482,28 @@ fn supervise(
                 fleet.cache = Some(fleet.spawn(Role::Cache, (0, 0, 0))?);
             }
         }
-        let failed =
-            fleet.data.iter_mut().find_map(|c| c.exited().filter(|s| !s.success()).map(|s| (c.role, s, c.log.clone())));
-        if let Some((role, status, log)) = failed {
+        if spec.supervise.hang_s > 0.0 {
+            let limit = Duration::from_secs_f64(spec.supervise.hang_s);
+            for c in fleet.data.iter_mut().chain(fleet.cache.iter_mut()) {
+                let Some(pid) = c.pid() else { continue };
+                if state.last_seen.get(&pid).is_some_and(|t| t.elapsed() > limit) {
+                    bar.println(&format!(
+                        "{} (pid {pid}) sent no heartbeat for {:.0} s: hung; killing it to restart it",
+                        c.role.name(),
+                        limit.as_secs_f64()
+                    ));
+                    state.last_seen.remove(&pid);
+                    c.kill();
+                }
+            }
+        }
+        let failed = fleet.data.iter_mut().position(|c| c.exited().is_some_and(|s| !s.success()));
+        if let Some(i) = failed {
+            let c = &mut fleet.data[i];
+            let (role, status) = (c.role, c.exited().expect("exited"));
             restarts += 1;
-            if restarts > spec.supervise.max_restarts {
-                return Err(LaunchError::TooManyRestarts {
-                    role: role.name(),
-                    restarts,
-                    status: status.to_string(),
-                    log,
-                });
+            if !data_budget.allow() {
+                return Err(too_many(c, &data_budget, &status));
             }
             fleet.stop_data_plane();
             // The dead process's ports hold slots in the services until cleaned.
@@ -475,16 +539,38 @@ fn supervise(
     }
 }
 
-fn check_restarts(n: u32, max: u32, c: &Child, status: &std::process::ExitStatus) -> Result<(), LaunchError> {
-    if n > max {
-        return Err(LaunchError::TooManyRestarts {
-            role: c.role.name(),
-            restarts: n,
-            status: status.to_string(),
-            log: c.log.clone(),
-        });
+/// Restarts allowed per time window: a week-long run survives occasional faults, a process
+/// that keeps failing still ends the run.
+struct RestartBudget {
+    max: u32,
+    window: Duration,
+    times: std::collections::VecDeque<Instant>,
+}
+
+impl RestartBudget {
+    fn new(max: u32, window: Duration) -> Self {
+        Self { max, window, times: Default::default() }
     }
-    Ok(())
+
+    /// Records a restart; false when it is over the budget of its window.
+    fn allow(&mut self) -> bool {
+        let now = Instant::now();
+        while self.times.front().is_some_and(|t| now.duration_since(*t) > self.window) {
+            self.times.pop_front();
+        }
+        self.times.push_back(now);
+        self.times.len() as u32 <= self.max
+    }
+}
+
+fn too_many(c: &Child, budget: &RestartBudget, status: &std::process::ExitStatus) -> LaunchError {
+    LaunchError::TooManyRestarts {
+        role: c.role.name(),
+        restarts: budget.times.len() as u32,
+        window_s: budget.window.as_secs(),
+        status: status.to_string(),
+        log: c.log.clone(),
+    }
 }
 
 /// Restart delay: `base` doubled per restart, at most 10 s.

@@ -110,7 +110,24 @@ impl Child {
             .open(log)
             .map_err(|source| LaunchError::Io { what: format!("opening log {}", log.display()), source })?;
         let err = out.try_clone().map_err(|source| LaunchError::Io { what: what(), source })?;
-        let child = Command::new(exe)
+        let mut cmd = Command::new(exe);
+        let launcher = std::process::id();
+        // SAFETY: the closure runs in the forked child before exec and only makes
+        // async-signal-safe calls (prctl, getppid).
+        unsafe {
+            std::os::unix::process::CommandExt::pre_exec(&mut cmd, move || {
+                // Every process of a run dies with its launcher, even one killed by SIGKILL.
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL as libc::c_ulong, 0, 0, 0) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // The launcher may have died between fork and prctl: nothing would signal us then.
+                if libc::getppid() as u32 != launcher {
+                    return Err(std::io::Error::other("the launcher exited while starting this process"));
+                }
+                Ok(())
+            })
+        };
+        let child = cmd
             .arg("serve")
             .args(args)
             .stdin(Stdio::null())
@@ -173,6 +190,11 @@ impl Child {
         } else {
             0.0
         }
+    }
+
+    /// Kills it outright (SIGKILL; it is reaped by [`Child::exited`]).
+    pub fn kill(&self) {
+        self.signal(libc::SIGKILL);
     }
 
     fn signal(&self, sig: libc::c_int) {

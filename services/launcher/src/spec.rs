@@ -247,15 +247,21 @@ impl Default for TrainerSpec {
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SuperviseSpec {
-    /// Data-plane restarts allowed before the run is given up.
+    /// Restarts of the data plane (and, separately, of the feature cache) allowed within
+    /// `restart_window_s` before the run is given up.
     pub max_restarts: u32,
+    /// The window of `max_restarts`, seconds.
+    pub restart_window_s: u64,
     /// First restart delay, ms; doubles with each restart up to 10 s.
     pub backoff_ms: u64,
+    /// A miner, decoder or the feature cache silent (no heartbeat) this long is hung: it is
+    /// killed and restarted like a dead one. Seconds; 0 turns the check off.
+    pub hang_s: f64,
 }
 
 impl Default for SuperviseSpec {
     fn default() -> Self {
-        Self { max_restarts: 10, backoff_ms: 250 }
+        Self { max_restarts: 10, restart_window_s: 600, backoff_ms: 250, hang_s: 60.0 }
     }
 }
 
@@ -386,6 +392,38 @@ impl Launch {
         if spec.trainer.timeout_s == 0 {
             return Err(invalid("[trainer] timeout_s must be at least 1".into()));
         }
+        if let Some(m) = t.max_minutes {
+            if !(m.is_finite() && m > 0.0 && m <= 1e6) {
+                return Err(invalid(format!("[trainer] max_minutes = {m}: use a finite number of minutes above 0")));
+            }
+        }
+        if t.threads == 0 || t.threads > 256 {
+            return Err(invalid(format!("[trainer] threads = {}: use 1..=256", t.threads)));
+        }
+        if t.step_ms > 3_600_000 {
+            return Err(invalid(format!("[trainer] step_ms = {}: at most an hour", t.step_ms)));
+        }
+        if t.refresh_per_step > 4096 {
+            return Err(invalid(format!("[trainer] refresh_per_step = {}: use 0..=4096", t.refresh_per_step)));
+        }
+        if let Some([w, h]) = spec.decoders.size {
+            if w == 0 || h == 0 || w > 4096 || h > 4096 {
+                return Err(invalid(format!("[decoders] size = [{w}, {h}]: use 1..=4096 pixels each")));
+            }
+        }
+        if spec.cache.publish_ms < 10 {
+            return Err(invalid(format!("[cache] publish_ms = {}: use at least 10", spec.cache.publish_ms)));
+        }
+        let sv = &spec.supervise;
+        if !(sv.hang_s.is_finite() && (sv.hang_s == 0.0 || sv.hang_s >= 1.0)) {
+            return Err(invalid(format!("[supervise] hang_s = {}: use 0 (off) or at least 1 second", sv.hang_s)));
+        }
+        if sv.restart_window_s == 0 || sv.backoff_ms > 600_000 {
+            return Err(invalid(format!(
+                "[supervise] restart_window_s = {} and backoff_ms = {}: a window of 1 s or more, a backoff of at most 10 min",
+                sv.restart_window_s, sv.backoff_ms
+            )));
+        }
         if let Some(p) = &spec.run.synth {
             if !["tiny", "small", "full"].contains(&p.as_str()) {
                 return Err(invalid(format!("[run] synth = \"{p}\": presets are tiny, small, full")));
@@ -427,6 +465,12 @@ mod tests {
             (format!("{GOOD}[run2]\n"), "run2"),
             ("[run]\nstore = \"s\"\nsteps = 1\ntuples_per_step = 3\n".to_string(), "a batch holds"),
             ("[run]\nid = \"a b\"\nstore = \"s\"\nsteps = 1\n".to_string(), "run id"),
+            (format!("{GOOD}[trainer]\nmax_minutes = inf\n"), "max_minutes = inf"),
+            (format!("{GOOD}[trainer]\nmax_minutes = -1.0\n"), "max_minutes"),
+            (format!("{GOOD}[cache]\npublish_ms = 0\n"), "publish_ms = 0"),
+            (format!("{GOOD}[supervise]\nhang_s = nan\n"), "hang_s"),
+            (format!("{GOOD}[supervise]\nrestart_window_s = 0\n"), "restart_window_s"),
+            (format!("{GOOD}[decoders]\nsize = [0, 10]\n"), "size"),
         ];
         for (text, needle) in cases {
             let e = parse(&text).unwrap_err().to_string();

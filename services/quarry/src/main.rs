@@ -6,6 +6,10 @@ use std::process::ExitCode;
 use clap::Parser;
 
 fn main() -> ExitCode {
+    // A closed stdout (`quarry store inspect DIR | head`) ends the command quietly, as it does
+    // for other Unix tools (status 141), instead of a panic in `println!` with a backtrace.
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread is started.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     // `quarry serve <role> ...` runs one process of a launch with that service's own flags.
     let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
     if args.get(1).is_some_and(|a| a == "serve") {

@@ -110,7 +110,8 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
         resume,
         publish_features: !a.no_publish,
         refresh_per_step: a.refresh_per_step,
-        max_time: a.max_minutes.map(|m| Duration::from_secs_f64(m.max(0.0) * 60.0)),
+        // An infinite or absurd budget means no budget (never a panic in Duration).
+        max_time: a.max_minutes.and_then(|m| Duration::try_from_secs_f64(m.max(0.0) * 60.0).ok()),
     })
 }
 

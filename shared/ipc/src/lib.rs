@@ -93,10 +93,102 @@ pub fn control_qos() -> Qos {
     Qos { max_publishers: 64, max_subscribers: 2, depth: 256, max_borrowed: 2, lossy: true }
 }
 
-/// Creates this process's iceoryx2 node (one per process; the name shows in diagnostics).
+/// Creates this process's iceoryx2 node (one per process; the name shows in diagnostics) in
+/// this user's quarry namespace ([`namespace`]).
 pub fn node(name: &str) -> Result<Node<Ipc>, IpcError> {
+    let config = namespace()?;
+    let node = node_in(config, name)?;
+    restrict_global_files(config);
+    Ok(node)
+}
+
+/// iceoryx2 creates its per-namespace global management file in /dev/shm readable and
+/// writable by everyone (a namespace shared by users). A quarry namespace belongs to one
+/// user, so its owner alone may touch it.
+fn restrict_global_files(config: &Config) {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let prefix = config.global.prefix.to_string();
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else { return };
+    // SAFETY: getuid cannot fail and has no preconditions.
+    let uid = unsafe { libc::getuid() };
+    for e in dir.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with(&prefix) && name.ends_with("global_mgmt") {
+            if let Ok(m) = e.metadata() {
+                if m.uid() == uid && m.mode() & 0o077 != 0 {
+                    let _ = std::fs::set_permissions(e.path(), std::fs::Permissions::from_mode(0o600));
+                }
+            }
+        }
+    }
+}
+
+/// Creates a node in the iceoryx2 namespace `config` (tests use it to try another user's).
+pub fn node_in(config: &Config, name: &str) -> Result<Node<Ipc>, IpcError> {
     let n: NodeName = name.try_into().map_err(|e| err("name node", name)(&e))?;
-    NodeBuilder::new().name(&n).create::<Ipc>().map_err(|e| err("create node", name)(&e))
+    NodeBuilder::new().config(config).name(&n).create::<Ipc>().map_err(|e| err("create node", name)(&e))
+}
+
+/// The private directory of user `uid`'s quarry state outside shared memory:
+/// `<temp dir>/quarry-<uid>` (mode 0700); iceoryx2's root path is its `iceoryx2/` below.
+pub fn user_dir(uid: u32) -> PathBuf {
+    std::env::temp_dir().join(format!("quarry-{uid}"))
+}
+
+/// The iceoryx2 configuration of user `uid`'s quarry runs: root path `<user_dir>/iceoryx2/`
+/// and file prefix `iox2_q<uid>_`. Built in code: no iceoryx2 config file (from the current
+/// directory, the user's or the host's) is ever read.
+pub fn namespace_of(uid: u32) -> Result<Config, IpcError> {
+    let mut cfg = Config::default();
+    let root = format!("{}/iceoryx2/", user_dir(uid).display());
+    let path = iceoryx2::prelude::Path::new(root.as_bytes()).map_err(|e| err("set iceoryx2 root path", &root)(&e))?;
+    cfg.global.set_root_path(&path);
+    let prefix = format!("iox2_q{uid}_");
+    cfg.global.prefix = FileName::new(prefix.as_bytes()).map_err(|e| err("set iceoryx2 prefix", &prefix)(&e))?;
+    Ok(cfg)
+}
+
+/// This user's iceoryx2 namespace ([`namespace_of`] the real uid), with its directory created
+/// owner-only on first use and checked every start: a directory that is a symlink, belongs to
+/// someone else, or is open to group or others is refused (another user could otherwise
+/// pre-create it and watch or block this user's runs).
+pub fn namespace() -> Result<&'static Config, IpcError> {
+    static NS: std::sync::OnceLock<Result<Config, IpcError>> = std::sync::OnceLock::new();
+    NS.get_or_init(|| {
+        // SAFETY: getuid cannot fail and has no preconditions.
+        let uid = unsafe { libc::getuid() };
+        let dir = user_dir(uid);
+        check_private_dir(&dir, uid).map_err(|detail| IpcError {
+            op: "prepare the iceoryx2 namespace",
+            service: dir.display().to_string(),
+            detail,
+        })?;
+        namespace_of(uid)
+    })
+    .as_ref()
+    .map_err(|e| IpcError { op: e.op, service: e.service.clone(), detail: e.detail.clone() })
+}
+
+/// Creates `dir` (mode 0700) if missing, then insists it is a real directory owned by `uid`
+/// with no group or other access.
+fn check_private_dir(dir: &Path, uid: u32) -> Result<(), String> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt};
+    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(format!("cannot create it: {e}")),
+    }
+    let m = std::fs::symlink_metadata(dir).map_err(|e| format!("cannot inspect it: {e}"))?;
+    if m.file_type().is_symlink() || !m.is_dir() {
+        return Err("it is a symlink or not a directory; remove it (quarry creates it itself)".into());
+    }
+    if m.uid() != uid {
+        return Err(format!("it belongs to uid {}, not to this user ({uid}); remove it", m.uid()));
+    }
+    if m.mode() & 0o077 != 0 {
+        return Err(format!("its mode is {:o}, open to other users; `chmod 700` it or remove it", m.mode() & 0o777));
+    }
+    Ok(())
 }
 
 fn service_name(name: &str) -> Result<ServiceName, IpcError> {
@@ -203,6 +295,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
         let publisher = service
             .publisher_builder()
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(while_blocked)
             .create()
             .map_err(|e| err("create publisher", name)(&e))?;
         Self::with_publisher(node, name, &qos, service, publisher)
@@ -246,6 +339,7 @@ impl<H: Debug + ZeroCopySend + Default + 'static> Sender<[u8], H> {
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(2)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(while_blocked)
             .create()
             .map_err(|e| err("create publisher", name)(&e))?;
         Self::with_publisher(node, name, &qos, service, publisher)
@@ -281,35 +375,51 @@ impl<H: Debug + ZeroCopySend + Default + 'static> Sender<[u8], H> {
     }
 }
 
-/// How long a message that reached no consumer is retried before that is an error.
-const CONNECT_TIMEOUT: Duration = Duration::from_secs(30);
+/// Called by iceoryx2 again and again while a send waits for room in a consumer's full queue
+/// (back-pressure): keeps this thread's heartbeat going, so a producer held back by a slow but
+/// live consumer is never taken for a hung one, and gives up the wait on Ctrl-C or SIGTERM.
+fn while_blocked(_: &iceoryx2::port::BackpressureInfo) -> iceoryx2::port::BackpressureAction {
+    keepalive();
+    if STOP.load(std::sync::atomic::Ordering::Relaxed) {
+        iceoryx2::port::BackpressureAction::DiscardData
+    } else {
+        iceoryx2::port::BackpressureAction::Retry
+    }
+}
 
-/// Sends until some consumer took the message. Returns 0 without sending when no consumer is
-/// registered any more (the downstream processes have finished).
+/// How often a producer still waiting for a consumer says so in its log.
+const WAITING_NOTE: Duration = Duration::from_secs(30);
+
+/// Sends until some consumer took the message. A slow consumer holds its producer back for as
+/// long as it lives (never an error); returns 0 without sending once no consumer is registered
+/// any more (the downstream processes have finished, or died and were cleaned up) or on stop.
 fn retry_until_delivered(
     name: &str,
     subscribers: impl Fn() -> usize,
     mut send: impl FnMut() -> Result<usize, IpcError>,
 ) -> Result<usize, IpcError> {
-    let t = Instant::now();
+    let (started, mut noted) = (Instant::now(), Instant::now());
+    let mut pause = Duration::from_micros(200);
     loop {
-        if subscribers() == 0 {
+        if subscribers() == 0 || STOP.load(std::sync::atomic::Ordering::Relaxed) {
             return Ok(0);
         }
         let n = send()?;
         if n > 0 {
             return Ok(n);
         }
-        if t.elapsed() > CONNECT_TIMEOUT {
-            return Err(IpcError {
-                op: "send",
-                service: name.to_string(),
-                detail: format!(
-                    "no consumer took the message for {CONNECT_TIMEOUT:?}: is the consumer process running?"
-                ),
-            });
+        // A consumer that has not connected yet (it connects on its next receive).
+        keepalive();
+        if noted.elapsed() >= WAITING_NOTE {
+            tracing::warn!(
+                service = name,
+                waited_s = started.elapsed().as_secs(),
+                "no consumer has taken the message yet; still waiting"
+            );
+            noted = Instant::now();
         }
-        std::thread::sleep(Duration::from_millis(1));
+        std::thread::sleep(pause);
+        pause = (pause * 2).min(Duration::from_millis(20));
     }
 }
 
@@ -323,6 +433,7 @@ fn wait_for(n: usize, timeout: Duration, count: impl Fn() -> usize, name: &str) 
                 detail: format!("{} of {n} peers connected after {timeout:?}: is the peer process running?", count()),
             });
         }
+        keepalive();
         std::thread::sleep(Duration::from_millis(2));
     }
     Ok(())
@@ -424,6 +535,7 @@ fn wait_loop<R>(
         if left.is_zero() {
             return Ok(None);
         }
+        keepalive();
         match listener.timed_wait(|_| {}, left.min(Duration::from_millis(50))) {
             Ok(_) => {}
             // SIGINT/SIGTERM interrupted the wait: raise the stop flag and let the caller wind down.
@@ -441,6 +553,7 @@ fn wait_loop<R>(
 /// exits early takes its undelivered messages with it.
 fn linger(count: impl Fn() -> usize, stop: &std::sync::atomic::AtomicBool) {
     while count() > 0 && !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        keepalive();
         std::thread::sleep(Duration::from_millis(5));
     }
 }
@@ -455,24 +568,63 @@ pub fn quiet_logs() {
 pub const HEARTBEAT_PERIOD: Duration = Duration::from_millis(200);
 
 /// A process's heartbeat to the launcher: progress counters on the run's lossy control
-/// service, at most every [`HEARTBEAT_PERIOD`], never blocking.
+/// service, at most every [`HEARTBEAT_PERIOD`], never blocking. While the thread that opened it
+/// waits inside a channel (an empty queue, or a full one: back-pressure), the last heartbeat is
+/// resent, so the launcher tells a waiting process from a hung one (which sends nothing).
 pub struct Heartbeat {
-    tx: Sender<Control>,
     process: u32,
     worker: usize,
-    last: Option<Instant>,
+}
+
+/// The heartbeat sender of the service loop on this thread and the last message it sent.
+struct Beating {
+    tx: Sender<Control>,
+    last: Control,
+    sent: Instant,
+}
+
+impl Beating {
+    fn send(&mut self, c: Control) {
+        // A lost heartbeat only delays a progress figure: never fail a process over it.
+        if let Err(e) = self.tx.publish(c) {
+            eprintln!("warning: heartbeat: {e}");
+        }
+        (self.last, self.sent) = (c, Instant::now());
+    }
+}
+
+thread_local! {
+    static BEATING: std::cell::RefCell<Option<Beating>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Resends this thread's last heartbeat (with a fresh clock) when the period has passed; the
+/// channel waits call it. Does nothing on a thread without a [`Heartbeat`].
+pub fn keepalive() {
+    BEATING.with(|b| {
+        if let Ok(mut b) = b.try_borrow_mut() {
+            if let Some(b) = b.as_mut().filter(|b| b.sent.elapsed() >= HEARTBEAT_PERIOD) {
+                let mut c = b.last;
+                c.time_us = Control::heartbeat(c.process, c.worker as usize).time_us;
+                b.send(c);
+            }
+        }
+    });
 }
 
 impl Heartbeat {
     /// Opens the control service of run `run_id` for process kind `process` ([`quarry_proto::process`]).
     pub fn open(node: &Node<Ipc>, run_id: &str, process: u32, worker: usize) -> Result<Self, IpcError> {
         let tx = Sender::open(node, &control_service(run_id), control_qos())?;
-        Ok(Self { tx, process, worker, last: None })
+        let last = Control::heartbeat(process, worker);
+        let sent = Instant::now() - HEARTBEAT_PERIOD;
+        BEATING.with(|b| *b.borrow_mut() = Some(Beating { tx, last, sent }));
+        Ok(Self { process, worker })
     }
 
     /// Sends a heartbeat filled by `fill` when the period has passed since the last one.
     pub fn maybe(&mut self, fill: impl FnOnce(&mut Control)) {
-        if self.last.is_none_or(|t| t.elapsed() >= HEARTBEAT_PERIOD) {
+        let due = BEATING.with(|b| b.borrow().as_ref().is_some_and(|b| b.sent.elapsed() >= HEARTBEAT_PERIOD));
+        if due {
             self.now(control::HEARTBEAT, fill);
         }
     }
@@ -482,11 +634,17 @@ impl Heartbeat {
         let mut c = Control::heartbeat(self.process, self.worker);
         c.kind = kind;
         fill(&mut c);
-        // A lost heartbeat only delays a progress figure: never fail a process over it.
-        if let Err(e) = self.tx.publish(c) {
-            eprintln!("warning: heartbeat: {e}");
-        }
-        self.last = Some(Instant::now());
+        BEATING.with(|b| {
+            if let Some(b) = b.borrow_mut().as_mut() {
+                b.send(c);
+            }
+        });
+    }
+}
+
+impl Drop for Heartbeat {
+    fn drop(&mut self) {
+        BEATING.with(|b| b.borrow_mut().take());
     }
 }
 
@@ -495,7 +653,8 @@ impl Heartbeat {
 /// are left alone (liveness is a file lock held by the owning process).
 pub fn cleanup_dead_nodes() -> (usize, usize) {
     let (mut cleaned, mut failed) = (0, 0);
-    let listed = Node::<Ipc>::list(Config::global_config(), |state| {
+    let Ok(config) = namespace() else { return (0, 1) };
+    let listed = Node::<Ipc>::list(config, |state| {
         if let NodeState::<Ipc>::Dead(view) = state {
             match view.try_remove_stale_resources() {
                 Ok(()) => cleaned += 1,
