@@ -35,6 +35,7 @@ fn serve_if_child() {
                 seed: 5,
                 epochs: None,
                 mining,
+                radii: Default::default(),
                 features: None,
                 start_batch: 0,
             };

@@ -282,6 +282,11 @@ pub fn service_args(
             if s.mining.use_cache {
                 flags.push(("features", snapshot.display().to_string()));
             }
+            for (k, v) in [("r1", s.mining.r1), ("r2", s.mining.r2), ("max-yaw-deg", s.mining.max_yaw_deg)] {
+                if let Some(v) = v {
+                    flags.push((k, v.to_string()));
+                }
+            }
             let m = &s.mining;
             for (on, sw) in [
                 (!m.hp, "--no-hp"),
@@ -387,7 +392,7 @@ mod tests {
 
     #[test]
     fn service_arguments_follow_the_spec_and_the_resume_point() {
-        let text = "[run]\nstore = \"s\"\nsteps = 9\n[mining]\npn = false\nother_traversal = true\nnegatives = 4\nhard_negatives = 2\n[miners]\ncount = 3\n";
+        let text = "[run]\nstore = \"s\"\nsteps = 9\n[mining]\npn = false\nother_traversal = true\nnegatives = 4\nhard_negatives = 2\nr2 = 4.5\n[miners]\ncount = 3\n";
         let l = Launch::from_str(Path::new("t.toml"), text, None).unwrap();
         let a = service_args(&l, Role::Miner(2), Path::new("/f"), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(a.starts_with("miner --store s --run-id t --worker 2 --workers 3"), "{a}");
@@ -397,7 +402,7 @@ mod tests {
                 && a.ends_with("--no-pn --other-traversal"),
             "{a}"
         );
-        assert!(a.contains("--features /f"), "{a}");
+        assert!(a.contains("--features /f") && a.contains("--r2 4.5") && !a.contains("--r1"), "{a}");
         let d = service_args(&l, Role::Decoder(0), Path::new("/f"), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(d.contains("--miners 3") && d.contains("--start-batch 5 --start-step 40 --publish-from 43"), "{d}");
         assert!(alive(std::process::id()) && !alive(u32::MAX - 1));

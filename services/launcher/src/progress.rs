@@ -69,6 +69,8 @@ pub struct Line {
     stall: f64,
     decoded_ahead: i64,
     mined_batches: u64,
+    /// Anchors the miners skipped for want of room for the negatives.
+    no_room: u64,
     cache_version: u64,
     cache_rows: u64,
     cache_age_mean: f64,
@@ -91,6 +93,7 @@ impl Line {
             // Batches decoded and waiting (or in flight) ahead of the trainer.
             decoded_ahead: state.decoders.values().map(|d| d.step as i64).max().map_or(0, |m| (m - steps).max(0)),
             mined_batches: state.miners.values().map(|m| m.step).sum(),
+            no_room: state.miners.values().map(|m| m.figures[1] as u64).sum(),
             cache_version: state.cache.map_or(0, |c| c.step),
             cache_rows: state.cache.map_or(0, |c| c.count),
             cache_age_mean: state.cache.map_or(0.0, |c| c.figures[0] as f64),
@@ -111,8 +114,13 @@ impl Line {
             (Some(l), None) => format!("loss {l:.4} | "),
             _ => String::new(),
         };
+        let no_room = if self.no_room > 0 {
+            format!(" ({} anchors skipped: no room for the negatives; lower negatives or r2)", self.no_room)
+        } else {
+            String::new()
+        };
         format!(
-            "{loss}{:.1} tuples/s | stall {:.1}% | ahead {} | mined {} | cache v{} ({} rows, age {:.0}) | CPU {} | restarts {}",
+            "{loss}{:.1} tuples/s | stall {:.1}% | ahead {} | mined {}{no_room} | cache v{} ({} rows, age {:.0}) | CPU {} | restarts {}",
             self.tuples_per_s,
             100.0 * self.stall,
             self.decoded_ahead,
@@ -136,6 +144,7 @@ impl Line {
             "input_stall": self.stall,
             "decoded_ahead": self.decoded_ahead,
             "mined_batches": self.mined_batches,
+            "anchors_no_room": self.no_room,
             "cache_version": self.cache_version,
             "cache_rows": self.cache_rows,
             "cache_age_mean": self.cache_age_mean,

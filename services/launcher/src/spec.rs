@@ -113,6 +113,12 @@ pub struct MiningSpec {
     pub compat: bool,
     /// Mine against the feature cache (hard examples); off: random positives and negatives.
     pub use_cache: bool,
+    /// Positive radius, metres (default: the store's manifest, else the paper's 10).
+    pub r1: Option<f64>,
+    /// Negative radius, metres (default: the store's manifest, else the paper's 25).
+    pub r2: Option<f64>,
+    /// Heading limit of positives, degrees (default: the store's manifest, else 30).
+    pub max_yaw_deg: Option<f64>,
 }
 
 impl Default for MiningSpec {
@@ -128,6 +134,9 @@ impl Default for MiningSpec {
             quadruplet: false,
             compat: false,
             use_cache: true,
+            r1: None,
+            r2: None,
+            max_yaw_deg: None,
         }
     }
 }
@@ -322,6 +331,20 @@ impl Launch {
                 quarry_proto::MAX_NEGATIVES
             )));
         }
+        for (key, v) in [("r1", m.r1), ("r2", m.r2), ("max_yaw_deg", m.max_yaw_deg)] {
+            if let Some(v) = v {
+                if !(v.is_finite() && v > 0.0) || (key == "max_yaw_deg" && v > 180.0) {
+                    return Err(invalid(format!(
+                        "[mining] {key} = {v}: use a positive finite value (degrees up to 180)"
+                    )));
+                }
+            }
+        }
+        if let (Some(r1), Some(r2)) = (m.r1, m.r2) {
+            if r1 >= r2 {
+                return Err(invalid(format!("[mining] r1 = {r1} must be below r2 = {r2}")));
+            }
+        }
         let per_tuple = 1 + m.positives + m.negatives + m.quadruplet as usize;
         if spec.run.tuples_per_step == 0 || spec.run.tuples_per_step * per_tuple > quarry_proto::MAX_BATCH_IMAGES {
             return Err(invalid(format!(
@@ -471,6 +494,8 @@ mod tests {
             (format!("{GOOD}[supervise]\nhang_s = nan\n"), "hang_s"),
             (format!("{GOOD}[supervise]\nrestart_window_s = 0\n"), "restart_window_s"),
             (format!("{GOOD}[decoders]\nsize = [0, 10]\n"), "size"),
+            (format!("{GOOD}[mining]\nr1 = 30.0\nr2 = 25.0\n"), "must be below"),
+            (format!("{GOOD}[mining]\nmax_yaw_deg = 0.0\n"), "max_yaw_deg"),
         ];
         for (text, needle) in cases {
             let e = parse(&text).unwrap_err().to_string();

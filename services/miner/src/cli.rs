@@ -53,6 +53,15 @@ struct Args {
     /// as the paper; the anchor's own neighbours are same-condition near-duplicates).
     #[arg(long)]
     other_traversal: bool,
+    /// Positive radius r1, metres (default: the store's, else the paper's 10).
+    #[arg(long)]
+    r1: Option<f64>,
+    /// Negative radius r2, metres (default: the store's, else the paper's 25).
+    #[arg(long)]
+    r2: Option<f64>,
+    /// Heading limit of positives, degrees (default: the store's, else the paper's 30).
+    #[arg(long)]
+    max_yaw_deg: Option<f64>,
     /// Mine the quadruplet's other negative too.
     #[arg(long)]
     quadruplet: bool,
@@ -94,12 +103,16 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         seed: a.seed,
         epochs: a.epochs,
         mining,
+        radii: quarry_geo::Radii { r1: a.r1, r2: a.r2, max_yaw_deg: a.max_yaw_deg },
         features: a.features,
         start_batch: a.start_batch,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {
-            println!("miner {}: {} tuples, {} skipped anchors, {} batches", cfg.worker, r.tuples, r.skipped, r.batches);
+            println!(
+                "miner {}: {} tuples, {} anchors skipped (no positive), {} skipped (no room for the negatives), {} batches",
+                cfg.worker, r.tuples, r.skipped, r.no_room, r.batches
+            );
             ExitCode::SUCCESS
         }
         Err(e) => {

@@ -16,7 +16,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use quarry_features::{FeatureCache, NEVER};
-use quarry_geo::{epoch_anchors, reference_track, EpochMode, GeoError, GeoIndex};
+use quarry_geo::{epoch_anchors, reference_track, EpochMode, GeoConfig, GeoError, GeoIndex, Radii};
 use quarry_ipc::{plans_qos, Heartbeat, Sender};
 use quarry_mining::{CacheView, Miner, MiningConfig, MiningError, BATCH};
 use quarry_proto::{plan_service, process, TuplePlan, PLAN_LAST_IN_BATCH};
@@ -39,8 +39,10 @@ pub struct MinerConfig {
     pub seed: u64,
     /// Stop after this many epochs (None: until stopped).
     pub epochs: Option<u64>,
-    /// Mining options.
+    /// Mining options (its radii are replaced by the store's defaults and `radii`).
     pub mining: MiningConfig,
+    /// Radii set for this run; the rest come from the store's manifest, then the paper.
+    pub radii: Radii,
     /// Feature cache file for hard positives/negatives (None: random positives and negatives).
     /// The feature-cache service replaces it by rename; the miner re-maps it when it changed.
     pub features: Option<PathBuf>,
@@ -77,8 +79,11 @@ pub enum MinerError {
 pub struct MinerReport {
     /// Tuples published.
     pub tuples: u64,
-    /// Anchors published as skips.
+    /// Anchors published as skips because they have no positive.
     pub skipped: u64,
+    /// Anchors published as skips because no set of negatives far enough apart was found
+    /// (the world is too small or dense for the negative count, r2 and PN).
+    pub no_room: u64,
     /// Mining batches published.
     pub batches: u64,
 }
@@ -133,7 +138,20 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     let store = unsafe { Store::open(&cfg.store) }?;
     let geo = GeoIndex::from_store(&store, Split::Train)?;
     let track = reference_track(&store);
-    let miner = Miner::new(&geo, cfg.mining)?;
+    let mut mining = cfg.mining;
+    let base = GeoConfig {
+        wrap_yaw: mining.geo.wrap_yaw,
+        other_traversal: mining.geo.other_traversal,
+        ..GeoConfig::of_store(&store)
+    };
+    mining.geo = base.with(cfg.radii);
+    tracing::info!(
+        r1 = mining.geo.r1,
+        r2 = mining.geo.r2,
+        max_yaw_deg = mining.geo.max_yaw.to_degrees(),
+        "mining radii"
+    );
+    let miner = Miner::new(&geo, mining)?;
     let mut features = MappedFeatures::empty(geo.len())?;
     if let Some(p) = &cfg.features {
         features.refresh(p, geo.len())?;
@@ -172,8 +190,20 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
             for (k, r) in results.into_iter().enumerate() {
                 let index = (start + k) as u64;
                 let tuple = match r {
+                    Ok(None) => {
+                        report.skipped += 1;
+                        None
+                    }
                     Ok(t) => t,
-                    Err(MiningError::Geo(GeoError::NoNegative { .. })) => None,
+                    Err(MiningError::Geo(e @ GeoError::NoNegative { .. })) => {
+                        report.no_room += 1;
+                        // Said once, then every 1000th: a world too small for the settings
+                        // otherwise only shows as a trainer starved of steps.
+                        if report.no_room == 1 || report.no_room.is_multiple_of(1000) {
+                            tracing::warn!(skipped = report.no_room, "anchor skipped: {e}");
+                        }
+                        None
+                    }
                     Err(e) => return Err(e.into()),
                 };
                 let mut plan = match &tuple {
@@ -189,13 +219,12 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                 }
                 if tuple.is_some() {
                     report.tuples += 1;
-                } else {
-                    report.skipped += 1;
                 }
                 beat.maybe(|c| {
                     c.step = report.batches;
                     c.count = report.tuples;
                     c.figures[0] = report.skipped as f32;
+                    c.figures[1] = report.no_room as f32;
                 });
             }
             report.batches += 1;

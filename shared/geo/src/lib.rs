@@ -46,6 +46,26 @@ impl GeoConfig {
         Self { r1: 1.0, r2: 4.0, ..Self::default() }
     }
 
+    /// A store's own radii (its manifest's `mining`, e.g. COLD's metre-scale ones), else the
+    /// paper's.
+    pub fn of_store(store: &Store) -> Self {
+        let d = Self::default();
+        match store.manifest().mining {
+            Some(m) => Self { r1: m.r1_m, r2: m.r2_m, max_yaw: m.max_yaw_deg.to_radians(), ..d },
+            None => d,
+        }
+    }
+
+    /// These radii with the ones `set` names replaced.
+    pub fn with(self, set: Radii) -> Self {
+        Self {
+            r1: set.r1.unwrap_or(self.r1),
+            r2: set.r2.unwrap_or(self.r2),
+            max_yaw: set.max_yaw_deg.map_or(self.max_yaw, f64::to_radians),
+            ..self
+        }
+    }
+
     /// cos(max_yaw) when the wrapped heading test can be a dot product of unit headings
     /// (|Δyaw| < limit ⟺ cos Δyaw > cos limit for limits up to π); None otherwise.
     pub fn heading_cos(&self) -> Option<f64> {
@@ -54,7 +74,12 @@ impl GeoConfig {
 
     /// Checks the radii make sense (r1 < r2, both positive and finite).
     pub fn validate(&self) -> Result<(), GeoError> {
-        if !(self.r1 > 0.0 && self.r2.is_finite() && self.r1 < self.r2 && self.max_yaw > 0.0) {
+        if !(self.r1 > 0.0
+            && self.r2.is_finite()
+            && self.r1 < self.r2
+            && self.max_yaw > 0.0
+            && self.max_yaw.is_finite())
+        {
             return Err(GeoError::BadConfig(format!(
                 "need 0 < r1 < r2 and max_yaw > 0, got r1 = {}, r2 = {}, max_yaw = {}°",
                 self.r1,
@@ -64,6 +89,18 @@ impl GeoConfig {
         }
         Ok(())
     }
+}
+
+/// Radii a run sets (spec keys or flags); the ones left unset come from the store's manifest,
+/// then the paper ([`GeoConfig::of_store`], [`GeoConfig::with`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Radii {
+    /// Positive radius, metres.
+    pub r1: Option<f64>,
+    /// Negative radius, metres.
+    pub r2: Option<f64>,
+    /// Heading limit of positives, degrees.
+    pub max_yaw_deg: Option<f64>,
 }
 
 /// Absolute heading difference in radians; with `wrap`, the shorter way round (in [0, π]).

@@ -109,6 +109,7 @@ pub fn read(opts: &ColdOptions) -> Result<(Vec<ImportItem>, ManifestParts, Impor
         frame: Frame { kind: "local".into(), zone: String::new() },
         conditions: conds.names,
         sequences,
+        mining: Some(quarry_store::manifest::MiningRadii { r1_m: 1.0, r2_m: 4.0, max_yaw_deg: 30.0 }),
     };
     Ok((items, parts, report))
 }

@@ -111,6 +111,7 @@ pub fn read(
             .into_iter()
             .map(|name| SequenceInfo { name, conditions: vec![], date: String::new() })
             .collect(),
+        mining: None,
     };
     Ok((items, parts, report))
 }

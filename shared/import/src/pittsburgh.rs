@@ -146,6 +146,7 @@ pub fn read(opts: &PittsburghOptions) -> Result<(Vec<ImportItem>, ManifestParts,
             SequenceInfo { name: "database".into(), conditions: vec!["database".into()], date: String::new() },
             SequenceInfo { name: "queries".into(), conditions: vec!["query".into()], date: String::new() },
         ],
+        mining: None,
     };
     Ok((items, parts, report))
 }

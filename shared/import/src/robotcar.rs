@@ -196,7 +196,8 @@ pub fn read(opts: &RobotcarOptions) -> Result<(Vec<ImportItem>, ManifestParts, I
             date: iso_date(date),
         });
     }
-    let parts = ManifestParts { frame: Frame { kind: "utm".into(), zone }, conditions: conds.names, sequences };
+    let parts =
+        ManifestParts { frame: Frame { kind: "utm".into(), zone }, conditions: conds.names, sequences, mining: None };
     Ok((items, parts, report))
 }
 

@@ -491,9 +491,11 @@ impl<'a> Miner<'a> {
                 }
             };
             greedy(ranked, &mut negs);
-            // The batched search returns a prefix of the ranking; extend it if PN used it up.
-            let mut k = k0;
-            while !cfg.compat && negs.len() < cfg.hard_negatives && ranked.len() == k && k < view.member_count() {
+            // The batched search returns a prefix of the ranking (k0 long when the cache had
+            // that many valid negatives); when PN used it up, search again 4× deeper, for as
+            // many rounds as it takes or until the ranking holds every valid negative.
+            let (mut k, mut got) = (k0, ranked.len());
+            while !cfg.compat && negs.len() < cfg.hard_negatives && got == k && k < view.member_count() {
                 k = (k * 4).min(view.member_count());
                 negs.clear();
                 let r2sq = r2 * r2;
@@ -501,9 +503,7 @@ impl<'a> Miner<'a> {
                     search(view.cache(), a, k, SearchOrder::Nearest, view.rows(), &|_, r| geo.dist2(anchor, r) > r2sq);
                 let list: Vec<u32> = longer[0].iter().map(|n| n.row).collect();
                 greedy(&list, &mut negs);
-                if list.len() < k {
-                    break;
-                }
+                got = list.len();
             }
         }
         let hard_negatives = negs.len();

@@ -264,3 +264,53 @@ fn compat_mode_reproduces_the_reference_port() {
         }
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    /// PN with clustered neighbours: the cached negatives nearest the anchor in feature space all
+    /// lie within r2 of each other (one town block), so the first ranked prefix yields one hard
+    /// negative and the search must be extended, round after round, to find the rest. The hard
+    /// negatives must equal the brute-force greedy selection over every cached valid negative.
+    #[test]
+    fn pairwise_negatives_with_clustered_neighbours_match_brute_force(
+        cluster in 41usize..900,
+        seed in 0u64..1000,
+        d in 4usize..12,
+    ) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (mut pos, mut yaw) = (vec![[0.0, 0.0], [3.0, 0.0]], vec![0.0, 0.0]);
+        // The cluster: within 10 m of (200, 0), so pairwise within r2 = 25 m.
+        for _ in 0..cluster {
+            pos.push([200.0 + rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0)]);
+            yaw.push(0.0);
+        }
+        // Spread-out negatives on a wide ring, far from the cluster and from each other.
+        for k in 0..60 {
+            let t = k as f64 / 60.0 * std::f64::consts::TAU;
+            pos.push([1500.0 * t.cos(), 1500.0 * t.sin()]);
+            yaw.push(0.0);
+        }
+        let n = pos.len();
+        let geo = GeoIndex::new((0..n as u64).collect(), pos, yaw).unwrap();
+        let mut cache = FeatureCache::new(n, d).unwrap();
+        // Feature distance to the anchor grows with the row index (distinct, no near-ties):
+        // the cluster comes first in the ranking, then the ring.
+        for i in 0..n {
+            let mut v = vec![0f32; d];
+            v[0] = 1.0;
+            v[1] = (i as f32) * 0.01;
+            cache.set_row(i, &v, 0).unwrap();
+        }
+        let view = CacheView::whole(&cache, 1);
+        let cfg = MiningConfig::triplet();
+        let miner = Miner::new(&geo, cfg).unwrap();
+        let r = miner.mine_batch(&view, seed, 0, &[(0, 0)]);
+        let t = match &r[0] {
+            Ok(Some(t)) => t.clone(),
+            other => return Err(TestCaseError::fail(format!("no tuple: {other:?}"))),
+        };
+        prop_assert_eq!(t.hard_negatives, cfg.hard_negatives, "PN turned hard negatives random");
+        check_tuple(&geo, &view, &cfg, &t)?;
+    }
+}

@@ -57,6 +57,7 @@ mod tests {
             sequences: (0..2)
                 .map(|k| SequenceInfo { name: format!("seq{k}"), conditions: vec![], date: String::new() })
                 .collect(),
+            mining: None,
         }
     }
 

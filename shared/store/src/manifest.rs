@@ -41,6 +41,22 @@ pub struct Manifest {
     pub sequences: Vec<SequenceInfo>,
     /// Free-form provenance: the tool and options that built the store.
     pub source: String,
+    /// Mining radii that suit this dataset's scale (e.g. COLD's metre-scale rooms), used
+    /// when a run does not set its own; absent: the paper's outdoor radii.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mining: Option<MiningRadii>,
+}
+
+/// A dataset's default positive and negative radii and heading limit.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct MiningRadii {
+    /// Positives lie within this distance of the anchor, metres.
+    pub r1_m: f64,
+    /// Negatives lie beyond this distance, metres.
+    pub r2_m: f64,
+    /// Positives differ in heading by less than this, degrees.
+    pub max_yaw_deg: f64,
 }
 
 /// The frame that positions are expressed in.

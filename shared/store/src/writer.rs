@@ -59,6 +59,8 @@ pub struct ManifestParts {
     pub conditions: Vec<String>,
     /// Sequences by id.
     pub sequences: Vec<SequenceInfo>,
+    /// The dataset's default mining radii (None: the paper's outdoor ones).
+    pub mining: Option<crate::manifest::MiningRadii>,
 }
 
 /// Why a build step failed.
@@ -327,6 +329,7 @@ impl StoreBuilder {
             conditions: parts.conditions,
             sequences: parts.sequences,
             source: self.opts.source.clone(),
+            mining: parts.mining,
         };
         let text = toml::to_string(&manifest).expect("Manifest serialises");
         write_atomic(&self.staging.join(MANIFEST_FILE), text.as_bytes())?;

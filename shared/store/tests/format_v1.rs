@@ -74,6 +74,7 @@ fn write_version_1_fixture() {
         sequences: (0..2)
             .map(|k| SequenceInfo { name: format!("seq{k}"), conditions: vec![], date: String::new() })
             .collect(),
+        mining: None,
     })
     .unwrap();
 }

@@ -53,6 +53,7 @@ impl World {
                     date: String::new(),
                 })
                 .collect(),
+            mining: None,
         }
     }
 
