@@ -36,6 +36,7 @@ fn serve_if_child() {
                 epochs: None,
                 mining,
                 radii: Default::default(),
+                search: quarry_features::search::Route::F32,
                 features: None,
                 start_batch: 0,
             };

@@ -278,6 +278,7 @@ pub fn service_args(
                 ("negatives", s.mining.negatives.to_string()),
                 ("hard-negatives", s.mining.hard_negatives.to_string()),
                 ("start-batch", batch.to_string()),
+                ("search", s.miners.search.clone()),
             ]);
             if s.mining.use_cache {
                 flags.push(("features", snapshot.display().to_string()));

@@ -149,11 +149,14 @@ pub struct MinersSpec {
     pub count: usize,
     /// Threads of each miner's search (default 1: scale with processes).
     pub threads: usize,
+    /// Scoring route of the feature search: "auto" (bf16 on AMX where present, else f32),
+    /// "f32" or "bf16"; the tuples are the same.
+    pub search: String,
 }
 
 impl Default for MinersSpec {
     fn default() -> Self {
-        Self { count: 1, threads: 1 }
+        Self { count: 1, threads: 1, search: "auto".into() }
     }
 }
 
@@ -363,6 +366,12 @@ impl Launch {
         }
         if !(1..=64).contains(&spec.miners.threads) {
             return Err(invalid(format!("[miners] threads = {}: use 1..=64", spec.miners.threads)));
+        }
+        if !["auto", "f32", "bf16"].contains(&spec.miners.search.as_str()) {
+            return Err(invalid(format!(
+                "[miners] search = \"{}\": use \"auto\", \"f32\" or \"bf16\"",
+                spec.miners.search
+            )));
         }
         if !(0.0..=1.0).contains(&spec.decoders.augment) {
             return Err(invalid(format!("[decoders] augment = {}: use 0..=1", spec.decoders.augment)));

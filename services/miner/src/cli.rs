@@ -62,6 +62,10 @@ struct Args {
     /// Heading limit of positives, degrees (default: the store's, else the paper's 30).
     #[arg(long)]
     max_yaw_deg: Option<f64>,
+    /// Scoring route of the feature search: auto (bf16 where the CPU has AMX-BF16, else f32),
+    /// f32 or bf16; the tuples are the same, only the speed differs.
+    #[arg(long, default_value = "auto")]
+    search: quarry_features::search::Route,
     /// Mine the quadruplet's other negative too.
     #[arg(long)]
     quadruplet: bool,
@@ -104,6 +108,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         epochs: a.epochs,
         mining,
         radii: quarry_geo::Radii { r1: a.r1, r2: a.r2, max_yaw_deg: a.max_yaw_deg },
+        search: a.search,
         features: a.features,
         start_batch: a.start_batch,
     };

@@ -43,6 +43,9 @@ pub struct MinerConfig {
     pub mining: MiningConfig,
     /// Radii set for this run; the rest come from the store's manifest, then the paper.
     pub radii: Radii,
+    /// Scoring route of the feature search (auto: bf16 on AMX where present, else f32; the
+    /// tuples are the same either way).
+    pub search: quarry_features::search::Route,
     /// Feature cache file for hard positives/negatives (None: random positives and negatives).
     /// The feature-cache service replaces it by rename; the miner re-maps it when it changed.
     pub features: Option<PathBuf>,
@@ -151,7 +154,9 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
         max_yaw_deg = mining.geo.max_yaw.to_degrees(),
         "mining radii"
     );
-    let miner = Miner::new(&geo, mining)?;
+    let scorer = quarry_features::search::scorer_for(cfg.search).map_err(MinerError::Config)?;
+    tracing::info!(route = scorer.name(), "feature search route");
+    let miner = Miner::new(&geo, mining)?.with_scorer(scorer.as_ref());
     let mut features = MappedFeatures::empty(geo.len())?;
     if let Some(p) = &cfg.features {
         features.refresh(p, geo.len())?;

@@ -397,24 +397,32 @@ pub struct BenchMiningArgs {
     /// Feature dimension of the cache.
     #[arg(long, default_value_t = 256)]
     pub dim: usize,
-    /// Threads (default: all cores).
+    /// Threads of the "all threads" rows (default: all cores); every row also runs on 1.
     #[arg(long)]
     pub threads: Option<usize>,
     /// Seed of the world, features and mining.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Tuples mined for (a) (over several epochs when one has fewer anchors).
-    #[arg(long, default_value_t = 100_000)]
+    /// Tuples mined for (a), the paper's sliding cache (whole windows of 250 anchors, over
+    /// several epochs when one has fewer anchors).
+    #[arg(long, default_value_t = 20_000)]
     pub paper_tuples: usize,
-    /// Tuples mined for (b) (rounded up to whole batches).
-    #[arg(long, default_value_t = 1536)]
+    /// Tuples mined for (b), the whole cache (rounded up to whole batches of 512).
+    #[arg(long, default_value_t = 1024)]
     pub whole_tuples: usize,
     /// Time budget of the reference algorithm (c), seconds.
     #[arg(long, default_value_t = 5.0)]
     pub reference_seconds: f64,
-    /// Skip the scaling table over N and threads.
+    /// Smaller worlds for the scaling table (comma-separated image counts; empty: none).
+    #[arg(long, value_delimiter = ',', default_value = "10000,100000")]
+    pub scaling: Vec<u64>,
+    /// Skip the scaling table.
     #[arg(long)]
     pub no_scaling: bool,
+    /// Scoring route of the whole-cache search: auto (bf16 where the CPU has AMX-BF16, else
+    /// f32), f32, or bf16 (both are exact; bf16 without AMX is emulated and very slow).
+    #[arg(long, value_enum, default_value_t = SearchRoute::Auto)]
+    pub search: SearchRoute,
     /// Mine quadruplet tuples (12 positives, 11 negatives, 1 other negative).
     #[arg(long)]
     pub quadruplet: bool,
@@ -424,12 +432,32 @@ pub struct BenchMiningArgs {
     /// Pairwise negatives off (the paper's no-PN baseline).
     #[arg(long)]
     pub no_pn: bool,
+    /// Positive radius, metres (default: the store's, else 10).
+    #[arg(long)]
+    pub r1: Option<f64>,
+    /// Negative radius, metres (default: the store's, else 25).
+    #[arg(long)]
+    pub r2: Option<f64>,
+    /// Heading limit of positives, degrees (default: the store's, else 30).
+    #[arg(long)]
+    pub max_yaw_deg: Option<f64>,
     /// The released reference code's behaviour (1000 of 1250 ranked, positives with replacement, no yaw wrap).
     #[arg(long)]
     pub compat: bool,
     /// Also write the figures as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+/// Scoring route of the whole-cache feature search.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SearchRoute {
+    /// bf16 on AMX where present, else f32.
+    Auto,
+    /// f32 GEMM.
+    F32,
+    /// bf16 through libtorch.
+    Bf16,
 }
 
 /// `quarry bench store`.

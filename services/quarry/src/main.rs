@@ -10,6 +10,8 @@ fn main() -> ExitCode {
     // for other Unix tools (status 141), instead of a panic in `println!` with a backtrace.
     // SAFETY: restoring the default disposition of SIGPIPE before any thread is started.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    // The bf16 feature-search route (libtorch) for miners and benchmarks of this binary.
+    quarry_bf16_search::register();
     // `quarry serve <role> ...` runs one process of a launch with that service's own flags.
     let args: Vec<std::ffi::OsString> = std::env::args_os().collect();
     if args.get(1).is_some_and(|a| a == "serve") {

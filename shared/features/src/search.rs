@@ -1,14 +1,17 @@
 //! Exact k-nearest / k-farthest search of a batch of queries against cached rows.
 //!
-//! Rows are processed in fixed blocks of [`BLOCK`]: each block is converted from f16 to f32
-//! once and multiplied against all queries with one single-threaded GEMM; squared distances
-//! `|q|² + |r|² − 2 q·r` then feed one bounded heap per query. Threads take disjoint ranges of
-//! blocks and their heaps are merged. Because blocks and GEMM shapes do not depend on the thread
-//! count, and ties are broken by row index, the result is the same for any number of threads.
+//! Two passes. The first processes rows in fixed blocks of [`BLOCK`]: a [`Scorer`] multiplies
+//! each block against all queries (by default [`F32Gemm`]: the block converted from f16 to f32
+//! once, one single-threaded GEMM), and squared distances `|q|² + |r|² − 2 q·r` feed one bounded
+//! heap per query plus every candidate within the scorer's error margin of that heap's
+//! threshold. Threads take disjoint ranges of blocks; heaps and candidates are merged. The
+//! second pass re-scores the candidates with [`exact_dist`], so the result is exact and the same
+//! for any scorer (f32, or bf16 on matrix units) and any number of threads (ties by row index).
 
 use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
+use half::f16;
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
@@ -31,7 +34,7 @@ pub enum SearchOrder {
 pub struct Neighbour {
     /// Row index in the cache.
     pub row: u32,
-    /// Squared Euclidean distance.
+    /// Squared Euclidean distance ([`exact_dist`]).
     pub dist: f32,
 }
 
@@ -69,7 +72,7 @@ impl TopK {
         Self { k, heap: BinaryHeap::with_capacity(k + 1) }
     }
 
-    /// Keys above this never enter (ties are settled by [`TopK::would_take`]).
+    /// The k-th smallest key so far (infinite until k keys were seen).
     #[inline]
     fn threshold(&self) -> f32 {
         if self.heap.len() < self.k {
@@ -103,6 +106,12 @@ impl TopK {
             }
         }
     }
+
+    fn into_sorted(self) -> Vec<Entry> {
+        let mut v = self.heap.into_vec();
+        v.sort();
+        v
+    }
 }
 
 /// The rows a search covers.
@@ -110,8 +119,15 @@ impl TopK {
 pub enum Rows<'a> {
     /// Every computed row.
     All,
-    /// Only these rows (computed ones among them).
+    /// Only these rows (computed ones among them), sorted ascending.
     Subset(&'a [u32]),
+}
+
+/// The distance every search ranks by: Σ (q − r)² over the f16 row's values, summed in f32 in
+/// index order. Deterministic, so every scoring route ([`Scorer`]) returns the same neighbours.
+#[inline]
+pub fn exact_dist(query: &[f32], row: &[f16]) -> f32 {
+    row.iter().zip(query).map(|(r, x)| (r.to_f32() - x) * (r.to_f32() - x)).sum()
 }
 
 /// `dst (m×n, row-major) = lhs (m×k, row-major) · rhsᵀ` where `rhs` is n×k row-major; one thread.
@@ -150,12 +166,120 @@ pub fn gemm_nt(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32], dst: &mut
     }
 }
 
-/// Per-query candidate lists searched alongside the main search at no extra GEMM cost: for query
-/// i, the k nearest or farthest rows of `lists[i]` (sorted ascending), read from the same score
-/// blocks. Miners use it for hard positives (the farthest of each anchor's cached positives).
+/// How the first pass of a search scores blocks of rows against every query. It may be
+/// approximate within [`Scorer::dot_error`]: candidates are kept with a margin that covers the
+/// error and re-scored with [`exact_dist`], so every route returns the same neighbours.
+pub trait Scorer: Sync {
+    /// What runs, for reports (e.g. "f32 gemm (AVX2)").
+    fn name(&self) -> String;
+    /// c such that |scored q·r − q·r| ≤ c·|q|·|r| for `d`-dimensional rows.
+    fn dot_error(&self, d: usize) -> f32;
+    /// Per-thread state for one batch of `queries` (row-major, `d` wide).
+    fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q>;
+}
+
+/// A [`Scorer`] prepared for one batch of queries.
+pub trait BlockScorer {
+    /// `scores[i · nb + j]` ≈ q_i · r_j for the `nb` rows of `block` (row-major f16).
+    fn score(&mut self, block: &[f16], nb: usize, scores: &mut [f32]);
+}
+
+/// Unit roundoff of f32.
+const F32_U: f32 = f32::EPSILON / 2.0;
+
+/// The default route: each block converted from f16 to f32 once and multiplied against every
+/// query with one single-threaded f32 GEMM (the `gemm` crate picks AVX-512 or AVX2 at run time).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct F32Gemm;
+
+struct F32Block<'q> {
+    queries: &'q [f32],
+    d: usize,
+    rows: Vec<f32>,
+}
+
+impl Scorer for F32Gemm {
+    fn name(&self) -> String {
+        "f32 gemm".into()
+    }
+
+    fn dot_error(&self, d: usize) -> f32 {
+        // Blocked f32 accumulation of exact f16 × f32 products: at most d·u of Σ|q_i r_i|.
+        (d as f32 + 2.0) * F32_U
+    }
+
+    fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q> {
+        Box::new(F32Block { queries, d, rows: vec![0f32; BLOCK * d] })
+    }
+}
+
+impl BlockScorer for F32Block<'_> {
+    fn score(&mut self, block: &[f16], nb: usize, scores: &mut [f32]) {
+        let d = self.d;
+        block[..nb * d].convert_to_f32_slice(&mut self.rows[..nb * d]);
+        gemm_nt(self.queries.len() / d, nb, d, self.queries, &self.rows[..nb * d], scores);
+    }
+}
+
+/// True when this CPU has AMX with bf16 tiles (Intel Sapphire Rapids and later), where the bf16
+/// route through oneDNN beats f32 GEMM; elsewhere bf16 matrix products are emulated and slow.
+pub fn cpu_has_amx_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .map(|s| {
+            s.lines().find(|l| l.starts_with("flags")).is_some_and(|l| l.split_whitespace().any(|f| f == "amx_bf16"))
+        })
+        .unwrap_or(false)
+}
+
+/// Which scoring route a process runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Route {
+    /// bf16 where the CPU has AMX-BF16 and the route is registered, f32 elsewhere.
+    Auto,
+    /// Always f32 ([`F32Gemm`]).
+    F32,
+    /// Always bf16 (emulated and slow without AMX).
+    Bf16,
+}
+
+impl std::str::FromStr for Route {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Route::Auto),
+            "f32" => Ok(Route::F32),
+            "bf16" => Ok(Route::Bf16),
+            other => Err(format!("search route `{other}`: use auto, f32 or bf16")),
+        }
+    }
+}
+
+/// The bf16 route's constructor, registered by binaries that link libtorch.
+static BF16: std::sync::OnceLock<fn() -> Box<dyn Scorer>> = std::sync::OnceLock::new();
+
+/// Registers the bf16 route (`quarry_bf16_search::register`); this crate stays free of libtorch.
+pub fn register_bf16(make: fn() -> Box<dyn Scorer>) {
+    let _ = BF16.set(make);
+}
+
+/// The scorer of `route`: an error when bf16 is asked for and this binary has none.
+pub fn scorer_for(route: Route) -> Result<Box<dyn Scorer>, String> {
+    match (route, BF16.get()) {
+        (Route::F32, _) => Ok(Box::new(F32Gemm)),
+        (Route::Bf16, Some(make)) => Ok(make()),
+        (Route::Bf16, None) => Err("this binary has no bf16 search route (it does not link libtorch); use f32".into()),
+        (Route::Auto, Some(make)) if cpu_has_amx_bf16() => Ok(make()),
+        (Route::Auto, _) => Ok(Box::new(F32Gemm)),
+    }
+}
+
+/// Per-query candidate lists searched alongside the main search: for query i, the k nearest
+/// or farthest rows of `lists[i]` by [`exact_dist`]. Miners use it for hard positives (the
+/// farthest of each anchor's cached positives); the lists are short, so they are scored exactly.
 #[derive(Clone, Copy, Debug)]
 pub struct Lists<'a> {
-    /// One sorted row list per query.
+    /// One list of rows per query (rows outside the search's [`Rows`] are ignored).
     pub lists: &'a [Vec<u32>],
     /// Results per query.
     pub k: usize,
@@ -164,8 +288,8 @@ pub struct Lists<'a> {
 }
 
 /// For each query (rows of `queries`, `cache.dim()` wide), the k nearest or farthest rows in
-/// `rows` that hold a computed feature and that `accept(query, row)` allows, sorted best first.
-/// `accept` runs only for candidates that would enter the top k, so it may be moderately costly.
+/// `rows` that hold a computed feature and that `accept(query, row)` allows, sorted best first
+/// by [`exact_dist`] (ties by row). `accept` runs only for candidates near the top k.
 pub fn search(
     cache: &FeatureCache,
     queries: &[f32],
@@ -174,11 +298,28 @@ pub fn search(
     rows: Rows<'_>,
     accept: &(dyn Fn(usize, u32) -> bool + Sync),
 ) -> Vec<Vec<Neighbour>> {
-    search_with_lists(cache, queries, k, order, rows, accept, None).0
+    search_with_lists(&F32Gemm, cache, queries, k, order, rows, accept, None).0
 }
 
-/// [`search`] plus [`Lists`]: returns (main results, per-list results).
+static RESCORED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Candidates re-scored exactly by the second pass, summed over every search of this process
+/// (what the scorer's error margin costs; benchmarks report it per query).
+pub fn rescored_total() -> u64 {
+    RESCORED.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Per-thread state of a search: the approximate top k (for the threshold) and every
+/// candidate within the error margin of it.
+struct Pass {
+    heaps: Vec<TopK>,
+    cands: Vec<Vec<Entry>>,
+}
+
+/// [`search`] through `scorer`, plus [`Lists`]: returns (main results, per-list results).
+#[allow(clippy::too_many_arguments)]
 pub fn search_with_lists(
+    scorer: &dyn Scorer,
     cache: &FeatureCache,
     queries: &[f32],
     k: usize,
@@ -193,30 +334,71 @@ pub fn search_with_lists(
     if let Some(l) = &lists {
         assert_eq!(l.lists.len(), q, "one candidate list per query");
     }
-    let kl = lists.map(|l| l.k).unwrap_or(0);
-    if q == 0 || (k == 0 && kl == 0) {
-        return (vec![Vec::new(); q], vec![Vec::new(); q]);
+    let query = |i: usize| &queries[i * d..(i + 1) * d];
+    let sign_of = |o: SearchOrder| if o == SearchOrder::Nearest { 1.0f32 } else { -1.0 };
+    let versions = cache.versions();
+    let finish = |hs: Vec<TopK>, sign: f32| -> Vec<Vec<Neighbour>> {
+        hs.into_iter()
+            .map(|h| h.into_sorted().into_iter().map(|e| Neighbour { row: e.row, dist: sign * e.key }).collect())
+            .collect()
+    };
+    // The lists, exactly: a few rows per query.
+    let listed = match lists {
+        Some(l) if l.k > 0 => {
+            let sign = sign_of(l.order);
+            let heaps: Vec<TopK> = (0..q)
+                .into_par_iter()
+                .map(|i| {
+                    let mut h = TopK::new(l.k);
+                    for &r in &l.lists[i] {
+                        let covered = match rows {
+                            Rows::All => true,
+                            Rows::Subset(s) => s.binary_search(&r).is_ok(),
+                        };
+                        if covered && versions[r as usize] != NEVER {
+                            let key = sign * exact_dist(query(i), cache.row(r as usize));
+                            if h.would_take(key, r) {
+                                h.push(key, r);
+                            }
+                        }
+                    }
+                    h
+                })
+                .collect();
+            finish(heaps, sign)
+        }
+        _ => vec![Vec::new(); q],
+    };
+    if q == 0 || k == 0 {
+        return (vec![Vec::new(); q], listed);
     }
     let qnorm: Vec<f32> = queries.chunks_exact(d).map(|v| v.iter().map(|x| x * x).sum()).collect();
     let n_rows = match rows {
         Rows::All => cache.len(),
         Rows::Subset(s) => s.len(),
     };
+    let norms = cache.norms();
+    // |approximate key − exact key| ≤ (c + 3·d·u)(|q|² + |r|²) (the dot product's error, twice,
+    // bounded by Cauchy–Schwarz; the norms' and exact_dist's own f32 rounding), so keeping every
+    // candidate within twice that of the approximate k-th key keeps the exact top k.
+    let rmax = match rows {
+        Rows::All => norms.iter().copied().fold(0f32, f32::max),
+        Rows::Subset(s) => s.iter().map(|&r| norms[r as usize]).fold(0f32, f32::max),
+    };
+    let c = scorer.dot_error(d) + 3.0 * d as f32 * F32_U;
+    let margin: Vec<f32> = qnorm.iter().map(|qn| 2.5 * c * (qn + rmax)).collect();
+    let sign = sign_of(order);
     let n_blocks = n_rows.div_ceil(BLOCK);
     let threads = rayon::current_num_threads().clamp(1, n_blocks.max(1));
     let per = n_blocks.div_ceil(threads).max(1);
-    let sign_of = |o: SearchOrder| if o == SearchOrder::Nearest { 1.0f32 } else { -1.0 };
-    let sign = sign_of(order);
-    let lsign = lists.map(|l| sign_of(l.order)).unwrap_or(1.0);
-    let versions = cache.versions();
-    let norms = cache.norms();
     let all = cache.rows();
-    let heaps = (0..threads)
+    let pass = (0..threads)
         .into_par_iter()
         .map(|t| {
-            let mut heaps: Vec<TopK> = (0..q).map(|_| TopK::new(k)).collect();
-            let mut lheaps: Vec<TopK> = (0..q).map(|_| TopK::new(kl)).collect();
-            let mut block = vec![0f32; BLOCK * d];
+            let mut pass = Pass { heaps: (0..q).map(|_| TopK::new(k)).collect(), cands: vec![Vec::new(); q] };
+            let mut prune_at = vec![4 * k + 64; q];
+            let mut prepared = scorer.prepare(queries, d);
+            let mut gathered = vec![f16::ZERO; if matches!(rows, Rows::Subset(_)) { BLOCK * d } else { 0 }];
             let mut scores = vec![0f32; q * BLOCK];
             let mut ids = vec![0u32; BLOCK];
             let mut rnorm = vec![0f32; BLOCK];
@@ -224,100 +406,106 @@ pub fn search_with_lists(
                 let lo = b * BLOCK;
                 let hi = (lo + BLOCK).min(n_rows);
                 let nb = hi - lo;
-                match rows {
+                let block: &[f16] = match rows {
                     Rows::All => {
-                        all[lo * d..hi * d].convert_to_f32_slice(&mut block[..nb * d]);
                         ids[..nb].iter_mut().enumerate().for_each(|(j, id)| *id = (lo + j) as u32);
                         rnorm[..nb].copy_from_slice(&norms[lo..hi]);
+                        &all[lo * d..hi * d]
                     }
                     Rows::Subset(s) => {
                         for (j, &r) in s[lo..hi].iter().enumerate() {
                             ids[j] = r;
                             rnorm[j] = norms[r as usize];
                             let r = r as usize;
-                            all[r * d..(r + 1) * d].convert_to_f32_slice(&mut block[j * d..(j + 1) * d]);
+                            gathered[j * d..(j + 1) * d].copy_from_slice(&all[r * d..(r + 1) * d]);
                         }
+                        &gathered[..nb * d]
                     }
-                }
-                gemm_nt(q, nb, d, queries, &block[..nb * d], &mut scores[..q * nb]);
-                for (i, heap) in heaps.iter_mut().enumerate() {
+                };
+                prepared.score(block, nb, &mut scores[..q * nb]);
+                for i in 0..q {
+                    let (heap, cands) = (&mut pass.heaps[i], &mut pass.cands[i]);
                     let srow = &scores[i * nb..(i + 1) * nb];
-                    let qn = qnorm[i];
-                    if k > 0 {
-                        let mut thr = heap.threshold();
-                        // Lanes of 16: a branch-free lane-wise minimum (vectorised) rules out
-                        // whole chunks; only chunks holding a candidate are walked one by one.
-                        const LANES: usize = 16;
-                        let chunks = nb / LANES;
-                        for c in 0..=chunks {
-                            let (a, z) = (c * LANES, ((c + 1) * LANES).min(nb));
-                            if a == z {
-                                break;
+                    let (qn, m) = (qnorm[i], margin[i]);
+                    let mut limit = heap.threshold() + m;
+                    // Lanes of 16: a branch-free lane-wise test (vectorised) rules out whole
+                    // chunks; only chunks holding a candidate are walked one by one.
+                    const LANES: usize = 16;
+                    for a in (0..nb).step_by(LANES) {
+                        let z = (a + LANES).min(nb);
+                        if z - a == LANES {
+                            let mut over = true;
+                            for l in a..z {
+                                over &= sign * (qn + rnorm[l] - 2.0 * srow[l]) > limit;
                             }
-                            if z - a == LANES {
-                                let mut m = [f32::INFINITY; LANES];
-                                for (l, mv) in m.iter_mut().enumerate() {
-                                    *mv = sign * (qn + rnorm[a + l] - 2.0 * srow[a + l]);
-                                }
-                                if m.iter().all(|&v| v > thr) {
-                                    continue;
-                                }
-                            }
-                            for j in a..z {
-                                let key = sign * (qn + rnorm[j] - 2.0 * srow[j]);
-                                if key <= thr {
-                                    let r = ids[j];
-                                    if heap.would_take(key, r) && versions[r as usize] != NEVER && accept(i, r) {
-                                        heap.push(key, r);
-                                        thr = heap.threshold();
-                                    }
-                                }
+                            if over {
+                                continue;
                             }
                         }
-                    }
-                    if let Some(l) = &lists {
-                        // The list rows that fall in this block, located by binary search.
-                        let list = &l.lists[i];
-                        let (first, last) = (ids[0], ids[nb - 1]);
-                        let p0 = list.partition_point(|&r| r < first);
-                        let p1 = list.partition_point(|&r| r <= last);
-                        for &r in &list[p0..p1] {
-                            let j = match rows {
-                                Rows::All => Some(r as usize - lo),
-                                Rows::Subset(_) => ids[..nb].binary_search(&r).ok(),
-                            };
-                            if let Some(j) = j {
-                                let key = lsign * (qn + rnorm[j] - 2.0 * srow[j]);
-                                if versions[r as usize] != NEVER && lheaps[i].would_take(key, r) {
-                                    lheaps[i].push(key, r);
-                                }
+                        for j in a..z {
+                            let key = sign * (qn + rnorm[j] - 2.0 * srow[j]);
+                            if key > limit {
+                                continue;
+                            }
+                            let r = ids[j];
+                            if versions[r as usize] == NEVER || !accept(i, r) {
+                                continue;
+                            }
+                            cands.push(Entry { key, row: r });
+                            if heap.would_take(key, r) {
+                                heap.push(key, r);
+                                limit = heap.threshold() + m;
+                            }
+                            if cands.len() > prune_at[i] {
+                                cands.retain(|e| e.key <= limit);
+                                prune_at[i] = (2 * cands.len()).max(4 * k + 64);
                             }
                         }
                     }
                 }
             }
-            (heaps, lheaps)
+            pass
         })
-        .reduce_with(|(mut a, mut la), (b, lb)| {
-            for (x, y) in a.iter_mut().zip(b) {
+        .reduce_with(|mut a, b| {
+            for (x, y) in a.heaps.iter_mut().zip(b.heaps) {
                 x.merge(y);
             }
-            for (x, y) in la.iter_mut().zip(lb) {
-                x.merge(y);
+            for (x, y) in a.cands.iter_mut().zip(b.cands) {
+                x.extend(y);
             }
-            (a, la)
+            a
         })
         .expect("at least one thread");
-    let finish = |hs: Vec<TopK>, sign: f32| -> Vec<Vec<Neighbour>> {
-        hs.into_iter()
-            .map(|h| {
-                let mut v: Vec<Entry> = h.heap.into_vec();
-                v.sort();
-                v.into_iter().map(|e| Neighbour { row: e.row, dist: sign * e.key }).collect()
-            })
-            .collect()
-    };
-    (finish(heaps.0, sign), finish(heaps.1, lsign))
+    // Second pass: the candidates near the approximate top k, re-scored exactly.
+    let rescored: usize = pass
+        .cands
+        .iter()
+        .zip(&pass.heaps)
+        .enumerate()
+        .map(|(i, (c, h))| {
+            let limit = h.threshold() + margin[i];
+            c.iter().filter(|e| e.key <= limit).count()
+        })
+        .sum();
+    RESCORED.fetch_add(rescored as u64, std::sync::atomic::Ordering::Relaxed);
+    let main: Vec<TopK> = pass
+        .heaps
+        .into_par_iter()
+        .zip(pass.cands)
+        .enumerate()
+        .map(|(i, (heap, cands))| {
+            let limit = heap.threshold() + margin[i];
+            let mut top = TopK::new(k);
+            for e in cands.into_iter().filter(|e| e.key <= limit) {
+                let key = sign * exact_dist(query(i), cache.row(e.row as usize));
+                if top.would_take(key, e.row) {
+                    top.push(key, e.row);
+                }
+            }
+            top
+        })
+        .collect();
+    (finish(main, sign), listed)
 }
 
 #[cfg(test)]
@@ -383,6 +571,7 @@ mod tests {
         let lists: Vec<Vec<u32>> = (0..3u32).map(|i| (0..5000).filter(|r| r % (7 + i) == 0).collect()).collect();
         for rows in [Rows::All, Rows::Subset(&(0..5000u32).filter(|r| r % 2 == 0).collect::<Vec<_>>())] {
             let (main, extra) = search_with_lists(
+                &F32Gemm,
                 &c,
                 &q,
                 3,
@@ -401,6 +590,82 @@ mod tests {
                     lists[i].contains(&r) && in_rows(r)
                 });
                 assert_eq!(extra[i].iter().map(|n| n.row).collect::<Vec<_>>(), want, "query {i}");
+            }
+        }
+    }
+
+    /// bf16 arithmetic in software: inputs rounded to bf16, products summed in f32, the sum
+    /// rounded to bf16 (what a bf16 matrix unit with a bf16 output does), as a test scorer.
+    struct SoftBf16;
+
+    struct SoftBlock<'q> {
+        q: Vec<f32>,
+        d: usize,
+        _queries: &'q [f32],
+    }
+
+    fn bf(x: f32) -> f32 {
+        half::bf16::from_f32(x).to_f32()
+    }
+
+    impl Scorer for SoftBf16 {
+        fn name(&self) -> String {
+            "soft bf16".into()
+        }
+        fn dot_error(&self, d: usize) -> f32 {
+            4.0 / 256.0 + d as f32 * F32_U
+        }
+        fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q> {
+            Box::new(SoftBlock { q: queries.iter().map(|&x| bf(x)).collect(), d, _queries: queries })
+        }
+    }
+
+    impl BlockScorer for SoftBlock<'_> {
+        fn score(&mut self, block: &[f16], nb: usize, scores: &mut [f32]) {
+            let d = self.d;
+            for (i, q) in self.q.chunks_exact(d).enumerate() {
+                for j in 0..nb {
+                    let r = &block[j * d..(j + 1) * d];
+                    scores[i * nb + j] = bf(q.iter().zip(r).map(|(a, b)| a * bf(b.to_f32())).sum());
+                }
+            }
+        }
+    }
+
+    /// The exact top k by (exact_dist, row), by brute force.
+    fn exact_brute(c: &FeatureCache, q: &[f32], k: usize, order: SearchOrder) -> Vec<Neighbour> {
+        let sign = if order == SearchOrder::Nearest { 1.0 } else { -1.0 };
+        let mut all: Vec<Entry> = (0..c.len())
+            .filter(|&r| c.has(r))
+            .map(|r| Entry { key: sign * exact_dist(q, c.row(r)), row: r as u32 })
+            .collect();
+        all.sort();
+        all.into_iter().take(k).map(|e| Neighbour { row: e.row, dist: sign * e.key }).collect()
+    }
+
+    #[test]
+    fn every_scorer_returns_the_exact_top_k_even_on_near_ties() {
+        let d = 32;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // Random rows, and adversarial ones: many near-copies of one vector, whose distances
+        // differ far below bf16's resolution.
+        let mut near = FeatureCache::new(3000, d).unwrap();
+        let base: Vec<f32> = (0..d).map(|_| rng.random_range(-1.0..1.0)).collect();
+        for i in 0..3000 {
+            let v: Vec<f32> = base.iter().map(|x| x + rng.random_range(-1e-3f32..1e-3)).collect();
+            near.set_row(i, &v, 0).unwrap();
+        }
+        for (c, queries) in [
+            (random_cache(6000, d, 8, 9), (0..5 * d).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<f32>>()),
+            (near, base.iter().chain(&base).map(|x| x + 2e-3).collect()),
+        ] {
+            for order in [SearchOrder::Nearest, SearchOrder::Farthest] {
+                let f32_route = search_with_lists(&F32Gemm, &c, &queries, 25, order, Rows::All, &|_, _| true, None).0;
+                let bf16_route = search_with_lists(&SoftBf16, &c, &queries, 25, order, Rows::All, &|_, _| true, None).0;
+                assert_eq!(f32_route, bf16_route, "{order:?}");
+                for (i, got) in f32_route.iter().enumerate() {
+                    assert_eq!(got, &exact_brute(&c, &queries[i * d..(i + 1) * d], 25, order), "{order:?} query {i}");
+                }
             }
         }
     }

@@ -20,7 +20,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use quarry_features::search::{search, search_with_lists, Lists, Neighbour, Rows, SearchOrder};
+use quarry_features::search::{exact_dist, search_with_lists, F32Gemm, Lists, Neighbour, Rows, Scorer, SearchOrder};
 use quarry_features::FeatureCache;
 use quarry_geo::{GeoConfig, GeoError, GeoIndex, PointSet};
 use quarry_proto::{TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE, NO_STEP};
@@ -254,15 +254,16 @@ pub fn tuple_rng(seed: u64, epoch: u64, index: u64) -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(splitmix(splitmix(splitmix(seed) ^ epoch) ^ index))
 }
 
-/// Squared feature distance of two cache rows computed from their f16 values.
+/// Squared feature distance of a query to a cache row, as every search ranks it ([`exact_dist`]).
 pub fn feature_dist(cache: &FeatureCache, a: &[f32], row: u32) -> f32 {
-    cache.row(row as usize).iter().zip(a).map(|(r, x)| (r.to_f32() - x) * (r.to_f32() - x)).sum()
+    exact_dist(a, cache.row(row as usize))
 }
 
 /// Mines tuples against a geo index and a cache.
 pub struct Miner<'a> {
     geo: &'a GeoIndex,
     cfg: MiningConfig,
+    scorer: &'a dyn Scorer,
 }
 
 /// What the batched feature search found for one anchor.
@@ -282,7 +283,13 @@ impl<'a> Miner<'a> {
     /// A miner; the configuration is validated here.
     pub fn new(geo: &'a GeoIndex, cfg: MiningConfig) -> Result<Self, MiningError> {
         cfg.validate()?;
-        Ok(Self { geo, cfg })
+        Ok(Self { geo, cfg, scorer: &F32Gemm })
+    }
+
+    /// The same miner scoring its feature searches through `scorer` (e.g. bf16 on matrix
+    /// units); the tuples do not change, the searches re-score exactly.
+    pub fn with_scorer(self, scorer: &'a dyn Scorer) -> Self {
+        Self { scorer, ..self }
     }
 
     /// The configuration.
@@ -364,6 +371,7 @@ impl<'a> Miner<'a> {
             let accept = |q: usize, r: u32| cfg.compat || geo.dist2(anchors[q], r) > r2sq;
             let lists = Lists { lists: &hp_lists, k: cfg.hard_positives, order: SearchOrder::Farthest };
             let (main, hp) = search_with_lists(
+                self.scorer,
                 view.cache(),
                 &queries,
                 k_hn,
@@ -499,8 +507,17 @@ impl<'a> Miner<'a> {
                 k = (k * 4).min(view.member_count());
                 negs.clear();
                 let r2sq = r2 * r2;
-                let longer =
-                    search(view.cache(), a, k, SearchOrder::Nearest, view.rows(), &|_, r| geo.dist2(anchor, r) > r2sq);
+                let accept = |_: usize, r: u32| geo.dist2(anchor, r) > r2sq;
+                let (longer, _) = search_with_lists(
+                    self.scorer,
+                    view.cache(),
+                    a,
+                    k,
+                    SearchOrder::Nearest,
+                    view.rows(),
+                    &accept,
+                    None,
+                );
                 let list: Vec<u32> = longer[0].iter().map(|n| n.row).collect();
                 greedy(&list, &mut negs);
                 got = list.len();
