@@ -64,10 +64,15 @@ impl Fixture {
 
     /// A spec with `trainer` as the body of its `[trainer]` section.
     fn spec_with(&self, name: &str, steps: u64, extra: &str, trainer: &str) -> PathBuf {
+        self.spec_cache(name, steps, extra, "", trainer)
+    }
+
+    /// The same with `cache` added to its `[cache]` section (which may open `[refreshers]`).
+    fn spec_cache(&self, name: &str, steps: u64, extra: &str, cache: &str, trainer: &str) -> PathBuf {
         let store = self.tmp.path().join("store");
         let text = format!(
             "[run]\nstore = \"{}\"\nsteps = {steps}\n\n[mining]\nnegatives = 4\nhard_negatives = 2\n{extra}\n\
-             [miners]\ncount = 2\n\n[decoders]\ncount = 2\nprefetch = 2\n\n[cache]\ndim = 16\npublish_ms = 200\n\n\
+             [miners]\ncount = 2\n\n[decoders]\ncount = 2\nprefetch = 2\n\n[cache]\ndim = 16\n{cache}\n\
              [trainer]\n{trainer}\n[supervise]\nbackoff_ms = 50\n",
             store.display()
         );
@@ -451,6 +456,93 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     assert_eq!(json["table"]["rows"].as_array().unwrap().len(), 4);
     assert!(out_dir.join("eval.png").exists());
     assert!(out_dir.join("eval-1-raw-pixels.png").exists(), "one chart per row");
+}
+
+/// Every metrics record of a run so far.
+fn metrics(logs: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(logs.join("metrics.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+const TORCH_SMALL: &str =
+    "kind = \"torch\"\narch = \"small\"\nlr = 1e-4\ncheckpoint_every = 1000\nrefresh_per_step = 0\nweights_every = 5\n";
+
+#[test]
+fn a_killed_cache_restarts_with_its_rows() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("cachekill");
+    let spec = fx.spec_cache("cachekill", 400, "", "snapshot_s = 1\n", "kind = \"null\"\nstep_ms = 20\n");
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 120);
+    let before = metrics(&logs).last().unwrap()["cache_rows"].as_u64().unwrap();
+    assert!(before > 0, "rows before the kill");
+    kill9(&run, "feature-cache", 0);
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("restarts: data plane 0, feature cache 1"), "{t}");
+    let log = std::fs::read_to_string(logs.join("feature-cache.log")).unwrap();
+    let starts: Vec<u64> = log
+        .lines()
+        .filter(|l| l.contains("feature cache ready"))
+        .filter_map(|l| l.split("present=").nth(1)?.split_whitespace().next()?.parse().ok())
+        .collect();
+    assert_eq!(starts.len(), 2, "started twice: {log}");
+    assert!(starts[1] >= before, "the restarted cache kept its rows: {} < {before}: {log}", starts[1]);
+}
+
+#[test]
+fn refreshers_keep_the_whole_cache_fresh_and_a_killed_one_is_restarted() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("refresh");
+    let spec = fx.spec_cache(
+        "refresh",
+        400,
+        "",
+        "policy = \"whole\"\nmax_age_steps = 60\n\n[refreshers]\ncount = 1\n",
+        TORCH_SMALL,
+    );
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 150);
+    let m = metrics(&logs);
+    let rows = m.last().unwrap()["cache_rows"].as_u64().unwrap();
+    assert!(m.iter().any(|r| r["refresh_rows_per_s"].as_f64().unwrap_or(0.0) > 0.0), "refreshers delivered rows");
+    kill9(&run, "refresher", 0);
+    let killed_at = metrics(&logs).len();
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("refresher-0 died") && t.contains("restarting it"), "{t}");
+    // After the restart the refreshers deliver again and rows come back within the bound.
+    let after = &metrics(&logs)[killed_at..];
+    assert!(after.iter().any(|r| r["refresh_rows_per_s"].as_f64().unwrap_or(0.0) > 0.0), "refreshing resumed");
+    let fresh = after.last().unwrap()["cache_fresh_rows"].as_u64().unwrap();
+    assert!(rows > 100 && fresh * 10 >= rows * 9, "the bound recovered: {fresh} of {rows} rows within it");
+    let cache = std::fs::read_to_string(logs.join("feature-cache.log")).unwrap();
+    assert!(cache.lines().last().is_some_and(|l| l.contains("by refreshers")), "{cache}");
+}
+
+#[test]
+fn the_paper_policy_refreshes_windows_before_their_anchors_are_mined() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("paper");
+    let spec = fx.spec_cache("paper", 300, "", "policy = \"paper\"\n\n[refreshers]\ncount = 1\n", TORCH_SMALL);
+    let o = output(fx.launch(&spec, &run));
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    let m = metrics(&fx.logs(&run));
+    let last = m.last().unwrap();
+    // 300 steps of 2 tuples: anchors of at least two windows of 250.
+    assert!(last["paper_windows"].as_u64().unwrap() >= 2, "{last}");
+    assert!(last["hard_fallback"].as_f64().unwrap() < 0.5, "hard examples came from the windows: {last}");
 }
 
 /// Re-executed as user nobody beside a live run of root's: runs a channel of its own in its

@@ -38,6 +38,8 @@ fn serve_if_child() {
                 radii: Default::default(),
                 search: quarry_features::search::Route::F32,
                 features: None,
+                max_age: None,
+                paper: false,
                 start_batch: 0,
             };
             quarry_miner::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())

@@ -10,14 +10,16 @@
 //! - [`LAYOUT_VERSION`]: bumped on any change of a message layout; peers compare it.
 //! - [`TuplePlan`]: one mined tuple, from a miner to the decoders.
 //! - [`BatchHeader`]: the header of a decoded batch; the u8 pixels follow as the slice payload.
-//! - [`FeatureUpdateHeader`]: trainer → feature cache; f16 rows follow as the slice payload.
+//! - [`FeatureUpdateHeader`]: trainer or refresher → feature cache; f16 rows follow as the
+//!   slice payload.
+//! - [`RefreshRequest`]: feature cache → refresher: images to re-embed.
 //! - [`Control`]: start/stop/heartbeat between the launcher and its processes.
 //! - [`service_name`] and the `SERVICE_*` constants.
 
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every message layout in this crate.
-pub const LAYOUT_VERSION: u32 = 2;
+pub const LAYOUT_VERSION: u32 = 3;
 /// Most positives a plan carries.
 pub const MAX_POSITIVES: usize = 16;
 /// Most negatives a plan carries.
@@ -31,7 +33,7 @@ pub const NO_STEP: u64 = u64::MAX;
 /// the distance losses. Ids are store image ids.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::TuplePlan::v2")]
+#[type_name("quarry::TuplePlan::v3")]
 pub struct TuplePlan {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -43,6 +45,13 @@ pub struct TuplePlan {
     pub has_other: u8,
     /// Bit set of `PLAN_*` flags.
     pub flags: u8,
+    /// Hard slots the tuple asked for (hard positives + hard negatives).
+    pub hard_wanted: u8,
+    /// Of those, slots filled with a hard example; the rest fell back to random ones (rows
+    /// absent or older than the staleness bound, or too few candidates).
+    pub hard_found: u8,
+    /// Padding; zero.
+    pub reserved: [u8; 6],
     /// Epoch the tuple belongs to.
     pub epoch: u64,
     /// Index of the anchor within the epoch.
@@ -75,6 +84,9 @@ impl TuplePlan {
             n_negatives: 0,
             has_other: 0,
             flags: PLAN_SKIP,
+            hard_wanted: 0,
+            hard_found: 0,
+            reserved: [0; 6],
             epoch,
             index,
             batch,
@@ -116,7 +128,7 @@ pub mod role {
 /// u8 (HWC RGB), image k at byte `k × height × width × 3`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::BatchHeader::v2")]
+#[type_name("quarry::BatchHeader::v3")]
 pub struct BatchHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -145,6 +157,10 @@ pub struct BatchHeader {
     pub oldest_row_step: u64,
     /// [`pixel_checksum`] of the pixel payload, so a consumer can check what it received.
     pub pixel_checksum: u64,
+    /// Hard slots its tuples asked for ([`TuplePlan::hard_wanted`], summed).
+    pub hard_wanted: u32,
+    /// Of those, slots filled with a hard example.
+    pub hard_found: u32,
     /// Image ids, [`NO_IMAGE`] past `n_images`.
     pub ids: [u64; MAX_BATCH_IMAGES],
     /// Role of each image ([`role`]); [`role::MISSING`] is or-ed in when its record was corrupt
@@ -170,6 +186,8 @@ impl Default for BatchHeader {
             cache_version: 0,
             oldest_row_step: NO_STEP,
             pixel_checksum: 0,
+            hard_wanted: 0,
+            hard_found: 0,
             ids: [NO_IMAGE; MAX_BATCH_IMAGES],
             roles: [0; MAX_BATCH_IMAGES],
             dist_m: [0.0; MAX_BATCH_IMAGES],
@@ -188,7 +206,7 @@ pub const MAX_FEATURE_DIM: usize = 4096;
 /// little-endian), row k belonging to `ids[k]`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::FeatureUpdateHeader::v2")]
+#[type_name("quarry::FeatureUpdateHeader::v3")]
 pub struct FeatureUpdateHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -200,8 +218,47 @@ pub struct FeatureUpdateHeader {
     pub reserved: u32,
     /// Training step the rows were computed at.
     pub step: u64,
+    /// The [`RefreshRequest::request`] these rows answer, [`NO_REQUEST`] for the trainer's own.
+    pub request: u64,
+    /// The paper window the rows refresh ([`RefreshRequest::window`]), [`NO_WINDOW`] otherwise.
+    pub window: u64,
     /// Image ids of the rows, [`NO_IMAGE`] past `n_rows`.
     pub ids: [u64; MAX_UPDATE_ROWS],
+}
+
+/// Marks an update that answers no refresh request (the trainer's embeddings).
+pub const NO_REQUEST: u64 = u64::MAX;
+/// Marks a request or update that belongs to no paper window.
+pub const NO_WINDOW: u64 = u64::MAX;
+
+/// Feature cache → refresher k: embed these train images with the newest weights and send
+/// the rows back as a feature update naming this request.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
+#[type_name("quarry::RefreshRequest::v3")]
+pub struct RefreshRequest {
+    /// [`LAYOUT_VERSION`] of the sender.
+    pub layout_version: u32,
+    /// Ids used in `ids`.
+    pub n_ids: u32,
+    /// Request number, unique within the cache's life.
+    pub request: u64,
+    /// The paper window these rows belong to, [`NO_WINDOW`] for the whole-database policy.
+    pub window: u64,
+    /// Store image ids, [`NO_IMAGE`] past `n_ids`.
+    pub ids: [u64; MAX_UPDATE_ROWS],
+}
+
+impl Default for RefreshRequest {
+    fn default() -> Self {
+        Self {
+            layout_version: LAYOUT_VERSION,
+            n_ids: 0,
+            request: 0,
+            window: NO_WINDOW,
+            ids: [NO_IMAGE; MAX_UPDATE_ROWS],
+        }
+    }
 }
 
 impl Default for FeatureUpdateHeader {
@@ -212,6 +269,8 @@ impl Default for FeatureUpdateHeader {
             dim: 0,
             reserved: 0,
             step: 0,
+            request: NO_REQUEST,
+            window: NO_WINDOW,
             ids: [NO_IMAGE; MAX_UPDATE_ROWS],
         }
     }
@@ -235,6 +294,8 @@ pub mod process {
     pub const CACHE: u32 = 2;
     /// The trainer (null or real).
     pub const TRAINER: u32 = 3;
+    /// A refresher.
+    pub const REFRESHER: u32 = 4;
 }
 
 /// Number of role-specific figures a [`Control`] message carries.
@@ -246,14 +307,20 @@ pub const CONTROL_FIGURES: usize = 8;
 /// Field meaning by sender (`figures` indices in brackets):
 /// - miner: `step` = mining batches published, `count` = tuples; [0] skipped anchors.
 /// - decoder: `step` = last step it published + 1, `count` = images; [0] corrupt records.
-/// - cache: `step` = cache version (newest row's step), `count` = rows computed;
-///   [0] mean row age, [1] max row age (steps).
+/// - cache: `step` = cache version (newest row's step), `count` = rows present, `batch` = rows
+///   of the matrix;
+///   [0] mean row age, [1] max row age, [2] snapshots written, [3] p50 and [4] p99 row age
+///   (steps), [5] rows within the staleness bound, [6] rows/s refreshed by the refreshers,
+///   [7] paper windows refreshed.
+/// - refresher: `step` = step of the weights it embeds with, `count` = rows embedded;
+///   [0] rows/s.
 /// - trainer: `step` = steps done, `count` = images; `batch`/`batch_first_step` of its last
 ///   step; [0] input stall fraction, [1] loss, [2] learning rate, [3] age of the oldest row
-///   its last batch was mined with (steps, −1: none), [4] steps/s since its first batch.
+///   its last batch was mined with (steps, −1: none), [4] steps/s since its first batch,
+///   [5] share of the hard slots of its tuples so far that fell back to random examples.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("quarry::Control::v2")]
+#[type_name("quarry::Control::v3")]
 pub struct Control {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -334,6 +401,8 @@ pub const SERVICE_BATCHES: &str = "batches";
 pub const SERVICE_FEATURES: &str = "features";
 /// Control and heartbeat service.
 pub const SERVICE_CONTROL: &str = "control";
+/// Service of refresh requests (feature cache → refreshers).
+pub const SERVICE_REFRESH: &str = "refresh";
 
 /// The full name of `service` in run `run_id`: `quarry/<run_id>/<service>`.
 pub fn service_name(run_id: &str, service: &str) -> String {
@@ -353,6 +422,11 @@ pub fn batch_service(run_id: &str, decoder: usize) -> String {
 /// The service of feature updates (trainer → feature cache) of run `run_id`.
 pub fn features_service(run_id: &str) -> String {
     service_name(run_id, SERVICE_FEATURES)
+}
+
+/// Refresher `k`'s request service: `quarry/<run_id>/refresh/<k>`.
+pub fn refresh_service(run_id: &str, refresher: usize) -> String {
+    service_name(run_id, &format!("{SERVICE_REFRESH}/{refresher}"))
 }
 
 /// The heartbeat service (every process → launcher) of run `run_id`.
@@ -383,13 +457,13 @@ mod tests {
         c[..16].rotate_left(8);
         assert_ne!(pixel_checksum(&a), pixel_checksum(&c));
         // SAFETY: type_name only returns the static string set by the derive.
-        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v2");
+        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v3");
     }
 
     #[test]
     fn layout_is_fixed_and_names_are_namespaced() {
-        // 4 + 4×1 + 6×8 + 16×8 + 16×8 + 8 + 16×4 bytes, no hidden padding.
-        assert_eq!(std::mem::size_of::<TuplePlan>(), 8 + 48 + 128 + 128 + 8 + 64);
+        // 4 + 4×1 + 2 + 6 + 6×8 + 16×8 + 16×8 + 8 + 16×4 bytes, no hidden padding.
+        assert_eq!(std::mem::size_of::<TuplePlan>(), 16 + 48 + 128 + 128 + 8 + 64);
         assert_eq!(service_name("r1", SERVICE_PLANS), "quarry/r1/plans");
         assert_ne!(service_name("r1", SERVICE_PLANS), service_name("r2", SERVICE_PLANS));
     }

@@ -209,6 +209,8 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                     hdr.batch_first_step = batch_first_step;
                     hdr.cache_version = tuples.iter().map(|t| t.cache_version).max().unwrap_or(0);
                     hdr.oldest_row_step = tuples.iter().map(|t| t.oldest_row_step).min().unwrap_or(NO_STEP);
+                    hdr.hard_wanted = tuples.iter().map(|t| t.hard_wanted as u32).sum();
+                    hdr.hard_found = tuples.iter().map(|t| t.hard_found as u32).sum();
                     hdr.pixel_checksum = pixel_checksum(px);
                 })?;
                 if sent == 0 {

@@ -7,8 +7,8 @@ use std::time::Duration;
 
 use clap::Parser;
 
-/// Holds the run's feature matrix, applies the trainer's updates and publishes snapshots the
-/// miners map in place.
+/// Holds the run's feature matrix in shared memory, writes the trainer's and the refreshers'
+/// rows into it in place, and sends the refreshers their work by the cache policy.
 #[derive(Debug, Parser)]
 #[command(name = "quarry-feature-cache", version)]
 struct Args {
@@ -21,12 +21,36 @@ struct Args {
     /// Descriptor dimension.
     #[arg(long, default_value_t = 256)]
     dim: usize,
-    /// Snapshot file (default: `features.bin` in the run's shared-memory directory).
+    /// The shared matrix (default: `features.shm` in the run's shared-memory directory).
+    #[arg(long)]
+    shared: Option<PathBuf>,
+    /// Snapshot file, reloaded by a restarted cache when the shared matrix is gone (default: none).
     #[arg(long)]
     snapshot: Option<PathBuf>,
-    /// Publish a changed matrix at most this often, milliseconds.
-    #[arg(long, default_value_t = 1000)]
-    publish_ms: u64,
+    /// Seconds between snapshots.
+    #[arg(long, default_value_t = 10.0)]
+    snapshot_s: f64,
+    /// Cache policy: trainer, whole or paper.
+    #[arg(long, default_value = "trainer")]
+    policy: crate::Policy,
+    /// Refresher processes (`refresh/<k>` services) to send work to.
+    #[arg(long, default_value_t = 0)]
+    refreshers: usize,
+    /// The miners' staleness bound in steps (for the rows-within-bound figure).
+    #[arg(long)]
+    max_age_steps: Option<u64>,
+    /// Seed of the run's epochs (paper windows).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Tuples per training step.
+    #[arg(long, default_value_t = 2)]
+    tuples_per_step: usize,
+    /// Paper policy: refresh a window this many steps before the trainer reaches it.
+    #[arg(long, default_value_t = 500)]
+    paper_lead_steps: u64,
+    /// Mining batch the run (re)starts at.
+    #[arg(long, default_value_t = 0)]
+    start_batch: u64,
 }
 
 /// Runs the process with command-line `args` (program name first), as its binary does.
@@ -34,28 +58,41 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
     let a = Args::parse_from(args);
     let _ = tracing_subscriber::fmt().with_writer(std::io::stderr).with_ansi(false).try_init();
     quarry_ipc::quiet_logs();
-    let snapshot = match a.snapshot {
+    let shared = match a.shared {
         Some(p) => p,
         None => match quarry_ipc::create_run_dir(&a.run_id) {
-            Ok(d) => d.join(crate::SNAPSHOT),
+            Ok(d) => d.join(crate::SHARED),
             Err(e) => {
                 eprintln!("error: feature cache: creating the run directory: {e}");
                 return ExitCode::FAILURE;
             }
         },
     };
+    let Ok(snapshot_every) = Duration::try_from_secs_f64(a.snapshot_s.max(0.1)) else {
+        eprintln!("error: feature cache: --snapshot-s {} is not a duration", a.snapshot_s);
+        return ExitCode::FAILURE;
+    };
     let cfg = crate::CacheConfig {
         store: a.store,
         run_id: a.run_id,
         dim: a.dim,
-        snapshot,
-        publish_every: Duration::from_millis(a.publish_ms),
+        shared,
+        snapshot: a.snapshot,
+        snapshot_every,
+        policy: a.policy,
+        refreshers: a.refreshers,
+        max_age: a.max_age_steps,
+        seed: a.seed,
+        tuples_per_step: a.tuples_per_step,
+        paper_lead_steps: a.paper_lead_steps,
+        start_batch: a.start_batch,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {
             println!(
-                "feature cache: {} updates, {} rows written ({} outside the train split), {} snapshots, version {}",
-                r.updates, r.rows, r.ignored, r.snapshots, r.version
+                "feature cache: {} updates ({} refused), {} rows written ({} by refreshers, {} outside the train split), \
+                 {} reloaded at start, {} snapshots, version {}",
+                r.updates, r.refused, r.rows, r.refreshed, r.ignored, r.reloaded, r.snapshots, r.version
             );
             ExitCode::SUCCESS
         }

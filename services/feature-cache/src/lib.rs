@@ -1,31 +1,68 @@
-//! The feature-cache process: owns the run's versioned feature matrix (one f16 row per train
-//! image, stamped with the step it was computed at), applies the trainer's updates, and
-//! publishes it as a snapshot file in the run's private shared-memory directory, which the
-//! miners map read-only and search in place (no request round trip per query).
+//! The feature-cache process: owns the run's feature matrix in shared memory (one f16 row per
+//! train image, stamped with the step it was computed at), writes the trainer's and the
+//! refreshers' rows into it in place, and drives the refreshers by the run's cache policy.
+//! Miners map the same memory read-only and search it in place: one copy, whatever the number
+//! of miners, no snapshot copies, no re-mapping.
 //!
 //! # Layout
-//! - [`CacheConfig`], [`run`]: receive updates on `features`, apply them, and every
-//!   `publish_every` write a new snapshot (temporary file, rename: a miner's open map stays
-//!   valid, the next look sees the new one). Heartbeats report the version and row ages.
-//! - Snapshots instead of rows written in place: a miner never reads a half-written row, and
-//!   a 1M × 256 f16 matrix (512 MiB) is written in well under a second to tmpfs, far below the
-//!   paper's refresh period.
+//! - [`CacheConfig`], [`run`]: receive updates on `features`, write them in place
+//!   ([`quarry_features::SharedCache`]: a seqlock per row, so no reader takes a torn row), send
+//!   refresh requests to the refreshers (`refresh/<k>`, at most [`IN_FLIGHT`] each), and every
+//!   `snapshot_every` save a snapshot (temporary file, fsync, rename).
+//! - [`Policy`]: `trainer` (only what the trainer embeds), `whole` (every train row re-embedded
+//!   round-robin by the refreshers), `paper` (the paper's window of 1000 + 250 rows, re-embedded
+//!   just before its anchors are mined; miners wait for it).
+//! - Restarts: a restarted cache re-opens the shared matrix (rows a killed writer left
+//!   half-written are dropped) or, when it is gone, reloads the last snapshot whose size matches.
 
 pub mod cli;
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use quarry_features::FeatureCache;
-use quarry_geo::GeoIndex;
-use quarry_ipc::{features_qos, Heartbeat, SliceReceiver};
-use quarry_proto::{check_version, control, features_service, process, FeatureUpdateHeader};
+use quarry_features::{FeatureCache, SharedCache, NEVER};
+use quarry_geo::{reference_track, GeoIndex};
+use quarry_ipc::{features_qos, refresh_qos, Heartbeat, Sender, SliceReceiver};
+use quarry_mining::PaperWindows;
+use quarry_proto::{
+    check_version, control, features_service, process, refresh_service, FeatureUpdateHeader, RefreshRequest,
+    MAX_UPDATE_ROWS, NO_REQUEST, NO_WINDOW,
+};
 use quarry_store::{Split, Store};
 
-/// File name of the snapshot inside the run directory.
-pub const SNAPSHOT: &str = "features.bin";
+/// File name of the shared matrix inside the run directory.
+pub const SHARED: &str = "features.shm";
+/// Refresh requests outstanding per refresher (so a send never waits on a busy refresher).
+pub const IN_FLIGHT: usize = 2;
+/// A request not answered this long is sent again (its refresher died or was restarted).
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(30);
+
+/// Which rows the cache holds and who keeps them fresh.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Policy {
+    /// What the trainer embeds anyway (its batches and its `refresh_per_step` extras).
+    Trainer,
+    /// Every train row, re-embedded round-robin by the refreshers.
+    Whole,
+    /// The paper's window: 1000 train images of a shuffled order plus the next 250 anchors,
+    /// re-embedded by the refreshers with the current weights before its anchors are mined.
+    Paper,
+}
+
+impl std::str::FromStr for Policy {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "trainer" => Ok(Policy::Trainer),
+            "whole" => Ok(Policy::Whole),
+            "paper" => Ok(Policy::Paper),
+            other => Err(format!("cache policy `{other}`: use paper, whole or trainer")),
+        }
+    }
+}
 
 /// Settings of the feature cache.
 #[derive(Clone, Debug)]
@@ -36,10 +73,27 @@ pub struct CacheConfig {
     pub run_id: String,
     /// Descriptor dimension of the rows.
     pub dim: usize,
-    /// Snapshot file the miners map.
-    pub snapshot: PathBuf,
-    /// How often a changed matrix is published.
-    pub publish_every: Duration,
+    /// The shared matrix the miners map.
+    pub shared: PathBuf,
+    /// Snapshot file, outside shared memory (None: no snapshots).
+    pub snapshot: Option<PathBuf>,
+    /// How often a snapshot is written (and once at the end).
+    pub snapshot_every: Duration,
+    /// Cache policy.
+    pub policy: Policy,
+    /// Refresher processes to send work to.
+    pub refreshers: usize,
+    /// Staleness bound of the miners, steps (reported: rows within it).
+    pub max_age: Option<u64>,
+    /// Seed of the run's epochs (the paper windows follow them).
+    pub seed: u64,
+    /// Tuples per training step (turns anchors into steps).
+    pub tuples_per_step: usize,
+    /// Paper policy: a window is refreshed once the trainer is this many steps from its first
+    /// anchor (covers the plans and batches queued between miners and trainer).
+    pub paper_lead_steps: u64,
+    /// The mining batch the run (re)starts at: paper windows before it are not refreshed again.
+    pub start_batch: u64,
 }
 
 /// Why the cache stopped with an error.
@@ -60,14 +114,16 @@ pub enum CacheError {
     /// A peer speaks another layout.
     #[error(transparent)]
     Version(#[from] quarry_proto::VersionMismatch),
-    /// An update does not fit the cache.
-    #[error("feature update of step {step}: {detail}")]
-    BadUpdate {
-        /// Step of the update.
-        step: u64,
-        /// What is wrong.
-        detail: String,
-    },
+}
+
+/// An update that does not fit the cache (refused and counted; the cache goes on).
+#[derive(Debug, thiserror::Error, PartialEq)]
+#[error("feature update of step {step}: {detail}")]
+pub struct BadUpdate {
+    /// Step of the update.
+    pub step: u64,
+    /// What is wrong.
+    pub detail: String,
 }
 
 /// What the cache did.
@@ -75,44 +131,82 @@ pub enum CacheError {
 pub struct CacheReport {
     /// Updates applied.
     pub updates: u64,
+    /// Updates refused (malformed).
+    pub refused: u64,
     /// Rows written (an image can be written many times).
     pub rows: u64,
+    /// Of which from refreshers.
+    pub refreshed: u64,
     /// Rows for images outside the train split, ignored.
     pub ignored: u64,
-    /// Snapshots published.
+    /// Rows present when it started (reloaded after a restart).
+    pub reloaded: u64,
+    /// Snapshots written.
     pub snapshots: u64,
     /// Newest step seen.
     pub version: u64,
 }
 
-/// The matrix and the map from store image id to row.
+/// The shared matrix and the map from store image id to row.
 pub struct Cache {
-    matrix: FeatureCache,
+    matrix: SharedCache,
     row_of: HashMap<u64, usize>,
+    ids: Vec<u64>,
 }
 
 impl Cache {
-    /// An empty cache for the train split of `store`.
-    pub fn for_store(store: &Store, dim: usize) -> Result<Self, CacheError> {
+    /// The train split's rows in `shared`: re-opened when it is there and matches (a restart),
+    /// else created, and then filled from `snapshot` when that matches; returns the cache and
+    /// the rows it starts with.
+    pub fn open(
+        store: &Store,
+        dim: usize,
+        shared: &std::path::Path,
+        snapshot: Option<&std::path::Path>,
+    ) -> Result<(Self, usize), CacheError> {
         let geo = GeoIndex::from_store(store, Split::Train)?;
-        let row_of = (0..geo.len()).map(|i| (geo.image_id(i as u32), i)).collect();
-        Ok(Self { matrix: FeatureCache::new(geo.len(), dim)?, row_of })
+        let ids: Vec<u64> = (0..geo.len()).map(|i| geo.image_id(i as u32)).collect();
+        let row_of = ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        // SAFETY: the shared file belongs to this run's private directory and is only replaced
+        // by rename, never truncated.
+        let reopened =
+            unsafe { SharedCache::open(shared, true) }.ok().filter(|m| (m.len(), m.dim()) == (ids.len(), dim));
+        let matrix = match reopened {
+            Some(m) => m,
+            None => {
+                let m = SharedCache::create(shared, ids.len(), dim)?;
+                // SAFETY: snapshots are written by rename and never modified in place.
+                if let Some(snap) = snapshot.and_then(|p| unsafe { FeatureCache::open(p) }.ok()) {
+                    match m.load(&snap) {
+                        Ok(n) => tracing::info!(rows = n, "reloaded the last snapshot"),
+                        Err(e) => tracing::warn!(%e, "snapshot ignored"),
+                    }
+                }
+                m
+            }
+        };
+        let present = (0..matrix.len()).filter(|&i| matrix.step(i) != NEVER).count();
+        Ok((Self { matrix, row_of, ids }, present))
     }
 
     /// The matrix.
-    pub fn matrix(&self) -> &FeatureCache {
+    pub fn matrix(&self) -> &SharedCache {
         &self.matrix
     }
 
     /// Applies one update (header + little-endian f16 rows); returns (rows written, ignored).
-    pub fn apply(&mut self, h: &FeatureUpdateHeader, payload: &[u8]) -> Result<(u64, u64), CacheError> {
-        let bad = |detail: String| CacheError::BadUpdate { step: h.step, detail };
+    /// Every count and length is checked against the header's bounds before anything is read.
+    pub fn apply(&mut self, h: &FeatureUpdateHeader, payload: &[u8]) -> Result<(u64, u64), BadUpdate> {
+        let bad = |detail: String| BadUpdate { step: h.step, detail };
         let (n, d) = (h.n_rows as usize, h.dim as usize);
         if d != self.matrix.dim() {
             return Err(bad(format!("rows of dimension {d}, the cache holds {}", self.matrix.dim())));
         }
-        if n > h.ids.len() || payload.len() != n * d * 2 {
+        if n > MAX_UPDATE_ROWS || Some(payload.len()) != n.checked_mul(d).and_then(|x| x.checked_mul(2)) {
             return Err(bad(format!("{} payload bytes for {n} rows of {d} f16", payload.len())));
+        }
+        if h.step > i64::MAX as u64 {
+            return Err(bad("step out of range".into()));
         }
         let (mut written, mut ignored) = (0, 0);
         let mut row = vec![0f32; d];
@@ -124,56 +218,293 @@ impl Cache {
             for (x, b) in row.iter_mut().zip(payload[k * d * 2..(k + 1) * d * 2].chunks_exact(2)) {
                 *x = half::f16::from_le_bytes([b[0], b[1]]).to_f32();
             }
-            self.matrix.set_row(r, &row, h.step as i64)?;
+            if row.iter().any(|x| !x.is_finite()) {
+                ignored += 1;
+                continue;
+            }
+            self.matrix.write_row(r, &row, h.step as i64).map_err(|e| bad(e.to_string()))?;
             written += 1;
         }
         Ok((written, ignored))
     }
 }
 
+/// One refresh request in flight.
+struct Pending {
+    refresher: usize,
+    ids: Vec<u64>,
+    window: u64,
+    sent: Instant,
+}
+
+/// The refresh work: what to ask for next, what is in flight.
+struct Refresh<'a> {
+    policy: Policy,
+    txs: Vec<Sender<RefreshRequest>>,
+    pending: HashMap<u64, Pending>,
+    next_request: u64,
+    /// Whole policy: the next row of the round-robin.
+    cursor: usize,
+    /// Paper policy: the windows and, per window issued, the ids still to come back.
+    windows: Option<PaperWindows<'a>>,
+    next_window: u64,
+    open_windows: BTreeMap<u64, HashSet<u64>>,
+    /// Work queued to send: (window, ids).
+    queue: std::collections::VecDeque<(u64, Vec<u64>)>,
+}
+
+impl Refresh<'_> {
+    fn in_flight(&self, k: usize) -> usize {
+        self.pending.values().filter(|p| p.refresher == k).count()
+    }
+
+    /// Queues more work when the queue runs dry, by the policy.
+    fn plan(&mut self, cache: &Cache, cfg: &CacheConfig) {
+        if !self.queue.is_empty() {
+            return;
+        }
+        match self.policy {
+            Policy::Trainer => {}
+            Policy::Whole => {
+                let n = cache.ids.len();
+                for _ in 0..self.txs.len() * IN_FLIGHT {
+                    let ids: Vec<u64> = (0..MAX_UPDATE_ROWS.min(n)).map(|k| cache.ids[(self.cursor + k) % n]).collect();
+                    self.cursor = (self.cursor + ids.len()) % n.max(1);
+                    self.queue.push_back((NO_WINDOW, ids));
+                }
+            }
+            Policy::Paper => {
+                let Some(windows) = &self.windows else { return };
+                // The next window once the trainer is within the lead of its first anchor,
+                // at most two windows open at a time.
+                let first_step = windows.anchors_before(self.next_window) / cfg.tuples_per_step.max(1) as u64;
+                let newest = cache.matrix.newest_step().max(0) as u64;
+                if self.open_windows.len() < 2 && first_step <= newest + cfg.paper_lead_steps {
+                    let w = self.next_window;
+                    let members: Vec<u64> = windows.members(w).iter().map(|&r| cache.ids[r as usize]).collect();
+                    self.open_windows.insert(w, members.iter().copied().collect());
+                    for chunk in members.chunks(MAX_UPDATE_ROWS) {
+                        self.queue.push_back((w, chunk.to_vec()));
+                    }
+                    self.next_window += 1;
+                }
+            }
+        }
+    }
+
+    /// Sends queued work to refreshers with room; re-queues requests that timed out.
+    fn send(&mut self) -> Result<(), CacheError> {
+        let stale: Vec<u64> =
+            self.pending.iter().filter(|(_, p)| p.sent.elapsed() > REQUEST_TIMEOUT).map(|(&r, _)| r).collect();
+        for r in stale {
+            let p = self.pending.remove(&r).expect("listed");
+            tracing::warn!(request = r, refresher = p.refresher, "refresh request unanswered; sending it again");
+            self.queue.push_front((p.window, p.ids));
+        }
+        // A refresher that is gone (killed; the launcher restarts it) answers nothing: its
+        // requests go back to the queue at once.
+        let gone: Vec<u64> =
+            self.pending.iter().filter(|(_, p)| self.txs[p.refresher].consumers() == 0).map(|(&r, _)| r).collect();
+        for r in gone {
+            let p = self.pending.remove(&r).expect("listed");
+            self.queue.push_front((p.window, p.ids));
+        }
+        for k in 0..self.txs.len() {
+            while self.in_flight(k) < IN_FLIGHT {
+                let Some((window, ids)) = self.queue.pop_front() else { return Ok(()) };
+                let mut req = RefreshRequest {
+                    n_ids: ids.len() as u32,
+                    request: self.next_request,
+                    window,
+                    ..Default::default()
+                };
+                req.ids[..ids.len()].copy_from_slice(&ids);
+                // Lossy channel: never blocks; a refresher not connected yet just gets it again.
+                if self.txs[k].publish(req)? == 0 {
+                    self.queue.push_front((window, ids));
+                    break;
+                }
+                self.pending.insert(self.next_request, Pending { refresher: k, ids, window, sent: Instant::now() });
+                self.next_request += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Records rows that answered `request`; returns the number of paper windows now complete.
+    fn answered(&mut self, request: u64, window: u64, ids: &[u64]) -> Option<u64> {
+        if self.pending.get(&request).is_some_and(|p| p.ids.iter().all(|i| ids.contains(i))) {
+            self.pending.remove(&request);
+        }
+        if window == NO_WINDOW {
+            return None;
+        }
+        if let Some(left) = self.open_windows.get_mut(&window) {
+            ids.iter().for_each(|i| {
+                left.remove(i);
+            });
+        }
+        // Windows complete in order.
+        let mut done = None;
+        while let Some((&w, left)) = self.open_windows.iter().next() {
+            if !left.is_empty() {
+                break;
+            }
+            self.open_windows.remove(&w);
+            done = Some(w + 1);
+        }
+        done
+    }
+}
+
+/// Age statistics of the rows at `now` under the bound `max_age`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct AgeStats {
+    /// Rows present.
+    pub present: usize,
+    /// Rows within the staleness bound (all present ones without a bound).
+    pub fresh: usize,
+    /// Median, 99th percentile and largest age, steps.
+    pub p50: i64,
+    /// 99th percentile.
+    pub p99: i64,
+    /// Largest.
+    pub max: i64,
+    /// Mean.
+    pub mean: f64,
+}
+
+/// Ages of every present row of `m` (one pass, one partial selection per percentile).
+pub fn age_stats(m: &SharedCache, max_age: Option<u64>, ages: &mut Vec<i64>) -> AgeStats {
+    let now = m.newest_step();
+    ages.clear();
+    ages.extend((0..m.len()).map(|i| m.step(i)).filter(|&s| s != NEVER).map(|s| now - s));
+    if ages.is_empty() {
+        return AgeStats::default();
+    }
+    let n = ages.len();
+    let fresh = max_age.map_or(n, |a| ages.iter().filter(|&&x| x <= a as i64).count());
+    let mean = ages.iter().sum::<i64>() as f64 / n as f64;
+    let mut at = |q: f64| {
+        let k = ((n - 1) as f64 * q).round() as usize;
+        *ages.select_nth_unstable(k).1
+    };
+    let (p50, p99, max) = (at(0.5), at(0.99), at(1.0));
+    AgeStats { present: n, fresh, p50, p99, max, mean }
+}
+
 /// Serves the cache until `stop` is raised.
 pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheError> {
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
-    let mut cache = Cache::for_store(&store, cfg.dim)?;
-    cache.matrix.save(&cfg.snapshot)?;
+    let (mut cache, present) = Cache::open(&store, cfg.dim, &cfg.shared, cfg.snapshot.as_deref())?;
+    tracing::info!(rows = cache.ids.len(), present, policy = ?cfg.policy, bytes = cache.matrix.bytes(), "feature cache ready");
     let node = quarry_ipc::node("feature-cache")?;
     let rx: SliceReceiver<FeatureUpdateHeader> =
         SliceReceiver::open_slice(&node, &features_service(&cfg.run_id), features_qos())?;
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::CACHE, 0)?;
-    let mut report = CacheReport { snapshots: 1, ..CacheReport::default() };
-    let (mut dirty, mut published) = (false, Instant::now());
+    let geo = GeoIndex::from_store(&store, Split::Train)?;
+    let track = reference_track(&store);
+    let mut refresh = Refresh {
+        policy: cfg.policy,
+        txs: (0..cfg.refreshers)
+            .map(|k| Sender::open(&node, &refresh_service(&cfg.run_id, k), refresh_qos()))
+            .collect::<Result<_, _>>()?,
+        pending: HashMap::new(),
+        next_request: 0,
+        cursor: 0,
+        windows: None,
+        next_window: 0,
+        open_windows: BTreeMap::new(),
+        queue: Default::default(),
+    };
+    if cfg.policy == Policy::Paper {
+        let w = PaperWindows::new(&geo, &track, cfg.seed, quarry_features::policy::CachePolicy::PAPER);
+        // Resume at the window of the run's (re)start, or after the windows already done.
+        let batches_per_epoch = w.anchors(0).len().div_ceil(quarry_mining::BATCH).max(1) as u64;
+        let (e, b) = (cfg.start_batch / batches_per_epoch, cfg.start_batch % batches_per_epoch);
+        let start = w.window_of(e, b * quarry_mining::BATCH as u64);
+        refresh.next_window = start.max(cache.matrix.windows_done());
+        cache.matrix.set_windows_done(refresh.next_window);
+        refresh.windows = Some(w);
+    }
+    let mut report = CacheReport {
+        reloaded: present as u64,
+        version: cache.matrix.newest_step().max(0) as u64,
+        ..Default::default()
+    };
+    let (mut snapped, mut rate) = (Instant::now(), (Instant::now(), 0u64, 0.0f32));
+    let mut ages = Vec::new();
+    let mut stats = (Instant::now() - Duration::from_secs(5), AgeStats::default());
     while !stop.load(Ordering::Relaxed) {
-        let got = rx.recv_with(Duration::from_millis(100), |h, px| {
-            check_version("trainer", h.layout_version)?;
-            let (w, i) = cache.apply(h, px)?;
-            Ok::<_, CacheError>((h.step, w, i))
+        refresh.plan(&cache, cfg);
+        refresh.send()?;
+        let got = rx.recv_with(Duration::from_millis(20), |h, px| {
+            // The header is copied out of shared memory before any field is trusted.
+            let h = *h;
+            check_version("trainer or refresher", h.layout_version)?;
+            let applied = cache.apply(&h, px);
+            Ok::<_, CacheError>((h, applied))
         })?;
         if let Some(r) = got {
-            let (step, w, i) = r?;
-            report.updates += 1;
-            report.rows += w;
-            report.ignored += i;
-            report.version = report.version.max(step);
-            dirty = true;
+            let (h, applied) = r?;
+            match applied {
+                Ok((w, i)) => {
+                    report.updates += 1;
+                    report.rows += w;
+                    report.ignored += i;
+                    report.version = report.version.max(h.step);
+                    if h.request != NO_REQUEST {
+                        report.refreshed += w;
+                        let n = (h.n_rows as usize).min(MAX_UPDATE_ROWS);
+                        if let Some(done) = refresh.answered(h.request, h.window, &h.ids[..n]) {
+                            cache.matrix.set_windows_done(done);
+                        }
+                    }
+                }
+                Err(e) => {
+                    report.refused += 1;
+                    if report.refused == 1 || report.refused.is_multiple_of(1000) {
+                        tracing::warn!(refused = report.refused, "{e}");
+                    }
+                }
+            }
         }
-        if dirty && published.elapsed() >= cfg.publish_every {
-            cache.matrix.save(&cfg.snapshot)?;
-            report.snapshots += 1;
-            (dirty, published) = (false, Instant::now());
+        if let Some(p) = cfg.snapshot.as_ref().filter(|_| snapped.elapsed() >= cfg.snapshot_every) {
+            match cache.matrix.save_snapshot(p) {
+                Ok(_) => report.snapshots += 1,
+                Err(e) => tracing::warn!(%e, "snapshot failed; the previous one is kept"),
+            }
+            snapped = Instant::now();
         }
+        if stats.0.elapsed() >= Duration::from_secs(1) {
+            stats = (Instant::now(), age_stats(&cache.matrix, cfg.max_age, &mut ages));
+            let dt = rate.0.elapsed().as_secs_f64().max(1e-9);
+            rate = (Instant::now(), report.refreshed, ((report.refreshed - rate.1) as f64 / dt) as f32);
+        }
+        let s = stats.1;
+        let rows = cache.ids.len() as u64;
         beat.maybe(|c| {
-            let (computed, _, mean, max) = cache.matrix.age_stats(report.version as i64);
             c.step = report.version;
-            c.count = computed as u64;
-            c.figures[0] = mean as f32;
-            c.figures[1] = max as f32;
-            c.figures[2] = report.snapshots as f32;
+            c.count = s.present as u64;
+            c.batch = rows;
+            c.figures = [
+                s.mean as f32,
+                s.max as f32,
+                report.snapshots as f32,
+                s.p50 as f32,
+                s.p99 as f32,
+                s.fresh as f32,
+                rate.2,
+                cache.matrix.windows_done() as f32,
+            ];
         });
     }
-    if dirty {
-        cache.matrix.save(&cfg.snapshot)?;
-        report.snapshots += 1;
+    if let Some(p) = &cfg.snapshot {
+        match cache.matrix.save_snapshot(p) {
+            Ok(_) => report.snapshots += 1,
+            Err(e) => tracing::warn!(%e, "final snapshot failed; the previous one is kept"),
+        }
     }
     beat.now(control::DONE, |c| c.step = report.version);
     Ok(report)
@@ -182,7 +513,6 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
 #[cfg(test)]
 mod tests {
     use super::*;
-    use quarry_proto::MAX_UPDATE_ROWS;
     use quarry_store::BuildOptions;
     use quarry_world::{World, WorldConfig};
 
@@ -208,24 +538,50 @@ mod tests {
             .unwrap();
         // SAFETY: private test store.
         let store = unsafe { Store::open(&dir) }.unwrap();
-        let mut cache = Cache::for_store(&store, 4).unwrap();
+        let shared = tmp.path().join(SHARED);
+        let (mut cache, present) = Cache::open(&store, 4, &shared, None).unwrap();
+        assert_eq!(present, 0);
         let geo = GeoIndex::from_store(&store, Split::Train).unwrap();
         let (a, b) = (geo.image_id(3), geo.image_id(10));
         let not_train = (0..store.len() as u64).find(|id| !cache.row_of.contains_key(id)).unwrap();
         let (h, px) = update(7, &[a, b, not_train], 4, 0.5);
         assert_eq!(cache.apply(&h, &px).unwrap(), (2, 1));
-        assert_eq!(cache.matrix().row_f32(3), vec![0.5; 4]);
-        assert_eq!(cache.matrix().versions()[10], 7);
-        assert_eq!(cache.matrix().versions()[0], quarry_features::NEVER);
+        let mut row = vec![half::f16::ZERO; 4];
+        assert_eq!(cache.matrix().read_row(3, &mut row).unwrap().step, 7);
+        assert_eq!(row, vec![half::f16::from_f32(0.5); 4]);
+        assert_eq!(cache.matrix().step(0), NEVER);
         let (h, px) = update(8, &[a], 3, 0.5);
         assert!(cache.apply(&h, &px).unwrap_err().to_string().contains("dimension 3"));
         let (h, px) = update(8, &[a], 4, 0.5);
         assert!(cache.apply(&h, &px[..6]).unwrap_err().to_string().contains("payload"));
-        const { assert!(MAX_UPDATE_ROWS >= 50, "a step of 2 × 25 images fits one update") };
-        let snap = tmp.path().join(SNAPSHOT);
-        cache.matrix().save(&snap).unwrap();
-        // SAFETY: private test file.
-        let m = unsafe { FeatureCache::open(&snap) }.unwrap();
-        assert_eq!(m.row_f32(10), vec![0.5; 4]);
+        let (mut h, px) = update(8, &[a], 4, 0.5);
+        h.n_rows = u32::MAX;
+        assert!(cache.apply(&h, &px).is_err(), "a huge row count is refused, not read");
+        let (h, px) = update(9, &[a], 4, f32::NAN);
+        assert_eq!(cache.apply(&h, &px).unwrap(), (0, 1), "non-finite rows are not stored");
+        // A restarted cache re-opens the shared matrix with its rows; without it, the snapshot.
+        let snap = tmp.path().join("snap.bin");
+        cache.matrix().save_snapshot(&snap).unwrap();
+        drop(cache);
+        let (_, present) = Cache::open(&store, 4, &shared, Some(&snap)).unwrap();
+        assert_eq!(present, 2);
+        std::fs::remove_file(&shared).unwrap();
+        let (_, present) = Cache::open(&store, 4, &shared, Some(&snap)).unwrap();
+        assert_eq!(present, 2, "reloaded from the snapshot");
+        let (_, present) = Cache::open(&store, 8, &tmp.path().join("other.shm"), Some(&snap)).unwrap();
+        assert_eq!(present, 0, "a snapshot of another dimension is ignored");
+    }
+
+    #[test]
+    fn age_percentiles_and_the_bound() {
+        let tmp = tempfile::tempdir().unwrap();
+        let m = SharedCache::create(&tmp.path().join("a.shm"), 200, 2).unwrap();
+        for i in 0..100 {
+            m.write_row(i, &[1.0, 0.0], i as i64 * 10).unwrap();
+        }
+        let s = age_stats(&m, Some(495), &mut Vec::new());
+        assert_eq!((s.present, s.max, s.p50), (100, 990, 500));
+        assert_eq!(s.fresh, 50);
+        assert_eq!(s.p99, 980);
     }
 }

@@ -175,6 +175,9 @@ struct State {
     decoders: HashMap<u32, Control>,
     miners: HashMap<u32, Control>,
     cache: Option<Control>,
+    refreshers: HashMap<u32, Control>,
+    /// The miners' staleness bound, steps.
+    max_age: Option<u64>,
     /// Position the run started from (a resumed checkpoint's), until the trainer reports.
     start: (u64, u64, u64),
     /// When each process (by pid) was last heard from: a silent one is hung.
@@ -195,6 +198,9 @@ impl State {
                 self.miners.insert(c.worker, c);
             }
             process::CACHE => self.cache = Some(c),
+            process::REFRESHER => {
+                self.refreshers.insert(c.worker, c);
+            }
             _ => {}
         }
     }
@@ -285,9 +291,9 @@ fn log_path(dir: &Path, name: &str) -> PathBuf {
 struct Fleet<'a> {
     launch: &'a Launch,
     opts: &'a Options,
-    snapshot: PathBuf,
     trainer: Child,
     cache: Option<Child>,
+    refreshers: Vec<Child>,
     data: Vec<Child>,
     /// CPU seconds of processes that have exited, per role name.
     cpu_done: HashMap<&'static str, f64>,
@@ -295,7 +301,7 @@ struct Fleet<'a> {
 
 impl<'a> Fleet<'a> {
     fn spawn(&self, role: Role, resume: (u64, u64, u64)) -> Result<Child, LaunchError> {
-        let args = proc::service_args(self.launch, role, &self.snapshot, &self.opts.log_dir, resume);
+        let args = proc::service_args(self.launch, role, &self.opts.log_dir, resume);
         let threads = match role {
             Role::Miner(_) => self.launch.spec.miners.threads,
             _ => 1,
@@ -328,7 +334,13 @@ impl<'a> Fleet<'a> {
 
     fn cpu_by_kind(&mut self) -> Vec<(String, f64)> {
         let mut by: HashMap<&'static str, f64> = self.cpu_done.clone();
-        for c in self.data.iter_mut().chain(self.cache.iter_mut()).chain(std::iter::once(&mut self.trainer)) {
+        for c in self
+            .data
+            .iter_mut()
+            .chain(self.cache.iter_mut())
+            .chain(self.refreshers.iter_mut())
+            .chain(std::iter::once(&mut self.trainer))
+        {
             *by.entry(c.role.kind()).or_default() += c.cpu_s();
         }
         let mut v: Vec<(String, f64)> = by.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
@@ -338,7 +350,7 @@ impl<'a> Fleet<'a> {
 
     fn shutdown(&mut self) {
         self.stop_data_plane();
-        let mut rest: Vec<Child> = self.cache.take().into_iter().collect();
+        let mut rest: Vec<Child> = self.cache.take().into_iter().chain(std::mem::take(&mut self.refreshers)).collect();
         proc::terminate_all(&mut rest);
         for c in &mut rest {
             self.retire(c);
@@ -371,13 +383,12 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     let node = quarry_ipc::node("launcher")?;
     let heartbeats: Receiver<Control> = Receiver::open(&node, &control_service(&launch.run_id), control_qos())?;
 
-    let snapshot = dir.join("features.bin");
     let mut fleet = Fleet {
         launch,
         opts,
-        snapshot,
         trainer: Child::placeholder(),
         cache: None,
+        refreshers: Vec::new(),
         data: Vec::new(),
         cpu_done: HashMap::new(),
     };
@@ -432,9 +443,13 @@ fn supervise(
     } else {
         (0, 0, 0)
     };
-    let mut state = State { start, ..State::default() };
-    fleet.cache = Some(fleet.spawn(Role::Cache, (0, 0, 0))?);
+    let mut state = State { start, max_age: spec.cache.max_age_steps, ..State::default() };
+    fleet.cache = Some(fleet.spawn(Role::Cache, start)?);
     fleet.trainer = fleet.spawn(Role::Trainer, start)?;
+    for k in 0..spec.refreshers.count {
+        let c = fleet.spawn(Role::Refresher(k), start)?;
+        fleet.refreshers.push(c);
+    }
     fleet.spawn_data_plane(start)?;
     let (mut restarts, mut cache_restarts) = (0u32, 0u32);
     let window = Duration::from_secs(spec.supervise.restart_window_s);
@@ -442,6 +457,9 @@ fn supervise(
         RestartBudget::new(spec.supervise.max_restarts, window),
         RestartBudget::new(spec.supervise.max_restarts, window),
     );
+    let mut refresh_budget = RestartBudget::new(spec.supervise.max_restarts, window);
+    let mut refresher_restarts = 0u32;
+    let mut warned_slow_refresh = false;
     let bar = progress::Bar::new(spec.run.steps, fleet.opts.progress);
     let mut last_tick = Instant::now();
     let mut last_steps = (Instant::now(), 0u64);
@@ -479,12 +497,34 @@ fn supervise(
                 let mut old = fleet.cache.take().expect("present");
                 fleet.retire(&mut old);
                 std::thread::sleep(backoff(spec.supervise.backoff_ms, cache_restarts));
-                fleet.cache = Some(fleet.spawn(Role::Cache, (0, 0, 0))?);
+                fleet.cache = Some(fleet.spawn(Role::Cache, state.resume_point())?);
+            }
+        }
+        // A dead refresher is restarted alone: it holds no state (the cache re-sends its work).
+        if let Some(i) = fleet.refreshers.iter_mut().position(|c| c.exited().is_some_and(|s| !s.success())) {
+            let status = fleet.refreshers[i].exited().expect("exited");
+            refresher_restarts += 1;
+            if !refresh_budget.allow() {
+                return Err(too_many(&fleet.refreshers[i], &refresh_budget, &status));
+            }
+            let role = fleet.refreshers[i].role;
+            bar.println(&format!("{} died ({status}); restarting it (restart {refresher_restarts})", role.name()));
+            let mut old = fleet.refreshers.remove(i);
+            fleet.retire(&mut old);
+            std::thread::sleep(backoff(spec.supervise.backoff_ms, refresher_restarts));
+            let c = fleet.spawn(role, state.resume_point())?;
+            fleet.refreshers.insert(i, c);
+        }
+        if !warned_slow_refresh && spec.refreshers.count > 0 {
+            if let Some(note) = progress::refresh_shortfall(&state, spec.cache.max_age_steps, spec.refreshers.count, t0)
+            {
+                bar.println(&note);
+                warned_slow_refresh = true;
             }
         }
         if spec.supervise.hang_s > 0.0 {
             let limit = Duration::from_secs_f64(spec.supervise.hang_s);
-            for c in fleet.data.iter_mut().chain(fleet.cache.iter_mut()) {
+            for c in fleet.data.iter_mut().chain(fleet.cache.iter_mut()).chain(fleet.refreshers.iter_mut()) {
                 let Some(pid) = c.pid() else { continue };
                 if state.last_seen.get(&pid).is_some_and(|t| t.elapsed() > limit) {
                     bar.println(&format!(
@@ -582,7 +622,13 @@ impl Fleet<'_> {
     /// CPU use per role kind since the last call, percent of one core.
     fn cpu_percent(&mut self) -> Vec<(&'static str, f64)> {
         let mut by: Vec<(&'static str, f64)> = Vec::new();
-        for c in self.data.iter_mut().chain(self.cache.iter_mut()).chain(std::iter::once(&mut self.trainer)) {
+        for c in self
+            .data
+            .iter_mut()
+            .chain(self.cache.iter_mut())
+            .chain(self.refreshers.iter_mut())
+            .chain(std::iter::once(&mut self.trainer))
+        {
             let p = c.cpu_percent();
             match by.iter_mut().find(|(k, _)| *k == c.role.kind()) {
                 Some((_, v)) => *v += p,

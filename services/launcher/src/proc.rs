@@ -17,6 +17,8 @@ pub enum Role {
     Decoder(usize),
     /// The feature cache.
     Cache,
+    /// Refresher k.
+    Refresher(usize),
     /// The trainer.
     Trainer,
     /// Not started yet.
@@ -30,6 +32,7 @@ impl Role {
             Role::Miner(_) => "miners",
             Role::Decoder(_) => "decoders",
             Role::Cache => "cache",
+            Role::Refresher(_) => "refreshers",
             Role::Trainer => "trainer",
             Role::None => "none",
         }
@@ -41,6 +44,7 @@ impl Role {
             Role::Miner(k) => format!("miner-{k}"),
             Role::Decoder(j) => format!("decoder-{j}"),
             Role::Cache => "feature-cache".into(),
+            Role::Refresher(k) => format!("refresher-{k}"),
             Role::Trainer => "trainer".into(),
             Role::None => "none".into(),
         }
@@ -252,16 +256,22 @@ pub fn checkpoint_position(dir: &Path) -> Result<(u64, u64, u64), LaunchError> {
     Ok((get("batch")?, get("batch_first_step")?, get("step")?))
 }
 
+/// The shared matrix of the run's feature cache, in its shared-memory directory.
+pub fn shared_matrix(launch: &Launch) -> PathBuf {
+    quarry_ipc::run_dir(&launch.run_id).join("features.shm")
+}
+
+/// Where the trainer publishes weights for the refreshers.
+pub fn weights_dir(launch: &Launch) -> PathBuf {
+    quarry_ipc::run_dir(&launch.run_id).join("weights")
+}
+
 /// The `serve` arguments of `role` for this launch; `resume` = (mining batch, its first step,
 /// next step) for a restarted data plane.
-pub fn service_args(
-    launch: &Launch,
-    role: Role,
-    snapshot: &Path,
-    log_dir: &Path,
-    resume: (u64, u64, u64),
-) -> Vec<String> {
+pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u64, u64)) -> Vec<String> {
     let s = &launch.spec;
+    let snapshot = shared_matrix(launch);
+    let refreshing = s.cache.policy != "trainer";
     let (batch, first, next) = resume;
     let mut flags: Vec<(&str, String)> =
         vec![("store", s.run.store.display().to_string()), ("run-id", launch.run_id.clone())];
@@ -282,6 +292,12 @@ pub fn service_args(
             ]);
             if s.mining.use_cache {
                 flags.push(("features", snapshot.display().to_string()));
+                if let Some(a) = s.cache.max_age_steps {
+                    flags.push(("max-age-steps", a.to_string()));
+                }
+                if s.cache.policy == "paper" {
+                    switches.push("--paper");
+                }
             }
             for (k, v) in [("r1", s.mining.r1), ("r2", s.mining.r2), ("max-yaw-deg", s.mining.max_yaw_deg)] {
                 if let Some(v) = v {
@@ -325,10 +341,32 @@ pub fn service_args(
         Role::Cache => {
             flags.extend([
                 ("dim", s.cache.dim.to_string()),
-                ("snapshot", snapshot.display().to_string()),
-                ("publish-ms", s.cache.publish_ms.to_string()),
+                ("shared", snapshot.display().to_string()),
+                ("snapshot", log_dir.join("features.snapshot").display().to_string()),
+                ("snapshot-s", s.cache.snapshot_s.to_string()),
+                ("policy", s.cache.policy.clone()),
+                ("refreshers", s.refreshers.count.to_string()),
+                ("seed", s.run.seed.to_string()),
+                ("tuples-per-step", s.run.tuples_per_step.to_string()),
+                ("paper-lead-steps", s.cache.paper_lead_steps.to_string()),
+                ("start-batch", batch.to_string()),
             ]);
+            if let Some(a) = s.cache.max_age_steps {
+                flags.push(("max-age-steps", a.to_string()));
+            }
             "feature-cache"
+        }
+        Role::Refresher(k) => {
+            flags.extend([
+                ("worker", k.to_string()),
+                ("arch", s.trainer.arch.clone()),
+                ("seed", s.run.seed.to_string()),
+                ("cache-dim", s.cache.dim.to_string()),
+                ("weights-dir", weights_dir(launch).display().to_string()),
+                ("device", s.refreshers.device.clone()),
+                ("threads", s.refreshers.threads.to_string()),
+            ]);
+            "refresher"
         }
         Role::Trainer => match launch.trainer {
             TrainerKind::Null => {
@@ -367,6 +405,10 @@ pub fn service_args(
                 if let Some(m) = t.max_minutes {
                     flags.push(("max-minutes", m.to_string()));
                 }
+                if refreshing {
+                    flags.push(("weights-dir", weights_dir(launch).display().to_string()));
+                    flags.push(("weights-every", t.weights_every.to_string()));
+                }
                 if let Some(w) = &t.weights {
                     flags.push(("weights", w.display().to_string()));
                 }
@@ -395,7 +437,7 @@ mod tests {
     fn service_arguments_follow_the_spec_and_the_resume_point() {
         let text = "[run]\nstore = \"s\"\nsteps = 9\n[mining]\npn = false\nother_traversal = true\nnegatives = 4\nhard_negatives = 2\nr2 = 4.5\n[miners]\ncount = 3\n";
         let l = Launch::from_str(Path::new("t.toml"), text, None).unwrap();
-        let a = service_args(&l, Role::Miner(2), Path::new("/f"), Path::new("/l"), (5, 40, 43)).join(" ");
+        let a = service_args(&l, Role::Miner(2), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(a.starts_with("miner --store s --run-id t --worker 2 --workers 3"), "{a}");
         assert!(
             a.contains("--negatives 4 --hard-negatives 2")
@@ -403,8 +445,8 @@ mod tests {
                 && a.ends_with("--no-pn --other-traversal"),
             "{a}"
         );
-        assert!(a.contains("--features /f") && a.contains("--r2 4.5") && !a.contains("--r1"), "{a}");
-        let d = service_args(&l, Role::Decoder(0), Path::new("/f"), Path::new("/l"), (5, 40, 43)).join(" ");
+        assert!(a.contains("--features /dev/shm/") && a.contains("--r2 4.5") && !a.contains("--r1"), "{a}");
+        let d = service_args(&l, Role::Decoder(0), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(d.contains("--miners 3") && d.contains("--start-batch 5 --start-step 40 --publish-from 43"), "{d}");
         assert!(alive(std::process::id()) && !alive(u32::MAX - 1));
         assert!(cpu_of(std::process::id()).is_some());

@@ -74,6 +74,17 @@ pub struct Line {
     cache_version: u64,
     cache_rows: u64,
     cache_age_mean: f64,
+    /// Rows within the staleness bound.
+    cache_fresh: u64,
+    /// Row age percentiles and maximum, steps.
+    cache_age: [f64; 3],
+    /// Rows/s the refreshers deliver, and the rate the bound needs.
+    refresh_rate: f64,
+    refresh_needed: Option<f64>,
+    /// Paper windows refreshed.
+    windows: u64,
+    /// Share of the hard slots that fell back to random examples.
+    hard_fallback: f64,
     row_age: f64,
     corrupt: u64,
     restarts: u32,
@@ -97,6 +108,14 @@ impl Line {
             cache_version: state.cache.map_or(0, |c| c.step),
             cache_rows: state.cache.map_or(0, |c| c.count),
             cache_age_mean: state.cache.map_or(0.0, |c| c.figures[0] as f64),
+            cache_fresh: state.cache.map_or(0, |c| c.figures[5] as u64),
+            cache_age: state
+                .cache
+                .map_or([0.0; 3], |c| [c.figures[3] as f64, c.figures[4] as f64, c.figures[1] as f64]),
+            refresh_rate: state.cache.map_or(0.0, |c| c.figures[6] as f64),
+            refresh_needed: needed_rate(state, state.max_age),
+            windows: state.cache.map_or(0, |c| c.figures[7] as u64),
+            hard_fallback: t.map_or(0.0, |t| t.figures[5] as f64),
             row_age: t.map_or(-1.0, |t| t.figures[3] as f64),
             corrupt: state.decoders.values().map(|d| d.figures[1] as u64).sum(),
             restarts,
@@ -119,15 +138,24 @@ impl Line {
         } else {
             String::new()
         };
+        let refresh = match self.refresh_needed {
+            Some(n) => format!(", refresh {:.0}/s (bound needs {n:.0}/s)", self.refresh_rate),
+            None if self.refresh_rate > 0.0 => format!(", refresh {:.0}/s", self.refresh_rate),
+            None => String::new(),
+        };
         format!(
-            "{loss}{:.1} tuples/s | stall {:.1}% | ahead {} | mined {}{no_room} | cache v{} ({} rows, age {:.0}) | CPU {} | restarts {}",
+            "{loss}{:.1} tuples/s | stall {:.1}% | ahead {} | mined {}{no_room}, hard fallback {:.0}% | cache v{} ({} rows, {} fresh, age p50/p99/max {:.0}/{:.0}/{:.0}{refresh}) | CPU {} | restarts {}",
             self.tuples_per_s,
             100.0 * self.stall,
             self.decoded_ahead,
             self.mined_batches,
+            100.0 * self.hard_fallback,
             self.cache_version,
             self.cache_rows,
-            self.cache_age_mean,
+            self.cache_fresh,
+            self.cache_age[0],
+            self.cache_age[1],
+            self.cache_age[2],
             cpu.join(" "),
             self.restarts
         )
@@ -148,6 +176,14 @@ impl Line {
             "cache_version": self.cache_version,
             "cache_rows": self.cache_rows,
             "cache_age_mean": self.cache_age_mean,
+            "cache_fresh_rows": self.cache_fresh,
+            "cache_age_p50": self.cache_age[0],
+            "cache_age_p99": self.cache_age[1],
+            "cache_age_max": self.cache_age[2],
+            "refresh_rows_per_s": self.refresh_rate,
+            "refresh_needed_rows_per_s": self.refresh_needed,
+            "paper_windows": self.windows,
+            "hard_fallback": self.hard_fallback,
             "mined_row_age": self.row_age,
             "tuples_replaced": self.corrupt,
             "restarts": self.restarts,
@@ -156,4 +192,34 @@ impl Line {
             "lr": self.lr,
         })
     }
+}
+
+/// Rows/s the refreshers must deliver so every row stays within the bound: N rows every
+/// `max_age` steps at the trainer's measured steps/s (None without a bound or a rate yet).
+fn needed_rate(state: &State, max_age: Option<u64>) -> Option<f64> {
+    let (cache, trainer, s) = (state.cache?, state.trainer?, max_age?);
+    let sps = trainer.figures[4] as f64;
+    (sps > 0.0 && cache.batch > 0).then(|| cache.batch as f64 * sps / s as f64)
+}
+
+/// Once the run is past its start (60 s), a note when the refreshers deliver less than 90% of
+/// what the staleness bound needs, with the number of refreshers that would keep up.
+pub fn refresh_shortfall(
+    state: &State,
+    max_age: Option<u64>,
+    refreshers: usize,
+    t0: std::time::Instant,
+) -> Option<String> {
+    if t0.elapsed() < Duration::from_secs(60) {
+        return None;
+    }
+    let needed = needed_rate(state, max_age)?;
+    let rate = state.cache?.figures[6] as f64;
+    (rate < 0.9 * needed).then(|| {
+        let want = if rate > 0.0 { (refreshers as f64 * needed / rate).ceil() as usize } else { refreshers + 1 };
+        format!(
+            "refreshers cannot keep up: {rate:.0} rows/s against the {needed:.0} rows/s the bound of {} steps needs at the trainer's pace; about {want} refreshers would keep up (or raise [cache] max_age_steps)",
+            max_age.unwrap_or(0)
+        )
+    })
 }

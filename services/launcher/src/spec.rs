@@ -56,6 +56,9 @@ pub struct Spec {
     /// The trainer.
     #[serde(default)]
     pub trainer: TrainerSpec,
+    /// Refresher processes.
+    #[serde(default)]
+    pub refreshers: RefreshersSpec,
     /// Restart policy.
     #[serde(default)]
     pub supervise: SuperviseSpec,
@@ -186,13 +189,40 @@ impl Default for DecodersSpec {
 pub struct CacheSpec {
     /// Descriptor dimension of the cached rows.
     pub dim: usize,
-    /// Publish a changed matrix at most this often, ms.
-    pub publish_ms: u64,
+    /// Which rows the cache holds and who keeps them fresh: "trainer" (what the trainer
+    /// embeds), "whole" (every train row, re-embedded by the refreshers), "paper" (the paper's
+    /// 1000 + 250 window, re-embedded before its anchors are mined).
+    pub policy: String,
+    /// Staleness bound, steps: miners treat older rows as absent (None: no bound).
+    pub max_age_steps: Option<u64>,
+    /// Seconds between snapshots of the matrix into the log directory (a restarted cache
+    /// whose shared matrix is gone, or a resumed run, reloads it).
+    pub snapshot_s: f64,
+    /// Paper policy: refresh a window this many steps before the trainer reaches its anchors.
+    pub paper_lead_steps: u64,
 }
 
 impl Default for CacheSpec {
     fn default() -> Self {
-        Self { dim: 256, publish_ms: 1000 }
+        Self { dim: 256, policy: "trainer".into(), max_age_steps: None, snapshot_s: 10.0, paper_lead_steps: 500 }
+    }
+}
+
+/// `[refreshers]`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RefreshersSpec {
+    /// Refresher processes (the `whole` and `paper` policies need at least one).
+    pub count: usize,
+    /// libtorch threads of each.
+    pub threads: usize,
+    /// cpu, cuda or auto.
+    pub device: String,
+}
+
+impl Default for RefreshersSpec {
+    fn default() -> Self {
+        Self { count: 0, threads: 1, device: "auto".into() }
     }
 }
 
@@ -231,6 +261,8 @@ pub struct TrainerSpec {
     pub max_minutes: Option<f64>,
     /// Torch: extra train images embedded and published per step (cache refresh).
     pub refresh_per_step: usize,
+    /// Torch: publish the weights for the refreshers every this many steps.
+    pub weights_every: u64,
 }
 
 impl Default for TrainerSpec {
@@ -251,6 +283,7 @@ impl Default for TrainerSpec {
             checkpoint_every: 200,
             max_minutes: None,
             refresh_per_step: 10,
+            weights_every: 50,
         }
     }
 }
@@ -443,8 +476,44 @@ impl Launch {
                 return Err(invalid(format!("[decoders] size = [{w}, {h}]: use 1..=4096 pixels each")));
             }
         }
-        if spec.cache.publish_ms < 10 {
-            return Err(invalid(format!("[cache] publish_ms = {}: use at least 10", spec.cache.publish_ms)));
+        let c = &spec.cache;
+        if !(c.snapshot_s.is_finite() && c.snapshot_s >= 0.5) {
+            return Err(invalid(format!("[cache] snapshot_s = {}: use at least 0.5 seconds", c.snapshot_s)));
+        }
+        let refreshers = spec.refreshers.count;
+        match c.policy.as_str() {
+            "trainer" if refreshers > 0 => {
+                return Err(invalid(format!(
+                    "[refreshers] count = {refreshers} with [cache] policy = \"trainer\": refreshers only work under \"whole\" or \"paper\""
+                )))
+            }
+            "trainer" => {}
+            "whole" | "paper" => {
+                if refreshers == 0 || refreshers > 16 {
+                    return Err(invalid(format!(
+                        "[cache] policy = \"{}\" needs [refreshers] count = 1..=16 (got {refreshers})",
+                        c.policy
+                    )));
+                }
+                if spec.trainer.kind != "torch" {
+                    return Err(invalid(format!(
+                        "[cache] policy = \"{}\": refreshers embed with the torch trainer's weights; use [trainer] kind = \"torch\"",
+                        c.policy
+                    )));
+                }
+            }
+            other => {
+                return Err(invalid(format!("[cache] policy = \"{other}\": use \"trainer\", \"whole\" or \"paper\"")))
+            }
+        }
+        if c.max_age_steps == Some(0) {
+            return Err(invalid("[cache] max_age_steps = 0: use at least 1 (or leave it out: no bound)".into()));
+        }
+        if t.weights_every == 0 {
+            return Err(invalid("[trainer] weights_every must be at least 1".into()));
+        }
+        if spec.refreshers.threads == 0 || spec.refreshers.threads > 256 {
+            return Err(invalid(format!("[refreshers] threads = {}: use 1..=256", spec.refreshers.threads)));
         }
         let sv = &spec.supervise;
         if !(sv.hang_s.is_finite() && (sv.hang_s == 0.0 || sv.hang_s >= 1.0)) {
@@ -499,7 +568,11 @@ mod tests {
             ("[run]\nid = \"a b\"\nstore = \"s\"\nsteps = 1\n".to_string(), "run id"),
             (format!("{GOOD}[trainer]\nmax_minutes = inf\n"), "max_minutes = inf"),
             (format!("{GOOD}[trainer]\nmax_minutes = -1.0\n"), "max_minutes"),
-            (format!("{GOOD}[cache]\npublish_ms = 0\n"), "publish_ms = 0"),
+            (format!("{GOOD}[cache]\nsnapshot_s = 0\n"), "snapshot_s = 0"),
+            (format!("{GOOD}[cache]\npolicy = \"whole\"\n"), "needs [refreshers] count"),
+            (format!("{GOOD}[cache]\npolicy = \"whole\"\n[refreshers]\ncount = 1\n"), "kind = \"torch\""),
+            (format!("{GOOD}[cache]\npolicy = \"lru\"\n"), "policy = \"lru\""),
+            (format!("{GOOD}[refreshers]\ncount = 2\n"), "only work under"),
             (format!("{GOOD}[supervise]\nhang_s = nan\n"), "hang_s"),
             (format!("{GOOD}[supervise]\nrestart_window_s = 0\n"), "restart_window_s"),
             (format!("{GOOD}[decoders]\nsize = [0, 10]\n"), "size"),

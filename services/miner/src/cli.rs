@@ -72,10 +72,16 @@ struct Args {
     /// Reproduce the released code's mining (see `quarry bench mining --help`).
     #[arg(long)]
     compat: bool,
-    /// Feature snapshot for hard examples, re-mapped whenever the feature cache replaces it
-    /// (default: none, random positives and negatives).
+    /// The run's shared feature matrix for hard examples (default: none, random positives and
+    /// negatives).
     #[arg(long)]
     features: Option<PathBuf>,
+    /// Staleness bound: rows older than this many steps count as absent.
+    #[arg(long)]
+    max_age_steps: Option<u64>,
+    /// Mine each anchor against its paper window (the `paper` cache policy).
+    #[arg(long)]
+    paper: bool,
     /// First mining batch to publish (resume after a restart).
     #[arg(long, default_value_t = 0)]
     start_batch: u64,
@@ -110,6 +116,8 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         radii: quarry_geo::Radii { r1: a.r1, r2: a.r2, max_yaw_deg: a.max_yaw_deg },
         search: a.search,
         features: a.features,
+        max_age: a.max_age_steps,
+        paper: a.paper,
         start_batch: a.start_batch,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {

@@ -15,10 +15,10 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use quarry_features::{FeatureCache, NEVER};
+use quarry_features::{FeatureCache, RowSource, SharedCache};
 use quarry_geo::{epoch_anchors, reference_track, EpochMode, GeoConfig, GeoError, GeoIndex, Radii};
 use quarry_ipc::{plans_qos, Heartbeat, Sender};
-use quarry_mining::{CacheView, Miner, MiningConfig, MiningError, BATCH};
+use quarry_mining::{CacheView, Miner, MiningConfig, MiningError, PaperWindows, BATCH};
 use quarry_proto::{plan_service, process, TuplePlan, PLAN_LAST_IN_BATCH};
 use quarry_store::{Split, Store};
 
@@ -46,9 +46,15 @@ pub struct MinerConfig {
     /// Scoring route of the feature search (auto: bf16 on AMX where present, else f32; the
     /// tuples are the same either way).
     pub search: quarry_features::search::Route,
-    /// Feature cache file for hard positives/negatives (None: random positives and negatives).
-    /// The feature-cache service replaces it by rename; the miner re-maps it when it changed.
+    /// The run's shared feature matrix for hard positives/negatives (None: random positives and
+    /// negatives). The feature-cache service writes it in place; the miner maps it once.
     pub features: Option<PathBuf>,
+    /// Rows older than this many steps (behind the newest step in the cache) count as absent:
+    /// their hard slots fall back to random examples (None: no bound).
+    pub max_age: Option<u64>,
+    /// Mine each anchor against its paper window only, waiting for the window's refresh
+    /// (the `paper` cache policy); otherwise against every fresh row.
+    pub paper: bool,
     /// First mining batch to publish (a restarted pipeline resumes here; batches are numbered
     /// across epochs).
     pub start_batch: u64,
@@ -91,44 +97,27 @@ pub struct MinerReport {
     pub batches: u64,
 }
 
-/// The feature file as last mapped, and how to tell it was replaced.
-struct MappedFeatures {
-    cache: FeatureCache,
-    version: u64,
-    stamp: Option<(u64, std::time::SystemTime)>,
-}
-
-/// (inode, mtime) of a file: changes when the cache service renames a new snapshot into place.
-fn file_stamp(path: &Path) -> Option<(u64, std::time::SystemTime)> {
-    use std::os::unix::fs::MetadataExt;
-    let m = std::fs::metadata(path).ok()?;
-    Some((m.ino(), m.modified().ok()?))
-}
-
-impl MappedFeatures {
-    fn empty(n: usize) -> Result<Self, MinerError> {
-        Ok(Self { cache: FeatureCache::new(n, 1)?, version: 0, stamp: None })
-    }
-
-    /// Re-maps `path` when it was replaced since the last look; returns whether it did.
-    fn refresh(&mut self, path: &Path, rows: usize) -> Result<bool, MinerError> {
-        let stamp = file_stamp(path);
-        if stamp.is_none() || stamp == self.stamp {
-            return Ok(false);
+/// Waits (at most a minute, heartbeats going) for the feature cache to create its shared matrix.
+fn open_shared(path: &Path, rows: usize, stop: &AtomicBool) -> Result<Option<SharedCache>, MinerError> {
+    let t = std::time::Instant::now();
+    loop {
+        // SAFETY: the shared matrix is only ever replaced by rename, never truncated.
+        match unsafe { SharedCache::open(path, false) } {
+            Ok(m) if m.len() == rows => return Ok(Some(m)),
+            Ok(m) => {
+                return Err(MinerError::Config(format!(
+                    "feature matrix {} has {} rows, the train split {rows}: it belongs to another store",
+                    path.display(),
+                    m.len()
+                )))
+            }
+            Err(e) if t.elapsed() > Duration::from_secs(60) => return Err(e.into()),
+            Err(_) if stop.load(Ordering::Relaxed) => return Ok(None),
+            Err(_) => {
+                quarry_ipc::keepalive();
+                std::thread::sleep(Duration::from_millis(20));
+            }
         }
-        // SAFETY: feature files are replaced by rename, never rewritten in place.
-        let cache = unsafe { FeatureCache::open(path) }?;
-        if cache.len() != rows {
-            return Err(MinerError::Config(format!(
-                "feature file {} has {} rows, the train split {rows}: it belongs to another store",
-                path.display(),
-                cache.len()
-            )));
-        }
-        self.version = cache.versions().iter().copied().max().unwrap_or(NEVER).max(0) as u64;
-        self.cache = cache;
-        self.stamp = stamp;
-        Ok(true)
     }
 }
 
@@ -157,13 +146,20 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     let scorer = quarry_features::search::scorer_for(cfg.search).map_err(MinerError::Config)?;
     tracing::info!(route = scorer.name(), "feature search route");
     let miner = Miner::new(&geo, mining)?.with_scorer(scorer.as_ref());
-    let mut features = MappedFeatures::empty(geo.len())?;
-    if let Some(p) = &cfg.features {
-        features.refresh(p, geo.len())?;
-    }
     let node = quarry_ipc::node(&format!("miner-{}", cfg.worker))?;
     let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&cfg.run_id, cfg.worker), plans_qos(cfg.decoders))?;
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::MINER, cfg.worker)?;
+    let shared = match &cfg.features {
+        Some(p) => match open_shared(p, geo.len(), stop)? {
+            Some(m) => Some(m),
+            None => return Ok(MinerReport::default()),
+        },
+        None => None,
+    };
+    // No features: an empty in-memory cache (every hard slot falls back to random).
+    let empty = FeatureCache::new(geo.len(), 1)?;
+    let windows =
+        cfg.paper.then(|| PaperWindows::new(&geo, &track, cfg.seed, quarry_features::policy::CachePolicy::PAPER));
     tx.wait_for_subscribers(cfg.decoders, Duration::from_secs(60))?;
     let mut report = MinerReport::default();
     let mut global_batch = 0u64;
@@ -184,14 +180,46 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
             if stop.load(Ordering::Relaxed) {
                 return Ok(report);
             }
-            if let Some(p) = &cfg.features {
-                if features.refresh(p, geo.len())? {
-                    tracing::debug!(version = features.version, "feature snapshot re-mapped");
-                }
-            }
-            let view = CacheView::whole(&features.cache, features.version);
             let end = (start + BATCH).min(anchors.len());
-            let results = miner.mine_range(&view, cfg.seed, epoch, &anchors, start..end);
+            let fresh = shared.as_ref().map(|m| m.fresh(cfg.max_age));
+            let source: &dyn RowSource = match &fresh {
+                Some(f) => f,
+                None => &empty,
+            };
+            let results = match &windows {
+                Some(w) => {
+                    let items: Vec<(u64, u32)> = (start..end).map(|i| (i as u64, anchors[i])).collect();
+                    let m = shared.as_ref().expect("the paper policy mines against the shared matrix");
+                    let mut waited = std::time::Instant::now();
+                    let mut ready = |window: u64| loop {
+                        if m.windows_done() > window {
+                            return true;
+                        }
+                        if stop.load(Ordering::Relaxed) {
+                            return false;
+                        }
+                        if waited.elapsed() > Duration::from_secs(30) {
+                            tracing::warn!(
+                                window,
+                                done = m.windows_done(),
+                                "still waiting for the paper window's refresh"
+                            );
+                            waited = std::time::Instant::now();
+                        }
+                        quarry_ipc::keepalive();
+                        std::thread::sleep(Duration::from_millis(5));
+                    };
+                    match miner.mine_paper(w, source, cfg.seed, epoch, &items, &mut ready) {
+                        Some(r) => r,
+                        None => return Ok(report),
+                    }
+                }
+                None => {
+                    let version = shared.as_ref().map_or(0, |m| m.newest_step().max(0) as u64);
+                    let view = CacheView::whole(source, version);
+                    miner.mine_range(&view, cfg.seed, epoch, &anchors, start..end)
+                }
+            };
             for (k, r) in results.into_iter().enumerate() {
                 let index = (start + k) as u64;
                 let tuple = match r {

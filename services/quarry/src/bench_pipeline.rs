@@ -61,7 +61,7 @@ struct PipelineRow {
 fn spec_text(store: &Path, args: &BenchPipelineArgs, miners: usize, decoders: usize, step_ms: u64) -> String {
     format!(
         "[run]\nstore = \"{}\"\nsteps = {}\nseed = {}\n\n[mining]\nnegatives = {}\nhard_negatives = {}\n\n\
-         [miners]\ncount = {miners}\n\n[decoders]\ncount = {decoders}\nprefetch = {}\n\n[cache]\ndim = {}\npublish_ms = 2000\n\n\
+         [miners]\ncount = {miners}\n\n[decoders]\ncount = {decoders}\nprefetch = {}\n\n[cache]\ndim = {}\n\n\
          [trainer]\nkind = \"null\"\nstep_ms = {step_ms}\n",
         store.display(),
         args.steps,

@@ -11,7 +11,7 @@ use crate::cli::{CodecArg, EncodeArgs, LaunchArgs, PresetArg, SynthArgs};
 /// `quarry serve <role> <flags>`: enters the service's own command line.
 pub fn serve(args: &[OsString]) -> ExitCode {
     let Some(role) = args.first().and_then(|r| r.to_str()) else {
-        eprintln!("error: quarry serve <miner|decoder|feature-cache|null-trainer|trainer> [flags]");
+        eprintln!("error: quarry serve <miner|decoder|feature-cache|refresher|null-trainer|trainer> [flags]");
         return ExitCode::FAILURE;
     };
     let argv = std::iter::once(OsString::from(format!("quarry serve {role}"))).chain(args[1..].iter().cloned());
@@ -21,9 +21,10 @@ pub fn serve(args: &[OsString]) -> ExitCode {
         "feature-cache" => quarry_feature_cache::cli::main_from(argv),
         "null-trainer" => quarry_null_trainer::cli::main_from(argv),
         "trainer" => quarry_trainer::cli::main_from(argv),
+        "refresher" => quarry_refresher::cli::main_from(argv),
         other => {
             eprintln!(
-                "error: quarry serve: unknown role `{other}` (miner, decoder, feature-cache, null-trainer, trainer)"
+                "error: quarry serve: unknown role `{other}` (miner, decoder, feature-cache, refresher, null-trainer, trainer)"
             );
             ExitCode::FAILURE
         }

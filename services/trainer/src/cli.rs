@@ -67,6 +67,12 @@ struct Args {
     /// Stop cleanly with a checkpoint after this many minutes.
     #[arg(long)]
     max_minutes: Option<f64>,
+    /// Publish the weights into this directory for the refreshers (default: never).
+    #[arg(long)]
+    weights_dir: Option<PathBuf>,
+    /// Steps between published weights.
+    #[arg(long, default_value_t = 50)]
+    weights_every: u64,
 }
 
 fn config(a: Args) -> Result<TrainerConfig, String> {
@@ -112,6 +118,8 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
         refresh_per_step: a.refresh_per_step,
         // An infinite or absurd budget means no budget (never a panic in Duration).
         max_time: a.max_minutes.and_then(|m| Duration::try_from_secs_f64(m.max(0.0) * 60.0).ok()),
+        weights_dir: a.weights_dir,
+        weights_every: a.weights_every,
     })
 }
 

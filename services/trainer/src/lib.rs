@@ -10,12 +10,14 @@
 //! - [`Trainer`]: one gradient step on a batch (used by the service loop, the tests and eval).
 //! - [`run`]: the service loop, like the null trainer's (step s from decoder s mod J).
 //! - [`extract`]: descriptors of store images for evaluation.
+//! - [`embed`]: cache embeddings without training (refreshers), published weights.
 //! - [`device`]: CPU or CUDA (libtorch_cuda is loaded explicitly, see there).
 
 pub mod adam;
 pub mod checkpoint;
 pub mod cli;
 pub mod device;
+pub mod embed;
 pub mod extract;
 pub mod loss;
 pub mod model;
@@ -28,7 +30,8 @@ use tch::{Device, Kind, Tensor};
 
 use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepInput, StepReader};
 use quarry_proto::{
-    control, features_service, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_STEP,
+    control, features_service, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_REQUEST, NO_STEP,
+    NO_WINDOW,
 };
 
 pub use adam::Adam;
@@ -163,14 +166,7 @@ impl Trainer {
                 )));
             }
         }
-        let d = net.dim() as usize;
-        if setup.cache_dim == 0 || setup.cache_dim > d {
-            return Err(TrainerError::Config(format!("cache dimension {} for {d}-d descriptors", setup.cache_dim)));
-        }
-        let p = quarry_features::projection::Projection::random(d, setup.cache_dim, setup.seed ^ 0x5EED)
-            .map_err(|e| TrainerError::Config(e.to_string()))?;
-        let projection =
-            Tensor::from_slice(p.matrix()).view([d as i64, setup.cache_dim as i64]).to_device(setup.device);
+        let projection = embed::projection(net.dim() as usize, setup.cache_dim, setup.seed, setup.device)?;
         let adam = Adam::new(&net.vs);
         Ok(Self { net, adam, setup, projection })
     }
@@ -182,8 +178,7 @@ impl Trainer {
 
     /// Projects descriptors to the cache's embeddings (L2-normalised, CPU f32).
     pub fn embed(&self, desc: &Tensor) -> Tensor {
-        let e = desc.matmul(&self.projection);
-        (&e / e.norm_scalaropt_dim(2, [1i64], true).clamp_min(1e-12)).to_device(Device::Cpu).to_kind(Kind::Float)
+        embed::project(desc, &self.projection)
     }
 
     /// One Adam step on a batch: `x` preprocessed images (n, 3, H, W) laid out as `layout`,
@@ -229,6 +224,11 @@ pub struct TrainerConfig {
     pub refresh_per_step: usize,
     /// Stop (cleanly, with a checkpoint) after this long.
     pub max_time: Option<Duration>,
+    /// Publish the weights here every `weights_every` steps (and at the start) for the
+    /// refreshers (None: never).
+    pub weights_dir: Option<PathBuf>,
+    /// Steps between two published weights.
+    pub weights_every: u64,
 }
 
 /// What the trainer did.
@@ -264,6 +264,8 @@ struct Received {
     batch: u64,
     batch_first_step: u64,
     oldest_row_step: u64,
+    /// Hard slots (asked for, filled) of its tuples.
+    hard: (u32, u32),
 }
 
 fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize) -> Result<Received, TrainerError> {
@@ -300,49 +302,8 @@ fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize)
         batch: h.batch,
         batch_first_step: h.batch_first_step,
         oldest_row_step: h.oldest_row_step,
+        hard: (h.hard_wanted, h.hard_found.min(h.hard_wanted)),
     })
-}
-
-/// Publishes embeddings (n × d, CPU f32) of `ids` computed at `step` to the feature cache.
-fn publish(tx: &SliceSender<FeatureUpdateHeader>, step: u64, ids: &[u64], emb: &Tensor) -> Result<(), TrainerError> {
-    let d = emb.size()[1] as usize;
-    let rows: Vec<f32> = Vec::<f32>::try_from(emb.flatten(0, 1)).map_err(TrainerError::Torch)?;
-    for (c, chunk) in ids.chunks(MAX_UPDATE_ROWS).enumerate() {
-        let base = c * MAX_UPDATE_ROWS;
-        tx.send_with(chunk.len() * d * 2, |h, bytes| {
-            h.n_rows = chunk.len() as u32;
-            h.dim = d as u32;
-            h.step = step;
-            h.ids[..chunk.len()].copy_from_slice(chunk);
-            // Byte-wise: the payload has no alignment guarantee for f16.
-            for (o, v) in bytes.chunks_exact_mut(2).zip(&rows[base * d..(base + chunk.len()) * d]) {
-                o.copy_from_slice(&half::f16::from_f32(*v).to_le_bytes());
-            }
-        })?;
-    }
-    Ok(())
-}
-
-/// Embeddings of `ids` decoded from the store, forwarded without gradients.
-fn refresh(
-    trainer: &Trainer,
-    store: &quarry_store::Store,
-    ids: &[u64],
-    img: &mut quarry_store::RgbImage,
-) -> Result<Tensor, TrainerError> {
-    let e = store.entry(ids[0]).map_err(|e| TrainerError::Config(e.to_string()))?;
-    if (img.width, img.height) != (e.width as u32, e.height as u32) {
-        *img = quarry_store::RgbImage::new(e.width as u32, e.height as u32);
-    }
-    let mut px = Vec::with_capacity(ids.len() * img.pixels.len());
-    for &id in ids {
-        match store.decode_into(id, img) {
-            Ok(()) => px.extend_from_slice(&img.pixels),
-            Err(_) => px.resize(px.len() + img.pixels.len(), 0),
-        }
-    }
-    let t = Tensor::from_slice(&px).view([ids.len() as i64, img.height as i64, img.width as i64, 3]);
-    Ok(tch::no_grad(|| trainer.embed(&trainer.net.forward(&t))))
 }
 
 /// Trains until `cfg.input.steps` are done or `stop`; checkpoints every `checkpoint_every` and at the end.
@@ -398,6 +359,10 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     let train_ids: Vec<u64> =
         store.entries().iter().filter(|e| e.split == quarry_store::Split::Train as u8).map(|e| e.image_id).collect();
     let mut refresh_img = quarry_store::RgbImage::new(1, 1);
+    if let Some(dir) = &cfg.weights_dir {
+        embed::publish_weights(dir, &trainer.net, step)?;
+    }
+    let (mut hard_wanted, mut hard_found) = (0u64, 0u64);
     while step < cfg.input.steps && !stop.load(Ordering::Relaxed) {
         if cfg.max_time.is_some_and(|m| started.elapsed() >= m) {
             tracing::info!(step, "time budget reached; stopping with a checkpoint");
@@ -414,16 +379,20 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             });
         }
         if let Some(tx) = &updates {
-            publish(tx, step, &r.ids, &out.embeddings)?;
+            embed::publish_rows(tx, step, &r.ids, &out.embeddings, NO_REQUEST, NO_WINDOW)?;
             if cfg.refresh_per_step > 0 && !train_ids.is_empty() {
                 let ids: Vec<u64> = (0..cfg.refresh_per_step)
                     .map(|k| train_ids[(step as usize * cfg.refresh_per_step + k) % train_ids.len()])
                     .collect();
-                let emb = refresh(&trainer, &store, &ids, &mut refresh_img)?;
-                publish(tx, step, &ids, &emb)?;
+                let emb = embed::embed_store_images(&trainer.net, &trainer.projection, &store, &ids, &mut refresh_img)?;
+                embed::publish_rows(tx, step, &ids, &emb, NO_REQUEST, NO_WINDOW)?;
             }
         }
         step += 1;
+        if let Some(dir) = cfg.weights_dir.as_ref().filter(|_| cfg.weights_every > 0 && step % cfg.weights_every == 0) {
+            embed::publish_weights(dir, &trainer.net, step)?;
+        }
+        (hard_wanted, hard_found) = (hard_wanted + r.hard.0 as u64, hard_found + r.hard.1 as u64);
         position = (r.epoch, r.batch, r.batch_first_step, r.oldest_row_step);
         report.last_loss = out.loss;
         recent.push_back(out.loss);
@@ -446,6 +415,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             c.figures[2] = lr as f32;
             c.figures[3] = if position.3 == NO_STEP { -1.0 } else { step.saturating_sub(position.3) as f32 };
             c.figures[4] = ((step - report.first_step) as f64 / elapsed) as f32;
+            c.figures[5] = if hard_wanted > 0 { 1.0 - hard_found as f32 / hard_wanted as f32 } else { 0.0 };
         };
         if step == cfg.input.steps {
             beat.now(control::DONE, fill);

@@ -15,6 +15,7 @@ use half::f16;
 use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
+use crate::shared::RowRead;
 use crate::store::{FeatureCache, NEVER};
 
 /// Rows per block.
@@ -121,6 +122,67 @@ pub enum Rows<'a> {
     All,
     /// Only these rows (computed ones among them), sorted ascending.
     Subset(&'a [u32]),
+}
+
+/// The rows a search reads: an in-memory or mapped [`FeatureCache`], or the run's shared cache
+/// under a staleness bound ([`crate::Fresh`]), whose rows may change while they are read.
+pub trait RowSource: Sync {
+    /// Number of rows.
+    fn len(&self) -> usize;
+    /// True when there are no rows.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Descriptor dimension.
+    fn dim(&self) -> usize;
+    /// The step row `i` was computed at, [`NEVER`] when it is absent for this search (never
+    /// computed, or too old).
+    fn step(&self, i: usize) -> i64;
+    /// Copies row `i` into `out` (`dim` values); `None` when absent or changing under the read.
+    fn read(&self, i: usize, out: &mut [f16]) -> Option<RowRead>;
+    /// Rows `lo..hi` and their squared norms in place, where the storage is immutable (no copy).
+    fn block(&self, _lo: usize, _hi: usize) -> Option<(&[f16], &[f32])> {
+        None
+    }
+    /// Largest squared norm of any row (bounds the first pass's rounding error).
+    fn max_norm(&self) -> f32;
+    /// Row `i` as f32, when present.
+    fn row_f32(&self, i: usize) -> Option<Vec<f32>> {
+        let mut h = vec![f16::ZERO; self.dim()];
+        self.read(i, &mut h).map(|_| h.iter().map(|v| v.to_f32()).collect())
+    }
+}
+
+impl RowSource for FeatureCache {
+    fn len(&self) -> usize {
+        FeatureCache::len(self)
+    }
+
+    fn dim(&self) -> usize {
+        FeatureCache::dim(self)
+    }
+
+    fn step(&self, i: usize) -> i64 {
+        self.versions()[i]
+    }
+
+    fn read(&self, i: usize, out: &mut [f16]) -> Option<RowRead> {
+        let step = self.versions()[i];
+        if step == NEVER {
+            return None;
+        }
+        out.copy_from_slice(self.row(i));
+        Some(RowRead { step, norm: self.norms()[i] })
+    }
+
+    fn block(&self, lo: usize, hi: usize) -> Option<(&[f16], &[f32])> {
+        let d = FeatureCache::dim(self);
+        Some((&self.rows()[lo * d..hi * d], &self.norms()[lo..hi]))
+    }
+
+    fn max_norm(&self) -> f32 {
+        self.norms().iter().copied().fold(0f32, f32::max)
+    }
 }
 
 /// The distance every search ranks by: Σ (q − r)² over the f16 row's values, summed in f32 in
@@ -291,7 +353,7 @@ pub struct Lists<'a> {
 /// `rows` that hold a computed feature and that `accept(query, row)` allows, sorted best first
 /// by [`exact_dist`] (ties by row). `accept` runs only for candidates near the top k.
 pub fn search(
-    cache: &FeatureCache,
+    cache: &dyn RowSource,
     queries: &[f32],
     k: usize,
     order: SearchOrder,
@@ -320,7 +382,7 @@ struct Pass {
 #[allow(clippy::too_many_arguments)]
 pub fn search_with_lists(
     scorer: &dyn Scorer,
-    cache: &FeatureCache,
+    cache: &dyn RowSource,
     queries: &[f32],
     k: usize,
     order: SearchOrder,
@@ -336,7 +398,8 @@ pub fn search_with_lists(
     }
     let query = |i: usize| &queries[i * d..(i + 1) * d];
     let sign_of = |o: SearchOrder| if o == SearchOrder::Nearest { 1.0f32 } else { -1.0 };
-    let versions = cache.versions();
+    // The exact distance of a row as it is now (None: absent, or changing under the read).
+    let exact = |q: &[f32], r: u32, buf: &mut Vec<f16>| cache.read(r as usize, buf).map(|_| exact_dist(q, buf));
     let finish = |hs: Vec<TopK>, sign: f32| -> Vec<Vec<Neighbour>> {
         hs.into_iter()
             .map(|h| h.into_sorted().into_iter().map(|e| Neighbour { row: e.row, dist: sign * e.key }).collect())
@@ -350,13 +413,14 @@ pub fn search_with_lists(
                 .into_par_iter()
                 .map(|i| {
                     let mut h = TopK::new(l.k);
+                    let mut buf = vec![f16::ZERO; d];
                     for &r in &l.lists[i] {
                         let covered = match rows {
                             Rows::All => true,
                             Rows::Subset(s) => s.binary_search(&r).is_ok(),
                         };
-                        if covered && versions[r as usize] != NEVER {
-                            let key = sign * exact_dist(query(i), cache.row(r as usize));
+                        if let Some(dist) = covered.then(|| exact(query(i), r, &mut buf)).flatten() {
+                            let key = sign * dist;
                             if h.would_take(key, r) {
                                 h.push(key, r);
                             }
@@ -377,47 +441,58 @@ pub fn search_with_lists(
         Rows::All => cache.len(),
         Rows::Subset(s) => s.len(),
     };
-    let norms = cache.norms();
     // |approximate key − exact key| ≤ (c + 3·d·u)(|q|² + |r|²) (the dot product's error, twice,
     // bounded by Cauchy–Schwarz; the norms' and exact_dist's own f32 rounding), so keeping every
     // candidate within twice that of the approximate k-th key keeps the exact top k.
-    let rmax = match rows {
-        Rows::All => norms.iter().copied().fold(0f32, f32::max),
-        Rows::Subset(s) => s.iter().map(|&r| norms[r as usize]).fold(0f32, f32::max),
-    };
+    let rmax = cache.max_norm();
     let c = scorer.dot_error(d) + 3.0 * d as f32 * F32_U;
     let margin: Vec<f32> = qnorm.iter().map(|qn| 2.5 * c * (qn + rmax)).collect();
     let sign = sign_of(order);
     let n_blocks = n_rows.div_ceil(BLOCK);
     let threads = rayon::current_num_threads().clamp(1, n_blocks.max(1));
     let per = n_blocks.div_ceil(threads).max(1);
-    let all = cache.rows();
     let pass = (0..threads)
         .into_par_iter()
         .map(|t| {
             let mut pass = Pass { heaps: (0..q).map(|_| TopK::new(k)).collect(), cands: vec![Vec::new(); q] };
             let mut prune_at = vec![4 * k + 64; q];
             let mut prepared = scorer.prepare(queries, d);
-            let mut gathered = vec![f16::ZERO; if matches!(rows, Rows::Subset(_)) { BLOCK * d } else { 0 }];
+            let mut gathered = vec![f16::ZERO; BLOCK * d];
             let mut scores = vec![0f32; q * BLOCK];
             let mut ids = vec![0u32; BLOCK];
             let mut rnorm = vec![0f32; BLOCK];
+            let mut present = vec![false; BLOCK];
             for b in (t * per)..((t + 1) * per).min(n_blocks) {
                 let lo = b * BLOCK;
                 let hi = (lo + BLOCK).min(n_rows);
                 let nb = hi - lo;
-                let block: &[f16] = match rows {
-                    Rows::All => {
-                        ids[..nb].iter_mut().enumerate().for_each(|(j, id)| *id = (lo + j) as u32);
-                        rnorm[..nb].copy_from_slice(&norms[lo..hi]);
-                        &all[lo * d..hi * d]
+                match rows {
+                    Rows::All => ids[..nb].iter_mut().enumerate().for_each(|(j, id)| *id = (lo + j) as u32),
+                    Rows::Subset(s) => ids[..nb].copy_from_slice(&s[lo..hi]),
+                }
+                let in_place = match rows {
+                    Rows::All => cache.block(lo, hi),
+                    Rows::Subset(_) => None,
+                };
+                let block: &[f16] = match in_place {
+                    Some((rows, norms)) => {
+                        rnorm[..nb].copy_from_slice(norms);
+                        for j in 0..nb {
+                            present[j] = cache.step(ids[j] as usize) != NEVER;
+                        }
+                        rows
                     }
-                    Rows::Subset(s) => {
-                        for (j, &r) in s[lo..hi].iter().enumerate() {
-                            ids[j] = r;
-                            rnorm[j] = norms[r as usize];
-                            let r = r as usize;
-                            gathered[j * d..(j + 1) * d].copy_from_slice(&all[r * d..(r + 1) * d]);
+                    None => {
+                        // A consistent copy of every row (absent ones zeroed and skipped below).
+                        for j in 0..nb {
+                            let out = &mut gathered[j * d..(j + 1) * d];
+                            match cache.read(ids[j] as usize, out) {
+                                Some(r) => (present[j], rnorm[j]) = (true, r.norm),
+                                None => {
+                                    out.fill(f16::ZERO);
+                                    (present[j], rnorm[j]) = (false, 0.0);
+                                }
+                            }
                         }
                         &gathered[..nb * d]
                     }
@@ -448,7 +523,7 @@ pub fn search_with_lists(
                                 continue;
                             }
                             let r = ids[j];
-                            if versions[r as usize] == NEVER || !accept(i, r) {
+                            if !present[j] || !accept(i, r) {
                                 continue;
                             }
                             cands.push(Entry { key, row: r });
@@ -496,8 +571,11 @@ pub fn search_with_lists(
         .map(|(i, (heap, cands))| {
             let limit = heap.threshold() + margin[i];
             let mut top = TopK::new(k);
+            let mut buf = vec![f16::ZERO; d];
             for e in cands.into_iter().filter(|e| e.key <= limit) {
-                let key = sign * exact_dist(query(i), cache.row(e.row as usize));
+                // A row rewritten since the first pass is scored as it is now; one gone is dropped.
+                let Some(dist) = exact(query(i), e.row, &mut buf) else { continue };
+                let key = sign * dist;
                 if top.would_take(key, e.row) {
                     top.push(key, e.row);
                 }

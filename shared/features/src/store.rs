@@ -198,6 +198,56 @@ impl FeatureCache {
         Ok(())
     }
 
+    /// Writes a snapshot of `n` rows of dimension `d` to `path` in this format without holding
+    /// the matrix in memory: `row(i, out)` fills row i and returns its (step, squared norm), or
+    /// `None` for an absent row. Atomic like [`FeatureCache::save`] (temporary file, fsync,
+    /// rename); returns the rows written.
+    pub fn save_streaming(
+        path: &Path,
+        n: usize,
+        d: usize,
+        mut row: impl FnMut(usize, &mut [f16]) -> Option<(i64, f32)>,
+    ) -> Result<usize, FeatureError> {
+        use std::io::{Seek, SeekFrom};
+        let io = |op: &'static str, p: &Path| {
+            let p = p.to_path_buf();
+            move |source| FeatureError::Io { op, path: p, source }
+        };
+        let (v, nn, r, _) = layout(n, d);
+        let tmp = path.with_extension("tmp");
+        let file = File::create(&tmp).map_err(io("create", &tmp))?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+        let mut header = [0u8; HEADER];
+        header[..8].copy_from_slice(&MAGIC);
+        header[8..12].copy_from_slice(&FORMAT.to_le_bytes());
+        header[16..24].copy_from_slice(&(n as u64).to_le_bytes());
+        header[24..32].copy_from_slice(&(d as u64).to_le_bytes());
+        w.write_all(&header).map_err(io("write", &tmp))?;
+        w.seek(SeekFrom::Start(r as u64)).map_err(io("seek", &tmp))?;
+        let (mut versions, mut norms) = (vec![NEVER; n], vec![0f32; n]);
+        let mut buf = vec![f16::ZERO; d];
+        let mut present = 0;
+        for i in 0..n {
+            match row(i, &mut buf) {
+                Some((step, norm)) => {
+                    (versions[i], norms[i]) = (step, norm);
+                    present += 1;
+                }
+                None => buf.fill(f16::ZERO),
+            }
+            w.write_all(bytemuck::cast_slice(&buf)).map_err(io("write (is the disk full?)", &tmp))?;
+        }
+        w.seek(SeekFrom::Start(v as u64)).map_err(io("seek", &tmp))?;
+        w.write_all(bytemuck::cast_slice(&versions)).map_err(io("write", &tmp))?;
+        w.seek(SeekFrom::Start(nn as u64)).map_err(io("seek", &tmp))?;
+        w.write_all(bytemuck::cast_slice(&norms)).map_err(io("write", &tmp))?;
+        let f =
+            w.into_inner().map_err(|e| FeatureError::Io { op: "write", path: tmp.clone(), source: e.into_error() })?;
+        f.sync_all().map_err(io("fsync", &tmp))?;
+        std::fs::rename(&tmp, path).map_err(io("rename", path))?;
+        Ok(present)
+    }
+
     /// Opens a saved cache read-only by memory-mapping it.
     ///
     /// # Safety

@@ -80,10 +80,18 @@ pub fn batches_qos(prefetch: usize) -> Qos {
     Qos { max_publishers: 1, max_subscribers: 1, depth: prefetch.max(1), max_borrowed: 2, lossy: false }
 }
 
-/// Channel settings of the feature-update service (trainer → feature cache): a few updates in
-/// flight; the trainer waits rather than drop embeddings.
+/// Channel settings of the feature-update service (trainer and refreshers → feature cache): a
+/// few updates in flight; producers wait rather than drop embeddings. Room for the trainer,
+/// 16 refreshers, and restarted ones while the dead ones' ports are cleaned up.
 pub fn features_qos() -> Qos {
-    Qos { max_publishers: 1, max_subscribers: 1, depth: 8, max_borrowed: 2, lossy: false }
+    Qos { max_publishers: 40, max_subscribers: 1, depth: 8, max_borrowed: 2, lossy: false }
+}
+
+/// Channel settings of a refresh-request service (feature cache → one refresher): lossy, so
+/// the cache never waits; it keeps at most two requests in flight per refresher and sends
+/// again what went unanswered.
+pub fn refresh_qos() -> Qos {
+    Qos { max_publishers: 1, max_subscribers: 2, depth: 4, max_borrowed: 2, lossy: true }
 }
 
 /// Channel settings of the heartbeat service (every process → launcher): lossy, so a process
@@ -269,6 +277,11 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
 
     fn subscribers(&self) -> usize {
         self.service.dynamic_config().number_of_subscribers()
+    }
+
+    /// Consumers currently registered on the channel.
+    pub fn consumers(&self) -> usize {
+        self.subscribers()
     }
 
     /// Waits until `n` consumers are connected (a producer must not run ahead of them: messages

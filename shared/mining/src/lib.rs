@@ -15,13 +15,16 @@
 //! at multiples of [`BATCH`]).
 
 pub mod reference;
+pub mod windows;
+
+pub use windows::PaperWindows;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use quarry_features::search::{exact_dist, search_with_lists, F32Gemm, Lists, Neighbour, Rows, Scorer, SearchOrder};
-use quarry_features::FeatureCache;
+use quarry_features::{FeatureCache, RowSource, NEVER};
 use quarry_geo::{GeoConfig, GeoError, GeoIndex, PointSet};
 use quarry_proto::{TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE, NO_STEP};
 
@@ -142,6 +145,9 @@ pub struct Tuple {
     pub hard_positives: usize,
     /// How many negatives are hard.
     pub hard_negatives: usize,
+    /// Hard slots asked for (hard positives when HP is on, plus hard negatives); those not
+    /// filled fell back to random examples.
+    pub hard_wanted: usize,
     /// Version of the cache mined against.
     pub cache_version: u64,
     /// Oldest training step among the cache rows the tuple's hard examples came from (None when none was used).
@@ -167,6 +173,9 @@ impl Tuple {
             n_negatives: self.negatives.len() as u8,
             has_other: self.other.is_some() as u8,
             flags: 0,
+            hard_wanted: self.hard_wanted as u8,
+            hard_found: (self.hard_positives + self.hard_negatives) as u8,
+            reserved: [0; 6],
             epoch: self.epoch,
             index: self.index,
             batch,
@@ -192,7 +201,7 @@ impl Tuple {
 /// The cache as mining sees it: the rows that count as cached (a policy's members, or every
 /// computed row), and a version counter.
 pub struct CacheView<'a> {
-    cache: &'a FeatureCache,
+    cache: &'a dyn RowSource,
     members: Option<Vec<u32>>,
     is_member: Vec<bool>,
     /// kd-tree over the members (subset views): finds an anchor's cached positives directly.
@@ -203,14 +212,14 @@ pub struct CacheView<'a> {
 
 impl<'a> CacheView<'a> {
     /// Every computed row counts (the whole-database policy).
-    pub fn whole(cache: &'a FeatureCache, version: u64) -> Self {
-        let is_member = (0..cache.len()).map(|i| cache.has(i)).collect();
+    pub fn whole(cache: &'a dyn RowSource, version: u64) -> Self {
+        let is_member = (0..cache.len()).map(|i| cache.step(i) != NEVER).collect();
         Self { cache, members: None, is_member, member_set: None, version }
     }
 
     /// Only `members` count (the paper's sliding window); `geo` indexes the same rows as the cache.
-    pub fn subset(cache: &'a FeatureCache, geo: &GeoIndex, mut members: Vec<u32>, version: u64) -> Self {
-        members.retain(|&m| (m as usize) < cache.len() && cache.has(m as usize));
+    pub fn subset(cache: &'a dyn RowSource, geo: &GeoIndex, mut members: Vec<u32>, version: u64) -> Self {
+        members.retain(|&m| (m as usize) < cache.len() && cache.step(m as usize) != NEVER);
         members.sort_unstable();
         members.dedup();
         let mut is_member = vec![false; cache.len()];
@@ -225,8 +234,8 @@ impl<'a> CacheView<'a> {
         self.is_member[i as usize]
     }
 
-    /// The underlying cache.
-    pub fn cache(&self) -> &FeatureCache {
+    /// The underlying rows.
+    pub fn cache(&self) -> &dyn RowSource {
         self.cache
     }
 
@@ -257,6 +266,11 @@ pub fn tuple_rng(seed: u64, epoch: u64, index: u64) -> ChaCha8Rng {
 /// Squared feature distance of a query to a cache row, as every search ranks it ([`exact_dist`]).
 pub fn feature_dist(cache: &FeatureCache, a: &[f32], row: u32) -> f32 {
     exact_dist(a, cache.row(row as usize))
+}
+
+/// The same for a row of any source, as it is now (infinite when it went absent).
+fn source_dist(cache: &dyn RowSource, a: &[f32], row: u32) -> f32 {
+    cache.row_f32(row as usize).map_or(f32::INFINITY, |r| r.iter().zip(a).map(|(x, q)| (x - q) * (x - q)).sum())
 }
 
 /// Mines tuples against a geo index and a cache.
@@ -331,9 +345,12 @@ impl<'a> Miner<'a> {
         // Cached positives of each anchor (for hard positives), and all positives where they are
         // needed anyway. A subset view finds its cached positives in its own small tree, so the
         // (often thousands of) positives are never enumerated; easy ones are sampled later.
+        // Without hard positives nothing needs them: easy positives are sampled from the grid.
+        let want_hp = cfg.hp && cfg.hard_positives > 0;
         let (all_pos, cached_pos): (Vec<Option<Vec<u32>>>, Vec<Vec<u32>>) = items
             .par_iter()
             .map(|&(_, a)| match &view.member_set {
+                _ if !want_hp && !cfg.compat => (None, Vec::new()),
                 Some(set) if !cfg.compat => (None, set.positives(geo, a, &cfg.geo)),
                 _ => {
                     let all = geo.positives(a, &cfg.geo);
@@ -343,14 +360,19 @@ impl<'a> Miner<'a> {
                 }
             })
             .unzip();
-        // Anchors with a cached feature (and maybe something to mine) take part in the feature search.
+        // Anchors with a cached feature (and maybe something to mine) take part in the feature
+        // search; an anchor row being rewritten right now sits this batch out.
+        let mut queries = Vec::with_capacity(items.len() * d);
         let with_feature: Vec<usize> = (0..items.len())
             .filter(|&k| view.has(items[k].1) && all_pos[k].as_ref().is_none_or(|p| !p.is_empty()))
+            .filter(|&k| match view.cache().row_f32(items[k].1 as usize) {
+                Some(row) => {
+                    queries.extend(row);
+                    true
+                }
+                None => false,
+            })
             .collect();
-        let mut queries = Vec::with_capacity(with_feature.len() * d);
-        for &k in &with_feature {
-            queries.extend(view.cache().row_f32(items[k].1 as usize));
-        }
         let k0 = if cfg.compat {
             COMPAT_RANKED.min(view.member_count())
         } else {
@@ -401,6 +423,34 @@ impl<'a> Miner<'a> {
             .collect()
     }
 
+    /// Mines `items` (epoch index, anchor) of `epoch`, each against its paper window only (the
+    /// rows of `windows.members(w)` in `cache`). `ready(w)` runs before window `w` is first used
+    /// (a miner waits there for the window's refresh); when it returns false, mining stops and
+    /// `None` is returned.
+    pub fn mine_paper(
+        &self,
+        windows: &PaperWindows<'_>,
+        cache: &dyn RowSource,
+        seed: u64,
+        epoch: u64,
+        items: &[(u64, u32)],
+        ready: &mut dyn FnMut(u64) -> bool,
+    ) -> Option<Vec<MineResult>> {
+        let mut out = Vec::with_capacity(items.len());
+        let mut start = 0;
+        while start < items.len() {
+            let w = windows.window_of(epoch, items[start].0);
+            let end = start + items[start..].iter().take_while(|(i, _)| windows.window_of(epoch, *i) == w).count();
+            if !ready(w) {
+                return None;
+            }
+            let view = CacheView::subset(cache, self.geo, windows.members(w), w);
+            out.extend(self.mine_batch(&view, seed, epoch, &items[start..end]));
+            start = end;
+        }
+        Some(out)
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn mine_one(
         &self,
@@ -421,8 +471,10 @@ impl<'a> Miner<'a> {
         let mut rng = tuple_rng(seed, epoch, index);
         let mut oldest: Option<i64> = None;
         let mut note = |row: u32| {
-            let v = view.cache().versions()[row as usize];
-            oldest = Some(oldest.map_or(v, |o: i64| o.min(v)));
+            let v = view.cache().step(row as usize);
+            if v != NEVER {
+                oldest = Some(oldest.map_or(v, |o: i64| o.min(v)));
+            }
         };
         // Hard positives: the cached positives farthest from the anchor in feature space.
         let mut pos: Vec<u32> = Vec::with_capacity(cfg.positives);
@@ -436,7 +488,7 @@ impl<'a> Miner<'a> {
                     .iter()
                     .copied()
                     .filter(|p| seen.contains(p))
-                    .map(|p| (feature_dist(view.cache(), f.anchor, p), p))
+                    .map(|p| (source_dist(view.cache(), f.anchor, p), p))
                     .collect();
                 cand.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
                 pos.extend(cand.iter().take(cfg.hard_positives).map(|c| c.1));
@@ -545,6 +597,7 @@ impl<'a> Miner<'a> {
             pos_dist_m,
             hard_positives,
             hard_negatives,
+            hard_wanted: if cfg.hp { cfg.hard_positives } else { 0 } + cfg.hard_negatives,
             cache_version: view.version,
             oldest_row_step: oldest,
             repeated_positives: repeated,

@@ -44,8 +44,8 @@ fn world(seed: u64, traversals: usize, side: f64, d: usize) -> (GeoIndex, Featur
     (geo, cache)
 }
 
-fn f64_dist(cache: &FeatureCache, a: u32, b: u32) -> f64 {
-    let (x, y) = (cache.row_f32(a as usize), cache.row_f32(b as usize));
+fn f64_dist(cache: &dyn RowSource, a: u32, b: u32) -> f64 {
+    let (x, y) = (cache.row_f32(a as usize).unwrap(), cache.row_f32(b as usize).unwrap());
     x.iter().zip(&y).map(|(p, q)| ((p - q) as f64).powi(2)).sum()
 }
 
@@ -87,12 +87,12 @@ fn check_tuple(geo: &GeoIndex, view: &CacheView<'_>, cfg: &MiningConfig, t: &Tup
     prop_assert_eq!(ids.len(), total, "duplicate id in tuple");
     // Hard positives: exactly the farthest cached positives.
     if cfg.hp && view.has(a) {
-        let af = view.cache().row_f32(a as usize);
+        let af = view.cache().row_f32(a as usize).unwrap();
         let mut cached: Vec<(f32, u32)> = geo
             .positives(a, &cfg.geo)
             .into_iter()
             .filter(|&p| view.has(p))
-            .map(|p| (feature_dist(view.cache(), &af, p), p))
+            .map(|p| (source_dist(view.cache(), &af, p), p))
             .collect();
         cached.sort_by(|x, y| y.0.total_cmp(&x.0).then(x.1.cmp(&y.1)));
         let want: Vec<u32> = cached.iter().take(cfg.hard_positives).map(|c| c.1).collect();
@@ -312,5 +312,58 @@ proptest! {
         };
         prop_assert_eq!(t.hard_negatives, cfg.hard_negatives, "PN turned hard negatives random");
         check_tuple(&geo, &view, &cfg, &t)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(12))]
+
+    /// The miners' paper policy is the library's `CachePolicy::PAPER`: anchor i of an epoch is
+    /// mined against window i / 250 only — 1000 images of the epoch's shuffled train order,
+    /// sliding by 1000 per window, plus anchors 250·r .. 250·r + 250 — and gives exactly the
+    /// tuple an in-process computation with that window gives.
+    #[test]
+    fn paper_policy_tuples_follow_cache_policy_paper(seed in 0u64..500, epoch in 0u64..3, start in 0usize..3) {
+        let (geo, cache) = world(seed, 10, 160.0, 8);
+        // The loop itself (the world's traversals jitter around it).
+        let track: Vec<[f64; 2]> = (0..640)
+            .map(|k| {
+                let (leg, t) = (k / 160, (k % 160) as f64);
+                [[t, 0.0], [160.0, t], [160.0 - t, 160.0], [0.0, 160.0 - t]][leg]
+            })
+            .collect();
+        let windows = PaperWindows::new(&geo, &track, seed, quarry_features::policy::CachePolicy::PAPER);
+        let anchors = windows.anchors(epoch);
+        prop_assume!(anchors.len() > 300);
+        let mut cfg = MiningConfig::triplet();
+        cfg.negatives = 4;
+        cfg.hard_negatives = 2;
+        let miner = Miner::new(&geo, cfg).unwrap();
+        let lo = (start * 170).min(anchors.len() - 1);
+        let items: Vec<(u64, u32)> = (lo..(lo + 300).min(anchors.len())).map(|i| (i as u64, anchors[i])).collect();
+        let mut asked = Vec::new();
+        let got = miner.mine_paper(&windows, &cache, seed, epoch, &items, &mut |w| { asked.push(w); true }).unwrap();
+        let order = windows.order(epoch);
+        let mut sorted = order.clone();
+        sorted.sort_unstable();
+        prop_assert_eq!(sorted, (0..geo.len() as u32).collect::<Vec<_>>(), "the order is a permutation of the train rows");
+        for (k, &(i, a)) in items.iter().enumerate() {
+            let r = i as usize / 250;
+            let members = quarry_features::policy::CachePolicy::PAPER.members(r, &order, &anchors);
+            prop_assert!(members.contains(&a), "anchor {} is in its window", i);
+            prop_assert!(asked.contains(&windows.window_of(epoch, i)));
+            let view = CacheView::subset(&cache, &geo, members.clone(), 0);
+            let want = miner.mine_batch(&view, seed, epoch, &[(i, a)]).remove(0);
+            match (&got[k], &want) {
+                (Ok(Some(g)), Ok(Some(w))) => {
+                    prop_assert_eq!(&g.positives, &w.positives);
+                    prop_assert_eq!(&g.negatives, &w.negatives);
+                    for h in g.positives[..g.hard_positives].iter().chain(&g.negatives[..g.hard_negatives]) {
+                        prop_assert!(members.contains(h), "hard example {} outside window {}", h, r);
+                    }
+                }
+                (g, w) => prop_assert_eq!(format!("{g:?}"), format!("{w:?}")),
+            }
+        }
     }
 }

@@ -1,0 +1,508 @@
+//! The run's feature cache in shared memory, written in place by one writer (the feature-cache
+//! service) and searched in place by any number of readers (miners, refreshers): one copy of
+//! the N × d matrix whatever the number of readers, no snapshots, no re-mapping.
+//!
+//! # Layout (little-endian, one file on tmpfs in the run's private directory)
+//! A 64-byte header (magic, format, n, d, then four atomic counters: the newest training step
+//! seen, the number of paper windows refreshed in order, rows written, and the largest squared
+//! row norm written, as f32 bits), then per row: a sequence counter (u64), the training step the row was
+//! computed at (i64, [`NEVER`] when absent) and its squared norm (f32 bits), then the rows,
+//! each `d` f16 values padded to whole 8-byte words. Every section is 64-byte aligned.
+//!
+//! # No torn rows (a seqlock per row)
+//! The writer makes a row's counter odd, writes the row, its step and norm, then makes the
+//! counter even again. A reader copies a row between two reads of its counter and keeps the
+//! copy only when both reads are equal and even; otherwise it retries a few times and then
+//! treats the row as absent for this batch. All shared words are accessed as atomics, so a
+//! reader racing the writer never sees a mix of two versions of a row.
+
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{fence, AtomicI64, AtomicU32, AtomicU64, Ordering};
+
+use half::f16;
+
+use crate::search::RowSource;
+use crate::store::{FeatureCache, FeatureError, NEVER};
+
+const MAGIC: [u8; 8] = *b"QRYSHM1\0";
+const FORMAT: u32 = 1;
+const HEADER: usize = 64;
+/// Attempts to read a row that keeps changing before it counts as absent for this batch.
+const RETRIES: usize = 8;
+
+fn align(x: usize) -> usize {
+    x.div_ceil(64) * 64
+}
+
+/// Byte offsets of the sections: (seq, step, norm, rows, end), and u64 words per row.
+fn layout(n: usize, d: usize) -> Option<(usize, usize, usize, usize, usize, usize)> {
+    let words = d.div_ceil(4);
+    let seq = HEADER;
+    let step = align(seq.checked_add(n.checked_mul(8)?)?);
+    let norm = align(step.checked_add(n.checked_mul(8)?)?);
+    let rows = align(norm.checked_add(n.checked_mul(4)?)?);
+    let end = rows.checked_add(n.checked_mul(words)?.checked_mul(8)?)?;
+    Some((seq, step, norm, rows, end, words))
+}
+
+/// What a reader got for a row: its step and squared norm (the f16 values are in the caller's
+/// buffer).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RowRead {
+    /// Training step the row was computed at.
+    pub step: i64,
+    /// Squared norm of the stored f16 values.
+    pub norm: f32,
+}
+
+enum Map {
+    Read(memmap2::Mmap),
+    Write(memmap2::MmapMut),
+}
+
+/// The shared, in-place feature matrix.
+pub struct SharedCache {
+    n: usize,
+    d: usize,
+    words: usize,
+    offsets: (usize, usize, usize, usize),
+    map: Map,
+    path: PathBuf,
+}
+
+// SAFETY: every access to the mapped memory goes through atomics (see the module doc).
+unsafe impl Sync for SharedCache {}
+// SAFETY: as above; the map itself may move between threads.
+unsafe impl Send for SharedCache {}
+
+impl SharedCache {
+    /// Creates the file at `path` (written to a temporary name, then renamed into place, so a
+    /// reader never maps a half-initialised file) with every row absent, and maps it for writing.
+    pub fn create(path: &Path, n: usize, d: usize) -> Result<Self, FeatureError> {
+        if d == 0 || d > FeatureCache::MAX_DIM {
+            return Err(FeatureError::Shape(format!("dimension {d} outside 1..={}", FeatureCache::MAX_DIM)));
+        }
+        let (_, _, _, _, end, _) =
+            layout(n, d).ok_or_else(|| FeatureError::Shape(format!("{n} rows of {d} do not fit in memory")))?;
+        let io = |op: &'static str, p: &Path| {
+            let p = p.to_path_buf();
+            move |source| FeatureError::Io { op, path: p, source }
+        };
+        let tmp = path.with_extension("creating");
+        let file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .open(&tmp)
+            .map_err(io("create", &tmp))?;
+        file.set_len(end as u64).map_err(io("size (is the shared-memory directory full?)", &tmp))?;
+        // SAFETY: a new private file of the run, sized above; only this process writes it.
+        let mut map = unsafe { memmap2::MmapMut::map_mut(&file) }.map_err(io("map", &tmp))?;
+        map[..8].copy_from_slice(&MAGIC);
+        map[8..12].copy_from_slice(&FORMAT.to_le_bytes());
+        map[16..24].copy_from_slice(&(n as u64).to_le_bytes());
+        map[24..32].copy_from_slice(&(d as u64).to_le_bytes());
+        let me = Self::from_map(Map::Write(map), n, d, path);
+        for i in 0..n {
+            me.step_word(i).store(NEVER, Ordering::Relaxed);
+        }
+        std::fs::rename(&tmp, path).map_err(io("rename", path))?;
+        Ok(me)
+    }
+
+    /// Maps an existing cache file: read-only for readers (`write` false), or for writing by a
+    /// restarted writer, which then repairs rows a killed writer left half-written.
+    ///
+    /// # Safety
+    /// The file must not be truncated while mapped (quarry only ever replaces it by rename).
+    pub unsafe fn open(path: &Path, write: bool) -> Result<Self, FeatureError> {
+        let io = |op: &'static str| move |source| FeatureError::Io { op, path: path.to_path_buf(), source };
+        let file: File = std::fs::OpenOptions::new().read(true).write(write).open(path).map_err(io("open"))?;
+        // SAFETY: forwarded to the caller by this function's contract.
+        let map = unsafe {
+            if write {
+                Map::Write(memmap2::MmapMut::map_mut(&file).map_err(io("map"))?)
+            } else {
+                Map::Read(memmap2::Mmap::map(&file).map_err(io("map"))?)
+            }
+        };
+        let bytes: &[u8] = match &map {
+            Map::Read(m) => m,
+            Map::Write(m) => m,
+        };
+        let bad = |detail: String| FeatureError::Format { path: path.to_path_buf(), detail };
+        if bytes.len() < HEADER || bytes[..8] != MAGIC {
+            return Err(bad("not a quarry shared feature cache (bad magic)".into()));
+        }
+        let format = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes"));
+        if format != FORMAT {
+            return Err(bad(format!("format version {format}, this quarry reads {FORMAT}")));
+        }
+        let n = u64::from_le_bytes(bytes[16..24].try_into().expect("8 bytes"));
+        let d = u64::from_le_bytes(bytes[24..32].try_into().expect("8 bytes"));
+        if d == 0 || d > FeatureCache::MAX_DIM as u64 || n > (1 << 40) {
+            return Err(bad(format!("{n} rows of dimension {d} is invalid")));
+        }
+        let (n, d) = (n as usize, d as usize);
+        let end = layout(n, d).map(|l| l.4).ok_or_else(|| bad(format!("{n} rows of {d} overflow")))?;
+        if bytes.len() < end {
+            return Err(bad(format!("truncated: {} bytes, {n}×{d} needs {end}", bytes.len())));
+        }
+        let me = Self::from_map(map, n, d, path);
+        if write {
+            // A writer killed mid-row left that row's counter odd: the row is torn, drop it.
+            for i in 0..n {
+                let s = me.seq_word(i).load(Ordering::Relaxed);
+                if s % 2 == 1 {
+                    me.step_word(i).store(NEVER, Ordering::Relaxed);
+                    me.seq_word(i).store(s + 1, Ordering::Release);
+                }
+            }
+        }
+        Ok(me)
+    }
+
+    fn from_map(map: Map, n: usize, d: usize, path: &Path) -> Self {
+        let (seq, step, norm, rows, _, words) = layout(n, d).expect("checked by the caller");
+        Self { n, d, words, offsets: (seq, step, norm, rows), map, path: path.to_path_buf() }
+    }
+
+    fn base(&self) -> *const u8 {
+        match &self.map {
+            Map::Read(m) => m.as_ptr(),
+            Map::Write(m) => m.as_ptr(),
+        }
+    }
+
+    /// Header counter k (0: newest step, 1: paper windows refreshed, 2: rows written, 3: the
+    /// largest squared norm written, f32 bits: positive floats order like their bits).
+    fn header(&self, k: usize) -> &AtomicU64 {
+        // SAFETY: bytes 32..64 of the mapped header hold four 8-byte aligned words (the map is
+        // page aligned); they are only ever accessed as atomics.
+        unsafe { &*(self.base().add(32 + 8 * k) as *const AtomicU64) }
+    }
+
+    fn seq_word(&self, i: usize) -> &AtomicU64 {
+        assert!(i < self.n);
+        // SAFETY: in bounds of the seq section (checked against the file length at open).
+        unsafe { &*(self.base().add(self.offsets.0 + 8 * i) as *const AtomicU64) }
+    }
+
+    fn step_word(&self, i: usize) -> &AtomicI64 {
+        assert!(i < self.n);
+        // SAFETY: in bounds of the step section.
+        unsafe { &*(self.base().add(self.offsets.1 + 8 * i) as *const AtomicI64) }
+    }
+
+    fn norm_word(&self, i: usize) -> &AtomicU32 {
+        assert!(i < self.n);
+        // SAFETY: in bounds of the norm section.
+        unsafe { &*(self.base().add(self.offsets.2 + 4 * i) as *const AtomicU32) }
+    }
+
+    fn row_words(&self, i: usize) -> &[AtomicU64] {
+        assert!(i < self.n);
+        // SAFETY: row i's `words` u64 words lie in bounds of the rows section.
+        unsafe {
+            std::slice::from_raw_parts(
+                self.base().add(self.offsets.3 + 8 * self.words * i) as *const AtomicU64,
+                self.words,
+            )
+        }
+    }
+
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// True when there are no rows.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Descriptor dimension.
+    pub fn dim(&self) -> usize {
+        self.d
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Bytes of shared memory the cache occupies.
+    pub fn bytes(&self) -> usize {
+        layout(self.n, self.d).map_or(0, |l| l.4)
+    }
+
+    /// Newest training step any row was written with (the trainer's progress, as the cache
+    /// sees it); rows are aged against it.
+    pub fn newest_step(&self) -> i64 {
+        self.header(0).load(Ordering::Acquire) as i64
+    }
+
+    /// Paper windows whose refresh is complete, counted in order.
+    pub fn windows_done(&self) -> u64 {
+        self.header(1).load(Ordering::Acquire)
+    }
+
+    /// Rows written since the file was created.
+    pub fn rows_written(&self) -> u64 {
+        self.header(2).load(Ordering::Relaxed)
+    }
+
+    /// The step row `i` was computed at ([`NEVER`] when absent); no copy of the row.
+    pub fn step(&self, i: usize) -> i64 {
+        self.step_word(i).load(Ordering::Acquire)
+    }
+
+    /// Copies row `i` into `out` (`d` values) when it holds a feature and did not change
+    /// during the copy; `None` when absent or still being rewritten after a few tries.
+    pub fn read_row(&self, i: usize, out: &mut [f16]) -> Option<RowRead> {
+        let (seq, words) = (self.seq_word(i), self.row_words(i));
+        for _ in 0..RETRIES {
+            let s1 = seq.load(Ordering::Acquire);
+            if s1 % 2 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let step = self.step_word(i).load(Ordering::Relaxed);
+            if step == NEVER {
+                return None;
+            }
+            let norm = f32::from_bits(self.norm_word(i).load(Ordering::Relaxed));
+            for (k, w) in words.iter().enumerate() {
+                let v = w.load(Ordering::Relaxed).to_le_bytes();
+                for (j, pair) in v.chunks_exact(2).enumerate() {
+                    if let Some(o) = out.get_mut(4 * k + j) {
+                        *o = f16::from_le_bytes([pair[0], pair[1]]);
+                    }
+                }
+            }
+            fence(Ordering::Acquire);
+            if seq.load(Ordering::Relaxed) == s1 {
+                return Some(RowRead { step, norm });
+            }
+        }
+        None
+    }
+
+    /// Writes row `i` (rounded to f16) computed at `step`. Only the one writer may call this.
+    pub fn write_row(&self, i: usize, feature: &[f32], step: i64) -> Result<(), FeatureError> {
+        if i >= self.n || feature.len() != self.d {
+            return Err(FeatureError::Shape(format!(
+                "row {i} of {}, feature of {} for dimension {}",
+                self.n,
+                feature.len(),
+                self.d
+            )));
+        }
+        if matches!(self.map, Map::Read(_)) {
+            return Err(FeatureError::Shape(format!("{} is mapped read-only", self.path.display())));
+        }
+        let vals: Vec<f16> = feature.iter().map(|&x| f16::from_f32(x)).collect();
+        let norm: f32 = vals.iter().map(|v| v.to_f32() * v.to_f32()).sum();
+        let seq = self.seq_word(i);
+        let s = seq.load(Ordering::Relaxed);
+        seq.store(s | 1, Ordering::Relaxed);
+        fence(Ordering::Release);
+        for (k, w) in self.row_words(i).iter().enumerate() {
+            let mut b = [0u8; 8];
+            for j in 0..4 {
+                if let Some(v) = vals.get(4 * k + j) {
+                    b[2 * j..2 * j + 2].copy_from_slice(&v.to_le_bytes());
+                }
+            }
+            w.store(u64::from_le_bytes(b), Ordering::Relaxed);
+        }
+        self.norm_word(i).store(norm.to_bits(), Ordering::Relaxed);
+        self.step_word(i).store(step, Ordering::Relaxed);
+        seq.store((s | 1) + 1, Ordering::Release);
+        self.header(0).fetch_max(step.max(0) as u64, Ordering::AcqRel);
+        self.header(2).fetch_add(1, Ordering::Relaxed);
+        self.header(3).fetch_max(norm.to_bits() as u64, Ordering::AcqRel);
+        Ok(())
+    }
+
+    /// Largest squared norm of any row written (bounds the search's rounding margin).
+    pub fn max_norm(&self) -> f32 {
+        f32::from_bits(self.header(3).load(Ordering::Acquire) as u32)
+    }
+
+    /// This cache as a search sees it under a staleness bound: rows more than `max_age` steps
+    /// older than the newest step count as absent (None: every computed row counts).
+    pub fn fresh(&self, max_age: Option<u64>) -> Fresh<'_> {
+        let min_step = match max_age {
+            Some(a) => self.newest_step().saturating_sub(a as i64),
+            None => i64::MIN,
+        };
+        Fresh { cache: self, min_step }
+    }
+
+    /// Records that the paper windows before `count` are all refreshed (monotone).
+    pub fn set_windows_done(&self, count: u64) {
+        self.header(1).fetch_max(count, Ordering::AcqRel);
+    }
+
+    /// Writes a snapshot of every present row (each copied consistently) to `path` in the
+    /// [`FeatureCache`] file format, atomically; returns the rows written.
+    pub fn save_snapshot(&self, path: &Path) -> Result<usize, FeatureError> {
+        FeatureCache::save_streaming(path, self.n, self.d, |i, out| self.read_row(i, out).map(|r| (r.step, r.norm)))
+    }
+
+    /// A consistent copy of every row into an in-memory cache (tests).
+    pub fn to_cache(&self) -> Result<FeatureCache, FeatureError> {
+        let mut c = FeatureCache::new(self.n, self.d)?;
+        let mut row = vec![f16::ZERO; self.d];
+        let mut f = vec![0f32; self.d];
+        for i in 0..self.n {
+            if let Some(r) = self.read_row(i, &mut row) {
+                row.iter().zip(f.iter_mut()).for_each(|(h, x)| *x = h.to_f32());
+                c.set_row(i, &f, r.step)?;
+            }
+        }
+        Ok(c)
+    }
+
+    /// Writes every present row of `snapshot` into this cache (a restarted cache reloading its
+    /// last snapshot); returns the rows loaded.
+    pub fn load(&self, snapshot: &FeatureCache) -> Result<usize, FeatureError> {
+        if (snapshot.len(), snapshot.dim()) != (self.n, self.d) {
+            return Err(FeatureError::Shape(format!(
+                "snapshot of {}×{} for a cache of {}×{}",
+                snapshot.len(),
+                snapshot.dim(),
+                self.n,
+                self.d
+            )));
+        }
+        let mut loaded = 0;
+        for i in 0..self.n {
+            if snapshot.has(i) && self.step(i) == NEVER {
+                self.write_row(i, &snapshot.row_f32(i), snapshot.versions()[i])?;
+                loaded += 1;
+            }
+        }
+        Ok(loaded)
+    }
+}
+
+/// A [`SharedCache`] under a staleness bound ([`SharedCache::fresh`]): what miners search.
+pub struct Fresh<'a> {
+    cache: &'a SharedCache,
+    /// Rows computed before this step are absent.
+    pub min_step: i64,
+}
+
+impl Fresh<'_> {
+    /// The cache.
+    pub fn cache(&self) -> &SharedCache {
+        self.cache
+    }
+}
+
+impl RowSource for Fresh<'_> {
+    fn len(&self) -> usize {
+        self.cache.n
+    }
+
+    fn dim(&self) -> usize {
+        self.cache.d
+    }
+
+    fn step(&self, i: usize) -> i64 {
+        let s = self.cache.step(i);
+        if s == NEVER || s < self.min_step {
+            NEVER
+        } else {
+            s
+        }
+    }
+
+    fn read(&self, i: usize, out: &mut [f16]) -> Option<RowRead> {
+        self.cache.read_row(i, out).filter(|r| r.step >= self.min_step)
+    }
+
+    fn max_norm(&self) -> f32 {
+        self.cache.max_norm()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_round_trip_and_readers_see_the_writers_rows() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("cache.bin");
+        let w = SharedCache::create(&p, 10, 5).unwrap();
+        w.write_row(3, &[1.0, 2.0, -0.5, 0.25, 3.0], 7).unwrap();
+        assert!(w.write_row(10, &[0.0; 5], 1).is_err());
+        // SAFETY: private test file.
+        let r = unsafe { SharedCache::open(&p, false) }.unwrap();
+        let mut out = vec![f16::ZERO; 5];
+        assert_eq!(r.read_row(3, &mut out), Some(RowRead { step: 7, norm: 14.3125 }));
+        assert_eq!(out.iter().map(|h| h.to_f32()).collect::<Vec<_>>(), vec![1.0, 2.0, -0.5, 0.25, 3.0]);
+        assert_eq!(r.read_row(2, &mut out), None);
+        assert_eq!((r.newest_step(), r.rows_written()), (7, 1));
+        assert!(r.write_row(1, &[0.0; 5], 1).is_err(), "a reader cannot write");
+        let snap = r.to_cache().unwrap();
+        assert_eq!(snap.versions()[3], 7);
+        assert_eq!(r.save_snapshot(&tmp.path().join("snap.bin")).unwrap(), 1);
+        // SAFETY: private test file.
+        let saved = unsafe { FeatureCache::open(&tmp.path().join("snap.bin")) }.unwrap();
+        assert_eq!((saved.versions()[3], saved.row_f32(3)), (7, vec![1.0, 2.0, -0.5, 0.25, 3.0]));
+        assert!((saved.norms()[3] - 14.3125).abs() < 1e-6 && !saved.has(2));
+        let again = SharedCache::create(&tmp.path().join("b.bin"), 10, 5).unwrap();
+        assert_eq!(again.load(&snap).unwrap(), 1);
+        let bytes = std::fs::read(&p).unwrap();
+        std::fs::write(tmp.path().join("t.bin"), &bytes[..bytes.len() - 8]).unwrap();
+        // SAFETY: private test file.
+        assert!(unsafe { SharedCache::open(&tmp.path().join("t.bin"), false) }.is_err());
+    }
+
+    #[test]
+    fn a_reader_racing_the_writer_never_accepts_a_torn_row() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("race.bin");
+        let (n, d) = (64, 96);
+        let w = SharedCache::create(&p, n, d).unwrap();
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        std::thread::scope(|s| {
+            // The writer fills each row with one constant per version: a row mixing two
+            // versions has two different values.
+            s.spawn(|| {
+                for v in 0..40_000i64 {
+                    let i = (v as usize * 7) % n;
+                    w.write_row(i, &vec![(v % 1000) as f32; d], v).unwrap();
+                }
+                stop.store(true, Ordering::Release);
+            });
+            for _ in 0..2 {
+                s.spawn(|| {
+                    // SAFETY: private test file.
+                    let r = unsafe { SharedCache::open(&p, false) }.unwrap();
+                    let mut out = vec![f16::ZERO; d];
+                    let (mut accepted, mut absent) = (0u64, 0u64);
+                    while !stop.load(Ordering::Acquire) {
+                        for i in 0..n {
+                            match r.read_row(i, &mut out) {
+                                Some(meta) => {
+                                    assert!(out.iter().all(|&x| x == out[0]), "torn row {i}: {out:?}");
+                                    assert_eq!(out[0].to_f32(), (meta.step % 1000) as f32, "row and step disagree");
+                                    accepted += 1;
+                                }
+                                None => absent += 1,
+                            }
+                        }
+                    }
+                    assert!(accepted > 1000, "readers got rows ({accepted} accepted, {absent} absent)");
+                });
+            }
+        });
+    }
+}
