@@ -456,6 +456,17 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     assert_eq!(json["table"]["rows"].as_array().unwrap().len(), 4);
     assert!(out_dir.join("eval.png").exists());
     assert!(out_dir.join("eval-1-raw-pixels.png").exists(), "one chart per row");
+    // A fresh launch into the same checkpoints refuses; with --force it starts afresh, and its
+    // own checkpoints (lower step numbers than the earlier run's) are the ones kept.
+    let o = output(fx.launch(&spec_for(4), &run));
+    assert!(!o.status.success() && text(&o).contains("already holds checkpoints"), "{}", text(&o));
+    assert!(ckpts.join("step-00000009").is_dir(), "nothing was touched");
+    let mut c = fx.launch(&spec_for(4), &run);
+    c.arg("--force");
+    let o = output(c);
+    assert!(o.status.success(), "{}", text(&o));
+    assert_eq!(std::fs::read_to_string(ckpts.join("latest")).unwrap().trim(), "step-00000004");
+    assert!(ckpts.join("step-00000004").is_dir() && !ckpts.join("step-00000009").exists());
 }
 
 /// Every metrics record of a run so far.

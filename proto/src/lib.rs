@@ -101,6 +101,44 @@ impl TuplePlan {
     }
 }
 
+impl TuplePlan {
+    /// Checks a plan copied out of shared memory before any field is used: the layout version,
+    /// counts within their arrays, and every image id below `n_images` (the store's size).
+    pub fn check(&self, n_images: u64) -> Result<(), String> {
+        if self.layout_version != LAYOUT_VERSION {
+            return Err(format!("layout version {} (this build speaks {LAYOUT_VERSION})", self.layout_version));
+        }
+        if self.flags & PLAN_SKIP != 0 {
+            return Ok(());
+        }
+        let (np, nn) = (self.n_positives as usize, self.n_negatives as usize);
+        if np == 0 || np > MAX_POSITIVES || nn == 0 || nn > MAX_NEGATIVES || self.has_other > 1 {
+            return Err(format!(
+                "{np} positives, {nn} negatives, other flag {} (1..={MAX_POSITIVES} each)",
+                self.has_other
+            ));
+        }
+        let ids = std::iter::once(self.anchor)
+            .chain(self.positives[..np].iter().copied())
+            .chain(self.negatives[..nn].iter().copied())
+            .chain((self.has_other == 1).then_some(self.other_negative));
+        for id in ids {
+            if id >= n_images {
+                return Err(format!("image id {id} outside the store's {n_images}"));
+            }
+        }
+        if self.pos_dist_m[..np].iter().any(|d| !d.is_finite() || *d < 0.0) {
+            return Err("anchor-positive distances must be finite and non-negative".into());
+        }
+        Ok(())
+    }
+
+    /// Images of the tuple (anchor, positives, negatives, other).
+    pub fn images(&self) -> usize {
+        1 + self.n_positives as usize + self.n_negatives as usize + self.has_other as usize
+    }
+}
+
 /// Plan flag: no tuple for this anchor (no positive, or no room for the negatives); the plan
 /// only keeps the stream complete so every consumer sees every (epoch, index).
 pub const PLAN_SKIP: u8 = 1;
@@ -192,6 +230,43 @@ impl Default for BatchHeader {
             roles: [0; MAX_BATCH_IMAGES],
             dist_m: [0.0; MAX_BATCH_IMAGES],
         }
+    }
+}
+
+impl BatchHeader {
+    /// Checks a batch header copied out of shared memory against its payload before any field is
+    /// used: the layout version, image and tuple counts within the arrays, a payload of exactly
+    /// `n_images × height × width × 3` bytes (checked arithmetic), every id below `n_store`, and
+    /// tuples that each start with their anchor.
+    pub fn check(&self, payload_len: usize, n_store: u64) -> Result<(), String> {
+        if self.layout_version != LAYOUT_VERSION {
+            return Err(format!("layout version {} (this build speaks {LAYOUT_VERSION})", self.layout_version));
+        }
+        let (n, per) = (self.n_images as usize, self.images_per_tuple as usize);
+        if n == 0 || n > MAX_BATCH_IMAGES || per == 0 || per > n || !n.is_multiple_of(per) {
+            return Err(format!("{n} images in tuples of {per} (1..={MAX_BATCH_IMAGES} images, whole tuples)"));
+        }
+        if self.n_tuples as usize != n / per {
+            return Err(format!("{} tuples for {n} images of {per}", self.n_tuples));
+        }
+        let want = (self.height as usize)
+            .checked_mul(self.width as usize)
+            .and_then(|x| x.checked_mul(3))
+            .and_then(|x| x.checked_mul(n))
+            .filter(|&x| x > 0);
+        if want != Some(payload_len) {
+            return Err(format!("payload of {payload_len} bytes for {n} images of {}x{}", self.width, self.height));
+        }
+        if let Some(id) = self.ids[..n].iter().find(|&&id| id >= n_store) {
+            return Err(format!("image id {id} outside the store's {n_store}"));
+        }
+        if (0..n / per).any(|t| self.roles[t * per] & !role::MISSING != role::ANCHOR) {
+            return Err("every tuple must start with its anchor".into());
+        }
+        if self.dist_m[..n].iter().any(|d| !d.is_finite()) {
+            return Err("non-finite distances".into());
+        }
+        Ok(())
     }
 }
 

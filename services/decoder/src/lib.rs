@@ -85,6 +85,8 @@ pub struct DecoderReport {
     pub corrupt: u64,
     /// Tuples dropped for a corrupt record and replaced by the next plan.
     pub replaced: u64,
+    /// Malformed plans refused (counts outside their arrays, ids outside the store, ...).
+    pub rejected: u64,
 }
 
 fn tuple_images(p: &TuplePlan) -> impl Iterator<Item = (u64, u8, f32)> + '_ {
@@ -141,6 +143,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
             c.batch = batch;
             c.figures[0] = report.corrupt as f32;
             c.figures[1] = report.replaced as f32;
+            c.figures[2] = report.rejected as f32;
         });
         let k = (batch % cfg.miners as u64) as usize;
         let Some(plan) = plans[k].recv_timeout(Duration::from_millis(200))? else {
@@ -156,14 +159,24 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         if plan.batch < batch {
             continue; // left over from before a restart
         }
-        if plan.batch > batch {
-            return Err(DecoderError::Bad(format!(
-                "miner {k} sent mining batch {} while batch {batch} was due: miners and decoders disagree on the run's layout",
-                plan.batch
-            )));
-        }
         let last_in_batch = plan.flags & PLAN_LAST_IN_BATCH != 0;
-        if plan.flags & PLAN_SKIP == 0 {
+        // Every decoder sees the same plans and refuses the same ones, so all still agree on
+        // which tuples form each step.
+        let refused = match plan.check(store.len() as u64) {
+            Err(e) => Some(e),
+            Ok(()) if plan.batch > batch => Some(format!("mining batch {} while batch {batch} was due", plan.batch)),
+            Ok(()) if plan.flags & PLAN_SKIP == 0 && plan.images() * cfg.tuples_per_step > MAX_BATCH_IMAGES => Some(
+                format!("{} images a tuple: a step of {} does not fit a batch", plan.images(), cfg.tuples_per_step),
+            ),
+            Ok(()) => None,
+        };
+        if let Some(e) = &refused {
+            report.rejected += 1;
+            if report.rejected == 1 || report.rejected.is_multiple_of(1000) {
+                tracing::warn!(miner = k, rejected = report.rejected, "malformed plan refused: {e}");
+            }
+        }
+        if refused.is_none() && plan.flags & PLAN_SKIP == 0 {
             match tuple_images(&plan).find_map(|(id, _, _)| store.payload(id).err().map(|e| (id, e))) {
                 None => pending.push(plan),
                 Some((id, err)) => {

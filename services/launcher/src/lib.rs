@@ -122,6 +122,9 @@ pub struct Options {
     pub progress: bool,
     /// Continue from the trainer's latest checkpoint (weights, optimizer, data position).
     pub resume: bool,
+    /// Start afresh even when the checkpoint directory holds an earlier run's checkpoints
+    /// (they are removed).
+    pub force: bool,
 }
 
 /// The run's outcome.
@@ -282,6 +285,16 @@ pub fn lock_run(run_id: &str) -> Result<(std::fs::File, usize), LaunchError> {
     Ok((file, cleaned + nodes))
 }
 
+/// Removes every checkpoint in `dir` and its `latest` pointer (`--force`).
+fn remove_checkpoints(dir: &Path) -> Result<(), LaunchError> {
+    for e in std::fs::read_dir(dir).map_err(io(format!("reading {}", dir.display())))?.flatten() {
+        if e.file_name().to_string_lossy().starts_with("step-") {
+            std::fs::remove_dir_all(e.path()).map_err(io(format!("removing {}", e.path().display())))?;
+        }
+    }
+    std::fs::remove_file(dir.join("latest")).map_err(io(format!("removing {}/latest", dir.display())))
+}
+
 /// Process logs of the run go here.
 fn log_path(dir: &Path, name: &str) -> PathBuf {
     dir.join(format!("{name}.log"))
@@ -366,6 +379,20 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     // SAFETY: quarry never modifies a committed store in place; opened only to check it.
     unsafe { quarry_store::Store::open(&spec.run.store) }
         .map_err(|source| LaunchError::Store { spec: launch.spec_path.clone(), source })?;
+    let ckpt = proc::checkpoint_dir(launch, &opts.log_dir);
+    if launch.trainer == TrainerKind::Torch && !opts.resume && ckpt.join("latest").is_file() {
+        if !opts.force {
+            return Err(LaunchError::Io {
+                what: format!(
+                    "{} already holds checkpoints of an earlier run: continue it with --resume, start afresh with --force \
+                     (its checkpoints are removed), or pick another --log-dir",
+                    ckpt.display()
+                ),
+                source: std::io::Error::from(std::io::ErrorKind::AlreadyExists),
+            });
+        }
+        remove_checkpoints(&ckpt)?;
+    }
     let (lock, cleaned_at_start) = lock_run(&launch.run_id)?;
     let dir = quarry_ipc::run_dir(&launch.run_id);
     let _dir_guard = RunDirGuard(dir.clone(), lock);

@@ -74,6 +74,8 @@ pub struct TrainerReport {
     pub duplicates: u64,
     /// Feature rows published to the cache.
     pub feature_rows: u64,
+    /// Malformed batches refused.
+    pub rejected: u64,
 }
 
 impl TrainerReport {
@@ -133,7 +135,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.input.store) }?;
     let node = quarry_ipc::node("null-trainer")?;
-    let mut input = StepReader::open(&node, &cfg.input)?;
+    let mut input = StepReader::open(&node, &cfg.input, store.len() as u64)?;
     let updates = match cfg.feature_dim {
         Some(d) => Some((
             d,
@@ -194,6 +196,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         }
     }
     report.total_s = input.elapsed_s();
+    report.rejected = input.rejected;
     report.startup_s = input.startup_s;
     report.stall_s = input.stall_s;
     report.duplicates = input.duplicates;

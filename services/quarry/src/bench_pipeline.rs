@@ -90,6 +90,7 @@ fn launch(
         log_dir: args.out.join("logs").join(&name),
         progress: false,
         resume: false,
+        force: false,
     };
     let summary = quarry_launcher::run(&launch, &opts, &AtomicBool::new(false))?;
     let _ = std::fs::remove_file(&spec_path);

@@ -108,6 +108,10 @@ pub struct LaunchArgs {
     /// Continue from the trainer's latest checkpoint (same spec, same --log-dir or checkpoint_dir).
     #[arg(long)]
     pub resume: bool,
+    /// Start afresh although the checkpoint directory holds an earlier run's checkpoints
+    /// (they are removed; without this the launch refuses).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// `quarry serve`.
@@ -348,6 +352,48 @@ pub enum BenchCommand {
     /// Tuples/s the multi-process pipeline delivers, beside the decode-only limit, inline
     /// mining + decoding, and a copying transport; worker scaling and input stall.
     Pipeline(BenchPipelineArgs),
+    /// The shared feature cache at scale: memory, the in-place update rate while a miner
+    /// searches, search throughput with and without updates, refresh throughput per refresher.
+    Cache(BenchCacheArgs),
+}
+
+/// `quarry bench cache`.
+#[derive(Debug, Args)]
+pub struct BenchCacheArgs {
+    /// Rows of the cache (a metadata-only world of this size: random unit rows).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub images: u64,
+    /// Row dimension.
+    #[arg(long, default_value_t = 256)]
+    pub dim: usize,
+    /// Seconds per search measurement (each interleaved twice: with and without updates).
+    #[arg(long, default_value_t = 8.0)]
+    pub seconds: f64,
+    /// Store with pixels for the refresh throughput (skipped when missing).
+    #[arg(long, default_value = "runs/demo/small")]
+    pub store: PathBuf,
+    /// Images embedded per refresh measurement.
+    #[arg(long, default_value_t = 512)]
+    pub refresh_images: usize,
+    /// Also time a VGG16 + NetVLAD forward pass at 240 × 180 on this CPU (slow).
+    #[arg(long)]
+    pub vgg16: bool,
+    /// Directory of the shared matrix (default: /dev/shm).
+    #[arg(long, default_value = "/dev/shm")]
+    pub dir: PathBuf,
+    /// Rows/s the writer process applies (0: as fast as it can). The default is twice what a
+    /// 1M-row cache needs under a 1,000-step bound at 10 steps/s.
+    #[arg(long, default_value_t = 20_000.0)]
+    pub update_rate: f64,
+    /// Search threads (default: 1, one miner; the writer takes another core).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Interleaved rounds of (without, with) updates.
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
+    /// Internal: run as the writer process of this matrix for this many seconds.
+    #[arg(long, hide = true)]
+    pub writer: Option<PathBuf>,
 }
 
 /// `quarry bench pipeline`.

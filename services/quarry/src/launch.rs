@@ -61,6 +61,7 @@ pub fn run(args: &LaunchArgs) -> Result<()> {
         log_dir: args.log_dir.clone().unwrap_or_else(|| std::path::Path::new("runs/launch").join(&launch.run_id)),
         progress: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         resume: args.resume,
+        force: args.force,
     };
     eprintln!(
         "launching run `{}`: {} miner(s), {} decoder(s), feature cache, {} trainer; logs in {}",

@@ -4,11 +4,13 @@
 //! - [`cli`]: argument syntax (clap derive).
 //! - [`synth`]: `quarry synth`.
 //! - [`store_cmd`]: `quarry store inspect|verify|import`.
-//! - [`bench_store`], [`bench_mining`], [`bench_pipeline`]: `quarry bench store|mining|pipeline`.
+//! - [`bench_store`], [`bench_mining`], [`bench_pipeline`], [`bench_cache`]: `quarry bench
+//!   store|mining|pipeline|cache`.
 //! - [`eval_cmd`]: `quarry eval` (the paper's table; PCA-whitening).
 //! - [`launch`]: `quarry launch` and `quarry serve <role>` (the processes it starts).
 //! - [`progress`]: progress bars shared by long jobs.
 
+pub mod bench_cache;
 pub mod bench_mining;
 pub mod bench_pipeline;
 pub mod bench_store;
@@ -57,6 +59,7 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::Bench(BenchCommand::Store(args)) => bench_store::run(&args),
         Command::Bench(BenchCommand::Mining(args)) => bench_mining::run(&args),
         Command::Bench(BenchCommand::Pipeline(args)) => bench_pipeline::run(&args),
+        Command::Bench(BenchCommand::Cache(args)) => bench_cache::run(&args),
         Command::Launch(args) => launch::run(&args),
         Command::Eval(args) => eval_cmd::run(&args),
         Command::Serve(_) => anyhow::bail!("`quarry serve` is handled before argument parsing"),
@@ -133,6 +136,8 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
         log_dir: log_dir.clone(),
         progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
         resume: false,
+        // Each demo trains afresh: the previous demo's checkpoints are replaced.
+        force: true,
     };
     quarry_ipc::quiet_logs();
     let summary = quarry_launcher::run(&launch, &opts, quarry_ipc::stop_flag())?;

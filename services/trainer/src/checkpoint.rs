@@ -96,6 +96,30 @@ pub fn save(dir: &Path, net: &Network, adam: &Adam, state: &TrainState) -> Resul
         op: "write",
         source: std::io::Error::other(e.to_string()),
     };
+    // A failed write (a full disk) leaves the previous checkpoint and `latest` as they were.
+    let cleanup = |e: CheckpointError| {
+        let _ = std::fs::remove_dir_all(&tmp);
+        e
+    };
+    write_files(&tmp, net, adam, state, &bad).map_err(cleanup)?;
+    let _ = std::fs::remove_dir_all(&fin);
+    std::fs::rename(&tmp, &fin).map_err(io(&fin, "rename")).map_err(cleanup)?;
+    let latest_tmp = dir.join("latest.tmp");
+    std::fs::write(&latest_tmp, &name).map_err(io(&latest_tmp, "write"))?;
+    fsync_file(&latest_tmp)?;
+    std::fs::rename(&latest_tmp, dir.join(LATEST)).map_err(io(dir, "rename latest"))?;
+    fsync_dir(dir)?;
+    prune(dir, 2);
+    Ok(fin)
+}
+
+fn write_files(
+    tmp: &Path,
+    net: &Network,
+    adam: &Adam,
+    state: &TrainState,
+    bad: &dyn Fn(&Path, tch::TchError) -> CheckpointError,
+) -> Result<(), CheckpointError> {
     let w = tmp.join("weights.safetensors");
     net.vs.save(&w).map_err(|e| bad(&w, e))?;
     let a = tmp.join("adam.safetensors");
@@ -107,29 +131,26 @@ pub fn save(dir: &Path, net: &Network, adam: &Adam, state: &TrainState) -> Resul
     for f in [&w, &a, &s] {
         fsync_file(f)?;
     }
-    fsync_dir(&tmp)?;
-    let _ = std::fs::remove_dir_all(&fin);
-    std::fs::rename(&tmp, &fin).map_err(io(&fin, "rename"))?;
-    let latest_tmp = dir.join("latest.tmp");
-    std::fs::write(&latest_tmp, &name).map_err(io(&latest_tmp, "write"))?;
-    fsync_file(&latest_tmp)?;
-    std::fs::rename(&latest_tmp, dir.join(LATEST)).map_err(io(dir, "rename latest"))?;
-    fsync_dir(dir)?;
-    prune(dir, 2);
-    Ok(fin)
+    fsync_dir(tmp)
 }
 
-/// Keeps the newest `keep` checkpoints.
+/// Keeps the checkpoint `latest` names and the `keep - 1` most recently written others. By
+/// write time, not by name: a directory may hold an older run's checkpoints of higher steps,
+/// and `latest` is never removed.
 fn prune(dir: &Path, keep: usize) {
     let Ok(rd) = std::fs::read_dir(dir) else { return };
-    let mut names: Vec<String> = rd
+    let latest = std::fs::read_to_string(dir.join(LATEST)).map(|s| s.trim().to_string()).unwrap_or_default();
+    let mut others: Vec<(std::time::SystemTime, String)> = rd
         .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.starts_with("step-") && !n.ends_with(".tmp"))
+        .filter_map(|e| {
+            let n = e.file_name().to_string_lossy().into_owned();
+            let t = e.metadata().and_then(|m| m.modified()).ok()?;
+            (n.starts_with("step-") && !n.ends_with(".tmp") && n != latest).then_some((t, n))
+        })
         .collect();
-    names.sort();
-    let n = names.len();
-    for old in names.into_iter().take(n.saturating_sub(keep)) {
+    others.sort();
+    let n = others.len();
+    for (_, old) in others.into_iter().take(n.saturating_sub(keep.saturating_sub(1))) {
         let _ = std::fs::remove_dir_all(dir.join(old));
     }
 }
@@ -177,4 +198,28 @@ pub fn load(ckpt: &Path, net: &mut Network, adam: &mut Adam) -> Result<TrainStat
     let moments = tch::Tensor::read_safetensors(&a).map_err(|e| bad(a.clone(), e.to_string()))?;
     adam.load_moments(state.adam_t, moments).map_err(|e| bad(a.clone(), e))?;
     Ok(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pruning_keeps_latest_even_when_an_older_run_left_higher_steps() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path();
+        // An earlier run's checkpoints, written before this run's.
+        for old in ["step-00000200", "step-00000400"] {
+            std::fs::create_dir_all(dir.join(old)).unwrap();
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        for new in ["step-00000003", "step-00000006"] {
+            std::fs::create_dir_all(dir.join(new)).unwrap();
+        }
+        std::fs::write(dir.join(LATEST), "step-00000006").unwrap();
+        prune(dir, 2);
+        assert!(dir.join("step-00000006").is_dir(), "latest is never pruned");
+        assert!(dir.join("step-00000003").is_dir(), "the most recently written other one is kept");
+        assert!(!dir.join("step-00000400").exists() && !dir.join("step-00000200").exists());
+    }
 }

@@ -325,7 +325,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         position = (s.epoch, s.batch, s.batch_first_step, NO_STEP);
     }
     let node = quarry_ipc::node("trainer")?;
-    let mut input = StepReader::open(&node, &cfg.input)?;
+    let mut input = StepReader::open(&node, &cfg.input, store.len() as u64)?;
     let updates = if cfg.publish_features {
         Some(SliceSender::<FeatureUpdateHeader>::open_slice(
             &node,
@@ -400,8 +400,12 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             recent.pop_front();
         }
         if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < cfg.input.steps {
-            save(&trainer, step, out.loss, position)?;
-            report.checkpoints += 1;
+            match save(&trainer, step, out.loss, position) {
+                Ok(_) => report.checkpoints += 1,
+                // A full disk: the previous checkpoint is intact; training goes on and the
+                // next checkpoint tries again.
+                Err(e) => tracing::error!(step, "checkpoint failed ({e}); the previous checkpoint stays loadable"),
+            }
         }
         let elapsed = input.elapsed_s().max(1e-9);
         let lr = trainer.lr_at(r.epoch);

@@ -66,21 +66,28 @@ pub struct StepReader {
     pub stall_s: f64,
     /// Re-sent batches dropped.
     pub duplicates: u64,
+    /// Malformed batches refused ([`BatchHeader::check`]); the wait for the step goes on.
+    pub rejected: u64,
+    /// Images in the store (ids at or above it are refused).
+    n_store: u64,
 }
 
 impl StepReader {
-    /// Opens the batch services of the run's decoders.
-    pub fn open(node: &Node<Ipc>, input: &StepInput) -> Result<Self, IpcError> {
+    /// Opens the batch services of the run's decoders; batches naming images at or above
+    /// `n_store` are refused.
+    pub fn open(node: &Node<Ipc>, input: &StepInput, n_store: u64) -> Result<Self, IpcError> {
         let rxs = (0..input.decoders.max(1))
             .map(|j| SliceReceiver::open_slice(node, &batch_service(&input.run_id, j), batches_qos(input.prefetch)))
             .collect::<Result<_, _>>()?;
         let timeout = Duration::from_secs(input.timeout_s);
-        Ok(Self { rxs, timeout, first_at: None, startup_s: 0.0, stall_s: 0.0, duplicates: 0 })
+        Ok(Self { rxs, timeout, first_at: None, startup_s: 0.0, stall_s: 0.0, duplicates: 0, rejected: 0, n_store })
     }
 
     /// Hands the batch of `step` (header, pixels, in shared memory) to `use_it` and returns
     /// what it returns. Batches of older steps are dropped; a newer step is handed over too
-    /// (`use_it` decides it is an error).
+    /// (`use_it` decides it is an error). A malformed batch (its header copied out of shared
+    /// memory and checked against its payload first) is refused and counted, and the wait for
+    /// the step goes on: `use_it` only ever sees batches that passed [`BatchHeader::check`].
     pub fn next<R>(&mut self, step: u64, mut use_it: impl FnMut(&BatchHeader, &[u8]) -> R) -> Result<R, StepError> {
         let j = (step % self.rxs.len() as u64) as usize;
         let wait = Instant::now();
@@ -88,16 +95,36 @@ impl StepReader {
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             let mut arrived = None;
+            let n_store = self.n_store;
             let got = self.rxs[j].recv_with(left, |h, px| {
                 // Stall is the wait for the batch, not the time spent using it.
                 arrived = Some(Instant::now());
+                let h = *h;
                 check_version(&format!("decoder {j}"), h.layout_version)?;
-                Ok::<_, StepError>((h.step >= step).then(|| use_it(h, px)))
+                if let Err(e) = h.check(px.len(), n_store) {
+                    return Ok::<_, StepError>(Err(e));
+                }
+                Ok(Ok((h.step >= step).then(|| use_it(&h, px))))
             })?;
             match got {
                 None => return Err(StepError::Starved { step, decoder: j, timeout: self.timeout }),
                 Some(r) => {
-                    let Some(r) = r? else {
+                    let r = match r? {
+                        Ok(r) => r,
+                        Err(e) => {
+                            self.rejected += 1;
+                            if self.rejected == 1 || self.rejected.is_multiple_of(1000) {
+                                tracing::warn!(
+                                    step,
+                                    decoder = j,
+                                    rejected = self.rejected,
+                                    "malformed batch refused: {e}"
+                                );
+                            }
+                            continue;
+                        }
+                    };
+                    let Some(r) = r else {
                         self.duplicates += 1;
                         continue;
                     };

@@ -1,0 +1,322 @@
+//! Hostile messages in shared memory never crash a process: the test stands in for a process's
+//! upstream peer (a miner before the decoder, a decoder before the trainer, a trainer before the
+//! feature cache) and publishes malformed headers and payloads — random bytes, huge counts,
+//! wrong lengths, ids outside the store — among valid ones. Every malformed message is refused
+//! and counted, and the service goes on with the valid ones.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use quarry_ipc::{batches_qos, features_qos, plans_qos, Sender, SliceReceiver, SliceSender};
+use quarry_proto::{
+    batch_service, features_service, plan_service, role, BatchHeader, FeatureUpdateHeader, TuplePlan, MAX_NEGATIVES,
+    MAX_POSITIVES, MAX_UPDATE_ROWS, NO_IMAGE, PLAN_LAST_IN_BATCH,
+};
+use quarry_store::{BuildOptions, Codec, EncodeOptions, Store};
+use quarry_world::{World, WorldConfig};
+use rand::{Rng, SeedableRng};
+
+fn store(dir: &std::path::Path) -> Store {
+    World::generate(WorldConfig::new(3, 300))
+        .write_store(
+            dir,
+            BuildOptions {
+                encode: EncodeOptions { codec: Codec::Jpeg, ..Default::default() },
+                metadata_only: false,
+                source: "hostile test".into(),
+            },
+            false,
+            &|_, _| {},
+        )
+        .unwrap();
+    // SAFETY: the test's own store.
+    unsafe { Store::open(dir) }.unwrap()
+}
+
+fn run_id(name: &str) -> String {
+    format!("hostile-{}-{name}", std::process::id())
+}
+
+/// A valid plan of image ids below 10.
+fn plan(index: u64, batch: u64, last: bool) -> TuplePlan {
+    let mut p = TuplePlan::skip(0, index, batch);
+    p.flags = if last { PLAN_LAST_IN_BATCH } else { 0 };
+    (p.n_positives, p.n_negatives, p.anchor) = (2, 2, index % 10);
+    p.positives[..2].copy_from_slice(&[1, 2]);
+    p.negatives[..2].copy_from_slice(&[3, 4]);
+    p
+}
+
+/// Malformed plans: counts beyond their arrays, ids outside the store, nonsense distances,
+/// and plans of random bytes.
+fn bad_plans(rng: &mut rand_chacha::ChaCha8Rng) -> Vec<TuplePlan> {
+    let mut v = Vec::new();
+    let mut p = plan(0, 0, false);
+    p.n_positives = 255;
+    v.push(p);
+    let mut p = plan(0, 0, false);
+    p.n_negatives = (MAX_NEGATIVES + 1) as u8;
+    v.push(p);
+    let mut p = plan(0, 0, false);
+    p.negatives[1] = 1 << 40;
+    v.push(p);
+    let mut p = plan(0, 0, false);
+    p.anchor = NO_IMAGE;
+    v.push(p);
+    let mut p = plan(0, 0, false);
+    p.pos_dist_m[0] = f32::NAN;
+    v.push(p);
+    for _ in 0..20 {
+        let mut p = plan(0, 0, false);
+        (p.n_positives, p.n_negatives, p.has_other) = (rng.random(), rng.random(), rng.random());
+        p.anchor = rng.random();
+        p.positives = [rng.random(); MAX_POSITIVES];
+        v.push(p);
+    }
+    v.retain(|p| p.check(300).is_err());
+    v
+}
+
+#[test]
+fn a_decoder_refuses_malformed_plans_and_decodes_the_valid_ones() {
+    quarry_ipc::quiet_logs();
+    let tmp = tempfile::tempdir().unwrap();
+    let st = store(&tmp.path().join("s"));
+    let run = run_id("decoder");
+    let stop = AtomicBool::new(false);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let bad = bad_plans(&mut rng);
+    assert!(bad.len() > 20);
+    std::thread::scope(|s| {
+        let decoder = s.spawn(|| {
+            let cfg = quarry_decoder::DecoderConfig {
+                store: tmp.path().join("s"),
+                run_id: run.clone(),
+                worker: 0,
+                workers: 1,
+                miners: 1,
+                tuples_per_step: 1,
+                steps: 4,
+                prefetch: 4,
+                size: None,
+                start: (0, 0),
+                publish_from: 0,
+                augment: 0.0,
+            };
+            quarry_decoder::run(&cfg, &stop)
+        });
+        let node = quarry_ipc::node("hostile-miner").unwrap();
+        let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&run, 0), plans_qos(1)).unwrap();
+        let rx: SliceReceiver<BatchHeader> =
+            SliceReceiver::open_slice(&node, &batch_service(&run, 0), batches_qos(4)).unwrap();
+        tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
+        // Malformed plans interleaved with three valid ones; the fourth valid one comes last, so
+        // the decoder reads every malformed plan before its last step.
+        for (k, b) in bad.iter().enumerate() {
+            tx.send(*b).unwrap();
+            if k % 8 == 0 && k / 8 < 3 {
+                tx.send(plan(k as u64, 0, false)).unwrap();
+            }
+        }
+        tx.send(plan(999, 0, true)).unwrap();
+        let mut steps = Vec::new();
+        while steps.len() < 4 {
+            let got = rx.recv_with(Duration::from_secs(30), |h, px| (h.step, h.n_images, px.len())).unwrap();
+            steps.push(got.expect("a batch"));
+        }
+        assert_eq!(steps.iter().map(|s| s.0).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+        assert!(steps.iter().all(|s| s.1 == 5));
+        // The decoder lingers until its consumer has gone.
+        drop(rx);
+        let r = decoder.join().unwrap().unwrap();
+        assert_eq!(r.rejected, bad.len() as u64, "every malformed plan refused and counted");
+        assert_eq!(r.batches, 4);
+    });
+    drop(st);
+}
+
+fn header(step: u64, n: u32, per: u32, (w, h): (u32, u32)) -> BatchHeader {
+    let mut hd = BatchHeader {
+        step,
+        n_images: n,
+        n_tuples: n / per.max(1),
+        images_per_tuple: per,
+        width: w,
+        height: h,
+        ..Default::default()
+    };
+    for k in 0..n as usize {
+        hd.ids[k.min(63)] = k as u64 % 10;
+        hd.roles[k.min(63)] = if k % per.max(1) as usize == 0 { role::ANCHOR } else { role::NEGATIVE };
+    }
+    hd
+}
+
+#[test]
+fn a_trainer_refuses_malformed_batches_and_trains_on_the_valid_ones() {
+    quarry_ipc::quiet_logs();
+    let tmp = tempfile::tempdir().unwrap();
+    let st = store(&tmp.path().join("s"));
+    let e = st.entry(0).unwrap();
+    let (w, h) = (e.width as u32, e.height as u32);
+    let run = run_id("trainer");
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|s| {
+        let trainer = s.spawn(|| {
+            let cfg = quarry_null_trainer::TrainerConfig {
+                input: quarry_ipc::StepInput {
+                    store: tmp.path().join("s"),
+                    run_id: run.clone(),
+                    decoders: 1,
+                    steps: 2,
+                    prefetch: 4,
+                    timeout_s: 60,
+                },
+                step_time: Duration::ZERO,
+                feature_dim: None,
+            };
+            quarry_null_trainer::run(&cfg, &stop)
+        });
+        let node = quarry_ipc::node("hostile-decoder").unwrap();
+        let tx: SliceSender<BatchHeader> =
+            SliceSender::open_slice(&node, &batch_service(&run, 0), batches_qos(4), 4 * (w * h * 3) as usize).unwrap();
+        tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
+        let one = (w * h * 3) as usize;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        // (header, payload length): huge counts, wrong lengths, ids outside the store, tuples
+        // without an anchor first, sizes whose product overflows, and random bytes.
+        let mut bad: Vec<(BatchHeader, usize)> = vec![
+            (header(0, 1000, 2, (w, h)), 2 * one),
+            (header(0, 2, 2, (w, h)), 2 * one - 1),
+            (header(0, 2, 0, (w, h)), 2 * one),
+            (header(0, 2, 3, (w, h)), 2 * one),
+            (
+                {
+                    let mut x = header(0, 2, 2, (w, h));
+                    x.ids[1] = 1 << 50;
+                    x
+                },
+                2 * one,
+            ),
+            (
+                {
+                    let mut x = header(0, 2, 2, (w, h));
+                    x.roles[0] = role::POSITIVE;
+                    x
+                },
+                2 * one,
+            ),
+            (header(0, 2, 2, (u32::MAX, u32::MAX)), 2 * one),
+            (
+                {
+                    let mut x = header(0, 2, 2, (w, h));
+                    x.n_tuples = 7;
+                    x
+                },
+                2 * one,
+            ),
+        ];
+        for _ in 0..20 {
+            let mut x = header(0, rng.random_range(0..200), rng.random_range(0..70), (rng.random(), rng.random()));
+            x.ids = [rng.random(); 64];
+            bad.push((x, rng.random_range(0..4 * one)));
+        }
+        bad.retain(|(x, len)| x.check(*len, st.len() as u64).is_err());
+        for (x, len) in &bad {
+            tx.send_with(*len, |hd, px| {
+                *hd = *x;
+                px.iter_mut().for_each(|b| *b = 7);
+            })
+            .unwrap();
+        }
+        for step in 0..2 {
+            tx.send_with(2 * one, |hd, px| {
+                *hd = header(step, 2, 2, (w, h));
+                hd.pixel_checksum = quarry_proto::pixel_checksum(px);
+            })
+            .unwrap();
+        }
+        let r = trainer.join().unwrap().unwrap();
+        assert_eq!(r.steps, 2, "the valid batches were trained on");
+        assert_eq!(r.rejected, bad.len() as u64, "every malformed batch refused and counted");
+        tx.linger(&AtomicBool::new(true));
+    });
+}
+
+#[test]
+fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
+    quarry_ipc::quiet_logs();
+    let tmp = tempfile::tempdir().unwrap();
+    let st = store(&tmp.path().join("s"));
+    let geo = quarry_geo::GeoIndex::from_store(&st, quarry_store::Split::Train).unwrap();
+    let run = run_id("cache");
+    let stop = AtomicBool::new(false);
+    let shared = tmp.path().join("f.shm");
+    let d = 8usize;
+    std::thread::scope(|s| {
+        let cache = s.spawn(|| {
+            let cfg = quarry_feature_cache::CacheConfig {
+                store: tmp.path().join("s"),
+                run_id: run.clone(),
+                dim: d,
+                shared: shared.clone(),
+                snapshot: None,
+                snapshot_every: Duration::from_secs(60),
+                policy: quarry_feature_cache::Policy::Trainer,
+                refreshers: 0,
+                max_age: None,
+                seed: 1,
+                tuples_per_step: 2,
+                paper_lead_steps: 500,
+                start_batch: 0,
+            };
+            quarry_feature_cache::run(&cfg, &stop)
+        });
+        let node = quarry_ipc::node("hostile-trainer").unwrap();
+        let tx: SliceSender<FeatureUpdateHeader> =
+            SliceSender::open_slice(&node, &features_service(&run), features_qos(), 4 * MAX_UPDATE_ROWS * d * 2)
+                .unwrap();
+        tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
+        let send = |h: FeatureUpdateHeader, len: usize, value: f32| {
+            tx.send_with(len, |hd, px| {
+                *hd = h;
+                for b in px.chunks_exact_mut(2) {
+                    b.copy_from_slice(&half::f16::from_f32(value).to_le_bytes());
+                }
+            })
+            .unwrap();
+        };
+        let good = |step: u64| {
+            let mut h = FeatureUpdateHeader { n_rows: 2, dim: d as u32, step, ..Default::default() };
+            h.ids[..2].copy_from_slice(&[geo.image_id(0), geo.image_id(5)]);
+            h
+        };
+        let bad = [
+            (FeatureUpdateHeader { n_rows: u32::MAX, ..good(1) }, 2 * d * 2),
+            (FeatureUpdateHeader { dim: 3, ..good(1) }, 2 * d * 2),
+            (FeatureUpdateHeader { dim: u32::MAX, ..good(1) }, 2 * d * 2),
+            (good(1), 2 * d * 2 - 2),
+            (good(1), 4 * MAX_UPDATE_ROWS * d * 2),
+            (FeatureUpdateHeader { step: u64::MAX, ..good(1) }, 2 * d * 2),
+        ];
+        for (h, len) in bad {
+            send(h, len, 0.5);
+        }
+        send(good(7), 2 * d * 2, 0.25);
+        // SAFETY: the cache's own file, opened read-only; it is never truncated.
+        let m = loop {
+            if let Ok(m) = unsafe { quarry_features::SharedCache::open(&shared, false) } {
+                if m.step(5) == 7 {
+                    break m;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        let mut row = vec![half::f16::ZERO; d];
+        assert_eq!(m.read_row(0, &mut row).unwrap().step, 7);
+        assert!(row.iter().all(|v| v.to_f32() == 0.25), "only the valid update landed");
+        stop.store(true, Ordering::SeqCst);
+        let r = cache.join().unwrap().unwrap();
+        assert_eq!((r.refused, r.updates), (6, 1), "{r:?}");
+    });
+}
