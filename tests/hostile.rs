@@ -77,6 +77,54 @@ fn bad_plans(rng: &mut rand_chacha::ChaCha8Rng) -> Vec<TuplePlan> {
     v
 }
 
+/// One decoder of one miner, 1 tuple a step, 4 steps, over the store `dir/s`.
+fn decoder_config(dir: &std::path::Path, run: &str) -> quarry_decoder::DecoderConfig {
+    quarry_decoder::DecoderConfig {
+        store: dir.join("s"),
+        run_id: run.to_string(),
+        worker: 0,
+        workers: 1,
+        miners: 1,
+        tuples_per_step: 1,
+        steps: 4,
+        prefetch: 4,
+        size: None,
+        start: (0, 0),
+        publish_from: 0,
+        augment: 0.0,
+    }
+}
+
+#[test]
+fn a_decoder_stops_at_a_gap_in_a_batch_s_plans_instead_of_shifting_its_steps() {
+    quarry_ipc::quiet_logs();
+    let tmp = tempfile::tempdir().unwrap();
+    let st = store(&tmp.path().join("s"));
+    let run = run_id("gap");
+    let stop = AtomicBool::new(false);
+    std::thread::scope(|s| {
+        let decoder = s.spawn(|| quarry_decoder::run(&decoder_config(tmp.path(), &run), &stop));
+        let node = quarry_ipc::node("gap-miner").unwrap();
+        let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&run, 0), plans_qos(1)).unwrap();
+        let rx: SliceReceiver<BatchHeader> =
+            SliceReceiver::open_slice(&node, &batch_service(&run, 0), batches_qos(4)).unwrap();
+        tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
+        // Plan 2 lost on the way: the decoder must not make plan 3 the third step.
+        for i in [0, 1, 3] {
+            tx.send(plan(i, 0, i == 3)).unwrap();
+        }
+        let mut steps = Vec::new();
+        while let Some(step) = rx.recv_with(Duration::from_secs(5), |h, _| h.step).unwrap() {
+            steps.push(step);
+        }
+        drop(rx);
+        let e = decoder.join().unwrap().expect_err("a gap is an error");
+        assert_eq!(steps, vec![0, 1], "the steps before the gap went out");
+        assert!(e.to_string().contains("gap") && e.to_string().contains("index 2 was due"), "{e}");
+    });
+    drop(st);
+}
+
 #[test]
 fn a_decoder_refuses_malformed_plans_and_decodes_the_valid_ones() {
     quarry_ipc::quiet_logs();
@@ -88,23 +136,7 @@ fn a_decoder_refuses_malformed_plans_and_decodes_the_valid_ones() {
     let bad = bad_plans(&mut rng);
     assert!(bad.len() > 20);
     std::thread::scope(|s| {
-        let decoder = s.spawn(|| {
-            let cfg = quarry_decoder::DecoderConfig {
-                store: tmp.path().join("s"),
-                run_id: run.clone(),
-                worker: 0,
-                workers: 1,
-                miners: 1,
-                tuples_per_step: 1,
-                steps: 4,
-                prefetch: 4,
-                size: None,
-                start: (0, 0),
-                publish_from: 0,
-                augment: 0.0,
-            };
-            quarry_decoder::run(&cfg, &stop)
-        });
+        let decoder = s.spawn(|| quarry_decoder::run(&decoder_config(tmp.path(), &run), &stop));
         let node = quarry_ipc::node("hostile-miner").unwrap();
         let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&run, 0), plans_qos(1)).unwrap();
         let rx: SliceReceiver<BatchHeader> =
@@ -115,10 +147,10 @@ fn a_decoder_refuses_malformed_plans_and_decodes_the_valid_ones() {
         for (k, b) in bad.iter().enumerate() {
             tx.send(*b).unwrap();
             if k % 8 == 0 && k / 8 < 3 {
-                tx.send(plan(k as u64, 0, false)).unwrap();
+                tx.send(plan((k / 8) as u64, 0, false)).unwrap();
             }
         }
-        tx.send(plan(999, 0, true)).unwrap();
+        tx.send(plan(3, 0, true)).unwrap();
         let mut steps = Vec::new();
         while steps.len() < 4 {
             let got = rx.recv_with(Duration::from_secs(30), |h, px| (h.step, h.n_images, px.len())).unwrap();
@@ -269,6 +301,7 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
                 tuples_per_step: 2,
                 paper_lead_steps: 500,
                 start_batch: 0,
+                refresh_margin: 2.0,
             };
             quarry_feature_cache::run(&cfg, &stop)
         });

@@ -13,6 +13,8 @@ use std::sync::RwLock;
 use std::time::{Duration, Instant};
 
 use quarry_store::{BuildOptions, Codec, EncodeOptions};
+
+mod common;
 use quarry_world::{World, WorldConfig};
 
 /// Tests that compare /dev/shm before and after take it for writing, every other launch for
@@ -554,6 +556,141 @@ fn the_paper_policy_refreshes_windows_before_their_anchors_are_mined() {
     // 300 steps of 2 tuples: anchors of at least two windows of 250.
     assert!(last["paper_windows"].as_u64().unwrap() >= 2, "{last}");
     assert!(last["hard_fallback"].as_f64().unwrap() < 0.5, "hard examples came from the windows: {last}");
+}
+
+#[test]
+#[cfg_attr(quarry_not_root, ignore = "mounting a small tmpfs needs root")]
+fn a_full_checkpoint_disk_keeps_the_previous_checkpoint_and_says_so() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("ckptfull");
+    let disk = common::Tmpfs::mount(&fx.tmp.path().join("ckdisk"), "4m");
+    let ckpts = disk.path().join("checkpoints");
+    let trainer = format!(
+        "kind = \"torch\"\narch = \"small\"\nlr = 1e-4\ncheckpoint_every = 3\nrefresh_per_step = 0\ncheckpoint_dir = \"{}\"\n",
+        ckpts.display()
+    );
+    let spec = fx.spec_with("ckptfull", 4, "", &trainer);
+    // Room for the checkpoint of step 3, not for a second one beside it.
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let t = Instant::now();
+    while !ckpts.join("latest").is_file() {
+        assert!(child.try_wait().unwrap().is_none() && t.elapsed() < Duration::from_secs(120), "no first checkpoint");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let filler = disk.fill(10_000);
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(!o.status.success(), "{t}");
+    let log = std::fs::read_to_string(fx.logs(&run).join("trainer.log")).unwrap();
+    assert!(log.contains("final checkpoint at step 4 failed") && log.contains("stays loadable"), "{log}");
+    assert!(log.contains("No space left") || log.contains("os error 28"), "{log}");
+    assert_eq!(std::fs::read_to_string(ckpts.join("latest")).unwrap().trim(), "step-00000003");
+    assert!(ckpts.join("step-00000003/state.json").is_file() && !ckpts.join("step-00000004.tmp").exists());
+    drop(filler);
+}
+
+#[test]
+#[cfg_attr(quarry_not_root, ignore = "mounting a small tmpfs needs root")]
+fn a_full_shared_memory_directory_is_one_clear_error_not_a_restart_storm() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("shmfull");
+    let disk = common::Tmpfs::mount(&fx.tmp.path().join("shm"), "1m");
+    // 4096-d rows of every train image: megabytes, more than the 1 MB directory holds.
+    let spec = fx.spec("shmfull", 50, 0, "");
+    let text_spec = std::fs::read_to_string(&spec).unwrap().replace("[cache]\ndim = 16\n", "[cache]\ndim = 4096\n");
+    std::fs::write(&spec, text_spec).unwrap();
+    let mut c = fx.launch(&spec, &run);
+    c.env(quarry_ipc::SHM_DIR_VAR, disk.path());
+    let o = output(c);
+    let t = text(&o);
+    assert!(!o.status.success(), "{t}");
+    assert!(t.contains("feature-cache cannot run") && t.contains("full"), "{t}");
+    assert!(!t.contains("died") && !t.contains("(restart "), "no restarts: {t}");
+}
+
+#[test]
+fn chaos_random_kills_leave_every_step_once_no_shared_memory_and_no_orphans() {
+    let _g = exclusive();
+    let secs: u64 = std::env::var("QUARRY_SOAK_SECS").ok().and_then(|s| s.parse().ok()).unwrap_or(40);
+    let fx = Fixture::new();
+    let before = shm_before();
+    // The stream without the cache is a pure function of the seed: the clean run (beside it)
+    // says what every step must be.
+    let steps = secs * 1000 / 15;
+    let spec = fx.spec("chaos", steps, 10, "use_cache = false\n");
+    supervise(&spec, "max_restarts = 1000\nrestart_window_s = 60");
+    let (clean, run) = (unique("chaos-clean"), unique("chaos"));
+    let cc = fx.launch(&spec, &clean).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 10);
+    let mut rng = XorShift(0x5EED ^ secs);
+    let mut kills = 0;
+    while child.try_wait().unwrap().is_none() && metrics_step(&logs) + 200 < steps {
+        std::thread::sleep(Duration::from_millis(1500 + rng.next() % 2000));
+        let (role, worker) = [("miner", 0), ("miner", 1), ("decoder", 0), ("decoder", 1), ("feature-cache", 0)]
+            [(rng.next() % 5) as usize];
+        if let [pid] = pids_of(&run, role, worker)[..] {
+            // SAFETY: kill(2) of a process of the run this test started.
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+            kills += 1;
+        }
+    }
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(kills >= 3, "the chaos killed {kills} processes");
+    let oc = cc.wait_with_output().unwrap();
+    assert!(oc.status.success(), "{}", text(&oc));
+    let (got, want) = (digests(&logs), digests(&fx.logs(&clean)));
+    let first = got.iter().zip(&want).position(|(a, b)| a != b);
+    let warnings: String = ["decoder-0", "decoder-1", "miner-0", "miner-1", "null-trainer", "trainer"]
+        .iter()
+        .filter_map(|n| std::fs::read_to_string(logs.join(format!("{n}.log"))).ok().map(|t| (n, t)))
+        .flat_map(|(n, t)| {
+            t.lines()
+                .filter(|l| l.contains("WARN") || l.contains("error"))
+                .map(|l| format!("{n}: {l}\n"))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    if got != want {
+        // Kept for a post-mortem: the step logs carry each step's batch and anchors.
+        let keep = Path::new(env!("CARGO_TARGET_TMPDIR")).join("chaos-failed");
+        let _ = std::fs::remove_dir_all(&keep);
+        for (name, dir) in [("chaos", &logs), ("clean", &fx.logs(&clean))] {
+            let to = keep.join(name);
+            std::fs::create_dir_all(&to).unwrap();
+            for e in std::fs::read_dir(dir).unwrap().flatten().filter(|e| e.path().is_file()) {
+                let _ = std::fs::copy(e.path(), to.join(e.file_name()));
+            }
+        }
+        eprintln!("chaos: logs kept in {}", keep.display());
+    }
+    assert!(
+        got == want,
+        "every step once, in order, after {kills} kills: {} vs {} steps, first difference at {first:?}\n{t}\n{warnings}",
+        got.len(),
+        want.len()
+    );
+    assert!(wait_until_gone(&run, Duration::from_secs(2)).is_empty(), "no orphan process");
+    let left: Vec<String> = shm_files().difference(&before).cloned().collect();
+    assert!(left.is_empty(), "shared memory left: {left:?}");
+    eprintln!("chaos: {kills} processes killed over {steps} steps");
+}
+
+/// A tiny deterministic generator for the chaos schedule (xorshift).
+struct XorShift(u64);
+
+impl XorShift {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
 }
 
 /// Re-executed as user nobody beside a live run of root's: runs a channel of its own in its

@@ -5,6 +5,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+
 fn quarry() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_quarry"));
     c.env("RUST_LOG", "warn").env("RAYON_NUM_THREADS", "2");
@@ -173,4 +175,31 @@ fn bad_inputs_give_clear_errors() {
     let out = run(&["synth", "--images", "100", "--out", tmp.path().to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("not a quarry store"));
     assert!(tmp.path().join("keep.txt").exists());
+}
+
+#[test]
+#[cfg_attr(quarry_not_root, ignore = "mounting a small tmpfs needs root")]
+fn a_full_disk_fails_the_build_keeps_the_old_store_and_resume_completes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let disk = common::Tmpfs::mount(&tmp.path().join("disk"), "3m");
+    let out = disk.path().join("w");
+    let d = out.to_str().unwrap();
+    ok(&["synth", "--images", "100", "--width", "96", "--seed", "4", "--out", d]);
+    let filler = disk.fill(150_000);
+    // A bigger rebuild does not fit: a clear error naming the file and the disk's state.
+    let o = run(&["synth", "--images", "600", "--width", "96", "--seed", "4", "--out", d]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("No space left on device") && err.contains(d) && err.contains("--resume"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    let v = ok(&["store", "verify", d]);
+    assert!(v.contains("100 records") || v.contains("all records intact"), "the previous store is intact: {v}");
+    // Space freed: the interrupted build resumes and completes.
+    std::fs::remove_file(filler).unwrap();
+    ok(&["synth", "--images", "600", "--width", "96", "--seed", "4", "--out", d, "--resume"]);
+    let clean = tmp.path().join("clean");
+    ok(&["synth", "--images", "600", "--width", "96", "--seed", "4", "--out", clean.to_str().unwrap()]);
+    for f in ["index.bin", "images.bin"] {
+        assert!(bytes(&out, f) == bytes(&clean, f), "the resumed build's {f} equals a clean build's");
+    }
 }

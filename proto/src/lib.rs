@@ -144,6 +144,9 @@ impl TuplePlan {
 pub const PLAN_SKIP: u8 = 1;
 /// Plan flag: the last plan of its mining batch (consumers move on to the next miner).
 pub const PLAN_LAST_IN_BATCH: u8 = 2;
+/// Anchors of one mining batch: an epoch's anchors are cut into batches of this many (the last
+/// one shorter), so plan `index` runs from a multiple of it, one by one, within a batch.
+pub const PLANS_PER_BATCH: u64 = 512;
 
 /// Most images in one decoded batch (2 tuples × 25 images in the paper; room for 2 × 32).
 pub const MAX_BATCH_IMAGES: usize = 64;
@@ -392,7 +395,7 @@ pub const CONTROL_FIGURES: usize = 8;
 /// - trainer: `step` = steps done, `count` = images; `batch`/`batch_first_step` of its last
 ///   step; [0] input stall fraction, [1] loss, [2] learning rate, [3] age of the oldest row
 ///   its last batch was mined with (steps, −1: none), [4] steps/s since its first batch,
-///   [5] share of the hard slots of its tuples so far that fell back to random examples.
+///   [5] share of the hard slots of its last 200 steps' tuples that fell back to random examples.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
 #[type_name("quarry::Control::v3")]

@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use quarry_ipc::{batches_qos, plans_qos, Heartbeat, Receiver, SliceSender};
 use quarry_proto::{
     batch_service, check_version, control, pixel_checksum, plan_service, process, role, BatchHeader, TuplePlan,
-    MAX_BATCH_IMAGES, NO_STEP, PLAN_LAST_IN_BATCH, PLAN_SKIP,
+    MAX_BATCH_IMAGES, NO_STEP, PLANS_PER_BATCH, PLAN_LAST_IN_BATCH, PLAN_SKIP,
 };
 use quarry_store::{codec, RgbImage, Store};
 
@@ -133,6 +133,9 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
     let mut published = 0u64;
     let mut scratch = RgbImage::new(1, 1);
     let mut waited = Instant::now();
+    // (epoch, index) of the previous plan of the current batch.
+    let mut prev: Option<(u64, u64)> = None;
+    tracing::info!(batch, step, publish_from = cfg.publish_from, "decoder {} starts", cfg.worker);
     while step < cfg.steps {
         if stop.load(Ordering::Relaxed) {
             break;
@@ -159,12 +162,10 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         if plan.batch < batch {
             continue; // left over from before a restart
         }
-        let last_in_batch = plan.flags & PLAN_LAST_IN_BATCH != 0;
         // Every decoder sees the same plans and refuses the same ones, so all still agree on
-        // which tuples form each step.
+        // which tuples form each step; a refused plan is ignored whole, its flags included.
         let refused = match plan.check(store.len() as u64) {
             Err(e) => Some(e),
-            Ok(()) if plan.batch > batch => Some(format!("mining batch {} while batch {batch} was due", plan.batch)),
             Ok(()) if plan.flags & PLAN_SKIP == 0 && plan.images() * cfg.tuples_per_step > MAX_BATCH_IMAGES => Some(
                 format!("{} images a tuple: a step of {} does not fit a batch", plan.images(), cfg.tuples_per_step),
             ),
@@ -175,8 +176,31 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
             if report.rejected == 1 || report.rejected.is_multiple_of(1000) {
                 tracing::warn!(miner = k, rejected = report.rejected, "malformed plan refused: {e}");
             }
+            continue;
         }
-        if refused.is_none() && plan.flags & PLAN_SKIP == 0 {
+        if plan.batch > batch {
+            // Miners and decoders out of step: a restart of the data plane realigns them.
+            return Err(DecoderError::Bad(format!(
+                "miner {k} sent mining batch {} while batch {batch} was due: miners and decoders disagree on the run's layout",
+                plan.batch
+            )));
+        }
+        // Every plan of a batch arrives, in order: a gap means one was lost on the way, and a
+        // stream with a gap would put other tuples into this decoder's steps than into the
+        // others'. A restart of the data plane regenerates the batch.
+        let expected = match prev {
+            Some((e, i)) if e == plan.epoch => i + 1,
+            _ => plan.index.next_multiple_of(PLANS_PER_BATCH),
+        };
+        if plan.index != expected || prev.is_some_and(|(e, _)| e != plan.epoch) {
+            return Err(DecoderError::Bad(format!(
+                "miner {k}'s plans of batch {batch} have a gap: (epoch {}, index {}) arrived where index {expected} was due",
+                plan.epoch, plan.index
+            )));
+        }
+        prev = Some((plan.epoch, plan.index));
+        let last_in_batch = plan.flags & PLAN_LAST_IN_BATCH != 0;
+        if plan.flags & PLAN_SKIP == 0 {
             match tuple_images(&plan).find_map(|(id, _, _)| store.payload(id).err().map(|e| (id, e))) {
                 None => pending.push(plan),
                 Some((id, err)) => {
@@ -240,6 +264,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         if last_in_batch {
             // Steps never span batches: the remainder (< one step) is dropped.
             pending.clear();
+            prev = None;
             batch += 1;
             batch_first_step = step;
         }

@@ -51,6 +51,9 @@ struct Args {
     /// Mining batch the run (re)starts at.
     #[arg(long, default_value_t = 0)]
     start_batch: u64,
+    /// Whole policy with a bound: refresh at this many times the rate the bound needs (0: flat out).
+    #[arg(long, default_value_t = 2.0)]
+    refresh_margin: f64,
 }
 
 /// Runs the process with command-line `args` (program name first), as its binary does.
@@ -86,6 +89,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         tuples_per_step: a.tuples_per_step,
         paper_lead_steps: a.paper_lead_steps,
         start_batch: a.start_batch,
+        refresh_margin: a.refresh_margin,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {
@@ -98,6 +102,11 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         }
         Err(e) => {
             eprintln!("error: feature cache: {e}");
+            // A matrix that cannot be allocated will not fit after a restart either.
+            if matches!(&e, crate::CacheError::Features(quarry_features::FeatureError::Io { op, .. }) if op.starts_with("allocate"))
+            {
+                return ExitCode::from(quarry_ipc::EXIT_FATAL);
+            }
             ExitCode::FAILURE
         }
     }

@@ -92,6 +92,10 @@ pub struct CacheConfig {
     /// Paper policy: a window is refreshed once the trainer is this many steps from its first
     /// anchor (covers the plans and batches queued between miners and trainer).
     pub paper_lead_steps: u64,
+    /// Whole policy with a bound: refresh at this many times the rate the bound needs (N rows
+    /// every `max_age` steps at the trainer's pace) rather than flat out, so refreshers leave
+    /// the rest of the CPU to the trainer (0: flat out).
+    pub refresh_margin: f64,
     /// The mining batch the run (re)starts at: paper windows before it are not refreshed again.
     pub start_batch: u64,
 }
@@ -251,6 +255,34 @@ struct Refresh<'a> {
     open_windows: BTreeMap<u64, HashSet<u64>>,
     /// Work queued to send: (window, ids).
     queue: std::collections::VecDeque<(u64, Vec<u64>)>,
+    /// Whole policy: the pace of requests.
+    pace: Pace,
+}
+
+/// The pace of whole-policy refresh requests: the rate the staleness bound needs, measured
+/// from the trainer's progress, times a margin.
+struct Pace {
+    /// When the trainer's step was first seen, and that step.
+    origin: Option<(Instant, i64)>,
+    /// Rows that may be requested now.
+    allowance: f64,
+    at: Instant,
+}
+
+impl Pace {
+    /// Rows/s to request (None: flat out, with no bound, no margin or no trainer pace yet).
+    fn rate(&mut self, cache: &Cache, cfg: &CacheConfig) -> Option<f64> {
+        let s = cfg.max_age.filter(|_| cfg.refresh_margin > 0.0)?;
+        let step = cache.matrix.newest_step();
+        let (t0, s0) = *self.origin.get_or_insert((Instant::now(), step));
+        let dt = t0.elapsed().as_secs_f64();
+        // The trainer's pace over at least 20 s and 20 steps; flat out until then.
+        if dt < 20.0 || step - s0 < 20 {
+            return None;
+        }
+        let steps_per_s = (step - s0) as f64 / dt;
+        Some(cfg.refresh_margin * cache.ids.len() as f64 * steps_per_s / s as f64)
+    }
 }
 
 impl Refresh<'_> {
@@ -267,6 +299,21 @@ impl Refresh<'_> {
             Policy::Trainer => {}
             Policy::Whole => {
                 let n = cache.ids.len();
+                // Paced: a request of 64 rows once the allowance has them.
+                if let Some(rate) = self.pace.rate(cache, cfg) {
+                    let now = Instant::now();
+                    self.pace.allowance = (self.pace.allowance + rate * now.duration_since(self.pace.at).as_secs_f64())
+                        .min(4.0 * MAX_UPDATE_ROWS as f64 * self.txs.len() as f64);
+                    self.pace.at = now;
+                    if self.pace.allowance < MAX_UPDATE_ROWS as f64 {
+                        return;
+                    }
+                    self.pace.allowance -= MAX_UPDATE_ROWS as f64;
+                    let ids: Vec<u64> = (0..MAX_UPDATE_ROWS.min(n)).map(|k| cache.ids[(self.cursor + k) % n]).collect();
+                    self.cursor = (self.cursor + ids.len()) % n.max(1);
+                    self.queue.push_back((NO_WINDOW, ids));
+                    return;
+                }
                 for _ in 0..self.txs.len() * IN_FLIGHT {
                     let ids: Vec<u64> = (0..MAX_UPDATE_ROWS.min(n)).map(|k| cache.ids[(self.cursor + k) % n]).collect();
                     self.cursor = (self.cursor + ids.len()) % n.max(1);
@@ -417,6 +464,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
         next_window: 0,
         open_windows: BTreeMap::new(),
         queue: Default::default(),
+        pace: Pace { origin: None, allowance: 0.0, at: Instant::now() },
     };
     if cfg.policy == Policy::Paper {
         let w = PaperWindows::new(&geo, &track, cfg.seed, quarry_features::policy::CachePolicy::PAPER);

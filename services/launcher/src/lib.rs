@@ -104,6 +104,17 @@ pub enum LaunchError {
     /// Ctrl-C or SIGTERM.
     #[error("interrupted: every process of the run was stopped and its shared memory removed")]
     Interrupted,
+    /// A process failed in a way a restart would only repeat (it exited with
+    /// [`quarry_ipc::EXIT_FATAL`]).
+    #[error("{role} cannot run: {last}; not restarting it. Its log: {log}")]
+    Fatal {
+        /// Which process.
+        role: String,
+        /// The last line of its log (its error).
+        last: String,
+        /// Its log file.
+        log: PathBuf,
+    },
 }
 
 fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> LaunchError {
@@ -345,15 +356,18 @@ impl<'a> Fleet<'a> {
         }
     }
 
-    fn cpu_by_kind(&mut self) -> Vec<(String, f64)> {
-        let mut by: HashMap<&'static str, f64> = self.cpu_done.clone();
-        for c in self
-            .data
+    /// Every process of the run, the trainer last.
+    fn every_process(&mut self) -> impl Iterator<Item = &mut Child> {
+        self.data
             .iter_mut()
             .chain(self.cache.iter_mut())
             .chain(self.refreshers.iter_mut())
             .chain(std::iter::once(&mut self.trainer))
-        {
+    }
+
+    fn cpu_by_kind(&mut self) -> Vec<(String, f64)> {
+        let mut by: HashMap<&'static str, f64> = self.cpu_done.clone();
+        for c in self.every_process() {
             *by.entry(c.role.kind()).or_default() += c.cpu_s();
         }
         let mut v: Vec<(String, f64)> = by.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
@@ -516,6 +530,9 @@ fn supervise(
         }
         if let Some(c) = fleet.cache.as_mut() {
             if let Some(status) = c.exited().filter(|s| !s.success()) {
+                if let Some(e) = fatal(c, &status) {
+                    return Err(e);
+                }
                 cache_restarts += 1;
                 if !cache_budget.allow() {
                     return Err(too_many(c, &cache_budget, &status));
@@ -568,6 +585,9 @@ fn supervise(
         if let Some(i) = failed {
             let c = &mut fleet.data[i];
             let (role, status) = (c.role, c.exited().expect("exited"));
+            if let Some(e) = fatal(c, &status) {
+                return Err(e);
+            }
             restarts += 1;
             if !data_budget.allow() {
                 return Err(too_many(c, &data_budget, &status));
@@ -604,6 +624,17 @@ fn supervise(
             metrics.flush().map_err(io("writing the metrics file"))?;
         }
     }
+}
+
+/// The run's end when `c` exited with [`quarry_ipc::EXIT_FATAL`]: its error, not a restart.
+fn fatal(c: &Child, status: &std::process::ExitStatus) -> Option<LaunchError> {
+    (status.code() == Some(quarry_ipc::EXIT_FATAL as i32)).then(|| {
+        let last = std::fs::read_to_string(&c.log)
+            .ok()
+            .and_then(|t| t.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string))
+            .unwrap_or_else(|| status.to_string());
+        LaunchError::Fatal { role: c.role.name(), last, log: c.log.clone() }
+    })
 }
 
 /// Restarts allowed per time window: a week-long run survives occasional faults, a process
@@ -649,13 +680,7 @@ impl Fleet<'_> {
     /// CPU use per role kind since the last call, percent of one core.
     fn cpu_percent(&mut self) -> Vec<(&'static str, f64)> {
         let mut by: Vec<(&'static str, f64)> = Vec::new();
-        for c in self
-            .data
-            .iter_mut()
-            .chain(self.cache.iter_mut())
-            .chain(self.refreshers.iter_mut())
-            .chain(std::iter::once(&mut self.trainer))
-        {
+        for c in self.every_process() {
             let p = c.cpu_percent();
             match by.iter_mut().find(|(k, _)| *k == c.role.kind()) {
                 Some((_, v)) => *v += p,

@@ -349,6 +349,7 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("seed", s.run.seed.to_string()),
                 ("tuples-per-step", s.run.tuples_per_step.to_string()),
                 ("paper-lead-steps", s.cache.paper_lead_steps.to_string()),
+                ("refresh-margin", s.cache.refresh_margin.to_string()),
                 ("start-batch", batch.to_string()),
             ]);
             if let Some(a) = s.cache.max_age_steps {

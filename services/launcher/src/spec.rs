@@ -200,11 +200,21 @@ pub struct CacheSpec {
     pub snapshot_s: f64,
     /// Paper policy: refresh a window this many steps before the trainer reaches its anchors.
     pub paper_lead_steps: u64,
+    /// Whole policy with a bound: refresh at this many times the rate the bound needs (0: as
+    /// fast as the refreshers go), leaving the rest of the CPU to the trainer.
+    pub refresh_margin: f64,
 }
 
 impl Default for CacheSpec {
     fn default() -> Self {
-        Self { dim: 256, policy: "trainer".into(), max_age_steps: None, snapshot_s: 10.0, paper_lead_steps: 500 }
+        Self {
+            dim: 256,
+            policy: "trainer".into(),
+            max_age_steps: None,
+            snapshot_s: 10.0,
+            paper_lead_steps: 500,
+            refresh_margin: 2.0,
+        }
     }
 }
 
@@ -505,6 +515,12 @@ impl Launch {
             other => {
                 return Err(invalid(format!("[cache] policy = \"{other}\": use \"trainer\", \"whole\" or \"paper\"")))
             }
+        }
+        if !(c.refresh_margin.is_finite() && c.refresh_margin >= 0.0) {
+            return Err(invalid(format!(
+                "[cache] refresh_margin = {}: use 0 (flat out) or a positive factor",
+                c.refresh_margin
+            )));
         }
         if c.max_age_steps == Some(0) {
             return Err(invalid("[cache] max_age_steps = 0: use at least 1 (or leave it out: no bound)".into()));

@@ -40,8 +40,19 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
                 let lines: String = r
                     .digests
                     .iter()
+                    .zip(&r.layout)
                     .enumerate()
-                    .map(|(s, d)| serde_json::json!({ "step": s, "digest": format!("{d:016x}") }).to_string() + "\n")
+                    .map(|(s, (d, (batch, first, anchors)))| {
+                        serde_json::json!({
+                            "step": s,
+                            "digest": format!("{d:016x}"),
+                            "batch": batch,
+                            "batch_first_step": first,
+                            "anchors": anchors,
+                        })
+                        .to_string()
+                            + "\n"
+                    })
                     .collect();
                 let tmp = path.with_extension("tmp");
                 if let Err(e) = std::fs::write(&tmp, lines).and_then(|()| std::fs::rename(&tmp, path)) {

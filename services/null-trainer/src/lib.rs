@@ -70,6 +70,9 @@ pub struct TrainerReport {
     pub total_s: f64,
     /// Per step: a digest of its image ids and roles.
     pub digests: Vec<u64>,
+    /// Per step: its mining batch, that batch's first step and its tuples' anchors (what a
+    /// restart realigns on, kept for the step log).
+    pub layout: Vec<(u64, u64, Vec<u64>)>,
     /// Batches received twice (re-sent by a restarted decoder) and dropped.
     pub duplicates: u64,
     /// Feature rows published to the cache.
@@ -123,6 +126,7 @@ fn check(h: &BatchHeader, px: &[u8], step: u64, n_images: usize) -> Result<u64, 
 struct Received {
     digest: u64,
     ids: Vec<u64>,
+    anchors: Vec<u64>,
     missing: u64,
     batch: u64,
     batch_first_step: u64,
@@ -161,6 +165,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             Ok::<_, TrainerError>(Received {
                 digest,
                 ids: h.ids[..n].to_vec(),
+                anchors: h.ids[..n].iter().step_by((h.images_per_tuple as usize).max(1)).copied().collect(),
                 missing: h.roles[..n].iter().filter(|&&r| r & role::MISSING != 0).count() as u64,
                 batch: h.batch,
                 batch_first_step: h.batch_first_step,
@@ -168,6 +173,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             })
         })??;
         report.digests.push(r.digest);
+        report.layout.push((r.batch, r.batch_first_step, r.anchors.clone()));
         report.images += r.ids.len() as u64;
         report.missing += r.missing;
         report.steps += 1;

@@ -181,6 +181,14 @@ pub fn run(args: &BenchCacheArgs) -> Result<()> {
             "  refresh, one refresher, small CNN + NetVLAD on 1 CPU thread ({}): {small:.0} rows/s",
             args.store.display()
         );
+        let need = n as f64 / args.max_age_steps.max(1) as f64;
+        println!(
+            "  a bound of {} steps needs N/S = {need:.0} rows a training step: at {} steps/s, {:.0} rows/s = {:.1} such refreshers",
+            args.max_age_steps,
+            args.steps_per_s,
+            need * args.steps_per_s,
+            need * args.steps_per_s / small
+        );
         if args.vgg16 {
             let vgg = refresh_rate(&args.store, quarry_trainer::Arch::Vgg16Netvlad, 16)?;
             println!("  refresh, VGG16 + NetVLAD at the store's 240 × 180 on 1 CPU thread: {vgg:.2} rows/s");
@@ -188,5 +196,14 @@ pub fn run(args: &BenchCacheArgs) -> Result<()> {
     } else {
         println!("  refresh rate: skipped ({} has no store; `quarry demo` builds it)", args.store.display());
     }
+    // Whatever the device, a training step is a forward and a backward pass (~3 forward passes'
+    // work) over its images, and the bound asks N/S forward passes a step: their ratio is the
+    // refresh devices per training device when both run the network equally fast.
+    let need = n as f64 / args.max_age_steps.max(1) as f64;
+    let ratio = need / (3.0 * args.step_images as f64);
+    println!(
+        "  estimate: N/S = {need:.0} forward passes a step against ~3 x {} of the step's own training: refresh devices per training device ~ {ratio:.1} (bf16 inference without gradients runs faster than training, so this is an upper estimate)",
+        args.step_images
+    );
     Ok(())
 }

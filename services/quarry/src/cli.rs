@@ -378,6 +378,15 @@ pub struct BenchCacheArgs {
     /// Also time a VGG16 + NetVLAD forward pass at 240 × 180 on this CPU (slow).
     #[arg(long)]
     pub vgg16: bool,
+    /// Staleness bound (steps) the refresh estimates are given for.
+    #[arg(long, default_value_t = 1000)]
+    pub max_age_steps: u64,
+    /// Trainer pace (steps/s) the refresher count is given for (the demo measures ~5.5).
+    #[arg(long, default_value_t = 5.5)]
+    pub steps_per_s: f64,
+    /// Images a training step processes (the paper: 2 tuples of 1 + 12 + 12), for the estimates.
+    #[arg(long, default_value_t = 50)]
+    pub step_images: u64,
     /// Directory of the shared matrix (default: /dev/shm).
     #[arg(long, default_value = "/dev/shm")]
     pub dir: PathBuf,

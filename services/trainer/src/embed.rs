@@ -124,6 +124,9 @@ pub fn list_weights(dir: &Path) -> Vec<(u64, PathBuf)> {
     v
 }
 
+/// Images per forward pass of a refresher.
+const EMBED_CHUNK: usize = 16;
+
 /// The network and projection of a run, for embedding only (refreshers).
 pub struct Embedder {
     /// The network (weights from [`Embedder::load_newest`]).
@@ -159,8 +162,16 @@ impl Embedder {
         }
     }
 
-    /// Embeddings of `ids` from the store.
+    /// Embeddings of `ids` from the store, a few images per forward pass with a heartbeat in
+    /// between (a large network on a CPU must not look hung to the launcher).
     pub fn embed(&self, store: &Store, ids: &[u64], img: &mut RgbImage) -> Result<Tensor, TrainerError> {
-        embed_store_images(&self.net, &self.projection, store, ids, img)
+        let parts = ids
+            .chunks(EMBED_CHUNK)
+            .map(|c| {
+                quarry_ipc::keepalive();
+                embed_store_images(&self.net, &self.projection, store, c, img)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Tensor::cat(&parts, 0))
     }
 }

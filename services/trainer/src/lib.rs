@@ -363,6 +363,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         embed::publish_weights(dir, &trainer.net, step)?;
     }
     let (mut hard_wanted, mut hard_found) = (0u64, 0u64);
+    let mut recent_hard: std::collections::VecDeque<(u32, u32)> = Default::default();
     while step < cfg.input.steps && !stop.load(Ordering::Relaxed) {
         if cfg.max_time.is_some_and(|m| started.elapsed() >= m) {
             tracing::info!(step, "time budget reached; stopping with a checkpoint");
@@ -392,7 +393,13 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         if let Some(dir) = cfg.weights_dir.as_ref().filter(|_| cfg.weights_every > 0 && step % cfg.weights_every == 0) {
             embed::publish_weights(dir, &trainer.net, step)?;
         }
+        // The share over the last 200 steps: what the miners find now, not since the start.
+        recent_hard.push_back(r.hard);
         (hard_wanted, hard_found) = (hard_wanted + r.hard.0 as u64, hard_found + r.hard.1 as u64);
+        if recent_hard.len() > 200 {
+            let (w, f) = recent_hard.pop_front().expect("non-empty");
+            (hard_wanted, hard_found) = (hard_wanted - w as u64, hard_found - f as u64);
+        }
         position = (r.epoch, r.batch, r.batch_first_step, r.oldest_row_step);
         report.last_loss = out.loss;
         recent.push_back(out.loss);
@@ -433,7 +440,12 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     report.stall_s = input.stall_s;
     report.duplicates = input.duplicates;
     if step > report.first_step {
-        save(&trainer, step, report.last_loss, position)?;
+        save(&trainer, step, report.last_loss, position).map_err(|e| {
+            let kept = checkpoint::latest(&cfg.checkpoint_dir).map_or("no earlier checkpoint".to_string(), |p| {
+                format!("the previous checkpoint {} stays loadable", p.display())
+            });
+            TrainerError::Config(format!("the final checkpoint at step {step} failed ({e}); {kept}"))
+        })?;
         report.checkpoints += 1;
     }
     Ok(report)

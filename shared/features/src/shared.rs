@@ -97,7 +97,18 @@ impl SharedCache {
             .truncate(true)
             .open(&tmp)
             .map_err(io("create", &tmp))?;
-        file.set_len(end as u64).map_err(io("size (is the shared-memory directory full?)", &tmp))?;
+        // Allocated up front: a full tmpfs is then a clear error here, not a SIGBUS at the
+        // first write into a page that cannot be backed.
+        // SAFETY: posix_fallocate on a descriptor this function owns.
+        let rc = unsafe { libc::posix_fallocate(std::os::fd::AsRawFd::as_raw_fd(&file), 0, end as libc::off_t) };
+        if rc != 0 {
+            let _ = std::fs::remove_file(&tmp);
+            return Err(FeatureError::Io {
+                op: "allocate (the shared-memory directory is full: free space or lower [cache] dim)",
+                path: tmp,
+                source: std::io::Error::from_raw_os_error(rc),
+            });
+        }
         // SAFETY: a new private file of the run, sized above; only this process writes it.
         let mut map = unsafe { memmap2::MmapMut::map_mut(&file) }.map_err(io("map", &tmp))?;
         map[..8].copy_from_slice(&MAGIC);

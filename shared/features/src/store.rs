@@ -61,11 +61,16 @@ fn align(x: usize) -> usize {
 }
 
 fn layout(n: usize, d: usize) -> (usize, usize, usize, usize) {
+    checked_layout(n, d).expect("a cache that fits in memory")
+}
+
+/// The sections' offsets, or None when `n` × `d` cannot be a file (a damaged header).
+fn checked_layout(n: usize, d: usize) -> Option<(usize, usize, usize, usize)> {
     let versions = HEADER;
-    let norms = align(versions + 8 * n);
-    let rows = align(norms + 4 * n);
-    let end = rows + 2 * n * d;
-    (versions, norms, rows, end)
+    let norms = align(versions.checked_add(n.checked_mul(8)?)?);
+    let rows = align(norms.checked_add(n.checked_mul(4)?)?);
+    let end = rows.checked_add(n.checked_mul(d)?.checked_mul(2)?)?;
+    Some((versions, norms, rows, end))
 }
 
 impl FeatureCache {
@@ -76,6 +81,9 @@ impl FeatureCache {
     pub fn new(n: usize, d: usize) -> Result<Self, FeatureError> {
         if d == 0 || d > Self::MAX_DIM {
             return Err(FeatureError::Shape(format!("dimension {d} outside 1..={}", Self::MAX_DIM)));
+        }
+        if checked_layout(n, d).is_none() {
+            return Err(FeatureError::Shape(format!("{n} rows of dimension {d} do not fit in memory")));
         }
         Ok(Self {
             n,
@@ -275,7 +283,9 @@ impl FeatureCache {
         if d == 0 || d > Self::MAX_DIM {
             return Err(bad(format!("dimension {d} is invalid")));
         }
-        let end = layout(n, d).3;
+        let Some((_, _, _, end)) = checked_layout(n, d) else {
+            return Err(bad(format!("{n} rows of dimension {d} cannot be a file")));
+        };
         if map.len() < end {
             return Err(bad(format!("truncated: {} bytes, {n}×{d} needs {end}", map.len())));
         }
@@ -286,6 +296,41 @@ impl FeatureCache {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(200))]
+        /// A damaged snapshot (flipped bytes in its header or body, a truncation) opens as a cache
+        /// whose every row can be read, or fails with a format error: never a panic.
+        #[test]
+        fn damaged_snapshots_open_or_fail_cleanly(
+            flips in proptest::collection::vec((0usize..400, proptest::prelude::any::<u8>()), 1..6),
+            cut in proptest::option::of(0usize..400),
+        ) {
+            let mut c = FeatureCache::new(7, 5).unwrap();
+            c.set_row(2, &[1.0, -0.5, 0.25, 2.0, 0.0], 7).unwrap();
+            let tmp = tempfile::tempdir().unwrap();
+            let p = tmp.path().join("f.bin");
+            c.save(&p).unwrap();
+            let mut b = std::fs::read(&p).unwrap();
+            for (i, v) in flips {
+                let i = i % b.len();
+                b[i] ^= v.max(1);
+            }
+            if let Some(k) = cut {
+                b.truncate(k % (b.len() + 1));
+            }
+            std::fs::write(&p, &b).unwrap();
+            // SAFETY: private test file.
+            if let Ok(m) = unsafe { FeatureCache::open(&p) } {
+                for i in 0..m.len().min(64) {
+                    let _ = (m.row_f32(i), m.versions()[i], m.norms()[i]);
+                }
+            }
+            // SAFETY: as above; the shared format refuses a snapshot file.
+            let shared = unsafe { crate::SharedCache::open(&p, false) };
+            proptest::prop_assert!(shared.is_err(), "a snapshot is not a shared matrix");
+        }
+    }
 
     #[test]
     fn rows_round_trip_through_a_mapped_file() {

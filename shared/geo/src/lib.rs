@@ -160,7 +160,7 @@ pub struct GeoIndex {
     /// them every image counts as its own traversal.
     traversal: Option<Vec<u32>>,
     tree: ImmutableKdTree<f64, 2>,
-    /// Uniform grid of [`GRID_CELL`] cells over the points, for drawing random positives without
+    /// Hashed grid of [`GRID_CELL`] cells over the points, for drawing random positives without
     /// enumerating all of them.
     grid: Grid,
 }
@@ -170,61 +170,56 @@ pub const GRID_CELL: f64 = 10.0;
 /// Draws per wanted random positive before [`GeoIndex::sample_positives`] gives up.
 const DRAWS_PER_POSITIVE: usize = 48;
 
-/// Points bucketed by cell (compressed rows): `items[start[c]..start[c + 1]]` lie in cell c.
+/// Points bucketed by cell: the occupied cells only, hashed, each naming its run of `items`
+/// (points sorted by cell). Memory is bounded by the number of points, whatever the extent: a
+/// store spanning 1,000 km, or one outlier fix at (0, 0), costs no more than a compact one.
 struct Grid {
-    origin: [f64; 2],
-    nx: usize,
-    ny: usize,
-    start: Vec<u32>,
+    cells: std::collections::HashMap<(i64, i64), (u32, u32)>,
     items: Vec<u32>,
 }
 
 impl Grid {
-    fn new(pos: &[[f64; 2]]) -> Self {
-        let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
-        for p in pos {
-            for k in 0..2 {
-                lo[k] = lo[k].min(p[k]);
-                hi[k] = hi[k].max(p[k]);
-            }
-        }
-        let nx = (((hi[0] - lo[0]) / GRID_CELL).floor() as usize + 1).min(1 << 16);
-        let ny = (((hi[1] - lo[1]) / GRID_CELL).floor() as usize + 1).min(1 << 16);
-        let cell = |p: &[f64; 2]| {
-            let cx = (((p[0] - lo[0]) / GRID_CELL) as usize).min(nx - 1);
-            let cy = (((p[1] - lo[1]) / GRID_CELL) as usize).min(ny - 1);
-            cy * nx + cx
-        };
-        let mut start = vec![0u32; nx * ny + 1];
-        pos.iter().for_each(|p| start[cell(p) + 1] += 1);
-        for c in 0..nx * ny {
-            start[c + 1] += start[c];
-        }
-        let mut fill = start.clone();
-        let mut items = vec![0u32; pos.len()];
-        for (i, p) in pos.iter().enumerate() {
-            let c = cell(p);
-            items[fill[c] as usize] = i as u32;
-            fill[c] += 1;
-        }
-        Grid { origin: lo, nx, ny, start, items }
+    fn cell_of(p: &[f64; 2]) -> (i64, i64) {
+        // Saturating float-to-int casts: far-off or non-finite points land in edge cells.
+        ((p[0] / GRID_CELL).floor() as i64, (p[1] / GRID_CELL).floor() as i64)
     }
 
-    /// The item ranges of the cells covering the square of half-side `r` around `p`.
+    fn new(pos: &[[f64; 2]]) -> Self {
+        let mut items: Vec<u32> = (0..pos.len() as u32).collect();
+        items.sort_by_key(|&i| Self::cell_of(&pos[i as usize]));
+        let mut cells = std::collections::HashMap::new();
+        let mut a = 0;
+        while a < items.len() {
+            let c = Self::cell_of(&pos[items[a] as usize]);
+            let b = a + items[a..].iter().take_while(|&&i| Self::cell_of(&pos[i as usize]) == c).count();
+            cells.insert(c, (a as u32, b as u32));
+            a = b;
+        }
+        Grid { cells, items }
+    }
+
+    /// The item ranges of the occupied cells covering the square of half-side `r` around `p`.
     fn ranges(&self, p: [f64; 2], r: f64) -> Vec<(u32, u32)> {
-        let span = |v: f64, o: f64, n: usize| {
-            let a = (((v - r - o) / GRID_CELL).floor().max(0.0) as usize).min(n - 1);
-            let b = (((v + r - o) / GRID_CELL).floor().max(0.0) as usize).min(n - 1);
-            (a, b)
-        };
-        let (x0, x1) = span(p[0], self.origin[0], self.nx);
-        let (y0, y1) = span(p[1], self.origin[1], self.ny);
-        let mut out = Vec::with_capacity((x1 - x0 + 1) * (y1 - y0 + 1));
-        for cy in y0..=y1 {
-            // Cells of one row are contiguous in `items`.
-            let (a, b) = (self.start[cy * self.nx + x0], self.start[cy * self.nx + x1 + 1]);
-            if b > a {
-                out.push((a, b));
+        let (lo, hi) = (Self::cell_of(&[p[0] - r, p[1] - r]), Self::cell_of(&[p[0] + r, p[1] + r]));
+        let mut out = Vec::new();
+        // A radius spanning more cells than there are points: walk the points' cells instead.
+        let span = (hi.0.saturating_sub(lo.0).saturating_add(1) as u128)
+            * (hi.1.saturating_sub(lo.1).saturating_add(1) as u128);
+        if span > self.cells.len() as u128 {
+            let mut v: Vec<(u32, u32)> = self
+                .cells
+                .iter()
+                .filter(|(c, _)| (lo.0..=hi.0).contains(&c.0) && (lo.1..=hi.1).contains(&c.1))
+                .map(|(_, &r)| r)
+                .collect();
+            v.sort_unstable();
+            return v;
+        }
+        for cy in lo.1..=hi.1 {
+            for cx in lo.0..=hi.0 {
+                if let Some(&r) = self.cells.get(&(cx, cy)) {
+                    out.push(r);
+                }
             }
         }
         out
@@ -668,5 +663,36 @@ mod tests {
         // Gaps longer than 20 m are not bridged.
         let gap = [[0.0, 0.0], [10.0, 0.0], [150.0, 0.0], [160.0, 0.0]];
         assert_eq!(resample_track(&gap, 1.0, 20.0).len(), 20);
+    }
+}
+
+#[cfg(test)]
+mod extent_tests {
+    use super::*;
+
+    #[test]
+    fn a_store_spanning_1000_km_with_an_outlier_at_the_origin_mines_normally() {
+        // Two dense clusters 1,000 km apart in UTM-like coordinates, and one bad fix at (0, 0).
+        let mut pos = vec![[0.0, 0.0]];
+        for k in 0..4000 {
+            // Each a 2.8 km street: 4 lanes 1.5 m apart, a fix every 2.8 m in each.
+            let (x, y) = ((k / 4) as f64 * 2.8, (k % 4) as f64 * 1.5);
+            pos.push([600_000.0 + x, 5_700_000.0 + y]);
+            pos.push([1_600_000.0 + x, 5_700_000.0 + y]);
+        }
+        let n = pos.len();
+        let g = GeoIndex::new((0..n as u64).collect(), pos, vec![0.0; n]).unwrap();
+        assert!(g.grid.cells.len() <= n, "the grid holds {} cells for {n} points", g.grid.cells.len());
+        let cfg = GeoConfig::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let a = 1 + 2 * 2100;
+        let got = g.sample_positives(a, &cfg, 12, &[], &mut rng).expect("positives around a dense anchor");
+        assert!(got.iter().all(|&p| g.is_positive(a, p, &cfg)));
+        let mut negs = Vec::new();
+        g.random_negatives(a, &mut negs, 12, true, cfg.r2, &mut rng).unwrap();
+        assert_eq!(negs.len(), 12);
+        // The outlier has no positives, and nothing breaks.
+        assert_eq!(g.sample_positives(0, &cfg, 3, &[], &mut rng), None);
+        assert!(g.positives(0, &cfg).is_empty());
     }
 }

@@ -79,7 +79,11 @@ pub fn read(
             },
             _ => default_split,
         };
-        let path = image_root.join(field(0));
+        let Some(path) = crate::pipeline::inside_root(image_root, field(0)) else {
+            report
+                .skip("image name leaves the image root (absolute or `..`)", || format!("line {line}: {:?}", field(0)));
+            continue;
+        };
         if !path.is_file() {
             report.skip("image file missing", || format!("line {line}: {}", path.display()));
             continue;

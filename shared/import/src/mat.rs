@@ -5,8 +5,13 @@
 
 use std::io::Read;
 
-/// Most bytes one compressed variable may inflate to.
-pub const MAX_INFLATED: u64 = 8 << 30;
+/// Most bytes all compressed variables of a file may inflate to together, at most
+/// [`MAX_RATIO`] times the file's size: a corrupt or hostile file cannot exhaust memory.
+pub const MAX_INFLATED: u64 = 4 << 30;
+/// Largest inflation ratio accepted (zlib compresses MATLAB's arrays far less).
+pub const MAX_RATIO: u64 = 256;
+/// Deepest nesting of cells and structs accepted (a hostile file could otherwise overflow the stack).
+pub const MAX_DEPTH: usize = 32;
 
 /// A MATLAB value.
 #[derive(Clone, Debug, PartialEq)]
@@ -129,21 +134,28 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<(String, Value)>, MatError> {
     }
     let mut out = Vec::new();
     let mut cur = Cursor { b: &bytes[128..], pos: 0 };
+    let mut budget = MAX_INFLATED.min((bytes.len() as u64).saturating_mul(MAX_RATIO));
     while cur.remaining() >= 8 {
         let (ty, data) = cur.element()?;
         match ty {
-            MI_MATRIX => out.push(parse_matrix(data)?),
+            MI_MATRIX => out.push(parse_matrix(data, 0)?),
             MI_COMPRESSED => {
                 let mut inflated = Vec::new();
                 flate2::read::ZlibDecoder::new(data)
-                    .take(MAX_INFLATED)
+                    .take(budget + 1)
                     .read_to_end(&mut inflated)
                     .map_err(|e| MatError(format!("compressed variable does not inflate: {e}")))?;
+                if inflated.len() as u64 > budget {
+                    return err(format!(
+                        "compressed variables inflate past {budget} bytes ({MAX_RATIO}x the file, at most {MAX_INFLATED}): corrupt or hostile"
+                    ));
+                }
+                budget -= inflated.len() as u64;
                 let mut inner = Cursor { b: &inflated, pos: 0 };
                 while inner.remaining() >= 8 {
                     let (ty, data) = inner.element()?;
                     if ty == MI_MATRIX {
-                        out.push(parse_matrix(data)?);
+                        out.push(parse_matrix(data, 0)?);
                     }
                 }
             }
@@ -221,10 +233,14 @@ fn numbers(ty: u32, d: &[u8]) -> Result<Vec<f64>, MatError> {
     })
 }
 
-/// Parses the body of an miMATRIX element into (name, value).
-fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
+/// Parses the body of an miMATRIX element into (name, value); `depth` counts the cells and
+/// structs it lies in.
+fn parse_matrix(body: &[u8], depth: usize) -> Result<(String, Value), MatError> {
     if body.is_empty() {
         return Ok((String::new(), Value::Empty));
+    }
+    if depth > MAX_DEPTH {
+        return err(format!("cells or structs nested deeper than {MAX_DEPTH}"));
     }
     let mut c = Cursor { b: body, pos: 0 };
     let (_, flags) = c.element()?;
@@ -236,16 +252,24 @@ fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
     let dims: Vec<usize> = numbers(MI_INT32, dims_raw)?.into_iter().map(|v| v.max(0.0) as usize).collect();
     let (_, name_raw) = c.element()?;
     let name = String::from_utf8_lossy(name_raw).into_owned();
-    let count: usize = dims.iter().product();
+    let count = dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    let Some(count) = count else {
+        return err(format!("array {name:?} of dims {dims:?} overflows"));
+    };
+    // Every element takes at least 8 bytes: no count may promise more than the bytes present.
+    let room = c.remaining() / 8;
     let value = match class {
         MX_CELL => {
+            if count > room {
+                return err(format!("cell {name:?} of {count} elements in {} bytes", c.remaining()));
+            }
             let mut items = Vec::with_capacity(count);
             for _ in 0..count {
                 let (ty, data) = c.element()?;
                 if ty != MI_MATRIX {
                     return err("cell element is not a matrix");
                 }
-                items.push(parse_matrix(data)?.1);
+                items.push(parse_matrix(data, depth + 1)?.1);
             }
             Value::Cell { dims, items }
         }
@@ -258,6 +282,9 @@ fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
             }
             let fields: Vec<String> =
                 names_raw.chunks(flen).map(|n| String::from_utf8_lossy(n).trim_end_matches('\0').to_string()).collect();
+            if count.checked_mul(fields.len()).is_none_or(|n| n > c.remaining() / 8) {
+                return err(format!("struct {name:?} of {count} × {} fields in {} bytes", fields.len(), c.remaining()));
+            }
             let mut elems = Vec::with_capacity(count);
             for _ in 0..count {
                 let mut vals = Vec::with_capacity(fields.len());
@@ -266,7 +293,7 @@ fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
                     if ty != MI_MATRIX {
                         return err("struct field is not a matrix");
                     }
-                    vals.push(parse_matrix(data)?.1);
+                    vals.push(parse_matrix(data, depth + 1)?.1);
                 }
                 elems.push(vals);
             }
@@ -282,6 +309,9 @@ fn parse_matrix(body: &[u8]) -> Result<(String, Value), MatError> {
             };
             let chars: Vec<char> = text.chars().collect();
             let (r, k) = (dims.first().copied().unwrap_or(0), dims.get(1).copied().unwrap_or(0));
+            if count != chars.len() || dims.len() > 2 {
+                return err(format!("char array {name:?} of dims {dims:?} holds {} characters", chars.len()));
+            }
             // Column-major: character (i, j) is at j * rows + i.
             let rows = (0..r).map(|i| (0..k).filter_map(|j| chars.get(j * r + i)).collect()).collect();
             Value::Char { dims, rows }
@@ -442,6 +472,66 @@ mod tests {
                 assert_eq!(vars[1].1.numeric().unwrap().0, &[1, 3]);
             }
         }
+    }
+
+    fn sample(compressed: bool) -> Vec<u8> {
+        let s = Value::Struct {
+            dims: vec![1, 1],
+            fields: vec!["dbImageFns".into(), "utmDb".into()],
+            elems: vec![vec![cellstr(&["a/1.jpg", "b/2.jpg"]), matrix(2, 2, vec![1.0, 2.0, 3.0, 4.0])]],
+        };
+        to_bytes(&[("dbStruct", s), ("x", matrix(1, 3, vec![7.0, 8.0, 9.0]))], compressed, "MATLAB 5.0 MAT-file")
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(400))]
+        /// Flipped bytes, truncations and random bodies give a value or an error, never a
+        /// panic, an abort or an allocation beyond the bytes present.
+        #[test]
+        fn mutated_and_random_files_never_panic(
+            flips in proptest::collection::vec((proptest::prelude::any::<usize>(), proptest::prelude::any::<u8>()), 0..8),
+            cut in proptest::prelude::any::<usize>(),
+            compressed in proptest::prelude::any::<bool>(),
+            random in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..700),
+        ) {
+            let base = sample(compressed);
+            let mut b = base.clone();
+            for (i, v) in flips {
+                let i = 128 + i % (b.len() - 128);
+                b[i] ^= v;
+            }
+            b.truncate(128 + cut % (b.len() - 127));
+            let _ = parse(&b);
+            let mut r = base[..128].to_vec();
+            r.extend(random);
+            let _ = parse(&r);
+        }
+    }
+
+    #[test]
+    fn deep_nesting_and_inflation_bombs_are_refused() {
+        let mut v = matrix(1, 1, vec![1.0]);
+        for _ in 0..(MAX_DEPTH + 5) {
+            v = Value::Cell { dims: vec![1, 1], items: vec![v] };
+        }
+        let e = parse(&to_bytes(&[("deep", v)], false, "MATLAB 5.0 MAT-file")).unwrap_err();
+        assert!(e.0.contains("nested deeper"), "{e}");
+        // 64 MB of zeros compress to about 64 kB: far past 256× the file.
+        use std::io::Write;
+        let mut z = flate2::write::ZlibEncoder::new(Vec::new(), flate2::Compression::best());
+        z.write_all(&vec![0u8; 64 << 20]).unwrap();
+        let z = z.finish().unwrap();
+        let mut bomb = sample(false)[..128].to_vec();
+        bomb.extend_from_slice(&MI_COMPRESSED.to_le_bytes());
+        bomb.extend_from_slice(&(z.len() as u32).to_le_bytes());
+        bomb.extend_from_slice(&z);
+        let e = parse(&bomb).unwrap_err();
+        assert!(e.0.contains("inflate past"), "{e}");
+        // A cell promising 2^40 elements in a few bytes.
+        let mut huge = to_bytes(&[("c", cellstr(&["a"]))], false, "MATLAB 5.0 MAT-file");
+        let dims_at = huge.windows(8).position(|w| w == [1, 0, 0, 0, 1, 0, 0, 0]).unwrap();
+        huge[dims_at..dims_at + 8].copy_from_slice(&[0, 0, 0, 0x40, 0, 0, 0, 0x40]);
+        assert!(parse(&huge).is_err());
     }
 
     #[test]

@@ -178,6 +178,16 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage, String> {
     Ok(RgbImage { width: img.width(), height: img.height(), pixels: img.into_raw() })
 }
 
+/// `root/name` when `name` is a relative path that stays below `root` (no root, prefix or `..`
+/// component); `None` for a name that would leave the image root (a hostile list could
+/// otherwise make an import read any file the user can).
+pub fn inside_root(root: &Path, name: &str) -> Option<PathBuf> {
+    let p = Path::new(name);
+    let normal = !name.is_empty()
+        && p.components().all(|c| matches!(c, std::path::Component::Normal(_) | std::path::Component::CurDir));
+    normal.then(|| root.join(p))
+}
+
 /// Wraps an angle to (-π, π].
 pub fn wrap_angle(a: f64) -> f64 {
     let t = std::f64::consts::TAU;
@@ -204,6 +214,21 @@ impl Names {
                 self.names.push(name.to_string());
                 self.names.len() - 1
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_that_leave_the_image_root_are_refused() {
+        let root = Path::new("/data/imgs");
+        assert_eq!(inside_root(root, "a/b.jpg"), Some(PathBuf::from("/data/imgs/a/b.jpg")));
+        assert_eq!(inside_root(root, "./a.jpg"), Some(PathBuf::from("/data/imgs/./a.jpg")));
+        for bad in ["/etc/passwd", "../x.jpg", "a/../../x.jpg", "", "a/.."] {
+            assert_eq!(inside_root(root, bad), None, "{bad}");
         }
     }
 }

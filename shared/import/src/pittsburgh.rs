@@ -115,7 +115,14 @@ pub fn read(opts: &PittsburghOptions) -> Result<(Vec<ImportItem>, ManifestParts,
                 report.skip("reference farther than --max-ref-dist from every query", || name.clone());
                 continue;
             }
-            let file = root.join(name);
+            let Some(file) = crate::pipeline::inside_root(root, name) else {
+                report.skip("image name leaves the image root (absolute or `..`)", || name.clone());
+                continue;
+            };
+            if !p[0].is_finite() || !p[1].is_finite() {
+                report.skip("non-finite position", || name.clone());
+                continue;
+            }
             if !file.is_file() {
                 report.skip("image file missing", || file.display().to_string());
                 continue;

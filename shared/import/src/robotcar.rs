@@ -72,13 +72,13 @@ fn read_ins(path: &Path) -> Result<(Vec<Ins>, String), ImportError> {
     let mut zone = String::new();
     for (i, rec) in rdr.records().enumerate() {
         let rec = rec.map_err(|e| ImportError::format(path, format!("line {}: {e}", i + 2)))?;
-        let num = |c: usize| rec.get(c).and_then(|v| v.parse::<f64>().ok());
+        let num = |c: usize| rec.get(c).and_then(|v| v.parse::<f64>().ok()).filter(|v| v.is_finite());
         let (Some(t), Some(n), Some(e), Some(y)) =
             (rec.get(ct).and_then(|v| v.parse::<i64>().ok()), num(cn), num(ce), num(cy))
         else {
             return Err(ImportError::format(
                 path,
-                format!("line {}: non-numeric timestamp/northing/easting/yaw", i + 2),
+                format!("line {}: non-numeric or non-finite timestamp/northing/easting/yaw", i + 2),
             ));
         };
         if zone.is_empty() {
@@ -102,7 +102,8 @@ fn interpolate(rows: &[Ins], t: i64) -> Result<(f64, f64, f64), &'static str> {
     if !a.good || !b.good {
         return Err("INS status is not INS_SOLUTION_GOOD");
     }
-    let alpha = if b.t == a.t { 0.0 } else { (t - a.t) as f64 / (b.t - a.t) as f64 };
+    // In f64: hostile timestamps far apart must not overflow an i64 difference.
+    let alpha = if b.t == a.t { 0.0 } else { (t as f64 - a.t as f64) / (b.t as f64 - a.t as f64) };
     let yaw = wrap_angle(a.yaw + alpha * wrap_angle(b.yaw - a.yaw));
     Ok((a.easting + alpha * (b.easting - a.easting), a.northing + alpha * (b.northing - a.northing), yaw))
 }

@@ -593,7 +593,10 @@ pub struct Heartbeat {
 struct Beating {
     tx: Sender<Control>,
     last: Control,
+    /// Last send of any kind (keepalives included).
     sent: Instant,
+    /// Last heartbeat with fresh figures: keepalives must not starve those.
+    filled: Instant,
 }
 
 impl Beating {
@@ -630,13 +633,13 @@ impl Heartbeat {
         let tx = Sender::open(node, &control_service(run_id), control_qos())?;
         let last = Control::heartbeat(process, worker);
         let sent = Instant::now() - HEARTBEAT_PERIOD;
-        BEATING.with(|b| *b.borrow_mut() = Some(Beating { tx, last, sent }));
+        BEATING.with(|b| *b.borrow_mut() = Some(Beating { tx, last, sent, filled: sent }));
         Ok(Self { process, worker })
     }
 
     /// Sends a heartbeat filled by `fill` when the period has passed since the last one.
     pub fn maybe(&mut self, fill: impl FnOnce(&mut Control)) {
-        let due = BEATING.with(|b| b.borrow().as_ref().is_some_and(|b| b.sent.elapsed() >= HEARTBEAT_PERIOD));
+        let due = BEATING.with(|b| b.borrow().as_ref().is_some_and(|b| b.filled.elapsed() >= HEARTBEAT_PERIOD));
         if due {
             self.now(control::HEARTBEAT, fill);
         }
@@ -650,6 +653,7 @@ impl Heartbeat {
         BEATING.with(|b| {
             if let Some(b) = b.borrow_mut().as_mut() {
                 b.send(c);
+                b.filled = Instant::now();
             }
         });
     }
@@ -688,10 +692,21 @@ pub fn cleanup_dead_nodes() -> (usize, usize) {
 pub fn run_dir(run_id: &str) -> PathBuf {
     // SAFETY: getuid cannot fail and has no preconditions.
     let uid = unsafe { libc::getuid() };
-    let base = Path::new("/dev/shm");
-    let base = if base.is_dir() { base.to_path_buf() } else { std::env::temp_dir() };
+    let base = match std::env::var_os(SHM_DIR_VAR) {
+        Some(d) => PathBuf::from(d),
+        None if Path::new("/dev/shm").is_dir() => PathBuf::from("/dev/shm"),
+        None => std::env::temp_dir(),
+    };
     base.join(format!("quarry-{uid}-{run_id}"))
 }
+
+/// Environment variable naming another tmpfs for the runs' private directories (default
+/// `/dev/shm`); every process of a run inherits it from the launcher.
+pub const SHM_DIR_VAR: &str = "QUARRY_SHM_DIR";
+
+/// Exit status of a process whose failure a restart would only repeat (a full disk, unusable
+/// settings): the launcher ends the run with its error instead of restarting it.
+pub const EXIT_FATAL: u8 = 3;
 
 /// Creates [`run_dir`] (owner-only) if needed and returns it.
 pub fn create_run_dir(run_id: &str) -> std::io::Result<PathBuf> {

@@ -28,8 +28,8 @@ use quarry_features::{FeatureCache, RowSource, NEVER};
 use quarry_geo::{GeoConfig, GeoError, GeoIndex, PointSet};
 use quarry_proto::{TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, NO_IMAGE, NO_STEP};
 
-/// Anchors whose feature searches are batched into one GEMM.
-pub const BATCH: usize = 512;
+/// Anchors whose feature searches are batched into one GEMM: a mining batch of the plan stream.
+pub const BATCH: usize = quarry_proto::PLANS_PER_BATCH as usize;
 
 /// How tuples are mined.
 #[derive(Clone, Copy, Debug, PartialEq)]

@@ -132,6 +132,10 @@ pub struct VerifyReport {
     pub corrupt: Vec<(u64, String)>,
 }
 
+/// Most pixels an image record may declare (8192 × 8192): decoding allocates what the index
+/// says, so a damaged index must not be able to ask for more.
+pub const MAX_IMAGE_PIXELS: u64 = 1 << 26;
+
 impl Store {
     /// Opens the store in `dir`, checking manifest, headers, lengths and the index checksum.
     ///
@@ -156,7 +160,26 @@ impl Store {
         let images = unsafe { map(&images_path)? };
         check_header(&index_path, &index, INDEX_MAGIC, INDEX_ENTRY_LEN as u32)?;
         check_header(&images_path, &images, IMAGES_MAGIC, RECORD_ALIGN as u32)?;
-        let expected_index = FILE_HEADER_LEN + manifest.image_count * INDEX_ENTRY_LEN;
+        let expected_index =
+            manifest.image_count.checked_mul(INDEX_ENTRY_LEN).and_then(|x| x.checked_add(FILE_HEADER_LEN)).ok_or_else(
+                || StoreOpenError::Manifest {
+                    path: mpath.clone(),
+                    detail: format!("image_count {} is impossible", manifest.image_count),
+                },
+            )?;
+        if let Some(m) = manifest.mining {
+            if !(m.r1_m.is_finite() && m.r1_m > 0.0 && m.r2_m.is_finite() && m.r1_m < m.r2_m)
+                || !(m.max_yaw_deg.is_finite() && m.max_yaw_deg > 0.0 && m.max_yaw_deg <= 180.0)
+            {
+                return Err(StoreOpenError::Manifest {
+                    path: mpath.clone(),
+                    detail: format!(
+                        "[mining] r1_m = {}, r2_m = {}, max_yaw_deg = {}: need 0 < r1 < r2 and a yaw limit in (0, 180]",
+                        m.r1_m, m.r2_m, m.max_yaw_deg
+                    ),
+                });
+            }
+        }
         if manifest.index_len != expected_index || (index.len() as u64) < expected_index {
             return Err(StoreOpenError::Truncated {
                 path: index_path,
@@ -201,7 +224,19 @@ impl Store {
             if Split::from_u8(e.split).is_none() || Codec::from_u8(e.codec).is_none() {
                 return Err(bad(id, format!("unknown split {} or codec {}", e.split, e.codec)));
             }
-            if e.flags & FLAG_NO_PIXELS == 0 && e.offset + RECORD_HEADER_LEN + e.len as u64 > self.manifest.images_len {
+            if !(e.easting.is_finite() && e.northing.is_finite() && e.yaw.is_finite()) {
+                return Err(bad(
+                    id,
+                    format!("position ({}, {}) or yaw {} is not finite", e.easting, e.northing, e.yaw),
+                ));
+            }
+            if e.flags & FLAG_NO_PIXELS == 0
+                && (e.width == 0 || e.height == 0 || e.width as u64 * e.height as u64 > MAX_IMAGE_PIXELS)
+            {
+                return Err(bad(id, format!("image size {}x{} (1..={MAX_IMAGE_PIXELS} pixels)", e.width, e.height)));
+            }
+            let end = e.offset.checked_add(RECORD_HEADER_LEN).and_then(|x| x.checked_add(e.len as u64));
+            if e.flags & FLAG_NO_PIXELS == 0 && end.is_none_or(|end| end > self.manifest.images_len) {
                 return Err(bad(id, format!("record at {}+{} lies past the end of images.bin", e.offset, e.len)));
             }
         }

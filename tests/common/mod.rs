@@ -1,0 +1,47 @@
+//! Helpers shared by the cross-process tests.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// A small tmpfs mounted for a test (a disk that fills up); unmounted when dropped. Mounting
+/// needs root: the tests that use it are built ignored otherwise (see the build script).
+pub struct Tmpfs(PathBuf);
+
+impl Tmpfs {
+    /// Mounts a tmpfs of `size` (e.g. "2m") at `dir`.
+    pub fn mount(dir: &Path, size: &str) -> Self {
+        std::fs::create_dir_all(dir).unwrap();
+        let o = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "mount tmpfs at {}: {}", dir.display(), String::from_utf8_lossy(&o.stderr));
+        Self(dir.to_path_buf())
+    }
+
+    /// Where it is mounted.
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+
+    /// Fills it, leaving about `leave` bytes free; returns the filler file (remove it to free space).
+    pub fn fill(&self, leave: u64) -> PathBuf {
+        let p = self.0.join("filler");
+        // SAFETY: statvfs into a zeroed struct with a valid C path.
+        let free = unsafe {
+            let c = std::ffi::CString::new(self.0.as_os_str().as_encoded_bytes()).unwrap();
+            let mut st: libc::statvfs = std::mem::zeroed();
+            assert_eq!(libc::statvfs(c.as_ptr(), &mut st), 0);
+            st.f_bavail as u64 * st.f_frsize as u64
+        };
+        std::fs::write(&p, vec![1u8; free.saturating_sub(leave) as usize]).unwrap();
+        p
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
