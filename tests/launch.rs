@@ -800,3 +800,22 @@ fn another_user_runs_beside_a_run_and_cannot_touch_it() {
     let o = child.wait_with_output().unwrap();
     assert!(o.status.success(), "root's run finishes beside nobody's: {}", text(&o));
 }
+
+#[test]
+fn a_fresh_launch_starts_its_cache_empty_instead_of_reloading_an_earlier_runs_rows() {
+    let _g = exclusive();
+    let fx = Fixture::new();
+    let spec = fx.spec("fresh", 60, 0, "");
+    let run = unique("fresh");
+    let reloaded = || {
+        let log = std::fs::read_to_string(fx.logs(&run).join("feature-cache.log")).unwrap();
+        let line = log.lines().rev().find(|l| l.contains("reloaded at start")).map(str::to_string);
+        line.unwrap_or_else(|| panic!("no summary line in the cache's log:\n{log}"))
+    };
+    for k in 0..2 {
+        let o = output(fx.launch(&spec, &run));
+        assert!(o.status.success(), "{}", text(&o));
+        // The second launch finds the first one's snapshot in the same log directory.
+        assert!(reloaded().contains(" 0 reloaded at start"), "launch {k}: {}", reloaded());
+    }
+}

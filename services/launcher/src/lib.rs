@@ -408,6 +408,17 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
         remove_checkpoints(&ckpt)?;
     }
     let (lock, cleaned_at_start) = lock_run(&launch.run_id)?;
+    if !opts.resume {
+        // A new run's cache starts from its own network: an earlier run's rows (another
+        // network's embeddings, stamped with that run's steps) would pass for fresh ones.
+        let snapshot = opts.log_dir.join("features.snapshot");
+        match std::fs::remove_file(&snapshot) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                return Err(io(format!("removing an earlier run's {}", snapshot.display()))(e));
+            }
+            _ => {}
+        }
+    }
     let dir = quarry_ipc::run_dir(&launch.run_id);
     let _dir_guard = RunDirGuard(dir.clone(), lock);
     std::fs::create_dir_all(&opts.log_dir).map_err(io(format!("creating {}", opts.log_dir.display())))?;
