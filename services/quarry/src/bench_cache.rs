@@ -174,6 +174,8 @@ pub fn run(args: &BenchCacheArgs) -> Result<()> {
         base.iter().map(|x| x.round()).collect::<Vec<_>>()
     );
     drop(m);
+    // Rows a training step the bound asks for.
+    let need = n as f64 / args.max_age_steps.max(1) as f64;
     if args.store.join("manifest.toml").exists() {
         tch::set_num_threads(1);
         let small = refresh_rate(&args.store, quarry_trainer::Arch::Small, args.refresh_images)?;
@@ -181,7 +183,6 @@ pub fn run(args: &BenchCacheArgs) -> Result<()> {
             "  refresh, one refresher, small CNN + NetVLAD on 1 CPU thread ({}): {small:.0} rows/s",
             args.store.display()
         );
-        let need = n as f64 / args.max_age_steps.max(1) as f64;
         println!(
             "  a bound of {} steps needs N/S = {need:.0} rows a training step: at {} steps/s, {:.0} rows/s = {:.1} such refreshers",
             args.max_age_steps,
@@ -199,7 +200,6 @@ pub fn run(args: &BenchCacheArgs) -> Result<()> {
     // Whatever the device, a training step is a forward and a backward pass (~3 forward passes'
     // work) over its images, and the bound asks N/S forward passes a step: their ratio is the
     // refresh devices per training device when both run the network equally fast.
-    let need = n as f64 / args.max_age_steps.max(1) as f64;
     let ratio = need / (3.0 * args.step_images as f64);
     println!(
         "  estimate: N/S = {need:.0} forward passes a step against ~3 x {} of the step's own training: refresh devices per training device ~ {ratio:.1} (bf16 inference without gradients runs faster than training, so this is an upper estimate)",
