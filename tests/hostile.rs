@@ -336,8 +336,8 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
             send(h, len, 0.5);
         }
         send(good(7), 2 * d * 2, 0.25);
-        // SAFETY: the cache's own file, opened read-only; it is never truncated.
         let m = loop {
+            // SAFETY: the cache's own file, opened read-only; it is never truncated.
             if let Ok(m) = unsafe { quarry_features::SharedCache::open(&shared, false) } {
                 if m.step(5) == 7 {
                     break m;

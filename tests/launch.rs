@@ -4,7 +4,8 @@
 //! whose launcher is killed outright dies with it and is cleaned at the next start; a second
 //! launcher is refused while the run lives; a slow trainer holds its producers back without
 //! killing them; hung processes are restarted; another user runs beside a run and cannot
-//! touch it.
+//! touch it; TensorBoard (its own reader, in the project's venv) reads back the run's and the
+//! evaluation's scalars.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -431,6 +432,7 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
         cache.contains("rows written") && !cache.contains(" 0 rows written"),
         "embeddings reached the cache: {cache}"
     );
+    the_tensorboard_scalars_match_the_metrics(&logs);
     // Resume: the same run id and log directory, more steps.
     let mut c = fx.launch(&spec_for(9), &run);
     c.arg("--resume");
@@ -458,6 +460,18 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     assert_eq!(json["table"]["rows"].as_array().unwrap().len(), 4);
     assert!(out_dir.join("eval.png").exists());
     assert!(out_dir.join("eval-1-raw-pixels.png").exists(), "one chart per row");
+    let png = image::open(out_dir.join("eval.png")).unwrap().to_rgb8();
+    let ink = png.pixels().filter(|p| p.0 != [255, 255, 255]).count() as f64 / png.len() as f64 * 3.0;
+    assert!(png.width() >= 800 && (0.03..0.5).contains(&ink), "{}x{}, {:.1}% ink", png.width(), png.height(), 100.0 * ink);
+    // TensorBoard reads the table's numbers, at the checkpoint's step for the trained row.
+    let eval = tensorboard_scalars(&out_dir);
+    let mean10 = |row: &str| json["means"].as_array().unwrap().iter().find(|m| m["name"] == row).unwrap()["mean"][1].as_f64().unwrap();
+    for (row, step) in [("raw pixels", 0), ("untrained small", 0), ("trained small", 9)] {
+        let got = &eval[&format!("eval/{row}/mean within 10 m")];
+        assert_eq!(got.len(), 1, "{row}: {got:?}");
+        assert_eq!(got[0].0, step, "{row}");
+        assert!((got[0].1 - 100.0 * mean10(row)).abs() < 1e-3, "{row}: {got:?} vs {}", mean10(row));
+    }
     // A fresh launch into the same checkpoints refuses; with --force it starts afresh, and its
     // own checkpoints (lower step numbers than the earlier run's) are the ones kept.
     let o = output(fx.launch(&spec_for(4), &run));
@@ -469,6 +483,41 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     assert!(o.status.success(), "{}", text(&o));
     assert_eq!(std::fs::read_to_string(ckpts.join("latest")).unwrap().trim(), "step-00000004");
     assert!(ckpts.join("step-00000004").is_dir() && !ckpts.join("step-00000009").exists());
+}
+
+/// The venv's python (made by `.ci/setup`), which has TensorBoard.
+fn python() -> PathBuf {
+    let p = std::env::var_os("QUARRY_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(&std::env::var("HOME").expect("HOME")).join(".cache/quarry/venv/bin/python"));
+    assert!(p.exists(), "{} not found: run `bash .ci/setup` (it installs the python venv)", p.display());
+    p
+}
+
+/// Every scalar TensorBoard's own reader finds in `dir`: tag -> (step, value).
+fn tensorboard_scalars(dir: &Path) -> std::collections::BTreeMap<String, Vec<(u64, f64)>> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/py/tensorboard_scalars.py");
+    let o = Command::new(python()).arg(script).arg(dir).output().expect("python runs");
+    assert!(o.status.success(), "reading {}: {}", dir.display(), String::from_utf8_lossy(&o.stderr));
+    let v: std::collections::BTreeMap<String, Vec<(u64, f64)>> = serde_json::from_slice(&o.stdout).unwrap();
+    v
+}
+
+/// Each metrics field TensorBoard gets is read back with the same steps and values, in order.
+fn the_tensorboard_scalars_match_the_metrics(logs: &Path) {
+    let records = metrics(logs);
+    let tb = tensorboard_scalars(logs);
+    for &(field, tag) in quarry_tensorboard::METRICS_TAGS {
+        let want: Vec<(u64, f32)> = records
+            .iter()
+            .filter_map(|r| Some((r["step"].as_u64()?, r[field].as_f64()? as f32)))
+            .collect();
+        let got: Vec<(u64, f32)> = tb.get(tag).map_or(vec![], |v| v.iter().map(|&(s, x)| (s, x as f32)).collect());
+        assert_eq!(got, want, "{tag} (metrics field {field})");
+    }
+    for tag in ["train/loss", "train/lr", "pipeline/tuples_per_s", "pipeline/input_stall", "cache/rows", "cache/age_max_steps"] {
+        assert!(tb.get(tag).is_some_and(|v| !v.is_empty()), "{tag} missing: {:?}", tb.keys());
+    }
 }
 
 /// Every metrics record of a run so far.

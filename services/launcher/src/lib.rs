@@ -431,7 +431,8 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
         .truncate(!opts.resume)
         .open(&metrics_path)
         .map_err(io(format!("creating {}", metrics_path.display())))?;
-    let mut metrics = std::io::BufWriter::new(file);
+    let tensorboard = tensorboard_writer(&opts.log_dir, opts.resume);
+    let mut metrics = MetricsSink { jsonl: std::io::BufWriter::new(file), tensorboard };
     let node = quarry_ipc::node("launcher")?;
     let heartbeats: Receiver<Control> = Receiver::open(&node, &control_service(&launch.run_id), control_qos())?;
 
@@ -446,7 +447,7 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     };
     let result = supervise(&mut fleet, &heartbeats, &mut metrics, stop, t0);
     fleet.shutdown();
-    let _ = metrics.flush();
+    let _ = metrics.jsonl.flush();
     drop(heartbeats);
     drop(node);
     quarry_ipc::cleanup_dead_nodes();
@@ -477,13 +478,49 @@ impl Drop for RunDirGuard {
     }
 }
 
+/// Where each metrics record goes: `metrics.jsonl`, and TensorBoard scalars beside it.
+struct MetricsSink {
+    jsonl: std::io::BufWriter<std::fs::File>,
+    /// None once a write failed: TensorBoard is a view, and a run does not end for it.
+    tensorboard: Option<quarry_tensorboard::ScalarWriter>,
+}
+
+impl MetricsSink {
+    /// Appends one record to the metrics file (a failure ends the run: the file is the run's
+    /// record) and to the event file (a failure is logged once and TensorBoard stops).
+    fn record(&mut self, json: &serde_json::Value) -> Result<(), LaunchError> {
+        writeln!(self.jsonl, "{json}").map_err(io("writing the metrics file"))?;
+        self.jsonl.flush().map_err(io("writing the metrics file"))?;
+        if let Some(tb) = self.tensorboard.as_mut() {
+            if let Err(e) = tb.metrics_record(json) {
+                tracing::warn!("{e}; TensorBoard scalars stop here, metrics.jsonl goes on");
+                self.tensorboard = None;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The run's TensorBoard event file in `log_dir`. A fresh launch first removes an earlier
+/// run's event files there (as it starts `metrics.jsonl` afresh), so TensorBoard does not mix
+/// two runs' steps; a resumed one adds a file beside them. None, with a warning, when the file
+/// cannot be made: the run goes on without TensorBoard.
+fn tensorboard_writer(log_dir: &Path, resume: bool) -> Option<quarry_tensorboard::ScalarWriter> {
+    let w = if resume {
+        quarry_tensorboard::ScalarWriter::create(log_dir)
+    } else {
+        quarry_tensorboard::ScalarWriter::create_fresh(log_dir)
+    };
+    w.map_err(|e| tracing::warn!("{e}; the run goes on without TensorBoard scalars")).ok()
+}
+
 /// Heartbeats older than this mark a process as silent in the progress line.
 const PROGRESS_PERIOD: Duration = Duration::from_secs(1);
 
 fn supervise(
     fleet: &mut Fleet<'_>,
     heartbeats: &Receiver<Control>,
-    metrics: &mut impl Write,
+    metrics: &mut MetricsSink,
     stop: &AtomicBool,
     t0: Instant,
 ) -> Result<(State, u32, u32), LaunchError> {
@@ -531,8 +568,7 @@ fn supervise(
             }
             if status.success() {
                 let line = progress::Line::new(&state, 0.0, restarts, &fleet.cpu_percent());
-                let json = line.json(t0.elapsed().as_secs_f64(), state.steps());
-                writeln!(metrics, "{json}").map_err(io("writing the metrics file"))?;
+                metrics.record(&line.json(t0.elapsed().as_secs_f64(), state.steps()))?;
                 bar.finish("done");
                 return Ok((state, restarts, cache_restarts));
             }
@@ -630,9 +666,7 @@ fn supervise(
             let cpu = fleet.cpu_percent();
             let line = progress::Line::new(&state, rate, restarts, &cpu);
             bar.update(steps, &line.text());
-            let json = line.json(t0.elapsed().as_secs_f64(), steps);
-            writeln!(metrics, "{json}").map_err(io("writing the metrics file"))?;
-            metrics.flush().map_err(io("writing the metrics file"))?;
+            metrics.record(&line.json(t0.elapsed().as_secs_f64(), steps))?;
         }
     }
 }
@@ -703,6 +737,7 @@ impl Fleet<'_> {
 }
 
 mod progress;
+pub use progress::{terminal, TerminalLog};
 
 #[cfg(test)]
 mod tests {

@@ -3,9 +3,42 @@
 
 use std::time::{Duration, Instant};
 
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
 
 use crate::State;
+
+/// The process's terminal: every bar is drawn through it, and log lines are written with
+/// [`TerminalLog`], which hides the bars while it writes, so the two never share a line.
+pub fn terminal() -> &'static MultiProgress {
+    static T: std::sync::OnceLock<MultiProgress> = std::sync::OnceLock::new();
+    T.get_or_init(MultiProgress::new)
+}
+
+/// A `tracing` writer for stderr that draws around the live bars of [`terminal`].
+#[derive(Clone, Copy, Default)]
+pub struct TerminalLog;
+
+impl std::io::Write for TerminalLog {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        terminal().suspend(|| std::io::stderr().write(buf))
+    }
+
+    fn write_all(&mut self, buf: &[u8]) -> std::io::Result<()> {
+        terminal().suspend(|| std::io::stderr().write_all(buf))
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::stderr().flush()
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for TerminalLog {
+    type Writer = TerminalLog;
+
+    fn make_writer(&'a self) -> Self::Writer {
+        *self
+    }
+}
 
 /// Progress display: a bar on a terminal, periodic plain lines otherwise.
 pub struct Bar {
@@ -21,7 +54,7 @@ impl Bar {
     /// A display for a run of `total` steps; `live` asks for the bar.
     pub fn new(total: u64, live: bool) -> Self {
         let bar = live.then(|| {
-            let b = ProgressBar::new(total);
+            let b = terminal().add(ProgressBar::new(total));
             b.set_style(
                 ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps  {msg}")
                     .expect("valid template"),

@@ -404,24 +404,26 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
     });
     let json_path = args.out.join("pipeline.json");
     quarry_store::writer::write_atomic(&json_path, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let mut series: Vec<quarry_plot::Series> = Vec::new();
+    let mut curves: Vec<crate::charts::Curve> = Vec::new();
     let mut miners: Vec<usize> = rows.iter().map(|r| r.miners).collect();
     miners.dedup();
     for m in miners {
         let points: Vec<(f64, f64)> =
             rows.iter().filter(|r| r.miners == m).map(|r| (r.decoders as f64, r.tuples_per_s)).collect();
-        series.push(quarry_plot::Series { name: format!("pipeline, {m} miner(s)"), points });
+        curves.push(crate::charts::Curve { name: format!("pipeline, {m} miner(s)"), marks: points.clone(), points, ..Default::default() });
     }
-    let chart = quarry_plot::Chart {
+    let chart = crate::charts::LineChart {
         title: "quarry bench pipeline: tuples/s to the null trainer".into(),
         x_label: "decoder processes".into(),
         y_label: "tuples/s".into(),
-        series,
-        hlines: vec![
-            quarry_plot::HLine { name: "limit: decode-only".into(), y: limit },
-            quarry_plot::HLine { name: "inline, 1 thread".into(), y: inline },
-        ],
-        y_from_zero: true,
+        curves,
+        bands: vec![crate::charts::Band {
+            name: format!("limit: decode-only, min-max of {} runs", limits.len()),
+            lo: spread.0 / per_tuple as f64,
+            hi: spread.1 / per_tuple as f64,
+        }],
+        hlines: vec![crate::charts::HLine { name: "inline, 1 thread".into(), y: inline }],
+        y_range: None,
         integer_x: true,
     };
     let png = args.out.join("pipeline.png");

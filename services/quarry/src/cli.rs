@@ -19,12 +19,15 @@ pub struct Cli {
 /// Top-level commands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// The main job: build the `small` synthetic world (reused when already built) and print
-    /// what it holds with the raw-pixel retrieval table (same- vs cross-condition).
+    /// The main job, about 20 minutes on 2 cores: build the `small` synthetic world (once, ~2
+    /// min), evaluate raw pixels and the untrained network, train for 15 minutes in a
+    /// multi-process launch (deploy/demo.toml), evaluate again and print the accuracy table,
+    /// its verdict, charts and TensorBoard scalars (under `--dir`).
     Demo(DemoArgs),
     /// Render the built-in synthetic world (a RobotCar stand-in) into a store.
     Synth(SynthArgs),
-    /// Build, inspect and check image stores.
+    /// Import datasets into stores, inspect and verify them (`quarry synth` renders the
+    /// synthetic one).
     #[command(subcommand)]
     Store(StoreCommand),
     /// Benchmarks: each prints its figures beside the baseline it ran in the same run.
@@ -34,6 +37,10 @@ pub enum Command {
     Launch(LaunchArgs),
     /// The paper's retrieval table for a store: raw pixels, untrained and trained networks.
     Eval(EvalArgs),
+    /// One recipe on several worlds: combines their eval.json (e.g. of `quarry demo --seed S
+    /// --dir D` runs) into one table of the mean and range per condition, and checks the
+    /// demo's bar on each world.
+    EvalWorlds(EvalWorldsArgs),
     /// Run one process of a run (what `quarry launch` starts): miner, decoder, feature-cache,
     /// null-trainer. `quarry serve <role> --help` lists its flags.
     #[command(hide = true)]
@@ -86,9 +93,28 @@ pub struct EvalArgs {
     /// libtorch threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
-    /// Where eval.json and the charts go (eval-<k>-<row>.png per row; eval.png is the last row).
+    /// Where eval.json, the charts (eval-<k>-<row>.png per row; eval.png is the last row) and
+    /// the TensorBoard scalars (events.out.tfevents.*) go.
     #[arg(long, default_value = "runs/eval")]
     pub out: PathBuf,
+}
+
+/// `quarry eval-worlds`.
+#[derive(Debug, Args)]
+pub struct EvalWorldsArgs {
+    /// eval.json files, or directories holding `eval.json` or `eval/eval.json` (a demo's
+    /// `--dir`); one per world.
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Threshold of the table, metres.
+    #[arg(long, default_value_t = 10.0)]
+    pub at: f64,
+    /// Points the trained network's cross-condition mean must stand above both baselines.
+    #[arg(long, default_value_t = 5.0)]
+    pub margin: f64,
+    /// Also write the table and the bar as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// `quarry launch`.
@@ -99,7 +125,8 @@ pub struct LaunchArgs {
     /// Run id (default: the spec's `[run] id`, else its file name); two runs at once need two.
     #[arg(long)]
     pub run_id: Option<String>,
-    /// Directory of the process logs and metrics.jsonl (default: runs/launch/<run id>).
+    /// Directory of the process logs, metrics.jsonl and the TensorBoard scalars
+    /// (default: runs/launch/<run id>).
     #[arg(long)]
     pub log_dir: Option<PathBuf>,
     /// Plain progress lines instead of the live bar.
@@ -166,7 +193,8 @@ pub struct EncodeArgs {
 /// `quarry demo`.
 #[derive(Debug, Args)]
 pub struct DemoArgs {
-    /// Working directory of the demo (the store goes to `<dir>/small`).
+    /// Working directory of the demo: the store (`<dir>/<preset>`), the launch's logs, metrics and
+    /// TensorBoard scalars (`<dir>/launch`), the tables and charts (`<dir>/eval`).
     #[arg(long, default_value = "runs/demo")]
     pub dir: PathBuf,
     /// Size preset of the world.
@@ -387,7 +415,7 @@ pub struct BenchCacheArgs {
     /// Images a training step processes (the paper: 2 tuples of 1 + 12 + 12), for the estimates.
     #[arg(long, default_value_t = 50)]
     pub step_images: u64,
-    /// Directory of the shared matrix (default: /dev/shm).
+    /// Directory of the shared matrix (a tmpfs, as in a run).
     #[arg(long, default_value = "/dev/shm")]
     pub dir: PathBuf,
     /// Rows/s the writer process applies (0: as fast as it can). The default is twice what a
@@ -529,4 +557,29 @@ pub struct BenchStoreArgs {
     /// Seed of the random access order.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    use super::*;
+
+    fn help(path: &[&str]) -> String {
+        let mut cmd = Cli::command();
+        for p in path {
+            cmd = cmd.find_subcommand(p).unwrap_or_else(|| panic!("no subcommand {p}")).clone();
+        }
+        cmd.render_long_help().to_string()
+    }
+
+    #[test]
+    fn the_demo_help_says_it_trains_and_evaluates_and_for_how_long() {
+        let h = help(&["demo"]);
+        for words in ["train for 15 minutes", "evaluate again", "TensorBoard", "~2"] {
+            assert!(h.contains(words), "`quarry demo --help` lacks {words:?}: {h}");
+        }
+        assert!(!help(&["store"]).contains("Build,"), "there is no `store build`");
+        assert!(help(&["launch"]).contains("TensorBoard") && help(&["eval"]).contains("TensorBoard"));
+    }
 }

@@ -105,15 +105,15 @@ fn network_row(
     Ok(())
 }
 
-/// Loads a checkpoint's network (its `state.json` names the architecture).
-fn load_checkpoint(path: &Path, device: Device) -> Result<Network> {
+/// Loads a checkpoint's network (its `state.json` names the architecture) and its step.
+fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
     let ckpt =
         if path.join("latest").exists() { quarry_trainer::checkpoint::latest(path)? } else { path.to_path_buf() };
     let state = quarry_trainer::checkpoint::read_state(&ckpt)?;
     let mut net = Network::new(state.arch, device);
     let w = ckpt.join("weights.safetensors");
     net.vs.load(&w).with_context(|| format!("loading {}", w.display()))?;
-    Ok(net)
+    Ok((net, state.step))
 }
 
 /// The table for `args` (also used by the demo).
@@ -147,9 +147,10 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
         network_row(&net, &store, &set, &mut table, &format!("untrained {}", arch.name()), args)?;
     }
     for (i, c) in args.checkpoint.iter().enumerate() {
-        let net = load_checkpoint(c, device)?;
+        let (net, step) = load_checkpoint(c, device)?;
         let name = args.names.get(i).cloned().unwrap_or_else(|| format!("trained {}", net.arch.name()));
         network_row(&net, &store, &set, &mut table, &name, args)?;
+        table.rows.last_mut().expect("network_row adds a row").step = step;
     }
     set.add_upper_bound(&store, &mut table);
     Ok(table)
@@ -158,7 +159,8 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
 /// Writes the table as JSON and an accuracy-versus-threshold plot per row (one curve per query
 /// condition and the mean upper bound), under `out`: `eval-<k>-<row>.png` for every row, and
 /// `eval.png` for the last one (the network being evaluated). One chart per row keeps each
-/// legend to a few entries. Returns the JSON and `eval.png`.
+/// legend to a few entries. TensorBoard scalars go beside them (see [`write_scalars`]).
+/// Returns the JSON and `eval.png`.
 pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, PathBuf)> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let json = out.join("eval.json");
@@ -166,32 +168,42 @@ pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, Path
         table.rows.iter().map(|r| serde_json::json!({ "name": r.name, "mean": table.mean(r) })).collect();
     let v = serde_json::json!({ "table": table, "means": means });
     quarry_store::writer::write_atomic(&json, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    write_scalars(table, out)?;
     let upper = table.rows.iter().find(|r| r.name == "upper bound");
     let rows: Vec<_> = table.rows.iter().filter(|r| r.name != "upper bound").collect();
     anyhow::ensure!(!rows.is_empty(), "nothing to plot: the table has only the upper bound row");
     let main = out.join("eval.png");
     for (k, r) in rows.iter().enumerate() {
-        let mut series: Vec<quarry_plot::Series> = table
-            .conditions
-            .iter()
-            .enumerate()
-            .filter(|&(c, _)| table.counts[c] > 0 && table.in_mean[c])
-            .map(|(c, name)| quarry_plot::Series {
-                name: name.clone(),
-                points: table.thresholds.iter().zip(&r.acc[c]).map(|(&t, &a)| (t, 100.0 * a)).collect(),
+        let ts = table.curve_thresholds();
+        let mut curves: Vec<crate::charts::Curve> = table
+            .mean_conditions()
+            .into_iter()
+            .map(|c| crate::charts::Curve {
+                name: format!("{} ({:.1}% at {} m)", table.conditions[c], 100.0 * r.within(c, mark_at(table)), mark_at(table)),
+                points: ts.iter().map(|&t| (t, 100.0 * r.within(c, t))).collect(),
+                marks: table.thresholds.iter().map(|&t| (t, 100.0 * r.within(c, t))).collect(),
+                ..Default::default()
             })
             .collect();
+        curves.push(crate::charts::Curve {
+            name: format!("mean ({:.1}% at {} m)", 100.0 * table.mean_within(r, mark_at(table)), mark_at(table)),
+            points: ts.iter().map(|&t| (t, 100.0 * table.mean_within(r, t))).collect(),
+            marks: table.thresholds.iter().map(|&t| (t, 100.0 * table.mean_within(r, t))).collect(),
+            bold: true,
+            ..Default::default()
+        });
         if let Some(u) = upper {
-            let points = table.thresholds.iter().zip(table.mean(u)).map(|(&t, a)| (t, 100.0 * a)).collect();
-            series.push(quarry_plot::Series { name: "upper bound (mean)".into(), points });
+            let points = ts.iter().map(|&t| (t, 100.0 * table.mean_within(u, t))).collect();
+            curves.push(crate::charts::Curve { name: "upper bound (mean)".into(), points, reference: true, ..Default::default() });
         }
-        let chart = quarry_plot::Chart {
-            title: format!("{}: % queries with top-1 reference within d", r.name),
-            x_label: "threshold d (m)".into(),
-            y_label: "% correct".into(),
-            series,
+        let chart = crate::charts::LineChart {
+            title: format!("{}: top-1 reference within d", r.name),
+            x_label: "distance threshold d (m); dots at the table's thresholds".into(),
+            y_label: "% of queries".into(),
+            curves,
+            bands: vec![],
             hlines: vec![],
-            y_from_zero: true,
+            y_range: Some((0.0, 100.0)),
             integer_x: false,
         };
         let slug: String =
@@ -204,24 +216,113 @@ pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, Path
     Ok((json, main))
 }
 
-/// One line per condition comparing the last network row with the untrained and raw-pixel
-/// rows at threshold `at` metres.
-pub fn verdict(table: &AccuracyTable, at: f64, conditions: &[&str]) -> String {
-    let Some(k) = table.thresholds.iter().position(|&t| (t - at).abs() < 1e-9) else {
-        return format!("(no {at} m column)");
+/// TensorBoard scalars of the table in `out` (replacing an earlier evaluation's): for every
+/// row but the upper bound, top-1 within each threshold per condition and for the mean, as
+/// `eval/<row>/<condition> within <t> m`, at the row's training step.
+pub fn write_scalars(table: &AccuracyTable, out: &Path) -> Result<()> {
+    let mut tb = quarry_tensorboard::ScalarWriter::create_fresh(out)?;
+    for r in table.rows.iter().filter(|r| r.name != "upper bound") {
+        let row = r.name.replace('/', "-");
+        let columns = (0..table.conditions.len()).filter(|&c| table.counts[c] > 0);
+        for c in columns {
+            for (k, t) in table.thresholds.iter().enumerate() {
+                tb.scalar(&format!("eval/{row}/{} within {t} m", table.conditions[c]), r.step, 100.0 * r.acc[c][k])?;
+            }
+        }
+        for (t, m) in table.thresholds.iter().zip(table.mean(r)) {
+            tb.scalar(&format!("eval/{row}/mean within {t} m"), r.step, 100.0 * m)?;
+        }
+    }
+    tb.flush()?;
+    Ok(())
+}
+
+/// The threshold the legend quotes: the middle one of the table's (10 m by default).
+fn mark_at(table: &AccuracyTable) -> f64 {
+    table.thresholds[table.thresholds.len() / 2]
+}
+
+/// The demo's verdict against the bar at `at` metres: the trained network's cross-condition
+/// mean at least `margin` points above raw pixels and the untrained network, and no condition
+/// below the untrained network; then one line per condition.
+pub fn verdict(table: &AccuracyTable, at: f64, margin: f64) -> String {
+    let w = match quarry_eval::worlds::Worlds::combine(&[("this world".into(), table.clone())], at) {
+        Ok(w) => w,
+        Err(e) => return format!("(no verdict: {e})"),
     };
-    let row = |prefix: &str| table.rows.iter().find(|r| r.name.starts_with(prefix));
-    let (Some(trained), Some(untrained), Some(raw)) = (row("trained"), row("untrained"), row("raw pixels")) else {
-        return "(the table lacks a trained, untrained or raw-pixel row)".into();
+    let Some(bar) = w.bar(margin).and_then(|b| b.into_iter().next()) else {
+        return "(no verdict: the table lacks a trained, an untrained or a raw-pixel row)".into();
     };
-    let mut out = vec![format!("cross-condition top-1 within {at} m: trained vs untrained vs raw pixels")];
-    for name in conditions {
-        let Some(c) = table.conditions.iter().position(|x| x == name) else { continue };
-        let (t, u, r) = (100.0 * trained.acc[c][k], 100.0 * untrained.acc[c][k], 100.0 * raw.acc[c][k]);
-        let word = if t > u + 2.0 && t > r + 2.0 { "above both" } else { "NOT clearly above both" };
-        out.push(format!("  {name:<10} {t:5.1} vs {u:5.1} vs {r:5.1}  ({word})"));
+    let mut out = vec![format!(
+        "bar at {at} m: {} (trained cross mean {:.1} vs untrained {:.1} and raw pixels {:.1}: {:+.1} points, {margin} needed; conditions below untrained: {})",
+        if bar.met() { "met" } else { "MISSED" },
+        bar.means[0],
+        bar.means[1],
+        bar.means[2],
+        bar.means[0] - bar.means[1].max(bar.means[2]),
+        if bar.below_untrained.is_empty() {
+            "none".to_string()
+        } else {
+            bar.below_untrained.iter().map(|(c, t, u)| format!("{c} {t:.1} < {u:.1}")).collect::<Vec<_>>().join(", ")
+        }
+    )];
+    let rows = ["trained", "untrained", "raw pixels"].map(|p| w.rows.iter().rposition(|r| r.starts_with(p)));
+    if let [Some(t), Some(u), Some(r)] = rows {
+        for (c, name) in w.columns.iter().enumerate().filter(|(_, n)| !n.starts_with("same:")) {
+            let (a, b, d) = (100.0 * w.acc[t][c][0], 100.0 * w.acc[u][c][0], 100.0 * w.acc[r][c][0]);
+            let word = if a >= b && a >= d { "above both" } else if a >= b { "below raw pixels" } else { "BELOW untrained" };
+            out.push(format!("  {name:<13} trained {a:5.1}  untrained {b:5.1}  raw pixels {d:5.1}  ({word})"));
+        }
     }
     out.join("\n")
+}
+
+/// `quarry eval-worlds`: the multi-world table and the bar on each world.
+pub fn worlds(args: &crate::cli::EvalWorldsArgs) -> Result<()> {
+    let mut tables = Vec::new();
+    for input in &args.inputs {
+        let path = [input.join("eval").join("eval.json"), input.join("eval.json"), input.clone()]
+            .into_iter()
+            .find(|p| p.is_file())
+            .with_context(|| format!("{}: no eval.json there (nor in its eval/)", input.display()))?;
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+        let table: AccuracyTable = serde_json::from_value(v["table"].clone())
+            .with_context(|| format!("{}: no eval table (write it with `quarry eval` or `quarry demo`)", path.display()))?;
+        tables.push((input.display().to_string(), table));
+    }
+    let w = quarry_eval::worlds::Worlds::combine(&tables, args.at).map_err(anyhow::Error::msg)?;
+    println!("{w}");
+    let bar = w.bar(args.margin);
+    match &bar {
+        Some(bar) => {
+            println!(
+                "bar: trained cross mean >= {} points above raw pixels and untrained, no condition below untrained",
+                args.margin
+            );
+            for b in bar {
+                let below: Vec<String> =
+                    b.below_untrained.iter().map(|(c, t, u)| format!("{c} {t:.1} < {u:.1}")).collect();
+                println!(
+                    "  {:<28} {}  (mean {:.1} vs untrained {:.1}, raw {:.1}: {:+.1} points{})",
+                    b.world,
+                    if b.met() { "met" } else { "MISSED" },
+                    b.means[0],
+                    b.means[1],
+                    b.means[2],
+                    b.means[0] - b.means[1].max(b.means[2]),
+                    if below.is_empty() { String::new() } else { format!("; below untrained: {}", below.join(", ")) }
+                );
+            }
+        }
+        None => println!("(no bar: the tables lack a trained, an untrained or a raw-pixel row)"),
+    }
+    if let Some(p) = &args.json {
+        let v = serde_json::json!({ "worlds": w, "bar": bar });
+        quarry_store::writer::write_atomic(p, serde_json::to_string_pretty(&v)?.as_bytes())?;
+    }
+    Ok(())
 }
 
 /// `quarry eval`.

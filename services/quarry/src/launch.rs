@@ -59,7 +59,7 @@ pub fn run(args: &LaunchArgs) -> Result<()> {
     let opts = quarry_launcher::Options {
         exe,
         log_dir: args.log_dir.clone().unwrap_or_else(|| std::path::Path::new("runs/launch").join(&launch.run_id)),
-        progress: !args.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        progress: !args.no_progress && crate::progress::live(),
         resume: args.resume,
         force: args.force,
     };

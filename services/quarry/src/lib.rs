@@ -14,6 +14,7 @@ pub mod bench_cache;
 pub mod bench_mining;
 pub mod bench_pipeline;
 pub mod bench_store;
+pub mod charts;
 pub mod cli;
 pub mod eval_cmd;
 pub mod import_cmd;
@@ -42,7 +43,8 @@ pub fn init_logging(verbose: u8) {
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        // Around the live progress bars, so a log line never lands inside a bar's line.
+        .with_writer(quarry_launcher::TerminalLog)
         .with_target(false)
         .with_ansi(ansi)
         .try_init();
@@ -62,6 +64,7 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::Bench(BenchCommand::Cache(args)) => bench_cache::run(&args),
         Command::Launch(args) => launch::run(&args),
         Command::Eval(args) => eval_cmd::run(&args),
+        Command::EvalWorlds(args) => eval_cmd::worlds(&args),
         Command::Serve(_) => anyhow::bail!("`quarry serve` is handled before argument parsing"),
     }
 }
@@ -134,7 +137,7 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
     let opts = quarry_launcher::Options {
         exe: std::env::current_exe().context("locating the quarry executable")?,
         log_dir: log_dir.clone(),
-        progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        progress: crate::progress::live(),
         resume: false,
         // Each demo trains afresh: the previous demo's checkpoints are replaced.
         force: true,
@@ -155,7 +158,7 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
     println!("\n== after {} training steps ({} tuples)", summary.steps, summary.tuples);
     println!("{table}");
     let (json, png) = eval_cmd::write_outputs(&table, &args.dir.join("eval"))?;
-    println!("{}", eval_cmd::verdict(&table, 10.0, &["night", "snow", "sun"]));
+    println!("{}", eval_cmd::verdict(&table, 10.0, 5.0));
     println!("wrote {} and {}", json.display(), png.display());
     Ok(())
 }

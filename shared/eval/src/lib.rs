@@ -6,9 +6,12 @@
 //! - [`raw_pixel_descriptor`]: the no-learning baseline (downsampled, normalised pixels).
 //! - [`top1`]: exact nearest-neighbour retrieval by inner product of unit descriptors.
 //! - [`AccuracyTable`]: accuracy per condition and threshold, printable as the paper's table.
+//! - [`worlds`]: one recipe's tables on several worlds, with mean, range and the demo's bar.
+
+pub mod worlds;
 
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use quarry_store::{codec, RgbImage};
 
@@ -56,16 +59,35 @@ pub fn top1(refs: &[f32], queries: &[f32], dim: usize) -> Vec<usize> {
 }
 
 /// One row of results: accuracy (fraction) per condition and threshold.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct AccuracyRow {
     /// What produced the row (e.g. "raw pixels", "trained", "upper bound").
     pub name: String,
     /// `acc[c][k]`: fraction of condition `c`'s queries correct within `thresholds[k]`.
     pub acc: Vec<Vec<f64>>,
+    /// `dist_m[c]`: the distance in metres from each of condition `c`'s queries to its top-1
+    /// reference (for the upper bound: to its nearest reference), ascending. The raw data behind
+    /// every threshold, so curves can be drawn at any resolution.
+    #[serde(default)]
+    pub dist_m: Vec<Vec<f64>>,
+    /// The training step of the network behind the row (0 for baselines and untrained ones).
+    #[serde(default)]
+    pub step: u64,
+}
+
+impl AccuracyRow {
+    /// Fraction of condition `c`'s queries whose top-1 reference lies within `t` metres.
+    pub fn within(&self, c: usize, t: f64) -> f64 {
+        let d = &self.dist_m[c];
+        if d.is_empty() {
+            return 0.0;
+        }
+        d.partition_point(|&x| x <= t) as f64 / d.len() as f64
+    }
 }
 
 /// The paper-style table: rows of methods, column groups of query conditions.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct AccuracyTable {
     /// Distance thresholds, metres.
     pub thresholds: Vec<f64>,
@@ -98,27 +120,22 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 impl EvalSet<'_> {
-    fn row(&self, name: &str, correct: impl Fn(usize, f64) -> bool) -> AccuracyRow {
-        let nc = self.conditions.len();
-        let mut hits = vec![vec![0usize; self.thresholds.len()]; nc];
-        let mut counts = vec![0usize; nc];
+    fn row(&self, name: &str, dist_of: impl Fn(usize) -> f64) -> AccuracyRow {
+        let mut dist_m = vec![Vec::new(); self.conditions.len()];
         for (q, &c) in self.query_condition.iter().enumerate() {
-            counts[c] += 1;
-            for (k, &t) in self.thresholds.iter().enumerate() {
-                hits[c][k] += correct(q, t) as usize;
-            }
+            dist_m[c].push(dist_of(q));
         }
-        let acc = hits
-            .iter()
-            .zip(&counts)
-            .map(|(h, &n)| h.iter().map(|&x| if n == 0 { 0.0 } else { x as f64 / n as f64 }).collect())
+        dist_m.iter_mut().for_each(|d| d.sort_by(f64::total_cmp));
+        let mut row = AccuracyRow { name: name.to_string(), acc: vec![], dist_m, step: 0 };
+        row.acc = (0..self.conditions.len())
+            .map(|c| self.thresholds.iter().map(|&t| row.within(c, t)).collect())
             .collect();
-        AccuracyRow { name: name.to_string(), acc }
+        row
     }
 
     /// The row for a retrieval result (`top1[q]` = reference index retrieved for query q).
     pub fn retrieval_row(&self, name: &str, top1: &[usize]) -> AccuracyRow {
-        self.row(name, |q, t| dist(self.queries[q], self.refs[top1[q]]) <= t)
+        self.row(name, |q| dist(self.queries[q], self.refs[top1[q]]))
     }
 
     /// The ground-truth upper bound: some reference lies within the threshold.
@@ -128,7 +145,7 @@ impl EvalSet<'_> {
             .par_iter()
             .map(|&q| self.refs.iter().map(|&r| dist(q, r)).fold(f64::INFINITY, f64::min))
             .collect();
-        self.row("upper bound", |q, t| nearest[q] <= t)
+        self.row("upper bound", |q| nearest[q])
     }
 
     /// An empty table with this set's columns.
@@ -147,12 +164,30 @@ impl EvalSet<'_> {
 }
 
 impl AccuracyTable {
+    /// The conditions that count towards the mean: those with queries, controls left out.
+    pub fn mean_conditions(&self) -> Vec<usize> {
+        (0..self.conditions.len()).filter(|&c| self.counts[c] > 0 && self.in_mean[c]).collect()
+    }
+
     /// Mean accuracy over conditions with queries, per threshold.
     pub fn mean(&self, row: &AccuracyRow) -> Vec<f64> {
-        let used: Vec<usize> = (0..self.conditions.len()).filter(|&c| self.counts[c] > 0 && self.in_mean[c]).collect();
+        let used = self.mean_conditions();
         (0..self.thresholds.len())
             .map(|k| used.iter().map(|&c| row.acc[c][k]).sum::<f64>() / used.len().max(1) as f64)
             .collect()
+    }
+
+    /// Mean over conditions of the fraction within `t` metres, at any `t` (for curves).
+    pub fn mean_within(&self, row: &AccuracyRow, t: f64) -> f64 {
+        let used = self.mean_conditions();
+        used.iter().map(|&c| row.within(c, t)).sum::<f64>() / used.len().max(1) as f64
+    }
+
+    /// Where to sample accuracy-versus-distance curves: 51 points from 0 to 5/3 of the largest
+    /// threshold, so the default 5/10/15 m gives every 0.5 m up to 25 m.
+    pub fn curve_thresholds(&self) -> Vec<f64> {
+        let top = self.thresholds.iter().copied().fold(0.0, f64::max) * 5.0 / 3.0;
+        (0..=50).map(|i| top * i as f64 / 50.0).collect()
     }
 }
 
@@ -215,11 +250,16 @@ mod tests {
         };
         let row = set.retrieval_row("x", &[0, 0, 0]);
         assert_eq!(row.acc, vec![vec![0.5, 1.0], vec![0.0, 0.0]]);
+        assert_eq!(row.dist_m, vec![vec![3.0, 12.0], vec![96.0]]);
+        assert_eq!((row.within(0, 2.9), row.within(0, 3.0), row.within(0, 11.0), row.within(1, 96.0)), (0.0, 0.5, 0.5, 1.0));
         let ub = set.upper_bound_row();
         assert_eq!(ub.acc, vec![vec![0.5, 1.0], vec![1.0, 1.0]]);
         let mut table = set.table();
         table.rows.push(row);
         assert_eq!(table.mean(&table.rows[0]), vec![0.25, 0.5]);
+        assert_eq!(table.mean_within(&table.rows[0], 100.0), 1.0);
+        let ts = table.curve_thresholds();
+        assert_eq!((ts.len(), ts[0], ts[1], ts[50]), (51, 0.0, 0.5, 25.0));
         assert!(table.to_string().contains("a (n=2)"));
     }
 
