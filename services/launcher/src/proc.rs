@@ -226,6 +226,9 @@ pub fn terminate_all(children: &mut [Child]) {
     for c in children.iter_mut() {
         if c.child.is_some() && c.exited().is_none() {
             tracing::warn!(role = c.role.name(), "did not stop within {GRACE:?}; killing it");
+            // Its CPU time, read while it still runs: reaped by `wait` below, its /proc entry
+            // is gone, and the run's CPU summary would count it as 0.
+            c.cpu_final = c.cpu_s();
             c.signal(libc::SIGKILL);
             if let Some(ch) = c.child.as_mut() {
                 c.status = ch.wait().ok();
@@ -451,5 +454,19 @@ mod tests {
         assert!(d.contains("--miners 3") && d.contains("--start-batch 5 --start-step 40 --publish-from 43"), "{d}");
         assert!(alive(std::process::id()) && !alive(u32::MAX - 1));
         assert!(cpu_of(std::process::id()).is_some());
+    }
+
+    #[test]
+    fn a_process_killed_for_ignoring_sigterm_keeps_its_cpu_seconds() {
+        let dir = tempfile::tempdir().unwrap();
+        let exe = dir.path().join("busy");
+        std::fs::write(&exe, "#!/bin/sh\ntrap '' TERM\nwhile :; do :; done\n").unwrap();
+        std::fs::set_permissions(&exe, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
+        let mut c = vec![Child::spawn(&exe, Role::Miner(0), &[], 1, &dir.path().join("busy.log")).unwrap()];
+        std::thread::sleep(Duration::from_millis(600));
+        terminate_all(&mut c);
+        assert!(c[0].exited().is_some(), "killed and reaped");
+        let cpu = c[0].cpu_s();
+        assert!(cpu > 0.1, "a busy process that was killed reports {cpu} CPU seconds");
     }
 }

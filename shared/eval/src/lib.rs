@@ -195,12 +195,13 @@ impl std::fmt::Display for AccuracyTable {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let th: Vec<String> = self.thresholds.iter().map(|t| format!("{t}m")).collect();
         let cols: Vec<usize> = (0..self.conditions.len()).filter(|&c| self.counts[c] > 0).collect();
-        write!(f, "{:<22}", "% top-1 within")?;
+        let nw = self.rows.iter().map(|r| r.name.chars().count() + 1).max().unwrap_or(0).max(22);
+        write!(f, "{:<nw$}", "% top-1 within")?;
         for &c in &cols {
             write!(f, "| {:^w$} ", format!("{} (n={})", self.conditions[c], self.counts[c]), w = 6 * th.len())?;
         }
         writeln!(f, "| {:^w$}", "mean (cross)", w = 6 * th.len())?;
-        write!(f, "{:<22}", "")?;
+        write!(f, "{:<nw$}", "")?;
         for _ in 0..=cols.len() {
             write!(f, "| ")?;
             for t in &th {
@@ -209,7 +210,7 @@ impl std::fmt::Display for AccuracyTable {
         }
         writeln!(f)?;
         for row in &self.rows {
-            write!(f, "{:<22}", row.name)?;
+            write!(f, "{:<nw$}", row.name)?;
             for &c in &cols {
                 write!(f, "| ")?;
                 for k in 0..th.len() {
