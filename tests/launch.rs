@@ -462,10 +462,18 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     assert!(out_dir.join("eval-1-raw-pixels.png").exists(), "one chart per row");
     let png = image::open(out_dir.join("eval.png")).unwrap().to_rgb8();
     let ink = png.pixels().filter(|p| p.0 != [255, 255, 255]).count() as f64 / png.len() as f64 * 3.0;
-    assert!(png.width() >= 800 && (0.03..0.5).contains(&ink), "{}x{}, {:.1}% ink", png.width(), png.height(), 100.0 * ink);
+    assert!(
+        png.width() >= 800 && (0.03..0.5).contains(&ink),
+        "{}x{}, {:.1}% ink",
+        png.width(),
+        png.height(),
+        100.0 * ink
+    );
     // TensorBoard reads the table's numbers, at the checkpoint's step for the trained row.
     let eval = tensorboard_scalars(&out_dir);
-    let mean10 = |row: &str| json["means"].as_array().unwrap().iter().find(|m| m["name"] == row).unwrap()["mean"][1].as_f64().unwrap();
+    let mean10 = |row: &str| {
+        json["means"].as_array().unwrap().iter().find(|m| m["name"] == row).unwrap()["mean"][1].as_f64().unwrap()
+    };
     for (row, step) in [("raw pixels", 0), ("untrained small", 0), ("trained small", 9)] {
         let got = &eval[&format!("eval/{row}/mean within 10 m")];
         assert_eq!(got.len(), 1, "{row}: {got:?}");
@@ -508,14 +516,14 @@ fn the_tensorboard_scalars_match_the_metrics(logs: &Path) {
     let records = metrics(logs);
     let tb = tensorboard_scalars(logs);
     for &(field, tag) in quarry_tensorboard::METRICS_TAGS {
-        let want: Vec<(u64, f32)> = records
-            .iter()
-            .filter_map(|r| Some((r["step"].as_u64()?, r[field].as_f64()? as f32)))
-            .collect();
+        let want: Vec<(u64, f32)> =
+            records.iter().filter_map(|r| Some((r["step"].as_u64()?, r[field].as_f64()? as f32))).collect();
         let got: Vec<(u64, f32)> = tb.get(tag).map_or(vec![], |v| v.iter().map(|&(s, x)| (s, x as f32)).collect());
         assert_eq!(got, want, "{tag} (metrics field {field})");
     }
-    for tag in ["train/loss", "train/lr", "pipeline/tuples_per_s", "pipeline/input_stall", "cache/rows", "cache/age_max_steps"] {
+    for tag in
+        ["train/loss", "train/lr", "pipeline/tuples_per_s", "pipeline/input_stall", "cache/rows", "cache/age_max_steps"]
+    {
         assert!(tb.get(tag).is_some_and(|v| !v.is_empty()), "{tag} missing: {:?}", tb.keys());
     }
 }

@@ -410,7 +410,12 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
     for m in miners {
         let points: Vec<(f64, f64)> =
             rows.iter().filter(|r| r.miners == m).map(|r| (r.decoders as f64, r.tuples_per_s)).collect();
-        curves.push(crate::charts::Curve { name: format!("pipeline, {m} miner(s)"), marks: points.clone(), points, ..Default::default() });
+        curves.push(crate::charts::Curve {
+            name: format!("pipeline, {m} miner(s)"),
+            marks: points.clone(),
+            points,
+            ..Default::default()
+        });
     }
     let chart = crate::charts::LineChart {
         title: "quarry bench pipeline: tuples/s to the null trainer".into(),

@@ -107,7 +107,8 @@ fn register_fonts() {
 impl LineChart {
     /// The x and y ranges that hold every point, band and line.
     fn ranges(&self) -> Result<((f64, f64), (f64, f64))> {
-        let xs: Vec<f64> = self.curves.iter().flat_map(|c| c.points.iter().map(|p| p.0)).filter(|x| x.is_finite()).collect();
+        let xs: Vec<f64> =
+            self.curves.iter().flat_map(|c| c.points.iter().map(|p| p.0)).filter(|x| x.is_finite()).collect();
         ensure!(!xs.is_empty(), "chart `{}` has no finite points", self.title);
         let (mut x0, mut x1) = xs.iter().fold((f64::MAX, f64::MIN), |(a, b), &x| (a.min(x), b.max(x)));
         if x1 - x0 < 1e-9 {
@@ -186,7 +187,8 @@ impl LineChart {
             }
             let mut colour = 0;
             for c in &self.curves {
-                let pts: Vec<(f64, f64)> = c.points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+                let pts: Vec<(f64, f64)> =
+                    c.points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
                 let style = if c.reference {
                     RGBColor(90, 90, 90).stroke_width(2)
                 } else if c.bold {
@@ -278,7 +280,12 @@ mod tests {
                     marks: vec![(5.0, 44.7), (10.0, 63.2)],
                     ..Default::default()
                 },
-                Curve { name: "upper bound".into(), points: vec![(0.0, 90.0), (25.0, 100.0)], reference: true, ..Default::default() },
+                Curve {
+                    name: "upper bound".into(),
+                    points: vec![(0.0, 90.0), (25.0, 100.0)],
+                    reference: true,
+                    ..Default::default()
+                },
             ],
             bands: vec![Band { name: "limit range".into(), lo: 20.0, hi: 30.0 }],
             hlines: vec![HLine { name: "baseline".into(), y: 50.0 }],
@@ -300,7 +307,10 @@ mod tests {
         let share = non_white as f64 / (SIZE.0 * SIZE.1) as f64;
         assert!((0.03..0.5).contains(&share), "{:.1}% of the pixels are not white", 100.0 * share);
         // Text is drawn: the title's row band at the top holds dark anti-aliased pixels.
-        let title_ink = (5..45).flat_map(|y| (0..SIZE.0).map(move |x| (x, y))).filter(|&(x, y)| img.get_pixel(x, y).0[0] < 100).count();
+        let title_ink = (5..45)
+            .flat_map(|y| (0..SIZE.0).map(move |x| (x, y)))
+            .filter(|&(x, y)| img.get_pixel(x, y).0[0] < 100)
+            .count();
         assert!(title_ink > 300, "title drew {title_ink} dark pixels");
     }
 

@@ -179,7 +179,12 @@ pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, Path
             .mean_conditions()
             .into_iter()
             .map(|c| crate::charts::Curve {
-                name: format!("{} ({:.1}% at {} m)", table.conditions[c], 100.0 * r.within(c, mark_at(table)), mark_at(table)),
+                name: format!(
+                    "{} ({:.1}% at {} m)",
+                    table.conditions[c],
+                    100.0 * r.within(c, mark_at(table)),
+                    mark_at(table)
+                ),
                 points: ts.iter().map(|&t| (t, 100.0 * r.within(c, t))).collect(),
                 marks: table.thresholds.iter().map(|&t| (t, 100.0 * r.within(c, t))).collect(),
                 ..Default::default()
@@ -194,7 +199,12 @@ pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, Path
         });
         if let Some(u) = upper {
             let points = ts.iter().map(|&t| (t, 100.0 * table.mean_within(u, t))).collect();
-            curves.push(crate::charts::Curve { name: "upper bound (mean)".into(), points, reference: true, ..Default::default() });
+            curves.push(crate::charts::Curve {
+                name: "upper bound (mean)".into(),
+                points,
+                reference: true,
+                ..Default::default()
+            });
         }
         let chart = crate::charts::LineChart {
             title: format!("{}: top-1 reference within d", r.name),
@@ -270,7 +280,13 @@ pub fn verdict(table: &AccuracyTable, at: f64, margin: f64) -> String {
     if let [Some(t), Some(u), Some(r)] = rows {
         for (c, name) in w.columns.iter().enumerate().filter(|(_, n)| !n.starts_with("same:")) {
             let (a, b, d) = (100.0 * w.acc[t][c][0], 100.0 * w.acc[u][c][0], 100.0 * w.acc[r][c][0]);
-            let word = if a >= b && a >= d { "above both" } else if a >= b { "below raw pixels" } else { "BELOW untrained" };
+            let word = if a >= b && a >= d {
+                "above both"
+            } else if a >= b {
+                "below raw pixels"
+            } else {
+                "BELOW untrained"
+            };
             out.push(format!("  {name:<13} trained {a:5.1}  untrained {b:5.1}  raw pixels {d:5.1}  ({word})"));
         }
     }
@@ -288,8 +304,9 @@ pub fn worlds(args: &crate::cli::EvalWorldsArgs) -> Result<()> {
         let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
         let v: serde_json::Value =
             serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-        let table: AccuracyTable = serde_json::from_value(v["table"].clone())
-            .with_context(|| format!("{}: no eval table (write it with `quarry eval` or `quarry demo`)", path.display()))?;
+        let table: AccuracyTable = serde_json::from_value(v["table"].clone()).with_context(|| {
+            format!("{}: no eval table (write it with `quarry eval` or `quarry demo`)", path.display())
+        })?;
         tables.push((input.display().to_string(), table));
     }
     let w = quarry_eval::worlds::Worlds::combine(&tables, args.at).map_err(anyhow::Error::msg)?;

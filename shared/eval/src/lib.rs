@@ -127,9 +127,8 @@ impl EvalSet<'_> {
         }
         dist_m.iter_mut().for_each(|d| d.sort_by(f64::total_cmp));
         let mut row = AccuracyRow { name: name.to_string(), acc: vec![], dist_m, step: 0 };
-        row.acc = (0..self.conditions.len())
-            .map(|c| self.thresholds.iter().map(|&t| row.within(c, t)).collect())
-            .collect();
+        row.acc =
+            (0..self.conditions.len()).map(|c| self.thresholds.iter().map(|&t| row.within(c, t)).collect()).collect();
         row
     }
 
@@ -252,7 +251,10 @@ mod tests {
         let row = set.retrieval_row("x", &[0, 0, 0]);
         assert_eq!(row.acc, vec![vec![0.5, 1.0], vec![0.0, 0.0]]);
         assert_eq!(row.dist_m, vec![vec![3.0, 12.0], vec![96.0]]);
-        assert_eq!((row.within(0, 2.9), row.within(0, 3.0), row.within(0, 11.0), row.within(1, 96.0)), (0.0, 0.5, 0.5, 1.0));
+        assert_eq!(
+            (row.within(0, 2.9), row.within(0, 3.0), row.within(0, 11.0), row.within(1, 96.0)),
+            (0.0, 0.5, 0.5, 1.0)
+        );
         let ub = set.upper_bound_row();
         assert_eq!(ub.acc, vec![vec![0.5, 1.0], vec![1.0, 1.0]]);
         let mut table = set.table();

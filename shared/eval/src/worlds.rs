@@ -63,7 +63,9 @@ impl Worlds {
         let conditions: Vec<String> = (0..first.conditions.len())
             .filter(|&c| first.counts[c] > 0)
             .map(|c| first.conditions[c].clone())
-            .filter(|n| tables.iter().all(|(_, t)| t.conditions.iter().position(|x| x == n).is_some_and(|c| t.counts[c] > 0)))
+            .filter(|n| {
+                tables.iter().all(|(_, t)| t.conditions.iter().position(|x| x == n).is_some_and(|c| t.counts[c] > 0))
+            })
             .collect();
         let mut acc = Vec::new();
         for row in &rows {
@@ -83,7 +85,10 @@ impl Worlds {
             per_column.push(
                 tables
                     .iter()
-                    .map(|(_, t)| t.mean(t.rows.iter().find(|r| &r.name == row).expect("filtered above"))[k_of(t).expect("checked")])
+                    .map(|(_, t)| {
+                        t.mean(t.rows.iter().find(|r| &r.name == row).expect("filtered above"))
+                            [k_of(t).expect("checked")]
+                    })
                     .collect(),
             );
             acc.push(per_column);
@@ -185,8 +190,16 @@ mod tests {
 
     #[test]
     fn worlds_combine_by_name_and_the_bar_is_checked_per_world() {
-        let a = table(&[("raw pixels", [0.9, 0.1, 0.4]), ("untrained small", [0.9, 0.1, 0.6]), ("trained small", [0.9, 0.5, 0.5])]);
-        let b = table(&[("raw pixels", [0.9, 0.2, 0.4]), ("untrained small", [0.9, 0.1, 0.2]), ("trained small", [0.9, 0.6, 0.7])]);
+        let a = table(&[
+            ("raw pixels", [0.9, 0.1, 0.4]),
+            ("untrained small", [0.9, 0.1, 0.6]),
+            ("trained small", [0.9, 0.5, 0.5]),
+        ]);
+        let b = table(&[
+            ("raw pixels", [0.9, 0.2, 0.4]),
+            ("untrained small", [0.9, 0.1, 0.2]),
+            ("trained small", [0.9, 0.6, 0.7]),
+        ]);
         let w = Worlds::combine(&[("a".into(), a), ("b".into(), b)], 10.0).unwrap();
         assert_eq!(w.columns, vec!["same:overcast", "night", "rain", MEAN]);
         assert_eq!(w.acc[2][1], vec![0.5, 0.6]);
