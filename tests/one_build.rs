@@ -12,7 +12,7 @@ fn resolved(args: &[&str]) -> BTreeMap<String, BTreeSet<String>> {
     let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
     let out = Command::new(&cargo)
         .current_dir(root)
-        .args(["tree", "--offline", "--locked", "--prefix", "none", "-f", "{p}|{f}"])
+        .args(["tree", "--locked", "--prefix", "none", "-f", "{p}|{f}"])
         .args(args)
         .output()
         .unwrap_or_else(|e| panic!("running {cargo} tree: {e}"));

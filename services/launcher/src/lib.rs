@@ -737,7 +737,7 @@ impl Fleet<'_> {
 }
 
 mod progress;
-pub use progress::{terminal, TerminalLog};
+pub use progress::{terminal, TerminalLog, PLAIN_PERIOD};
 
 #[cfg(test)]
 mod tests {

@@ -48,7 +48,7 @@ pub struct Bar {
 }
 
 /// How often the plain (non-terminal) progress line is printed.
-const PLAIN_PERIOD: Duration = Duration::from_secs(5);
+pub const PLAIN_PERIOD: Duration = Duration::from_secs(5);
 
 impl Bar {
     /// A display for a run of `total` steps; `live` asks for the bar.

@@ -173,25 +173,21 @@ pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, Path
     let rows: Vec<_> = table.rows.iter().filter(|r| r.name != "upper bound").collect();
     anyhow::ensure!(!rows.is_empty(), "nothing to plot: the table has only the upper bound row");
     let main = out.join("eval.png");
+    let ts = table.curve_thresholds();
+    let at = mark_at(table);
     for (k, r) in rows.iter().enumerate() {
-        let ts = table.curve_thresholds();
         let mut curves: Vec<crate::charts::Curve> = table
             .mean_conditions()
             .into_iter()
             .map(|c| crate::charts::Curve {
-                name: format!(
-                    "{} ({:.1}% at {} m)",
-                    table.conditions[c],
-                    100.0 * r.within(c, mark_at(table)),
-                    mark_at(table)
-                ),
+                name: format!("{} ({:.1}% at {at} m)", table.conditions[c], 100.0 * r.within(c, at)),
                 points: ts.iter().map(|&t| (t, 100.0 * r.within(c, t))).collect(),
                 marks: table.thresholds.iter().map(|&t| (t, 100.0 * r.within(c, t))).collect(),
                 ..Default::default()
             })
             .collect();
         curves.push(crate::charts::Curve {
-            name: format!("mean ({:.1}% at {} m)", 100.0 * table.mean_within(r, mark_at(table)), mark_at(table)),
+            name: format!("mean ({:.1}% at {at} m)", 100.0 * table.mean_within(r, at)),
             points: ts.iter().map(|&t| (t, 100.0 * table.mean_within(r, t))).collect(),
             marks: table.thresholds.iter().map(|&t| (t, 100.0 * table.mean_within(r, t))).collect(),
             bold: true,
@@ -263,21 +259,8 @@ pub fn verdict(table: &AccuracyTable, at: f64, margin: f64) -> String {
     let Some(bar) = w.bar(margin).and_then(|b| b.into_iter().next()) else {
         return "(no verdict: the table lacks a trained, an untrained or a raw-pixel row)".into();
     };
-    let mut out = vec![format!(
-        "bar at {at} m: {} (trained cross mean {:.1} vs untrained {:.1} and raw pixels {:.1}: {:+.1} points, {margin} needed; conditions below untrained: {})",
-        if bar.met() { "met" } else { "MISSED" },
-        bar.means[0],
-        bar.means[1],
-        bar.means[2],
-        bar.means[0] - bar.means[1].max(bar.means[2]),
-        if bar.below_untrained.is_empty() {
-            "none".to_string()
-        } else {
-            bar.below_untrained.iter().map(|(c, t, u)| format!("{c} {t:.1} < {u:.1}")).collect::<Vec<_>>().join(", ")
-        }
-    )];
-    let rows = ["trained", "untrained", "raw pixels"].map(|p| w.rows.iter().rposition(|r| r.starts_with(p)));
-    if let [Some(t), Some(u), Some(r)] = rows {
+    let mut out = vec![format!("bar at {at} m, {margin} points needed: {bar}")];
+    if let Some((t, u, r)) = w.bar_rows() {
         for (c, name) in w.columns.iter().enumerate().filter(|(_, n)| !n.starts_with("same:")) {
             let (a, b, d) = (100.0 * w.acc[t][c][0], 100.0 * w.acc[u][c][0], 100.0 * w.acc[r][c][0]);
             let word = if a >= b && a >= d {
@@ -319,18 +302,7 @@ pub fn worlds(args: &crate::cli::EvalWorldsArgs) -> Result<()> {
                 args.margin
             );
             for b in bar {
-                let below: Vec<String> =
-                    b.below_untrained.iter().map(|(c, t, u)| format!("{c} {t:.1} < {u:.1}")).collect();
-                println!(
-                    "  {:<28} {}  (mean {:.1} vs untrained {:.1}, raw {:.1}: {:+.1} points{})",
-                    b.world,
-                    if b.met() { "met" } else { "MISSED" },
-                    b.means[0],
-                    b.means[1],
-                    b.means[2],
-                    b.means[0] - b.means[1].max(b.means[2]),
-                    if below.is_empty() { String::new() } else { format!("; below untrained: {}", below.join(", ")) }
-                );
+                println!("  {:<28} {b}", b.world);
             }
         }
         None => println!("(no bar: the tables lack a trained, an untrained or a raw-pixel row)"),
@@ -354,6 +326,33 @@ pub fn run(args: &EvalArgs) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_demo_verdict_names_the_bar_and_each_condition() {
+        let row = |name: &str, acc: [f64; 3]| quarry_eval::AccuracyRow {
+            name: name.into(),
+            acc: acc.iter().map(|&a| vec![a]).collect(),
+            dist_m: vec![],
+            step: 0,
+        };
+        let table = AccuracyTable {
+            thresholds: vec![10.0],
+            conditions: vec!["same:overcast".into(), "sun".into(), "rain".into()],
+            counts: vec![5, 5, 5],
+            in_mean: vec![false, true, true],
+            rows: vec![
+                row("raw pixels", [0.9, 0.3, 0.4]),
+                row("untrained small", [0.9, 0.2, 0.6]),
+                row("trained small", [0.9, 0.8, 0.5]),
+            ],
+        };
+        let v = verdict(&table, 10.0, 5.0);
+        assert!(v.starts_with("bar at 10 m, 5 points needed: MISSED"), "{v}");
+        assert!(v.contains("below untrained: rain 50.0 < 60.0"), "{v}");
+        assert!(v.contains("rain          trained  50.0  untrained  60.0  raw pixels  40.0  (BELOW untrained)"), "{v}");
+        assert!(!v.contains("overcast"), "the same-condition control is not judged: {v}");
+        assert!(verdict(&table, 5.0, 5.0).contains("no verdict"));
+    }
 
     #[test]
     fn whitening_decorrelates_and_both_routes_agree() {

@@ -5,12 +5,13 @@
 use std::io::IsTerminal;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
-/// How often the plain line is printed off a terminal.
-pub const PLAIN_PERIOD: Duration = Duration::from_secs(5);
+/// How often the plain line is printed off a terminal: the launcher's period, so a demo's
+/// log has one rhythm.
+pub use quarry_launcher::PLAIN_PERIOD;
 
 /// A count of `total` items of `what`, shown as a bar or as periodic lines. `Sync`, so
 /// parallel workers can report into it.

@@ -45,6 +45,25 @@ impl Bar {
     }
 }
 
+impl std::fmt::Display for Bar {
+    /// `met` or `MISSED`, the three means, the margin over the better baseline, and the
+    /// conditions below the untrained network.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let [t, u, r] = self.means;
+        write!(
+            f,
+            "{} (trained cross mean {t:.1} vs untrained {u:.1} and raw pixels {r:.1}: {:+.1} points",
+            if self.met() { "met" } else { "MISSED" },
+            t - u.max(r)
+        )?;
+        let below: Vec<String> = self.below_untrained.iter().map(|(c, t, u)| format!("{c} {t:.1} < {u:.1}")).collect();
+        match below.is_empty() {
+            true => write!(f, "; no condition below untrained)"),
+            false => write!(f, "; below untrained: {})", below.join(", ")),
+        }
+    }
+}
+
 impl Worlds {
     /// Combines `tables` (label, table) at threshold `at`. Rows and conditions missing from a
     /// world are left out (the caller can compare the names with its inputs).
@@ -98,20 +117,17 @@ impl Worlds {
         Ok(Self { worlds: tables.iter().map(|t| t.0.clone()).collect(), at, rows, columns, acc })
     }
 
-    fn row(&self, prefix: &str, last: bool) -> Option<usize> {
-        let matches = |n: &&String| n.starts_with(prefix);
-        if last {
-            self.rows.iter().rposition(|n| matches(&n))
-        } else {
-            self.rows.iter().position(|n| matches(&n))
-        }
+    /// The rows the bar compares: the last `trained*` row, the first `untrained*` row and raw
+    /// pixels (None when one is missing).
+    pub fn bar_rows(&self) -> Option<(usize, usize, usize)> {
+        let first = |p: &str| self.rows.iter().position(|n| n.starts_with(p));
+        Some((self.rows.iter().rposition(|n| n.starts_with("trained"))?, first("untrained")?, first("raw pixels")?))
     }
 
-    /// The bar on every world, for the last `trained*` row against the first `untrained*` row
-    /// and raw pixels; None when one of the three rows is missing. Same-condition controls
-    /// (names starting with "same:") are not conditions of the bar.
+    /// The bar on every world, for the [`Worlds::bar_rows`]; None when one of them is missing.
+    /// Same-condition controls (names starting with "same:") are not conditions of the bar.
     pub fn bar(&self, margin_points: f64) -> Option<Vec<Bar>> {
-        let (t, u, r) = (self.row("trained", true)?, self.row("untrained", false)?, self.row("raw pixels", false)?);
+        let (t, u, r) = self.bar_rows()?;
         let m = self.columns.len() - 1;
         Some(
             self.worlds
@@ -208,6 +224,10 @@ mod tests {
         // World a: trained mean 50 vs untrained 35 and raw 25, but rain 50 < untrained 60.
         assert!(bar[0].mean_met && !bar[0].met());
         assert_eq!(bar[0].below_untrained, vec![("rain".to_string(), 50.0, 60.0)]);
+        assert_eq!(
+            bar[0].to_string(),
+            "MISSED (trained cross mean 50.0 vs untrained 35.0 and raw pixels 25.0: +15.0 points; below untrained: rain 50.0 < 60.0)"
+        );
         // World b: 65 vs 15 and 30, every condition at or above untrained.
         assert!(bar[1].met());
         let text = w.to_string();
