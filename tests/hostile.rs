@@ -92,6 +92,8 @@ fn decoder_config(dir: &std::path::Path, run: &str) -> quarry_decoder::DecoderCo
         start: (0, 0),
         publish_from: 0,
         augment: 0.0,
+        clutter: 0.0,
+        fog: 0.0,
     }
 }
 

@@ -176,7 +176,7 @@ fn shm_before() -> BTreeSet<String> {
 fn wait_until_gone(run: &str, limit: Duration) -> Vec<i32> {
     let t = Instant::now();
     loop {
-        let left: Vec<i32> = ["miner", "decoder", "feature-cache", "null-trainer", "trainer"]
+        let left: Vec<i32> = ["miner", "decoder", "feature-cache", "refresher", "null-trainer", "trainer"]
             .iter()
             .flat_map(|r| (0..4).flat_map(move |w| pids_of(run, r, w)))
             .collect();
@@ -416,7 +416,7 @@ fn hung_decoder_and_cache_are_killed_and_restarted_and_every_step_arrives_once()
 fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     let _g = shared();
     let fx = Fixture::new();
-    let torch = "kind = \"torch\"\narch = \"small\"\nlr = 1e-4\ncheckpoint_every = 3\nrefresh_per_step = 4\n";
+    let torch = "kind = \"torch\"\narch = \"small\"\nlr = 1e-4\ncheckpoint_every = 3\nrefresh_per_step = 4\ndiagnostics_every = 2\n";
     let spec_for = |steps: u64| fx.spec_with(&format!("torch-{steps}"), steps, "", torch);
     let run = unique("torch");
     let o = output(fx.launch(&spec_for(6), &run));
@@ -433,6 +433,23 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
         "embeddings reached the cache: {cache}"
     );
     the_tensorboard_scalars_match_the_metrics(&logs);
+    // The per-condition diagnostics: a record every 2 steps, each anchor's figures finite, and
+    // the same losses in TensorBoard.
+    let diag: Vec<serde_json::Value> = std::fs::read_to_string(logs.join("conditions/conditions.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(diag.iter().map(|r| r["step"].as_u64().unwrap()).collect::<Vec<_>>(), [2, 4, 6]);
+    let anchors = diag[0]["anchors"].as_object().unwrap();
+    assert_eq!(anchors.values().map(|a| a["tuples"].as_u64().unwrap()).sum::<u64>(), 4, "2 tuples a step");
+    for a in anchors.values() {
+        assert!(a["loss"].as_f64().unwrap().is_finite() && a["d_an"].as_f64().unwrap() > 0.0, "{a}");
+    }
+    let tb = tensorboard_scalars(&logs.join("conditions"));
+    let (name, a) = anchors.iter().next().unwrap();
+    let got = &tb[&format!("condition/{name}/loss")];
+    assert!((got[0].1 - a["loss"].as_f64().unwrap()).abs() < 1e-4 && got[0].0 == 2, "{got:?} vs {a}");
     // Resume: the same run id and log directory, more steps.
     let mut c = fx.launch(&spec_for(9), &run);
     c.arg("--resume");
@@ -736,6 +753,60 @@ fn chaos_random_kills_leave_every_step_once_no_shared_memory_and_no_orphans() {
     let left: Vec<String> = shm_files().difference(&before).cloned().collect();
     assert!(left.is_empty(), "shared memory left: {left:?}");
     eprintln!("chaos: {kills} processes killed over {steps} steps");
+}
+
+#[test]
+fn chaos_with_a_refresher_and_the_torch_trainer_keeps_training_in_order() {
+    let _g = exclusive();
+    let secs: u64 = std::env::var("QUARRY_SOAK_SECS").ok().and_then(|s| s.parse().ok()).unwrap_or(40) / 2;
+    let fx = Fixture::new();
+    let before = shm_before();
+    // The torch trainer refuses a step out of order ("steps were skipped") and drops duplicates,
+    // so a run that ends well trained every step once, in order; the time budget ends it.
+    let trainer = format!("{TORCH_SMALL}max_minutes = {}\n", secs as f64 / 60.0);
+    let cache = "policy = \"whole\"\nmax_age_steps = 200\n\n[refreshers]\ncount = 1\n";
+    let spec = fx.spec_cache("chaos-torch", 1_000_000, "", cache, &trainer);
+    supervise(&spec, "max_restarts = 1000\nrestart_window_s = 60");
+    let run = unique("chaos-torch");
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 20);
+    let t0 = Instant::now();
+    let mut rng = XorShift(0x70C4 ^ secs);
+    // Each role once first (so the refresher is always among them), then at random.
+    let roles = [("refresher", 0), ("miner", 0), ("decoder", 0), ("feature-cache", 0)];
+    let (mut kills, mut killed, mut refresher_killed_at) = (0usize, BTreeSet::new(), None);
+    while child.try_wait().unwrap().is_none() && t0.elapsed() < Duration::from_secs(secs.saturating_sub(6)) {
+        std::thread::sleep(Duration::from_millis(1500 + rng.next() % 2000));
+        let (role, worker) = roles[if kills < roles.len() { kills } else { (rng.next() % 4) as usize }];
+        if let [pid] = pids_of(&run, role, worker)[..] {
+            // SAFETY: kill(2) of a process of the run this test started.
+            unsafe { libc::kill(pid, libc::SIGKILL) };
+            kills += 1;
+            killed.insert(role);
+            if role == "refresher" && refresher_killed_at.is_none() {
+                refresher_killed_at = Some(metrics(&logs).len());
+            }
+        }
+    }
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(killed.contains("refresher") && kills >= 4, "the chaos killed {kills} processes ({killed:?})");
+    assert!(t.contains("refresher-0 died"), "{t}");
+    let trainer = std::fs::read_to_string(logs.join("trainer.log")).unwrap();
+    let done = trainer.lines().find_map(|l| l.split("steps 0..").nth(1)).and_then(|r| r.split(',').next());
+    let steps: u64 = done.and_then(|n| n.parse().ok()).unwrap_or(0);
+    assert!(steps > 20, "the trainer went on training through {kills} kills: {trainer}");
+    let after = metrics(&logs).split_off(refresher_killed_at.unwrap_or(0));
+    assert!(
+        after.iter().any(|r| r["refresh_rows_per_s"].as_f64().unwrap_or(0.0) > 0.0),
+        "the restarted refresher delivered rows again"
+    );
+    assert!(wait_until_gone(&run, Duration::from_secs(2)).is_empty(), "no orphan process");
+    let left: Vec<String> = shm_files().difference(&before).cloned().collect();
+    assert!(left.is_empty(), "shared memory left: {left:?}");
+    eprintln!("chaos (torch, refresher): {kills} processes killed ({killed:?}), {steps} steps trained in order");
 }
 
 /// A tiny deterministic generator for the chaos schedule (xorshift).

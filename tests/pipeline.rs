@@ -58,6 +58,8 @@ fn serve_if_child() {
                 start: (0, 0),
                 publish_from: 0,
                 augment: 0.0,
+                clutter: 0.0,
+                fog: 0.0,
             };
             quarry_decoder::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())
         }
@@ -222,6 +224,8 @@ fn a_peer_with_another_message_layout_is_refused() {
         start: (0, 0),
         publish_from: 0,
         augment: 0.0,
+        clutter: 0.0,
+        fog: 0.0,
     };
     let decoder = std::thread::spawn(move || {
         quarry_decoder::run(&cfg, &AtomicBool::new(false)).map(|_| ()).map_err(|e| e.to_string())

@@ -44,6 +44,20 @@ fn synth_inspect_verify_and_bench_store() {
     let out = ok(&["store", "inspect", dir.to_str().unwrap()]);
     assert!(out.contains("per condition") && out.contains("raw pixels") && out.contains("upper bound"), "{out}");
     assert!(tmp.path().join("w-contact.png").is_file());
+    // What the small CNN sees of each condition: the reference condition correlates perfectly
+    // with itself at the same place, and the sheet has a row per condition.
+    let (sheet, json) = (tmp.path().join("look.png"), tmp.path().join("look.json"));
+    let out = ok(&["look", "--store", dir.to_str().unwrap(), "--places", "20", "--threads", "1", "--out"]
+        .into_iter()
+        .chain([sheet.to_str().unwrap(), "--json", json.to_str().unwrap()])
+        .collect::<Vec<_>>());
+    assert!(out.contains("standardised") && out.contains("first layer"), "{out}");
+    let look: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let conds = look["conditions"].as_array().unwrap();
+    assert!(conds.len() >= 2, "{look}");
+    assert!(conds[0]["same"].as_array().unwrap().iter().all(|v| (v.as_f64().unwrap() - 1.0).abs() < 1e-4), "{look}");
+    let png = image::open(&sheet).unwrap();
+    assert_eq!(png.height(), 90 * conds.len() as u32, "one row of 2 x 45 px per condition");
     let out = ok(&["store", "verify", "--decode", dir.to_str().unwrap()]);
     assert!(out.contains("all records intact"), "{out}");
     let out = ok(&["bench", "store", dir.to_str().unwrap(), "--reads", "300"]);

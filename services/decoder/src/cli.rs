@@ -46,6 +46,12 @@ struct Args {
     /// Photometric augmentation strength (brightness/contrast jitter fraction; 0: off).
     #[arg(long, default_value_t = 0.0)]
     augment: f32,
+    /// Share of images with weather clutter (light streaks and sensor noise; 0: off).
+    #[arg(long, default_value_t = 0.0)]
+    clutter: f32,
+    /// Share of images with fog (a grey blend densest around the vanishing point; 0: off).
+    #[arg(long, default_value_t = 0.0)]
+    fog: f32,
     /// Output image size WxH (default: the store's).
     #[arg(long, value_parser = parse_size)]
     size: Option<(u32, u32)>,
@@ -75,6 +81,8 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         start: (a.start_batch, a.start_step),
         publish_from: a.publish_from,
         augment: a.augment,
+        clutter: a.clutter,
+        fog: a.fog,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {

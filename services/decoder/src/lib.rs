@@ -55,6 +55,14 @@ pub struct DecoderConfig {
     /// Photometric augmentation: each image's brightness and contrast jittered by up to this
     /// fraction (0: off), seeded by (step, slot) so a re-sent batch is the same.
     pub augment: f32,
+    /// Weather clutter: this share of the images (0: off) gets light streaks and sensor noise
+    /// (as albumentations' `RandomRain`), seeded like `augment`, so the network learns to look
+    /// past high-frequency clutter that carries no place.
+    pub clutter: f32,
+    /// Fog: this share of the images (0: off) is blended toward a grey that is densest around the
+    /// vanishing point, where a street camera sees farthest (as albumentations' `RandomFog`),
+    /// so the network learns to place an image from what is near when the distance is hidden.
+    pub fog: f32,
 }
 
 /// Why a decoder stopped with an error.
@@ -228,8 +236,16 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                         if !decode_into(&store, id, w, h, &mut scratch, out) {
                             corrupt += 1;
                             r |= role::MISSING;
-                        } else if cfg.augment > 0.0 {
-                            jitter(out, cfg.augment, step, slot as u64);
+                        } else {
+                            if cfg.augment > 0.0 {
+                                jitter(out, cfg.augment, step, slot as u64);
+                            }
+                            if cfg.fog > 0.0 {
+                                fog(out, w as usize, h as usize, cfg.fog, step, slot as u64);
+                            }
+                            if cfg.clutter > 0.0 {
+                                clutter(out, w as usize, h as usize, cfg.clutter, step, slot as u64);
+                            }
                         }
                         hdr.ids[slot] = id;
                         hdr.roles[slot] = r;
@@ -290,6 +306,69 @@ fn jitter(px: &mut [u8], a: f32, step: u64, slot: u64) {
     px.iter_mut().for_each(|v| *v = lut[*v as usize]);
 }
 
+/// A seeded generator of uniforms in [0, 1) for the augmentations of (step, slot).
+fn uniforms(step: u64, slot: u64, salt: &[u8; 8]) -> impl FnMut() -> f32 {
+    let mut s = quarry_proto::pixel_checksum(&[step.to_le_bytes(), slot.to_le_bytes(), *salt].concat());
+    move || {
+        s = s.wrapping_mul(0x9E37_79B9_7F4A_7C15).rotate_left(17) ^ 0xD6E8_FEB8_6659_FD93;
+        (s >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// Fog on an RGB image of `w` × `h`: with probability `share` (per image, seeded by (step,
+/// slot)), a blend toward a grey of 45–75 % whose strength (30–80 % at its peak) falls off as
+/// a Gaussian around the vanishing point (centre, 45 % down), plus up to 15 % everywhere.
+fn fog(px: &mut [u8], w: usize, h: usize, share: f32, step: u64, slot: u64) {
+    let mut unit = uniforms(step, slot, b"fog.fog.");
+    if w == 0 || h == 0 || unit() >= share {
+        return;
+    }
+    let grey = 255.0 * (0.45 + 0.3 * unit());
+    let (peak, base) = (0.3 + 0.5 * unit(), 0.15 * unit());
+    let (cx, cy) = (0.5 * w as f32 + (unit() - 0.5) * 0.1 * w as f32, 0.45 * h as f32);
+    let (sx, sy) = (0.3 * w as f32, 0.25 * h as f32);
+    for y in 0..h {
+        for x in 0..w {
+            let (dx, dy) = ((x as f32 - cx) / sx, (y as f32 - cy) / sy);
+            let a = (base + peak * (-0.5 * (dx * dx + dy * dy)).exp()).min(1.0);
+            for c in &mut px[(y * w + x) * 3..(y * w + x) * 3 + 3] {
+                *c = (*c as f32 + (grey - *c as f32) * a) as u8;
+            }
+        }
+    }
+}
+
+/// Weather clutter on an RGB image of `w` × `h`: with probability `share` (per image, seeded by
+/// (step, slot)), 50–250 light streaks (4–16 px, within 20° of vertical, blended 20–40 % toward
+/// light grey) and Gaussian-like sensor noise of up to 8 levels.
+fn clutter(px: &mut [u8], w: usize, h: usize, share: f32, step: u64, slot: u64) {
+    let mut unit = uniforms(step, slot, b"clutter!");
+    if w == 0 || h == 0 || unit() >= share {
+        return;
+    }
+    let streaks = 50 + (unit() * 200.0) as usize;
+    let blend = 0.2 + 0.2 * unit();
+    let slant = (unit() * 2.0 - 1.0) * 20f32.to_radians().tan();
+    for _ in 0..streaks {
+        let (x0, y0) = (unit() * w as f32, unit() * h as f32);
+        let len = 4 + (unit() * 12.0) as usize;
+        for t in 0..len {
+            let (x, y) = ((x0 + slant * t as f32) as usize, y0 as usize + t);
+            if x < w && y < h {
+                for c in &mut px[(y * w + x) * 3..(y * w + x) * 3 + 3] {
+                    *c = (*c as f32 + (210.0 - *c as f32) * blend) as u8;
+                }
+            }
+        }
+    }
+    let sigma = 8.0 * unit();
+    for c in px.iter_mut() {
+        // The sum of three uniforms: close enough to a Gaussian for noise.
+        let n = (unit() + unit() + unit() - 1.5) * 2.0 * sigma;
+        *c = (*c as f32 + n).clamp(0.0, 255.0) as u8;
+    }
+}
+
 /// Decodes image `id` at `w`×`h` into `out` (resizing when the record has another size);
 /// returns false, leaving zeros, when the record is corrupt.
 fn decode_into(store: &Store, id: u64, w: u32, h: u32, scratch: &mut RgbImage, out: &mut [u8]) -> bool {
@@ -316,6 +395,54 @@ fn decode_into(store: &Store, id: u64, w: u32, h: u32, scratch: &mut RgbImage, o
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn clutter_is_deterministic_hits_about_its_share_and_lightens_streaks() {
+        let (w, h) = (60, 45);
+        let base = vec![40u8; w * h * 3];
+        let run = |step: u64, slot: u64| {
+            let mut px = base.clone();
+            super::clutter(&mut px, w, h, 0.5, step, slot);
+            px
+        };
+        assert_eq!(run(3, 1), run(3, 1), "the same (step, slot), the same clutter");
+        let hit: Vec<Vec<u8>> = (0..200).map(|k| run(k, 0)).filter(|p| *p != base).collect();
+        assert!((70..130).contains(&hit.len()), "about half the images: {}", hit.len());
+        // Streaks lighten: some pixels well above the base and its noise.
+        assert!(hit.iter().all(|p| p.iter().filter(|&&v| v > 70).count() > 50));
+        let mut px = base.clone();
+        super::clutter(&mut px, w, h, 0.0, 1, 1);
+        assert_eq!(px, base, "share 0 is off");
+    }
+
+    #[test]
+    fn fog_is_deterministic_and_densest_around_the_vanishing_point() {
+        let (w, h) = (60, 45);
+        let base = vec![0u8; w * h * 3];
+        let fogged: Vec<Vec<u8>> = (0..100)
+            .map(|k| {
+                let mut px = base.clone();
+                super::fog(&mut px, w, h, 0.5, k, 2);
+                px
+            })
+            .filter(|p| *p != base)
+            .collect();
+        assert!((30..70).contains(&fogged.len()), "about half the images: {}", fogged.len());
+        let at = |p: &Vec<u8>, x: usize, y: usize| p[(y * w + x) * 3];
+        for p in &fogged {
+            // Black turns grey, most at the vanishing point, least in the bottom corners.
+            assert!(
+                at(p, w / 2, 20) > at(p, 0, h - 1) && at(p, w / 2, 20) > 40,
+                "{} vs {}",
+                at(p, w / 2, 20),
+                at(p, 0, h - 1)
+            );
+        }
+        let (mut a, mut b) = (base.clone(), base.clone());
+        super::fog(&mut a, w, h, 1.0, 9, 9);
+        super::fog(&mut b, w, h, 1.0, 9, 9);
+        assert_eq!(a, b, "seeded by (step, slot)");
+    }
+
     #[test]
     fn jitter_is_deterministic_bounded_and_changes_pixels() {
         let base: Vec<u8> = (0..=255u8).collect();

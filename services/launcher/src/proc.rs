@@ -339,6 +339,12 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
             if s.decoders.augment > 0.0 {
                 flags.push(("augment", s.decoders.augment.to_string()));
             }
+            if s.decoders.clutter > 0.0 {
+                flags.push(("clutter", s.decoders.clutter.to_string()));
+            }
+            if s.decoders.fog > 0.0 {
+                flags.push(("fog", s.decoders.fog.to_string()));
+            }
             "decoder"
         }
         Role::Cache => {
@@ -405,6 +411,8 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                     ("checkpoint-dir", ckpt.display().to_string()),
                     ("checkpoint-every", t.checkpoint_every.to_string()),
                     ("refresh-per-step", t.refresh_per_step.to_string()),
+                    ("diagnostics-dir", log_dir.join("conditions").display().to_string()),
+                    ("diagnostics-every", t.diagnostics_every.to_string()),
                 ]);
                 if let Some(m) = t.max_minutes {
                     flags.push(("max-minutes", m.to_string()));

@@ -175,11 +175,15 @@ pub struct DecodersSpec {
     pub size: Option<[u32; 2]>,
     /// Photometric augmentation strength (brightness/contrast jitter fraction; 0: off).
     pub augment: f32,
+    /// Share of images with weather clutter (light streaks and sensor noise; 0: off).
+    pub clutter: f32,
+    /// Share of images with fog (a grey blend densest around the vanishing point; 0: off).
+    pub fog: f32,
 }
 
 impl Default for DecodersSpec {
     fn default() -> Self {
-        Self { count: 1, prefetch: 4, size: None, augment: 0.0 }
+        Self { count: 1, prefetch: 4, size: None, augment: 0.0, clutter: 0.0, fog: 0.0 }
     }
 }
 
@@ -273,6 +277,9 @@ pub struct TrainerSpec {
     pub refresh_per_step: usize,
     /// Torch: publish the weights for the refreshers every this many steps.
     pub weights_every: u64,
+    /// Torch: steps per record of the per-condition diagnostics (loss and feature distances by the
+    /// anchor's condition, `conditions/` in the run's log directory).
+    pub diagnostics_every: u64,
 }
 
 impl Default for TrainerSpec {
@@ -294,6 +301,7 @@ impl Default for TrainerSpec {
             max_minutes: None,
             refresh_per_step: 10,
             weights_every: 50,
+            diagnostics_every: 100,
         }
     }
 }
@@ -419,6 +427,12 @@ impl Launch {
         if !(0.0..=1.0).contains(&spec.decoders.augment) {
             return Err(invalid(format!("[decoders] augment = {}: use 0..=1", spec.decoders.augment)));
         }
+        if !(0.0..=1.0).contains(&spec.decoders.clutter) {
+            return Err(invalid(format!("[decoders] clutter = {}: a share, use 0..=1", spec.decoders.clutter)));
+        }
+        if !(0.0..=1.0).contains(&spec.decoders.fog) {
+            return Err(invalid(format!("[decoders] fog = {}: a share, use 0..=1", spec.decoders.fog)));
+        }
         if spec.decoders.prefetch == 0 || spec.decoders.prefetch > 64 {
             return Err(invalid(format!("[decoders] prefetch = {}: use 1..=64", spec.decoders.prefetch)));
         }
@@ -528,6 +542,9 @@ impl Launch {
         if t.weights_every == 0 {
             return Err(invalid("[trainer] weights_every must be at least 1".into()));
         }
+        if t.diagnostics_every == 0 {
+            return Err(invalid("[trainer] diagnostics_every must be at least 1".into()));
+        }
         if spec.refreshers.threads == 0 || spec.refreshers.threads > 256 {
             return Err(invalid(format!("[refreshers] threads = {}: use 1..=256", spec.refreshers.threads)));
         }
@@ -594,6 +611,8 @@ mod tests {
             (format!("{GOOD}[decoders]\nsize = [0, 10]\n"), "size"),
             (format!("{GOOD}[mining]\nr1 = 30.0\nr2 = 25.0\n"), "must be below"),
             (format!("{GOOD}[mining]\nmax_yaw_deg = 0.0\n"), "max_yaw_deg"),
+            (format!("{GOOD}[decoders]\nclutter = 1.5\n"), "clutter = 1.5"),
+            (format!("{GOOD}[trainer]\ndiagnostics_every = 0\n"), "diagnostics_every"),
         ];
         for (text, needle) in cases {
             let e = parse(&text).unwrap_err().to_string();

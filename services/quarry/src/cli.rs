@@ -41,6 +41,10 @@ pub enum Command {
     /// --dir D` runs) into one table of the mean and range per condition, and checks the
     /// demo's bar on each world.
     EvalWorlds(EvalWorldsArgs),
+    /// What a network sees of each condition: for places of the test region, how much of the
+    /// place survives the small CNN's input stages (image at 60 × 45, per-image
+    /// standardisation, first layer) under each condition, and a sheet of those stages.
+    Look(LookArgs),
     /// Run one process of a run (what `quarry launch` starts): miner, decoder, feature-cache,
     /// null-trainer. `quarry serve <role> --help` lists its flags.
     #[command(hide = true)]
@@ -115,6 +119,36 @@ pub struct EvalWorldsArgs {
     /// Also write the table and the bar as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+/// `quarry look`.
+#[derive(Debug, Args)]
+pub struct LookArgs {
+    /// Store with a reference traversal and query traversals (e.g. runs/demo/small).
+    #[arg(long)]
+    pub store: PathBuf,
+    /// A trained checkpoint (a checkpoint directory, or one with `latest`); default: the untrained
+    /// small network.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Seed of the untrained network.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Reference places measured (evenly along the reference traversal).
+    #[arg(long, default_value_t = 300)]
+    pub places: usize,
+    /// Write the sheet here (PNG): per condition a row, per place image | standardised | first layer.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// cpu, cuda or auto.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: i32,
 }
 
 /// `quarry launch`.

@@ -106,7 +106,7 @@ fn network_row(
 }
 
 /// Loads a checkpoint's network (its `state.json` names the architecture) and its step.
-fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
+pub fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
     let ckpt =
         if path.join("latest").exists() { quarry_trainer::checkpoint::latest(path)? } else { path.to_path_buf() };
     let state = quarry_trainer::checkpoint::read_state(&ckpt)?;

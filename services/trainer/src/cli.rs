@@ -73,6 +73,13 @@ struct Args {
     /// Steps between published weights.
     #[arg(long, default_value_t = 50)]
     weights_every: u64,
+    /// Write loss and feature distances by the anchor's condition here (conditions.jsonl and
+    /// TensorBoard scalars; default: off).
+    #[arg(long)]
+    diagnostics_dir: Option<PathBuf>,
+    /// Steps per diagnostics record.
+    #[arg(long, default_value_t = 100)]
+    diagnostics_every: u64,
 }
 
 fn config(a: Args) -> Result<TrainerConfig, String> {
@@ -120,6 +127,8 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
         max_time: a.max_minutes.and_then(|m| Duration::try_from_secs_f64(m.max(0.0) * 60.0).ok()),
         weights_dir: a.weights_dir,
         weights_every: a.weights_every,
+        diagnostics_dir: a.diagnostics_dir,
+        diagnostics_every: a.diagnostics_every,
     })
 }
 

@@ -12,11 +12,13 @@
 //! - [`extract`]: descriptors of store images for evaluation.
 //! - [`embed`]: cache embeddings without training (refreshers), published weights.
 //! - [`device`]: CPU or CUDA (libtorch_cuda is loaded explicitly, see there).
+//! - [`diagnose`]: loss and feature distances by the anchor's condition, over steps.
 
 pub mod adam;
 pub mod checkpoint;
 pub mod cli;
 pub mod device;
+pub mod diagnose;
 pub mod embed;
 pub mod extract;
 pub mod loss;
@@ -104,6 +106,13 @@ pub struct StepOut {
     pub loss: f64,
     /// Projected, L2-normalised embeddings of the batch's images (n × cache_dim), on the CPU.
     pub embeddings: Tensor,
+    /// Each tuple's loss (empty when the loss is not finite).
+    pub per_tuple: Vec<f64>,
+    /// Squared feature distances to the anchor, row-major: positives (tuples × positives) and
+    /// negatives (tuples × negatives), for the diagnostics.
+    pub d_ap: Vec<f32>,
+    /// See `d_ap`.
+    pub d_an: Vec<f32>,
 }
 
 /// The network, its optimizer and what a step needs.
@@ -189,17 +198,27 @@ impl Trainer {
         // abort; report it as a non-finite loss (the caller's clear error) without a step.
         if desc.isfinite().all().int64_value(&[]) == 0 {
             let embeddings = tch::no_grad(|| self.embed(&desc.detach()));
-            return StepOut { loss: f64::NAN, embeddings };
+            return StepOut { loss: f64::NAN, embeddings, per_tuple: Vec::new(), d_ap: Vec::new(), d_an: Vec::new() };
         }
         let (a, p, n, o) = loss::split_tuples(&desc, layout.tuples, layout.positives, layout.negatives, layout.other);
         let dist = dist_m.to_device(desc.device()).to_kind(desc.kind());
         let t = Tuples { a: &a, p: &p, n: &n, o: o.as_ref(), dist_m: &dist };
-        let l = loss::loss(self.setup.loss, &t, &self.setup.loss_cfg);
+        let per = loss::per_tuple(self.setup.loss, &t, &self.setup.loss_cfg);
+        let l = per.mean(None::<Kind>);
         l.backward();
         let lr = self.lr_at(epoch);
         self.adam.step(&self.net.vs, lr);
+        let to_vec =
+            |x: &Tensor| Vec::<f32>::try_from(x.detach().to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1));
+        let (dp, dn) = tch::no_grad(|| loss::distances(&t));
         let embeddings = tch::no_grad(|| self.embed(&desc.detach()));
-        StepOut { loss: l.double_value(&[]), embeddings }
+        StepOut {
+            loss: l.double_value(&[]),
+            embeddings,
+            per_tuple: to_vec(&per).unwrap_or_default().into_iter().map(f64::from).collect(),
+            d_ap: to_vec(&dp).unwrap_or_default(),
+            d_an: to_vec(&dn).unwrap_or_default(),
+        }
     }
 }
 
@@ -229,6 +248,10 @@ pub struct TrainerConfig {
     pub weights_dir: Option<PathBuf>,
     /// Steps between two published weights.
     pub weights_every: u64,
+    /// Write the per-condition diagnostics ([`diagnose`]) here (None: off).
+    pub diagnostics_dir: Option<PathBuf>,
+    /// Steps per diagnostics record.
+    pub diagnostics_every: u64,
 }
 
 /// What the trainer did.
@@ -266,6 +289,8 @@ struct Received {
     oldest_row_step: u64,
     /// Hard slots (asked for, filled) of its tuples.
     hard: (u32, u32),
+    /// Images per tuple.
+    per_tuple: usize,
 }
 
 fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize) -> Result<Received, TrainerError> {
@@ -303,6 +328,7 @@ fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize)
         batch_first_step: h.batch_first_step,
         oldest_row_step: h.oldest_row_step,
         hard: (h.hard_wanted, h.hard_found.min(h.hard_wanted)),
+        per_tuple: per,
     })
 }
 
@@ -362,6 +388,14 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     if let Some(dir) = &cfg.weights_dir {
         embed::publish_weights(dir, &trainer.net, step)?;
     }
+    // The diagnostics are a view of the run: when they cannot be written the run goes on.
+    let mut diagnostics = cfg.diagnostics_dir.as_ref().and_then(|dir| {
+        let names = store.manifest().conditions.clone();
+        let cond_of: Vec<u8> = store.entries().iter().map(|e| e.condition).collect();
+        diagnose::ConditionLog::open(dir, names, cond_of, cfg.diagnostics_every, cfg.resume.is_some())
+            .map_err(|e| tracing::warn!("{e}; training goes on without per-condition diagnostics"))
+            .ok()
+    });
     let (mut hard_wanted, mut hard_found) = (0u64, 0u64);
     let mut recent_hard: std::collections::VecDeque<(u32, u32)> = Default::default();
     while step < cfg.input.steps && !stop.load(Ordering::Relaxed) {
@@ -390,6 +424,22 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             }
         }
         step += 1;
+        if let Some(d) = diagnostics.as_mut() {
+            let t = diagnose::StepTuples {
+                ids: &r.ids,
+                per_tuple: r.per_tuple,
+                loss: &out.per_tuple,
+                d_ap: &out.d_ap,
+                d_an: &out.d_an,
+                positives: r.layout.positives as usize,
+                negatives: r.layout.negatives as usize,
+            };
+            // The diagnostics are a view: a failed write turns them off, training goes on.
+            if let Err(e) = d.record(step, &t) {
+                tracing::warn!("{e}; per-condition diagnostics stop here");
+                diagnostics = None;
+            }
+        }
         if let Some(dir) = cfg.weights_dir.as_ref().filter(|_| cfg.weights_every > 0 && step % cfg.weights_every == 0) {
             embed::publish_weights(dir, &trainer.net, step)?;
         }

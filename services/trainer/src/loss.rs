@@ -163,16 +163,21 @@ fn top_singular(s: &Tensor, rank: i64, log: bool) -> Tensor {
     }
 }
 
-/// The loss `kind` of a batch (a scalar tensor with gradient).
+/// The loss `kind` of a batch (a scalar tensor with gradient): the mean of [`per_tuple`].
 pub fn loss(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
+    per_tuple(kind, t, c).mean(None::<Kind>)
+}
+
+/// The loss `kind` of each tuple (T, with gradient); the distance terms are averaged over each
+/// tuple's positives, so the mean over tuples is the batch loss.
+pub fn per_tuple(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     use LossKind::*;
     let need_other = || t.o.expect("quadruplet losses need the other negative (mine with quadruplet = true)");
     if kind == Volume {
         let plus = top_singular(&(t.p - t.a.unsqueeze(1)), c.rank, c.volume_form == VolumeForm::Log);
         let minus = top_singular(&(t.n - t.a.unsqueeze(1)), c.rank, c.volume_form == VolumeForm::Log);
         let v = plus - minus + c.volume_margin;
-        let v = if c.volume_form == VolumeForm::Hinged { v.clamp_min(0.0) } else { v };
-        return v.mean(None::<Kind>);
+        return if c.volume_form == VolumeForm::Hinged { v.clamp_min(0.0) } else { v };
     }
     let dp = sqdist(t.p, t.a); // (T, P)
     let dn = sqdist(t.n, t.a); // (T, N)
@@ -181,22 +186,27 @@ pub fn loss(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
         _ => dp.min_dim(1, true).0,
     };
     let lazy = matches!(kind, LazyTriplet | LazyQuadruplet);
-    let mut per_tuple = reduce(&(d_plus.shallow_clone() + c.m1 - &dn).clamp_min(0.0), lazy);
+    let mut l = reduce(&(d_plus.shallow_clone() + c.m1 - &dn).clamp_min(0.0), lazy);
     if kind.needs_other() {
         let dno = sqdist(t.n, need_other()); // (T, N): each negative to the other negative
-        per_tuple += reduce(&(d_plus + c.m2 - dno).clamp_min(0.0), lazy);
+        l += reduce(&(d_plus + c.m2 - dno).clamp_min(0.0), lazy);
     }
-    let mut l = per_tuple.mean(None::<Kind>);
     if matches!(kind, TripletDistance | TripletHuber) {
         let f = &dp / c.f_max2;
         let m = t.dist_m.square() / (c.d_max_m * c.d_max_m);
         let term = match kind {
-            TripletDistance => (f - m).square().mean(None::<Kind>),
-            _ => f.huber_loss(&m, Reduction::Mean, c.huber_delta),
+            TripletDistance => (f - m).square(),
+            _ => f.huber_loss(&m, Reduction::None, c.huber_delta),
         };
-        l += term * c.lambda;
+        l += term.mean_dim(1i64, false, None::<Kind>) * c.lambda;
     }
     l
+}
+
+/// Squared feature distances of each tuple's positives and negatives to its anchor, (T, P) and
+/// (T, N): what the losses compare, for the per-condition diagnostics.
+pub fn distances(t: &Tuples<'_>) -> (Tensor, Tensor) {
+    (sqdist(t.p, t.a), sqdist(t.n, t.a))
 }
 
 /// Splits a batch's descriptors (T × per_tuple, D) into the tensors of [`Tuples`]; the layout is

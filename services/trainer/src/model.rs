@@ -101,6 +101,16 @@ impl ConvStack {
         }
         x
     }
+
+    /// The first conv's rectified response (|·| or ReLU), before any pool.
+    fn first(&self, x: &Tensor) -> Tensor {
+        let y = self.convs[0].1.forward(x);
+        if self.abs_first {
+            y.abs()
+        } else {
+            y.relu()
+        }
+    }
 }
 
 /// NetVLAD: soft-assignment of L2-normalised local descriptors to K centroids, residual sums,
@@ -221,6 +231,12 @@ impl Network {
     /// The conv stack's output on preprocessed input (for the torchvision comparison).
     pub fn features(&self, x: &Tensor) -> Tensor {
         self.body.forward(x)
+    }
+
+    /// The first layer's rectified response to [`Network::preprocess`]ed input (N, C, H, W): what
+    /// the rest of the network sees of an image, for the diagnostics.
+    pub fn first_layer(&self, x: &Tensor) -> Tensor {
+        self.body.first(x)
     }
 
     /// Global descriptors (N, dim), L2-normalised, from u8 HWC images.
