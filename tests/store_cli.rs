@@ -56,6 +56,13 @@ fn synth_inspect_verify_and_bench_store() {
     let conds = look["conditions"].as_array().unwrap();
     assert!(conds.len() >= 2, "{look}");
     assert!(conds[0]["same"].as_array().unwrap().iter().all(|v| (v.as_f64().unwrap() - 1.0).abs() < 1e-4), "{look}");
+    // Another place looks less alike than the same one, at every stage and for every condition.
+    for c in conds {
+        for (same, other) in c["same"].as_array().unwrap().iter().zip(c["other"].as_array().unwrap()) {
+            assert!(other.as_f64().unwrap() < same.as_f64().unwrap() + 0.05, "{c}");
+        }
+    }
+    assert!(conds[0]["other"][0].as_f64().unwrap() < 0.99, "{look}");
     let png = image::open(&sheet).unwrap();
     assert_eq!(png.height(), 90 * conds.len() as u32, "one row of 2 x 45 px per condition");
     let out = ok(&["store", "verify", "--decode", dir.to_str().unwrap()]);

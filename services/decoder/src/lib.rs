@@ -296,11 +296,8 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
 /// Brightness and contrast jitter in place: v ← (v − 128)·c + 128 + b with c ∈ [1 − a, 1 + a] and
 /// b ∈ [−128a, 128a], drawn from a hash of (step, slot) (deterministic, no shared state).
 fn jitter(px: &mut [u8], a: f32, step: u64, slot: u64) {
-    let mut h = quarry_proto::pixel_checksum(&[step.to_le_bytes(), slot.to_le_bytes()].concat());
-    let mut unit = || {
-        h = h.wrapping_mul(0x9E37_79B9_7F4A_7C15).rotate_left(17);
-        (h >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    };
+    let mut u = uniforms(step, slot, b"jitter!!");
+    let mut unit = || u() * 2.0 - 1.0;
     let (c, b) = (1.0 + a * unit(), 128.0 * a * unit());
     let lut: Vec<u8> = (0..256).map(|v| ((v as f32 - 128.0) * c + 128.0 + b).clamp(0.0, 255.0) as u8).collect();
     px.iter_mut().for_each(|v| *v = lut[*v as usize]);

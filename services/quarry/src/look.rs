@@ -49,10 +49,7 @@ fn views(store: &Store, places: &[&IndexEntry], c: u8) -> Vec<Option<u64>> {
         .map(|p| {
             cands
                 .iter()
-                .filter(|e| {
-                    let d = (e.yaw - p.yaw).rem_euclid(std::f64::consts::TAU);
-                    d.min(std::f64::consts::TAU - d) < 30f64.to_radians()
-                })
+                .filter(|e| crate::store_cmd::yaw_close(e.yaw, p.yaw, 30f64.to_radians()))
                 .map(|e| (e, (e.easting - p.easting).hypot(e.northing - p.northing)))
                 .filter(|(_, d)| *d <= SAME_PLACE_M)
                 .min_by(|a, b| a.1.total_cmp(&b.1))
@@ -100,8 +97,8 @@ fn row_corr(a: &Tensor, b: &Tensor) -> Tensor {
 
 /// A stage of one image as an RGB tile of `w` × `h` (a 3-channel stage shown in colour, scaled to
 /// ±2.5 standard deviations; a many-channel one as the mean over channels, scaled to its max).
-fn tile(stage: &Tensor, k: usize, (c, h, w): (i64, i64, i64), kind: usize) -> image::RgbImage {
-    let t = stage.get(k as i64).view([c, h, w]);
+fn tile(stage: &Tensor, (h, w): (i64, i64), kind: usize) -> image::RgbImage {
+    let t = stage.view([-1, h, w]);
     let rgb: Tensor = match kind {
         0 => t.clamp(0.0, 1.0) * 255.0,
         1 => ((t / 2.5).clamp(-1.0, 1.0) + 1.0) * 127.5,
@@ -186,22 +183,14 @@ pub fn run(args: &LookArgs) -> Result<()> {
         }
         looks.push(look);
         // The sheet's places: evenly among the reference places, where this condition has a view.
-        // Only those images' stages are kept (all of them, at 300 places, are ~100 MB a condition).
-        let shown: Vec<usize> = (0..SHEET_PLACES).map(|k| (2 * k + 1) * places.len() / (2 * SHEET_PLACES)).collect();
-        let at: Vec<Option<usize>> = shown.iter().map(|&p| found.iter().position(|f| f.0 == p)).collect();
-        let keep = Tensor::from_slice(&at.iter().flatten().map(|&i| i as i64).collect::<Vec<_>>());
-        // Positions in `keep`: the shown places with a view, in order.
-        let mut next = 0;
-        let at = at
-            .iter()
-            .map(|i| {
-                i.map(|_| {
-                    next += 1;
-                    next - 1
-                })
-            })
-            .collect();
-        sheet_rows.push((at, [0, 1, 2].map(|s| st[s].index_select(0, &keep))));
+        // Only those images' stages are kept, copied out (all of them, at 300 places, are ~100 MB
+        // a condition).
+        let shown = (0..SHEET_PLACES).map(|k| (2 * k + 1) * places.len() / (2 * SHEET_PLACES));
+        sheet_rows.push(
+            shown
+                .map(|p| found.iter().position(|f| f.0 == p).map(|i| [0, 1, 2].map(|s| st[s].get(i as i64).copy())))
+                .collect(),
+        );
     }
 
     println!("What {what} sees of each condition, on {} places of {}:", places.len(), args.store.display());
@@ -239,9 +228,8 @@ pub fn run(args: &LookArgs) -> Result<()> {
     Ok(())
 }
 
-/// A sheet row: per shown place the image's index in the stage tensors (None: no view), and
-/// the three image-shaped stages of those images.
-type SheetRow = (Vec<Option<usize>>, [Tensor; 3]);
+/// A sheet row: per shown place the three image-shaped stages of its view (None: no view).
+type SheetRow = Vec<Option<[Tensor; 3]>>;
 
 /// The sheet: per condition a row, per place the image-shaped stages side by side, each
 /// `(h, w)` (3 channels for the images, C for the first layer), shown twice their size.
@@ -251,12 +239,11 @@ fn write_sheet(rows: &[SheetRow], (h, w): (i64, i64), out: &Path) -> Result<()> 
     let gap = 4u32;
     let width = SHEET_PLACES as u32 * (3 * tw + gap);
     let mut sheet = image::RgbImage::from_pixel(width, th * rows.len() as u32, image::Rgb([255, 255, 255]));
-    for (r, (shown, st)) in rows.iter().enumerate() {
-        for (k, idx) in shown.iter().enumerate() {
-            let Some(i) = *idx else { continue };
+    for (r, shown) in rows.iter().enumerate() {
+        for (k, st) in shown.iter().enumerate() {
+            let Some(st) = st else { continue };
             for (s, stage) in st.iter().enumerate() {
-                let c = stage.size()[1] / (h * w);
-                let t = tile(stage, i, (c, h, w), s);
+                let t = tile(stage, (h, w), s);
                 let big = image::imageops::resize(&t, tw, th, image::imageops::FilterType::Nearest);
                 image::imageops::replace(
                     &mut sheet,

@@ -120,7 +120,8 @@ fn sibling(dir: &Path, suffix: &str) -> PathBuf {
     dir.with_file_name(name)
 }
 
-fn yaw_close(a: f64, b: f64, max: f64) -> bool {
+/// Whether headings `a` and `b` (radians) differ by less than `max`.
+pub(crate) fn yaw_close(a: f64, b: f64, max: f64) -> bool {
     let d = (a - b).rem_euclid(std::f64::consts::TAU);
     d.min(std::f64::consts::TAU - d) < max
 }

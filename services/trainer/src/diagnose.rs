@@ -28,6 +28,13 @@ struct Acc {
     neg: Vec<(u64, f64)>,
 }
 
+impl Acc {
+    /// An empty window for `k` conditions.
+    fn new(k: usize) -> Self {
+        Self { pos: vec![(0, 0.0); k], neg: vec![(0, 0.0); k], ..Self::default() }
+    }
+}
+
 /// One step's tuples as the diagnostics see them.
 pub struct StepTuples<'a> {
     /// Image ids of the batch in the decoder's layout (per tuple: anchor, positives, negatives,
@@ -94,7 +101,7 @@ impl ConditionLog {
         let tb = if resume { ScalarWriter::create(dir) } else { ScalarWriter::create_fresh(dir) };
         let tensorboard = tb.map_err(|e| tracing::warn!("{e}; per-condition TensorBoard scalars are off")).ok();
         let k = names.len();
-        let acc = vec![Acc { pos: vec![(0, 0.0); k], neg: vec![(0, 0.0); k], ..Acc::default() }; k];
+        let acc = vec![Acc::new(k); k];
         Ok(Self { names, cond_of, every: every.max(1), acc, jsonl: std::io::BufWriter::new(file), path, tensorboard })
     }
 
@@ -193,10 +200,8 @@ impl ConditionLog {
                 self.tensorboard = None;
             }
         }
-        for a in &mut self.acc {
-            let k = a.pos.len();
-            *a = Acc { pos: vec![(0, 0.0); k], neg: vec![(0, 0.0); k], ..Acc::default() };
-        }
+        let k = self.names.len();
+        self.acc.iter_mut().for_each(|a| *a = Acc::new(k));
         Ok(())
     }
 }

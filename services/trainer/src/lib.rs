@@ -106,13 +106,10 @@ pub struct StepOut {
     pub loss: f64,
     /// Projected, L2-normalised embeddings of the batch's images (n × cache_dim), on the CPU.
     pub embeddings: Tensor,
-    /// Each tuple's loss (empty when the loss is not finite).
-    pub per_tuple: Vec<f64>,
-    /// Squared feature distances to the anchor, row-major: positives (tuples × positives) and
-    /// negatives (tuples × negatives), for the diagnostics.
-    pub d_ap: Vec<f32>,
-    /// See `d_ap`.
-    pub d_an: Vec<f32>,
+    /// For the diagnostics, left on the device until they are read: each tuple's loss (T), and
+    /// the squared feature distances of its positives (T, P) and negatives (T, N) to its anchor.
+    /// None when the loss is not finite.
+    pub details: Option<[Tensor; 3]>,
 }
 
 /// The network, its optimizer and what a step needs.
@@ -198,7 +195,7 @@ impl Trainer {
         // abort; report it as a non-finite loss (the caller's clear error) without a step.
         if desc.isfinite().all().int64_value(&[]) == 0 {
             let embeddings = tch::no_grad(|| self.embed(&desc.detach()));
-            return StepOut { loss: f64::NAN, embeddings, per_tuple: Vec::new(), d_ap: Vec::new(), d_an: Vec::new() };
+            return StepOut { loss: f64::NAN, embeddings, details: None };
         }
         let (a, p, n, o) = loss::split_tuples(&desc, layout.tuples, layout.positives, layout.negatives, layout.other);
         let dist = dist_m.to_device(desc.device()).to_kind(desc.kind());
@@ -208,17 +205,9 @@ impl Trainer {
         l.backward();
         let lr = self.lr_at(epoch);
         self.adam.step(&self.net.vs, lr);
-        let to_vec =
-            |x: &Tensor| Vec::<f32>::try_from(x.detach().to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1));
         let (dp, dn) = tch::no_grad(|| loss::distances(&t));
         let embeddings = tch::no_grad(|| self.embed(&desc.detach()));
-        StepOut {
-            loss: l.double_value(&[]),
-            embeddings,
-            per_tuple: to_vec(&per).unwrap_or_default().into_iter().map(f64::from).collect(),
-            d_ap: to_vec(&dp).unwrap_or_default(),
-            d_an: to_vec(&dn).unwrap_or_default(),
-        }
+        StepOut { loss: l.double_value(&[]), embeddings, details: Some([per.detach(), dp, dn]) }
     }
 }
 
@@ -424,13 +413,17 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             }
         }
         step += 1;
-        if let Some(d) = diagnostics.as_mut() {
+        if let (Some(d), Some(details)) = (diagnostics.as_mut(), &out.details) {
+            let [per, dp, dn] = details.each_ref().map(|x| {
+                Vec::<f32>::try_from(x.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1)).unwrap_or_default()
+            });
+            let loss: Vec<f64> = per.into_iter().map(f64::from).collect();
             let t = diagnose::StepTuples {
                 ids: &r.ids,
                 per_tuple: r.per_tuple,
-                loss: &out.per_tuple,
-                d_ap: &out.d_ap,
-                d_an: &out.d_an,
+                loss: &loss,
+                d_ap: &dp,
+                d_an: &dn,
                 positives: r.layout.positives as usize,
                 negatives: r.layout.negatives as usize,
             };
