@@ -80,6 +80,7 @@ fn bad_plans(rng: &mut rand_chacha::ChaCha8Rng) -> Vec<TuplePlan> {
 /// One decoder of one miner, 1 tuple a step, 4 steps, over the store `dir/s`.
 fn decoder_config(dir: &std::path::Path, run: &str) -> quarry_decoder::DecoderConfig {
     quarry_decoder::DecoderConfig {
+        ranks: 1,
         store: dir.join("s"),
         run_id: run.to_string(),
         worker: 0,
@@ -109,7 +110,7 @@ fn a_decoder_stops_at_a_gap_in_a_batch_s_plans_instead_of_shifting_its_steps() {
         let node = quarry_ipc::node("gap-miner").unwrap();
         let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&run, 0), plans_qos(1)).unwrap();
         let rx: SliceReceiver<BatchHeader> =
-            SliceReceiver::open_slice(&node, &batch_service(&run, 0), batches_qos(4)).unwrap();
+            SliceReceiver::open_slice(&node, &batch_service(&run, 0, 0), batches_qos(4)).unwrap();
         tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
         // Plan 2 lost on the way: the decoder must not make plan 3 the third step.
         for i in [0, 1, 3] {
@@ -142,7 +143,7 @@ fn a_decoder_refuses_malformed_plans_and_decodes_the_valid_ones() {
         let node = quarry_ipc::node("hostile-miner").unwrap();
         let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&run, 0), plans_qos(1)).unwrap();
         let rx: SliceReceiver<BatchHeader> =
-            SliceReceiver::open_slice(&node, &batch_service(&run, 0), batches_qos(4)).unwrap();
+            SliceReceiver::open_slice(&node, &batch_service(&run, 0, 0), batches_qos(4)).unwrap();
         tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
         // Malformed plans interleaved with three valid ones; the fourth valid one comes last, so
         // the decoder reads every malformed plan before its last step.
@@ -205,6 +206,8 @@ fn a_trainer_refuses_malformed_batches_and_trains_on_the_valid_ones() {
                     steps: 2,
                     prefetch: 4,
                     timeout_s: 60,
+                    rank: 0,
+                    ranks: 1,
                 },
                 step_time: Duration::ZERO,
                 feature_dim: None,
@@ -213,7 +216,8 @@ fn a_trainer_refuses_malformed_batches_and_trains_on_the_valid_ones() {
         });
         let node = quarry_ipc::node("hostile-decoder").unwrap();
         let tx: SliceSender<BatchHeader> =
-            SliceSender::open_slice(&node, &batch_service(&run, 0), batches_qos(4), 4 * (w * h * 3) as usize).unwrap();
+            SliceSender::open_slice(&node, &batch_service(&run, 0, 0), batches_qos(4), 4 * (w * h * 3) as usize)
+                .unwrap();
         tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
         let one = (w * h * 3) as usize;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);

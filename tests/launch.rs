@@ -13,10 +13,7 @@ use std::process::{Child, Command, Output, Stdio};
 use std::sync::RwLock;
 use std::time::{Duration, Instant};
 
-use quarry_store::{BuildOptions, Codec, EncodeOptions};
-
 mod common;
-use quarry_world::{World, WorldConfig};
 
 /// Tests that compare /dev/shm before and after take it for writing, every other launch for
 /// reading: other launches run in parallel, never beside a before/after comparison.
@@ -39,13 +36,7 @@ fn quarry() -> Command {
 }
 
 fn build_store(dir: &Path) {
-    let world = World::generate(WorldConfig::new(3, 700));
-    let opts = BuildOptions {
-        encode: EncodeOptions { codec: Codec::Jpeg, ..Default::default() },
-        metadata_only: false,
-        source: "launch test".into(),
-    };
-    world.write_store(dir, opts, false, &|_, _| {}).unwrap();
+    common::tiny_store(dir);
 }
 
 /// A tiny world and a spec for it in a temporary directory.
@@ -220,22 +211,77 @@ fn killed_miner_and_decoder_are_restarted_and_every_step_arrives_once() {
     // Without the feature cache the tuple stream is a pure function of the seed, so the killed
     // run must deliver exactly the steps of an uninterrupted one.
     let spec = fx.spec("kill", 150, 25, "use_cache = false\n");
-    let clean = unique("clean");
-    let o = output(fx.launch(&spec, &clean));
+    let (t, logs, clean, _) = clean_and_killed(&fx, &spec, &spec, "kill", &[(20, "miner", 1), (80, "decoder", 0)]);
+    assert!(t.contains("miner-1 died") && t.contains("decoder-0 died"), "{t}");
+    assert!(t.contains("restarts: data plane 2"), "{t}");
+    assert_eq!(digests(&logs), digests(&clean), "the same steps, each once, in order");
+}
+
+/// Runs `clean` uninterrupted, then `spec` with `kill -9` of each (role, worker) once the
+/// metrics reach its step: the killed run's output, its logs, the clean run's logs, its run id.
+fn clean_and_killed(
+    fx: &Fixture,
+    clean: &Path,
+    spec: &Path,
+    name: &str,
+    kills: &[(u64, &str, usize)],
+) -> (String, PathBuf, PathBuf, String) {
+    let clean_run = unique(&format!("{name}-clean"));
+    let o = output(fx.launch(clean, &clean_run));
     assert!(o.status.success(), "{}", text(&o));
-    let run = unique("kill");
+    let run = unique(name);
     let logs = fx.logs(&run);
-    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    wait_for_step(&logs, &mut child, 20);
-    kill9(&run, "miner", 1);
-    wait_for_step(&logs, &mut child, 80);
-    kill9(&run, "decoder", 0);
+    let mut child = fx.launch(spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    for &(step, role, worker) in kills {
+        wait_for_step(&logs, &mut child, step);
+        kill9(&run, role, worker);
+    }
     let o = child.wait_with_output().unwrap();
     let t = text(&o);
     assert!(o.status.success(), "{t}");
-    assert!(t.contains("miner-1 died") && t.contains("decoder-0 died"), "{t}");
-    assert!(t.contains("restarts: data plane 2"), "{t}");
-    assert_eq!(digests(&logs), digests(&fx.logs(&clean)), "the same steps, each once, in order");
+    (t, logs, fx.logs(&clean_run), run)
+}
+
+/// A rank's step log (`steps.jsonl` or `steps-<r>.jsonl`): step → digest.
+fn rank_steps(logs: &Path, file: &str) -> Vec<(u64, String)> {
+    let t = std::fs::read_to_string(logs.join(file)).expect("the rank wrote its step log");
+    t.lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["digest"].as_str().unwrap().to_string())
+        })
+        .collect()
+}
+
+#[test]
+fn data_parallel_ranks_share_the_steps_once_each_even_after_a_killed_decoder() {
+    let _g = shared();
+    let fx = Fixture::new();
+    // 3 decoders for 2 ranks: every decoder feeds both ranks.
+    let spec = |name: &str, ranks: usize| {
+        let p = fx.spec_with(
+            name,
+            120,
+            "use_cache = false\n",
+            &format!("kind = \"null\"\nstep_ms = 20\nranks = {ranks}\n"),
+        );
+        let t = std::fs::read_to_string(&p).unwrap().replace("[decoders]\ncount = 2", "[decoders]\ncount = 3");
+        std::fs::write(&p, t).unwrap();
+        p
+    };
+    let (one, two) = (spec("one", 1), spec("two", 2));
+    let (t, logs, clean, run) = clean_and_killed(&fx, &one, &two, "ranks", &[(40, "decoder", 1)]);
+    assert!(t.contains(": 120 steps") && t.contains("decoder-1 died"), "{t}");
+    assert!(t.contains("ranks: rank 0") && t.contains("rank 1"), "{t}");
+    let (r0, r1) = (rank_steps(&logs, "steps.jsonl"), rank_steps(&logs, "steps-1.jsonl"));
+    assert!(r0.iter().all(|(s, _)| s % 2 == 0) && r1.iter().all(|(s, _)| s % 2 == 1), "rank r trains s mod 2 = r");
+    let mut both: Vec<(u64, String)> = r0.into_iter().chain(r1).collect();
+    both.sort();
+    let steps: Vec<u64> = both.iter().map(|(s, _)| *s).collect();
+    assert_eq!(steps, (0..120).collect::<Vec<_>>(), "every step once between the ranks");
+    let digests: Vec<String> = both.into_iter().map(|(_, d)| d).collect();
+    assert_eq!(digests, self::digests(&clean), "the same tuple stream as one rank's");
+    assert!(!quarry_ipc::run_dir(&run).exists());
 }
 
 #[test]
@@ -512,11 +558,7 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
 
 /// The venv's python (made by `.ci/setup`), which has TensorBoard.
 fn python() -> PathBuf {
-    let p = std::env::var_os("QUARRY_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(&std::env::var("HOME").expect("HOME")).join(".cache/quarry/venv/bin/python"));
-    assert!(p.exists(), "{} not found: run `bash .ci/setup` (it installs the python venv)", p.display());
-    p
+    common::python()
 }
 
 /// Every scalar TensorBoard's own reader finds in `dir`: tag -> (step, value).

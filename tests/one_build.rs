@@ -1,5 +1,5 @@
 //! The README's two commands, `cargo run --release -p quarry -- demo` and `cargo test --release
-//! --workspace`, must share one build: if a crate used by both is resolved with different
+//! --workspace`, and the build of `.ci/setup` (`-p quarry -p quarry-python`) must share one build: if a crate used by both is resolved with different
 //! features, the second command recompiles it and everything above it (about 40 crates and
 //! three minutes on 2 cores). This compares `cargo tree`'s feature resolution of the two.
 
@@ -29,7 +29,8 @@ fn resolved(args: &[&str]) -> BTreeMap<String, BTreeSet<String>> {
 
 #[test]
 fn the_demo_binary_and_the_test_suite_resolve_the_same_features() {
-    let run = resolved(&["-p", "quarry", "-e", "normal,build"]);
+    // `.ci/setup` builds the binary together with the Python client.
+    let run = resolved(&["-p", "quarry", "-p", "quarry-python", "-e", "normal,build"]);
     let test = resolved(&["--workspace", "-e", "normal,build,dev"]);
     assert!(run.len() > 100, "cargo tree listed only {} packages for -p quarry", run.len());
     let differ: Vec<String> = run

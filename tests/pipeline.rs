@@ -47,6 +47,7 @@ fn serve_if_child() {
         "decoder" => {
             let cfg = quarry_decoder::DecoderConfig {
                 store: PathBuf::from(var("STORE")),
+                ranks: 1,
                 run_id: var("RUN"),
                 worker: num("WORKER"),
                 workers: num("WORKERS"),
@@ -121,6 +122,8 @@ fn run_pipeline(
             steps,
             prefetch: 2,
             timeout_s: 60,
+            rank: 0,
+            ranks: 1,
         },
         step_time: Duration::ZERO,
         feature_dim: None,
@@ -206,13 +209,17 @@ fn a_peer_with_another_message_layout_is_refused() {
     let run = format!("t{}-mismatch", std::process::id());
     let node = quarry_ipc::node("mismatch-test").unwrap();
     // Stand in for the trainer (so the decoder starts) and for a miner of another build.
-    let _batches: quarry_ipc::SliceReceiver<quarry_proto::BatchHeader> =
-        quarry_ipc::SliceReceiver::open_slice(&node, &quarry_proto::batch_service(&run, 0), quarry_ipc::batches_qos(2))
-            .unwrap();
+    let _batches: quarry_ipc::SliceReceiver<quarry_proto::BatchHeader> = quarry_ipc::SliceReceiver::open_slice(
+        &node,
+        &quarry_proto::batch_service(&run, 0, 0),
+        quarry_ipc::batches_qos(2),
+    )
+    .unwrap();
     let plans: quarry_ipc::Sender<quarry_proto::TuplePlan> =
         quarry_ipc::Sender::open(&node, &quarry_proto::plan_service(&run, 0), quarry_ipc::plans_qos(1)).unwrap();
     let cfg = quarry_decoder::DecoderConfig {
         store: store.clone(),
+        ranks: 1,
         run_id: run,
         worker: 0,
         workers: 1,

@@ -492,9 +492,9 @@ pub fn plan_service(run_id: &str, miner: usize) -> String {
     service_name(run_id, &format!("{SERVICE_PLANS}/{miner}"))
 }
 
-/// Decoder `j`'s batch service: `quarry/<run_id>/batches/<j>`.
-pub fn batch_service(run_id: &str, decoder: usize) -> String {
-    service_name(run_id, &format!("{SERVICE_BATCHES}/{decoder}"))
+/// The batch service from decoder `j` to trainer rank `r`: `quarry/<run_id>/batches/<j>/<r>`.
+pub fn batch_service(run_id: &str, decoder: usize, rank: usize) -> String {
+    service_name(run_id, &format!("{SERVICE_BATCHES}/{decoder}/{rank}"))
 }
 
 /// The service of feature updates (trainer → feature cache) of run `run_id`.

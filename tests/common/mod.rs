@@ -1,4 +1,5 @@
 //! Helpers shared by the cross-process tests.
+#![allow(dead_code)] // each test crate uses its own share of them
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -44,4 +45,24 @@ impl Drop for Tmpfs {
     fn drop(&mut self) {
         let _ = Command::new("umount").arg("-l").arg(&self.0).status();
     }
+}
+
+/// A tiny synthetic world (seed 3, 700 images, JPEG) as a store at `dir`.
+pub fn tiny_store(dir: &Path) {
+    let world = quarry_world::World::generate(quarry_world::WorldConfig::new(3, 700));
+    let opts = quarry_store::BuildOptions {
+        encode: quarry_store::EncodeOptions { codec: quarry_store::Codec::Jpeg, ..Default::default() },
+        metadata_only: false,
+        source: "launch test".into(),
+    };
+    world.write_store(dir, opts, false, &|_, _| {}).unwrap();
+}
+
+/// The project's venv python (made by `.ci/setup`; `$QUARRY_PYTHON` overrides it).
+pub fn python() -> PathBuf {
+    let p = std::env::var_os("QUARRY_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(&std::env::var("HOME").expect("HOME")).join(".cache/quarry/venv/bin/python"));
+    assert!(p.exists(), "{} not found: run `bash .ci/setup` (it installs the python venv)", p.display());
+    p
 }

@@ -25,6 +25,9 @@ struct Args {
     /// Number of miners.
     #[arg(long, default_value_t = 1)]
     miners: usize,
+    /// Data-parallel trainer ranks (step s goes to rank s mod ranks).
+    #[arg(long, default_value_t = 1)]
+    ranks: usize,
     /// Tuples per training step.
     #[arg(long, default_value_t = 2)]
     tuples_per_step: usize,
@@ -73,6 +76,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         run_id: a.run_id,
         worker: a.worker,
         workers: a.workers,
+        ranks: a.ranks,
         miners: a.miners,
         tuples_per_step: a.tuples_per_step,
         steps: a.steps,

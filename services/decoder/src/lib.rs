@@ -36,6 +36,8 @@ pub struct DecoderConfig {
     pub worker: usize,
     /// Number of decoders J.
     pub workers: usize,
+    /// Data-parallel trainer ranks R: step s goes to rank s mod R on `batches/<j>/<r>`.
+    pub ranks: usize,
     /// Number of miners K.
     pub miners: usize,
     /// Tuples per training step.
@@ -106,12 +108,13 @@ fn tuple_images(p: &TuplePlan) -> impl Iterator<Item = (u64, u8, f32)> + '_ {
 
 /// Decodes until `steps` are published, `stop` is raised, or a peer fails.
 pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, DecoderError> {
-    if cfg.workers == 0 || cfg.worker >= cfg.workers || cfg.miners == 0 || cfg.tuples_per_step == 0 {
+    if cfg.workers == 0 || cfg.worker >= cfg.workers || cfg.miners == 0 || cfg.tuples_per_step == 0 || cfg.ranks == 0 {
         return Err(DecoderError::Bad(format!(
-            "worker {} of {}, {} miners, {} tuples per step",
-            cfg.worker, cfg.workers, cfg.miners, cfg.tuples_per_step
+            "worker {} of {}, {} miners, {} tuples per step, {} ranks",
+            cfg.worker, cfg.workers, cfg.miners, cfg.tuples_per_step, cfg.ranks
         )));
     }
+    let routing = quarry_ipc::Routing { decoders: cfg.workers, ranks: cfg.ranks };
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
     let (w, h) = match cfg.size {
@@ -126,13 +129,18 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
     let plans: Vec<Receiver<TuplePlan>> = (0..cfg.miners)
         .map(|k| Receiver::open(&node, &plan_service(&cfg.run_id, k), plans_qos(cfg.workers)))
         .collect::<Result<_, _>>()?;
-    let tx: SliceSender<BatchHeader> = SliceSender::open_slice(
-        &node,
-        &batch_service(&cfg.run_id, cfg.worker),
-        batches_qos(cfg.prefetch),
-        MAX_BATCH_IMAGES * image_len,
-    )?;
-    tx.wait_for_subscribers(1, Duration::from_secs(60))?;
+    // One service per rank this decoder's steps go to (None for the others).
+    let mut txs: Vec<Option<SliceSender<BatchHeader>>> = (0..cfg.ranks).map(|_| None).collect();
+    for r in routing.ranks_of(cfg.worker) {
+        let tx = SliceSender::open_slice(
+            &node,
+            &batch_service(&cfg.run_id, cfg.worker, r),
+            batches_qos(cfg.prefetch),
+            MAX_BATCH_IMAGES * image_len,
+        )?;
+        tx.wait_for_subscribers(1, Duration::from_secs(60))?;
+        txs[r] = Some(tx);
+    }
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::DECODER, cfg.worker)?;
     let mut report = DecoderReport::default();
     let mut pending: Vec<TuplePlan> = Vec::new();
@@ -228,6 +236,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                     )));
                 }
                 let mut corrupt = 0u64;
+                let tx = txs[routing.rank(step)].as_ref().expect("open for every rank of this decoder's steps");
                 let sent = tx.send_with(images.len() * image_len, |hdr, px| {
                     corrupt = 0;
                     for (slot, &(id, r, dist)) in images.iter().enumerate() {
@@ -289,7 +298,9 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         c.step = published;
         c.count = report.images;
     });
-    tx.linger(stop);
+    for tx in txs.iter().flatten() {
+        tx.linger(stop);
+    }
     Ok(report)
 }
 

@@ -519,7 +519,17 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
             }
         }
         if let Some(p) = cfg.snapshot.as_ref().filter(|_| snapped.elapsed() >= cfg.snapshot_every) {
-            match cache.matrix.save_snapshot(p) {
+            // Written beside the loop, which keeps the heartbeat going: an fsync on a busy disk
+            // can take seconds, and a silent cache would be taken for a hung one and killed.
+            let saved = std::thread::scope(|s| {
+                let writer = s.spawn(|| cache.matrix.save_snapshot(p));
+                while !writer.is_finished() {
+                    quarry_ipc::keepalive();
+                    std::thread::sleep(Duration::from_millis(20));
+                }
+                writer.join().unwrap_or_else(|e| std::panic::resume_unwind(e))
+            });
+            match saved {
                 Ok(_) => report.snapshots += 1,
                 Err(e) => tracing::warn!(%e, "snapshot failed; the previous one is kept"),
             }

@@ -149,9 +149,12 @@ pub struct Summary {
     pub tuples: u64,
     /// Seconds from launch to the end.
     pub wall_s: f64,
-    /// Trainer's input-stall fraction.
+    /// Trainer's input-stall fraction (the slowest rank's).
     pub stall: f64,
-    /// Steps per second as the trainer measured them (from its first batch on).
+    /// Per data-parallel rank: its input-stall fraction and steps/s (one entry per rank).
+    pub ranks: Vec<(f64, f64)>,
+    /// Steps per second as the trainer measured them (from its first batch on; with several
+    /// ranks, the sum of their rates).
     pub trainer_steps_per_s: f64,
     /// Data-plane restarts.
     pub restarts: u32,
@@ -175,6 +178,15 @@ impl std::fmt::Display for Summary {
             self.trainer_steps_per_s,
             100.0 * self.stall
         )?;
+        if self.ranks.len() > 1 {
+            let per: Vec<String> = self
+                .ranks
+                .iter()
+                .enumerate()
+                .map(|(r, (stall, sps))| format!("rank {r} {sps:.2} steps/s, stall {:.1}%", 100.0 * stall))
+                .collect();
+            writeln!(f, "  ranks: {}", per.join("; "))?;
+        }
         writeln!(f, "  restarts: data plane {}, feature cache {}", self.restarts, self.cache_restarts)?;
         let cpu: Vec<String> = self.cpu_s.iter().map(|(r, s)| format!("{r} {s:.1}")).collect();
         writeln!(f, "  CPU seconds: {}", cpu.join(", "))?;
@@ -185,7 +197,10 @@ impl std::fmt::Display for Summary {
 /// What the launcher knows of the run from heartbeats.
 #[derive(Default)]
 struct State {
-    trainer: Option<Control>,
+    /// The newest heartbeat of each trainer rank.
+    trainers: HashMap<u32, Control>,
+    /// Data-parallel ranks of the run.
+    ranks: usize,
     decoders: HashMap<u32, Control>,
     miners: HashMap<u32, Control>,
     cache: Option<Control>,
@@ -203,7 +218,9 @@ impl State {
         self.last_seen.insert(c.pid, Instant::now());
         match c.process {
             // Keep the furthest position: an older heartbeat never moves it back.
-            process::TRAINER if self.trainer.is_none_or(|t| c.step >= t.step) => self.trainer = Some(c),
+            process::TRAINER if self.trainers.get(&c.worker).is_none_or(|t| c.step >= t.step) => {
+                self.trainers.insert(c.worker, c);
+            }
             process::TRAINER => {}
             process::DECODER => {
                 self.decoders.insert(c.worker, c);
@@ -219,16 +236,26 @@ impl State {
         }
     }
 
-    /// Where a restarted data plane resumes: (mining batch, its first step, next step).
+    /// The trainer as far as the run has got: the rank furthest behind (None until every rank
+    /// has reported). Its next step is the first one some rank still needs.
+    fn trainer(&self) -> Option<Control> {
+        if self.trainers.len() < self.ranks.max(1) {
+            return None;
+        }
+        self.trainers.values().min_by_key(|t| t.step).copied()
+    }
+
+    /// Where a restarted data plane resumes: (mining batch, its first step, next step). With
+    /// several ranks, the slowest rank's position: the others drop the steps they have.
     fn resume_point(&self) -> (u64, u64, u64) {
-        match self.trainer {
+        match self.trainer() {
             Some(t) if t.step > self.start.2 => (t.batch, t.batch_first_step, t.step),
             _ => self.start,
         }
     }
 
     fn steps(&self) -> u64 {
-        self.trainer.map_or(0, |t| t.step)
+        self.trainer().map_or(self.start.2, |t| t.step)
     }
 }
 
@@ -315,7 +342,8 @@ fn log_path(dir: &Path, name: &str) -> PathBuf {
 struct Fleet<'a> {
     launch: &'a Launch,
     opts: &'a Options,
-    trainer: Child,
+    /// The trainer's ranks (one unless a python trainer has several).
+    trainers: Vec<Child>,
     cache: Option<Child>,
     refreshers: Vec<Child>,
     data: Vec<Child>,
@@ -324,6 +352,27 @@ struct Fleet<'a> {
 }
 
 impl<'a> Fleet<'a> {
+    /// Starts the trainer's ranks.
+    fn spawn_trainers(&mut self, resume: (u64, u64, u64)) -> Result<(), LaunchError> {
+        let t = &self.launch.spec.trainer;
+        if self.launch.trainer != TrainerKind::Python {
+            let ranks = if self.launch.trainer == TrainerKind::Null { t.ranks } else { 1 };
+            for r in 0..ranks {
+                let c = self.spawn(Role::Trainer(r), resume)?;
+                self.trainers.push(c);
+            }
+            return Ok(());
+        }
+        let env = proc::RankEnv { master_port: proc::rendezvous_port(t.master_port)?, resume };
+        for r in 0..t.ranks {
+            let role = Role::Trainer(r);
+            let cmd = proc::python_rank(self.launch, r, &self.opts.log_dir, &env);
+            let c = Child::spawn_command(cmd, role, t.threads, &log_path(&self.opts.log_dir, &role.name()))?;
+            self.trainers.push(c);
+        }
+        Ok(())
+    }
+
     fn spawn(&self, role: Role, resume: (u64, u64, u64)) -> Result<Child, LaunchError> {
         let args = proc::service_args(self.launch, role, &self.opts.log_dir, resume);
         let threads = match role {
@@ -362,7 +411,7 @@ impl<'a> Fleet<'a> {
             .iter_mut()
             .chain(self.cache.iter_mut())
             .chain(self.refreshers.iter_mut())
-            .chain(std::iter::once(&mut self.trainer))
+            .chain(self.trainers.iter_mut())
     }
 
     fn cpu_by_kind(&mut self) -> Vec<(String, f64)> {
@@ -382,7 +431,7 @@ impl<'a> Fleet<'a> {
         for c in &mut rest {
             self.retire(c);
         }
-        proc::terminate_all(std::slice::from_mut(&mut self.trainer));
+        proc::terminate_all(&mut self.trainers);
     }
 }
 
@@ -394,7 +443,7 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     unsafe { quarry_store::Store::open(&spec.run.store) }
         .map_err(|source| LaunchError::Store { spec: launch.spec_path.clone(), source })?;
     let ckpt = proc::checkpoint_dir(launch, &opts.log_dir);
-    if launch.trainer == TrainerKind::Torch && !opts.resume && ckpt.join("latest").is_file() {
+    if launch.trainer != TrainerKind::Null && !opts.resume && ckpt.join("latest").is_file() {
         if !opts.force {
             return Err(LaunchError::Io {
                 what: format!(
@@ -439,7 +488,7 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     let mut fleet = Fleet {
         launch,
         opts,
-        trainer: Child::placeholder(),
+        trainers: Vec::new(),
         cache: None,
         refreshers: Vec::new(),
         data: Vec::new(),
@@ -453,14 +502,23 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     quarry_ipc::cleanup_dead_nodes();
     let (state, restarts, cache_restarts) = result?;
     let steps = state.steps();
-    let stall = state.trainer.map_or(0.0, |t| t.figures[0] as f64);
+    let stall = state.trainer().map_or(0.0, |t| t.figures[0] as f64);
+    let mut ranks: Vec<(u32, (f64, f64))> =
+        state.trainers.iter().map(|(r, t)| (*r, (t.figures[0] as f64, t.figures[4] as f64))).collect();
+    ranks.sort_by_key(|r| r.0);
     Ok(Summary {
         run_id: launch.run_id.clone(),
         steps,
         tuples: steps * spec.run.tuples_per_step as u64,
         wall_s: t0.elapsed().as_secs_f64(),
         stall,
-        trainer_steps_per_s: state.trainer.map_or(0.0, |t| t.figures[4] as f64),
+        // The run's rate: each rank trains its own share of the steps.
+        trainer_steps_per_s: if ranks.len() > 1 {
+            ranks.iter().map(|r| r.1 .1).sum()
+        } else {
+            state.trainer().map_or(0.0, |t| t.figures[4] as f64)
+        },
+        ranks: ranks.into_iter().map(|r| r.1).collect(),
         restarts,
         cache_restarts,
         cpu_s: fleet.cpu_by_kind(),
@@ -532,9 +590,10 @@ fn supervise(
     } else {
         (0, 0, 0)
     };
-    let mut state = State { start, max_age: spec.cache.max_age_steps, ..State::default() };
+    let ranks = if fleet.launch.trainer == TrainerKind::Torch { 1 } else { spec.trainer.ranks };
+    let mut state = State { start, ranks, max_age: spec.cache.max_age_steps, ..State::default() };
     fleet.cache = Some(fleet.spawn(Role::Cache, start)?);
-    fleet.trainer = fleet.spawn(Role::Trainer, start)?;
+    fleet.spawn_trainers(start)?;
     for k in 0..spec.refreshers.count {
         let c = fleet.spawn(Role::Refresher(k), start)?;
         fleet.refreshers.push(c);
@@ -561,19 +620,23 @@ fn supervise(
             bar.finish("interrupted");
             return Err(LaunchError::Interrupted);
         }
-        if let Some(status) = fleet.trainer.exited() {
+        // A failed rank ends the run (its peers would wait for it in every collective); the run
+        // is done when every rank has finished.
+        let failed =
+            fleet.trainers.iter_mut().find_map(|c| c.exited().filter(|s| !s.success()).map(|s| (s, c.log.clone())));
+        if let Some((status, log)) = failed {
+            bar.finish("trainer failed");
+            return Err(LaunchError::TrainerFailed { status: status.to_string(), log });
+        }
+        if fleet.trainers.iter_mut().all(|c| c.exited().is_some()) {
             // Read what the trainer said last before judging.
             while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
                 state.absorb(c);
             }
-            if status.success() {
-                let line = progress::Line::new(&state, 0.0, restarts, &fleet.cpu_percent());
-                metrics.record(&line.json(t0.elapsed().as_secs_f64(), state.steps()))?;
-                bar.finish("done");
-                return Ok((state, restarts, cache_restarts));
-            }
-            bar.finish("trainer failed");
-            return Err(LaunchError::TrainerFailed { status: status.to_string(), log: fleet.trainer.log.clone() });
+            let line = progress::Line::new(&state, 0.0, restarts, &fleet.cpu_percent());
+            metrics.record(&line.json(t0.elapsed().as_secs_f64(), state.steps()))?;
+            bar.finish("done");
+            return Ok((state, restarts, cache_restarts));
         }
         if let Some(c) = fleet.cache.as_mut() {
             if let Some(status) = c.exited().filter(|s| !s.success()) {
@@ -745,7 +808,7 @@ mod tests {
 
     #[test]
     fn the_resume_point_is_the_trainers_last_batch_and_backoff_doubles() {
-        let mut s = State::default();
+        let mut s = State { ranks: 1, ..State::default() };
         assert_eq!(s.resume_point(), (0, 0, 0));
         let mut c = Control::heartbeat(process::TRAINER, 0);
         (c.step, c.batch, c.batch_first_step) = (17, 3, 12);
@@ -753,6 +816,14 @@ mod tests {
         (c.step, c.batch) = (15, 2);
         s.absorb(c);
         assert_eq!(s.resume_point(), (3, 12, 17), "an older heartbeat never moves the position back");
+        let mut two = State { ranks: 2, start: (1, 4, 6), ..State::default() };
+        two.absorb(c);
+        assert_eq!(two.resume_point(), (1, 4, 6), "until every rank reports, the start holds");
+        let mut c1 = Control::heartbeat(process::TRAINER, 1);
+        (c1.step, c1.batch, c1.batch_first_step) = (14, 2, 12);
+        two.absorb(c1);
+        assert_eq!(two.resume_point(), (2, 12, 14), "the slowest rank's position");
+        assert_eq!(two.steps(), 14);
         assert_eq!(backoff(250, 1), Duration::from_millis(250));
         assert_eq!(backoff(250, 3), Duration::from_millis(1000));
         assert_eq!(backoff(250, 30), Duration::from_secs(10));

@@ -19,8 +19,8 @@ pub enum Role {
     Cache,
     /// Refresher k.
     Refresher(usize),
-    /// The trainer.
-    Trainer,
+    /// The trainer (data-parallel rank r of a python trainer; 0 otherwise).
+    Trainer(usize),
     /// Not started yet.
     None,
 }
@@ -33,7 +33,7 @@ impl Role {
             Role::Decoder(_) => "decoders",
             Role::Cache => "cache",
             Role::Refresher(_) => "refreshers",
-            Role::Trainer => "trainer",
+            Role::Trainer(_) => "trainer",
             Role::None => "none",
         }
     }
@@ -45,7 +45,9 @@ impl Role {
             Role::Decoder(j) => format!("decoder-{j}"),
             Role::Cache => "feature-cache".into(),
             Role::Refresher(k) => format!("refresher-{k}"),
-            Role::Trainer => "trainer".into(),
+            // Rank 0's log keeps the one-trainer name.
+            Role::Trainer(0) => "trainer".into(),
+            Role::Trainer(r) => format!("trainer-{r}"),
             Role::None => "none".into(),
         }
     }
@@ -107,14 +109,21 @@ impl Child {
 
     /// Starts `exe serve <role> args`, output appended to `log`.
     pub fn spawn(exe: &Path, role: Role, args: &[String], threads: usize, log: &Path) -> Result<Self, LaunchError> {
-        let what = || format!("starting {} ({} serve ...)", role.name(), exe.display());
+        let mut cmd = Command::new(exe);
+        cmd.arg("serve").args(args);
+        Self::spawn_command(cmd, role, threads, log)
+    }
+
+    /// Starts `cmd` as `role`, output appended to `log`; it dies with the launcher.
+    pub fn spawn_command(mut cmd: Command, role: Role, threads: usize, log: &Path) -> Result<Self, LaunchError> {
+        let program = cmd.get_program().to_string_lossy().into_owned();
+        let what = || format!("starting {} ({program})", role.name());
         let out = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(log)
             .map_err(|source| LaunchError::Io { what: format!("opening log {}", log.display()), source })?;
         let err = out.try_clone().map_err(|source| LaunchError::Io { what: what(), source })?;
-        let mut cmd = Command::new(exe);
         let launcher = std::process::id();
         // SAFETY: the closure runs in the forked child before exec and only makes
         // async-signal-safe calls (prctl, getppid).
@@ -132,8 +141,6 @@ impl Child {
             })
         };
         let child = cmd
-            .arg("serve")
-            .args(args)
             .stdin(Stdio::null())
             .stdout(out)
             .stderr(err)
@@ -237,6 +244,15 @@ pub fn terminate_all(children: &mut [Child]) {
     }
 }
 
+/// The null trainer's step log of `rank`: `steps.jsonl` for rank 0, `steps-<r>.jsonl` for others.
+pub fn steps_log(rank: usize) -> String {
+    if rank == 0 {
+        "steps.jsonl".into()
+    } else {
+        format!("steps-{rank}.jsonl")
+    }
+}
+
 /// The trainer's checkpoint directory: the spec's, else `<log dir>/checkpoints`.
 pub fn checkpoint_dir(launch: &Launch, log_dir: &Path) -> PathBuf {
     launch.spec.trainer.checkpoint_dir.clone().unwrap_or_else(|| log_dir.join("checkpoints"))
@@ -326,6 +342,7 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("worker", j.to_string()),
                 ("workers", s.decoders.count.to_string()),
                 ("miners", s.miners.count.to_string()),
+                ("ranks", s.trainer.ranks.to_string()),
                 ("tuples-per-step", s.run.tuples_per_step.to_string()),
                 ("steps", s.run.steps.to_string()),
                 ("prefetch", s.decoders.prefetch.to_string()),
@@ -378,7 +395,7 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
             ]);
             "refresher"
         }
-        Role::Trainer => match launch.trainer {
+        Role::Trainer(rank) => match launch.trainer {
             TrainerKind::Null => {
                 flags.extend([
                     ("decoders", s.decoders.count.to_string()),
@@ -387,7 +404,9 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                     ("step-ms", s.trainer.step_ms.to_string()),
                     ("timeout-s", s.trainer.timeout_s.to_string()),
                     ("feature-dim", s.cache.dim.to_string()),
-                    ("log", log_dir.join("steps.jsonl").display().to_string()),
+                    ("rank", rank.to_string()),
+                    ("ranks", s.trainer.ranks.to_string()),
+                    ("log", log_dir.join(steps_log(rank)).display().to_string()),
                 ]);
                 "null-trainer"
             }
@@ -429,6 +448,8 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 }
                 "trainer"
             }
+            // Not a `quarry serve` process: see [`python_rank`].
+            TrainerKind::Python => return Vec::new(),
         },
         Role::None => return Vec::new(),
     };
@@ -439,6 +460,78 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
     }
     args.extend(switches.into_iter().map(String::from));
     args
+}
+
+/// The interpreter a leading `python` in a python trainer's command means: `$QUARRY_PYTHON`,
+/// else the project's venv (`~/.cache/quarry/venv`, made by `.ci/setup`, where the client is
+/// installed), else `python3` from `PATH`.
+pub fn python_exe() -> PathBuf {
+    if let Some(p) = std::env::var_os("QUARRY_PYTHON") {
+        return PathBuf::from(p);
+    }
+    let venv = std::env::var_os("HOME").map(|h| Path::new(&h).join(".cache/quarry/venv/bin/python"));
+    venv.filter(|p| p.is_file()).unwrap_or_else(|| PathBuf::from("python3"))
+}
+
+/// What a python rank is told, beside its command: the run (for `quarry.attach()`) and the
+/// `torch.distributed` rendezvous, as `torchrun` sets it.
+pub struct RankEnv {
+    /// Rendezvous port on 127.0.0.1.
+    pub master_port: u16,
+    /// (mining batch, its first step, next step) the run starts from.
+    pub resume: (u64, u64, u64),
+}
+
+/// The command of python rank `rank`: the spec's `command` with the environment the Python
+/// client and `torch.distributed` read (`RANK`, `WORLD_SIZE`, `LOCAL_RANK`, `MASTER_ADDR`,
+/// `MASTER_PORT`, and `QUARRY_*`: run id, store, decoders, steps, checkpoints, resume point).
+pub fn python_rank(launch: &Launch, rank: usize, log_dir: &Path, env: &RankEnv) -> Command {
+    let s = &launch.spec;
+    let t = &s.trainer;
+    let (program, rest) = t.command.split_first().expect("validated: a python trainer has a command");
+    let mut cmd = Command::new(if program == "python" { python_exe() } else { PathBuf::from(program) });
+    cmd.args(rest);
+    let (batch, first, next) = env.resume;
+    let vars: Vec<(&str, String)> = vec![
+        ("QUARRY_RUN_ID", launch.run_id.clone()),
+        ("QUARRY_SPEC", launch.spec_path.display().to_string()),
+        ("QUARRY_STORE", s.run.store.display().to_string()),
+        ("QUARRY_DECODERS", s.decoders.count.to_string()),
+        ("QUARRY_STEPS", s.run.steps.to_string()),
+        ("QUARRY_PREFETCH", s.decoders.prefetch.to_string()),
+        ("QUARRY_TIMEOUT_S", t.timeout_s.to_string()),
+        ("QUARRY_TUPLES_PER_STEP", s.run.tuples_per_step.to_string()),
+        ("QUARRY_CACHE_DIM", s.cache.dim.to_string()),
+        ("QUARRY_SEED", s.run.seed.to_string()),
+        ("QUARRY_LOG_DIR", log_dir.display().to_string()),
+        ("QUARRY_CHECKPOINT_DIR", checkpoint_dir(launch, log_dir).display().to_string()),
+        ("QUARRY_CHECKPOINT_EVERY", t.checkpoint_every.to_string()),
+        ("QUARRY_RESUME", if next > 0 { "1" } else { "0" }.into()),
+        ("QUARRY_START", format!("{batch},{first},{next}")),
+        ("RANK", rank.to_string()),
+        ("WORLD_SIZE", t.ranks.to_string()),
+        ("LOCAL_RANK", rank.to_string()),
+        ("LOCAL_WORLD_SIZE", t.ranks.to_string()),
+        ("MASTER_ADDR", "127.0.0.1".into()),
+        ("MASTER_PORT", env.master_port.to_string()),
+        ("OMP_NUM_THREADS", t.threads.to_string()),
+        // Output line by line, so the rank's log shows where it is.
+        ("PYTHONUNBUFFERED", "1".into()),
+    ];
+    cmd.envs(vars);
+    cmd
+}
+
+/// A free TCP port on 127.0.0.1 for the ranks' rendezvous (the spec's, unless it says 0).
+pub fn rendezvous_port(spec_port: u16) -> Result<u16, LaunchError> {
+    if spec_port != 0 {
+        return Ok(spec_port);
+    }
+    let l = std::net::TcpListener::bind(("127.0.0.1", 0))
+        .map_err(|source| LaunchError::Io { what: "finding a free port for the ranks' rendezvous".into(), source })?;
+    l.local_addr()
+        .map(|a| a.port())
+        .map_err(|source| LaunchError::Io { what: "finding a free port for the ranks' rendezvous".into(), source })
 }
 
 #[cfg(test)]

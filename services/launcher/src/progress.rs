@@ -130,7 +130,7 @@ impl Line {
     /// Summarises the heartbeats in `state`.
     pub fn new(state: &State, tuples_per_s: f64, restarts: u32, cpu: &[(&'static str, f64)]) -> Self {
         let steps = state.steps() as i64;
-        let t = state.trainer;
+        let t = state.trainer();
         Self {
             tuples_per_s,
             stall: t.map_or(0.0, |t| t.figures[0] as f64),
@@ -230,7 +230,7 @@ impl Line {
 /// Rows/s the refreshers must deliver so every row stays within the bound: N rows every
 /// `max_age` steps at the trainer's measured steps/s (None without a bound or a rate yet).
 fn needed_rate(state: &State, max_age: Option<u64>) -> Option<f64> {
-    let (cache, trainer, s) = (state.cache?, state.trainer?, max_age?);
+    let (cache, trainer, s) = (state.cache?, state.trainer()?, max_age?);
     let sps = trainer.figures[4] as f64;
     (sps > 0.0 && cache.batch > 0).then(|| cache.batch as f64 * sps / s as f64)
 }

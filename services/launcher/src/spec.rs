@@ -62,6 +62,10 @@ pub struct Spec {
     /// Restart policy.
     #[serde(default)]
     pub supervise: SuperviseSpec,
+    /// A python trainer's own settings, passed through unchecked: the script reads them
+    /// (`client.spec["python"]`) and checks them itself.
+    #[serde(default)]
+    pub python: toml::Table,
 }
 
 /// `[run]`.
@@ -245,8 +249,16 @@ impl Default for RefreshersSpec {
 #[serde(deny_unknown_fields, default)]
 pub struct TrainerSpec {
     /// `"null"`: checks batches and publishes random features (no libtorch); `"torch"`: the
-    /// real trainer.
+    /// real trainer; `"python"`: the user's PyTorch script (`command`) through the Python client.
     pub kind: String,
+    /// Python: the command each rank runs, e.g. `["python", "deploy/train_netvlad.py"]`; a
+    /// leading `"python"` is the project's venv (`$QUARRY_PYTHON`, else
+    /// `~/.cache/quarry/venv/bin/python`, else `python3`).
+    pub command: Vec<String>,
+    /// Data-parallel ranks (python, null): step s is trained by rank s mod ranks.
+    pub ranks: usize,
+    /// Python: the `torch.distributed` rendezvous port on this host (0: a free one).
+    pub master_port: u16,
     /// Null trainer: simulated compute time per step, ms.
     pub step_ms: u64,
     /// Give up when a step's batch does not arrive within this many seconds.
@@ -286,6 +298,9 @@ impl Default for TrainerSpec {
     fn default() -> Self {
         Self {
             kind: "null".into(),
+            command: Vec::new(),
+            ranks: 1,
+            master_port: 0,
             step_ms: 0,
             timeout_s: 60,
             arch: "small".into(),
@@ -335,6 +350,8 @@ pub enum TrainerKind {
     Null,
     /// `quarry serve trainer` (libtorch).
     Torch,
+    /// The spec's `command`, once per rank, attached through the Python client.
+    Python,
 }
 
 /// A validated spec, ready to launch.
@@ -446,10 +463,42 @@ impl Launch {
         let trainer = match spec.trainer.kind.as_str() {
             "null" => TrainerKind::Null,
             "torch" => TrainerKind::Torch,
+            "python" => TrainerKind::Python,
             other => {
-                return Err(invalid(format!("[trainer] kind = \"{other}\": known kinds are \"null\" and \"torch\"")))
+                return Err(invalid(format!(
+                    "[trainer] kind = \"{other}\": known kinds are \"null\", \"torch\" and \"python\""
+                )))
             }
         };
+        let t = &spec.trainer;
+        if !(1..=16).contains(&t.ranks) {
+            return Err(invalid(format!("[trainer] ranks = {}: use 1..=16", t.ranks)));
+        }
+        if trainer == TrainerKind::Torch && t.ranks != 1 {
+            return Err(invalid(format!(
+                "[trainer] ranks = {} with kind = \"torch\": the tch trainer trains alone; data-parallel ranks need kind = \"python\"",
+                t.ranks
+            )));
+        }
+        if trainer == TrainerKind::Python && !spec.run.steps.is_multiple_of(t.ranks as u64) {
+            return Err(invalid(format!(
+                "[run] steps = {} with [trainer] ranks = {}: use a multiple of the ranks (DDP needs every rank to train as many steps)",
+                spec.run.steps, t.ranks
+            )));
+        }
+        if !spec.python.is_empty() && trainer != TrainerKind::Python {
+            return Err(invalid(format!(
+                "[python] is the settings of a kind = \"python\" trainer's script (kind = \"{}\")",
+                t.kind
+            )));
+        }
+        if (trainer == TrainerKind::Python) == t.command.is_empty() {
+            return Err(invalid(if t.command.is_empty() {
+                "[trainer] kind = \"python\" needs command = [\"python\", \"your_script.py\", ...]".into()
+            } else {
+                format!("[trainer] command is only for kind = \"python\" (kind = \"{}\")", t.kind)
+            }));
+        }
         const ARCHS: [&str; 3] = ["small", "vgg16-netvlad", "vgg16-flat"];
         const LOSSES: [&str; 9] = [
             "triplet",
@@ -462,7 +511,6 @@ impl Launch {
             "triplet-huber",
             "volume",
         ];
-        let t = &spec.trainer;
         if !ARCHS.contains(&t.arch.as_str()) {
             return Err(invalid(format!("[trainer] arch = \"{}\": use one of {}", t.arch, ARCHS.join(", "))));
         }
@@ -519,9 +567,9 @@ impl Launch {
                         c.policy
                     )));
                 }
-                if spec.trainer.kind != "torch" {
+                if trainer != TrainerKind::Torch {
                     return Err(invalid(format!(
-                        "[cache] policy = \"{}\": refreshers embed with the torch trainer's weights; use [trainer] kind = \"torch\"",
+                        "[cache] policy = \"{}\": refreshers embed with the torch trainer's network and weights; use [trainer] kind = \"torch\"",
                         c.policy
                     )));
                 }
@@ -605,6 +653,10 @@ mod tests {
             (format!("{GOOD}[cache]\npolicy = \"whole\"\n"), "needs [refreshers] count"),
             (format!("{GOOD}[cache]\npolicy = \"whole\"\n[refreshers]\ncount = 1\n"), "kind = \"torch\""),
             (format!("{GOOD}[cache]\npolicy = \"lru\"\n"), "policy = \"lru\""),
+            (format!("{GOOD}[trainer]\nkind = \"torch\"\nranks = 2\n"), "need kind = \"python\""),
+            (format!("{GOOD}[trainer]\nkind = \"python\"\n"), "needs command"),
+            (format!("{GOOD}[trainer]\ncommand = [\"python\", \"t.py\"]\n"), "only for kind = \"python\""),
+            (format!("{GOOD}[trainer]\nranks = 0\n"), "ranks = 0"),
             (format!("{GOOD}[refreshers]\ncount = 2\n"), "only work under"),
             (format!("{GOOD}[supervise]\nhang_s = nan\n"), "hang_s"),
             (format!("{GOOD}[supervise]\nrestart_window_s = 0\n"), "restart_window_s"),

@@ -41,8 +41,8 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
                     .digests
                     .iter()
                     .zip(&r.layout)
-                    .enumerate()
-                    .map(|(s, (d, (batch, first, anchors)))| {
+                    .zip(&r.trained)
+                    .map(|((d, (batch, first, anchors)), s)| {
                         serde_json::json!({
                             "step": s,
                             "digest": format!("{d:016x}"),

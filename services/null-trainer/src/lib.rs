@@ -15,7 +15,7 @@ use std::time::Duration;
 use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepInput, StepReader};
 use quarry_proto::{
     control, features_service, pixel_checksum, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS,
-    NO_IMAGE, NO_STEP,
+    NO_IMAGE, NO_REQUEST, NO_STEP, NO_WINDOW,
 };
 use quarry_store::Store;
 
@@ -68,6 +68,8 @@ pub struct TrainerReport {
     pub stall_s: f64,
     /// Seconds from the first batch to the end.
     pub total_s: f64,
+    /// The steps trained, in order (this rank's: s mod ranks = rank).
+    pub trained: Vec<u64>,
     /// Per step: a digest of its image ids and roles.
     pub digests: Vec<u64>,
     /// Per step: its mining batch, that batch's first step and its tuples' anchors (what a
@@ -133,7 +135,7 @@ struct Received {
     oldest_row_step: u64,
 }
 
-/// Consumes `steps` batches in order; fails on the first bad batch or a starved step. A batch
+/// Consumes this rank's batches of the run's `steps` in order; fails on the first bad batch or a starved step. A batch
 /// for a step it already has (re-sent after a data-plane restart) is dropped.
 pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, TrainerError> {
     // SAFETY: quarry never modifies a committed store in place.
@@ -152,9 +154,11 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         )),
         None => None,
     };
-    let mut beat = Heartbeat::open(&node, &cfg.input.run_id, process::TRAINER, 0)?;
+    let mut beat = Heartbeat::open(&node, &cfg.input.run_id, process::TRAINER, cfg.input.rank)?;
     let mut report = TrainerReport::default();
-    let mut step = 0;
+    // This rank's steps: s mod ranks = rank.
+    let routing = cfg.input.routing();
+    let mut step = routing.first_of(cfg.input.rank, 0);
     while step < cfg.input.steps {
         if stop.load(Ordering::Relaxed) {
             break;
@@ -172,6 +176,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
                 oldest_row_step: h.oldest_row_step,
             })
         })??;
+        report.trained.push(step);
         report.digests.push(r.digest);
         report.layout.push((r.batch, r.batch_first_step, r.anchors.clone()));
         report.images += r.ids.len() as u64;
@@ -183,7 +188,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         if let Some((d, tx)) = &updates {
             report.feature_rows += publish_random_features(tx, *d, step, &r.ids)?;
         }
-        step += 1;
+        step += routing.ranks as u64;
         let (batch, first, oldest) = (r.batch, r.batch_first_step, r.oldest_row_step);
         let elapsed = input.elapsed_s().max(1e-9);
         let beat_fill = |c: &mut quarry_proto::Control| {
@@ -195,7 +200,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             c.figures[0] = input.stall_fraction() as f32;
             c.figures[4] = (step as f64 / elapsed) as f32;
         };
-        if step == cfg.input.steps {
+        if step >= cfg.input.steps {
             beat.now(control::DONE, beat_fill);
         } else {
             beat.maybe(beat_fill);
@@ -218,24 +223,12 @@ fn publish_random_features(
     ids: &[u64],
 ) -> Result<u64, TrainerError> {
     use rand::{Rng, SeedableRng};
-    let mut rows = 0;
-    for chunk in ids.chunks(MAX_UPDATE_ROWS) {
-        tx.send_with(chunk.len() * d * 2, |h, bytes| {
-            h.n_rows = chunk.len() as u32;
-            h.dim = d as u32;
-            h.step = step;
-            h.ids[..chunk.len()].copy_from_slice(chunk);
-            for (k, &id) in chunk.iter().enumerate() {
-                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(step.wrapping_mul(0x9E37_79B9) ^ id);
-                let v: Vec<f32> = (0..d).map(|_| rng.random::<f32>() - 0.5).collect();
-                let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
-                // Byte-wise: the payload has no alignment guarantee for f16.
-                for (o, x) in bytes[k * d * 2..(k + 1) * d * 2].chunks_exact_mut(2).zip(&v) {
-                    o.copy_from_slice(&half::f16::from_f32(x / norm).to_le_bytes());
-                }
-            }
-        })?;
-        rows += chunk.len() as u64;
+    let mut rows = Vec::with_capacity(ids.len() * d);
+    for &id in ids {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(step.wrapping_mul(0x9E37_79B9) ^ id);
+        let v: Vec<f32> = (0..d).map(|_| rng.random::<f32>() - 0.5).collect();
+        let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+        rows.extend(v.iter().map(|x| x / norm));
     }
-    Ok(rows)
+    Ok(quarry_ipc::publish_rows(tx, step, ids, d, &rows, NO_REQUEST, NO_WINDOW)?)
 }

@@ -58,11 +58,22 @@ struct PipelineRow {
     cpu_s: Vec<(String, f64)>,
 }
 
-fn spec_text(store: &Path, args: &BenchPipelineArgs, miners: usize, decoders: usize, step_ms: u64) -> String {
+/// The `[trainer]` a benchmark launch runs: the Rust null trainer, or a Python script through
+/// the client.
+enum Trainer<'a> {
+    Null { step_ms: u64 },
+    Python(&'a Path),
+}
+
+fn spec_text(store: &Path, args: &BenchPipelineArgs, miners: usize, decoders: usize, trainer: &Trainer) -> String {
+    let trainer = match trainer {
+        Trainer::Null { step_ms } => format!("kind = \"null\"\nstep_ms = {step_ms}\n"),
+        Trainer::Python(script) => format!("kind = \"python\"\ncommand = [\"python\", \"{}\"]\n", script.display()),
+    };
     format!(
         "[run]\nstore = \"{}\"\nsteps = {}\nseed = {}\n\n[mining]\nnegatives = {}\nhard_negatives = {}\n\n\
          [miners]\ncount = {miners}\n\n[decoders]\ncount = {decoders}\nprefetch = {}\n\n[cache]\ndim = {}\n\n\
-         [trainer]\nkind = \"null\"\nstep_ms = {step_ms}\n",
+         [trainer]\n{trainer}",
         store.display(),
         args.steps,
         args.seed,
@@ -78,11 +89,15 @@ fn launch(
     args: &BenchPipelineArgs,
     miners: usize,
     decoders: usize,
-    step_ms: u64,
+    trainer: &Trainer,
 ) -> Result<quarry_launcher::Summary> {
-    let name = format!("bench-{}-{miners}x{decoders}-{step_ms}", std::process::id());
+    let what = match trainer {
+        Trainer::Null { step_ms } => step_ms.to_string(),
+        Trainer::Python(_) => "py".into(),
+    };
+    let name = format!("bench-{}-{miners}x{decoders}-{what}", std::process::id());
     let spec_path = args.out.join(format!("{name}.toml"));
-    std::fs::write(&spec_path, spec_text(store, args, miners, decoders, step_ms))
+    std::fs::write(&spec_path, spec_text(store, args, miners, decoders, trainer))
         .with_context(|| format!("writing {}", spec_path.display()))?;
     let launch = quarry_launcher::Launch::from_file(&spec_path, Some(&name))?;
     let opts = quarry_launcher::Options {
@@ -103,7 +118,7 @@ fn launch(
 /// `fill` produces the batch (a copy of decoded images, or decoding itself). Returns batches/s.
 fn transport_rate(zero_copy: bool, n: usize, len: usize, fill: &(dyn Fn(&mut [u8]) + Sync)) -> Result<f64> {
     let run = format!("bench-transport-{}-{}", std::process::id(), zero_copy as u8);
-    let service = quarry_proto::batch_service(&run, 0);
+    let service = quarry_proto::batch_service(&run, 0, 0);
     let qos = quarry_ipc::batches_qos(4);
     std::thread::scope(|s| -> Result<f64> {
         if zero_copy {
@@ -263,7 +278,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
     let mut rows: Vec<PipelineRow> = Vec::new();
     for &(m, d) in &layouts {
         log(&format!("pipeline {m} miner(s) x {d} decoder(s), {} steps ...", args.steps));
-        let s = launch(&store_dir, args, m, d, 0)?;
+        let s = launch(&store_dir, args, m, d, &Trainer::Null { step_ms: 0 })?;
         limits.push(decode_rate(&store, &sample, threads)?);
         let local = (limits[limits.len() - 2] + limits[limits.len() - 1]) / 2.0 / per_tuple as f64;
         let tuples_per_s = s.trainer_steps_per_s * 2.0;
@@ -282,7 +297,23 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
     let step_ms = (batch_decode_ms * 1.25).ceil() as u64;
     let &(sm, sd) = layouts.last().expect("at least one layout");
     log(&format!("stall run: {sm} x {sd}, simulated step {step_ms} ms (1.25 x one batch's decode) ..."));
-    let stall = launch(&store_dir, args, sm, sd, step_ms)?;
+    let stall = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms })?;
+    // The Python client as a null trainer on the last layout, between two Rust null runs of the
+    // same layout (the machine's speed drifts): what the client costs per step.
+    let python = if args.python_client == "none" {
+        None
+    } else {
+        let script = std::path::absolute(&args.python_client)?;
+        if !script.is_file() {
+            bail!("--python-client {}: no such script (run from the repository root, or pass none)", script.display());
+        }
+        log(&format!("python client: {sm} x {sd}, {} steps, beside the Rust null trainer ...", args.steps));
+        let before = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms: 0 })?;
+        let py = launch(&store_dir, args, sm, sd, &Trainer::Python(&script))?;
+        let after = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms: 0 })?;
+        let rust = (before.trainer_steps_per_s + after.trainer_steps_per_s) / 2.0;
+        Some((py.trainer_steps_per_s, rust, py.stall, (before.stall + after.stall) / 2.0))
+    };
     let limit = limits.iter().sum::<f64>() / limits.len() as f64 / per_tuple as f64;
     let spread = limits.iter().fold((f64::MAX, 0f64), |(a, b), &l| (a.min(l), b.max(l)));
 
@@ -362,6 +393,20 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
         "       with decoding in the producer: zero-copy {zc_dec:.1}, socket {sock_dec:.1} ({:.2}x)",
         zc_dec / sock_dec
     );
+    if let Some((py, rust, py_stall, rust_stall)) = python {
+        println!(
+            "  trainer in Python ({sm} x {sd}): the client as a null trainer (touches every pixel) {:.1} batches/s, stall {:.1}%;",
+            py,
+            100.0 * py_stall
+        );
+        println!(
+            "       the Rust null trainer (checksums every pixel, publishes features) beside it {:.1} batches/s, stall {:.1}%: Python {:.1}% of Rust (target >= 95%: {})",
+            rust,
+            100.0 * rust_stall,
+            100.0 * py / rust.max(1e-9),
+            if py >= 0.95 * rust { "met" } else { "missed" }
+        );
+    }
     println!(
         "  input stall at a simulated {step_ms} ms step ({sm} x {sd}): {:.2}% ({:.1} tuples/s)",
         100.0 * stall.stall,
@@ -401,6 +446,10 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
         "inline_tuples_per_s": inline,
         "transport_batches_per_s": { "zero_copy": zc, "socket": sock, "zero_copy_decoding": zc_dec, "socket_decoding": sock_dec },
         "stall": { "step_ms": step_ms, "miners": sm, "decoders": sd, "input_stall": stall.stall },
+        "python_client": python.map(|(py, rust, py_stall, rust_stall)| serde_json::json!({
+            "miners": sm, "decoders": sd, "python_batches_per_s": py, "rust_batches_per_s": rust,
+            "python_stall": py_stall, "rust_stall": rust_stall,
+        })),
     });
     let json_path = args.out.join("pipeline.json");
     quarry_store::writer::write_atomic(&json_path, serde_json::to_string_pretty(&json)?.as_bytes())?;

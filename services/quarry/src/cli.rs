@@ -500,6 +500,10 @@ pub struct BenchPipelineArgs {
     /// Output directory (pipeline.json, pipeline.png, the runs' logs).
     #[arg(long, default_value = "runs/bench")]
     pub out: PathBuf,
+    /// The Python null trainer run beside the Rust one (needs the venv from `.ci/setup`);
+    /// "none" skips that row.
+    #[arg(long, default_value = "deploy/touch_pixels.py")]
+    pub python_client: String,
 }
 
 /// `quarry bench mining`.

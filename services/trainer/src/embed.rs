@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
 
 use quarry_ipc::SliceSender;
-use quarry_proto::{FeatureUpdateHeader, MAX_UPDATE_ROWS};
+use quarry_proto::FeatureUpdateHeader;
 use quarry_store::{RgbImage, Store};
 
 use crate::{Arch, Network, TrainerError};
@@ -67,21 +67,7 @@ pub fn publish_rows(
 ) -> Result<(), TrainerError> {
     let d = emb.size()[1] as usize;
     let rows: Vec<f32> = Vec::<f32>::try_from(emb.flatten(0, 1)).map_err(TrainerError::Torch)?;
-    for (c, chunk) in ids.chunks(MAX_UPDATE_ROWS).enumerate() {
-        let base = c * MAX_UPDATE_ROWS;
-        tx.send_with(chunk.len() * d * 2, |h, bytes| {
-            h.n_rows = chunk.len() as u32;
-            h.dim = d as u32;
-            h.step = step;
-            h.request = request;
-            h.window = window;
-            h.ids[..chunk.len()].copy_from_slice(chunk);
-            // Byte-wise: the payload has no alignment guarantee for f16.
-            for (o, v) in bytes.chunks_exact_mut(2).zip(&rows[base * d..(base + chunk.len()) * d]) {
-                o.copy_from_slice(&half::f16::from_f32(*v).to_le_bytes());
-            }
-        })?;
-    }
+    quarry_ipc::publish_rows(tx, step, ids, d, &rows, request, window)?;
     Ok(())
 }
 

@@ -1,4 +1,5 @@
-//! The trainer against independent computations in the project's python torch venv
+//! The trainer against independent computations in the project's python torch venv (the Python
+//! client's losses module among them)
 //! (`$HOME/.cache/quarry/venv`, made by `.ci/setup`): every loss and its gradient on random and
 //! degenerate tuples, and a random torchvision VGG16 loaded by name and run on the same input.
 //! Plus checkpoints: a resumed run equals an uninterrupted one; a damaged checkpoint is a clear
@@ -72,7 +73,9 @@ fn python_losses(inputs: &[(String, Tensor)]) -> std::collections::HashMap<Strin
     let (i, o) = (tmp.path().join("in.safetensors"), tmp.path().join("out.safetensors"));
     let refs: Vec<(&str, &Tensor)> = inputs.iter().map(|(k, t)| (k.as_str(), t)).collect();
     Tensor::write_safetensors(&refs, &i).unwrap();
-    run_python(&[&script("losses.py"), &i, &o]);
+    // The Python client's losses module, run as a script on the same tuples.
+    let losses = script("../../../../shared/python/python/quarry/losses.py");
+    run_python(&[&losses, &i, &o]);
     Tensor::read_safetensors(&o).unwrap().into_iter().collect()
 }
 

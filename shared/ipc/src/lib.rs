@@ -30,6 +30,9 @@ use quarry_proto::{control, control_service, Control};
 /// The iceoryx2 service variant quarry uses between processes.
 pub type Ipc = ipc::Service;
 
+/// A process's iceoryx2 node ([`node`]), which must outlive its ports.
+pub type IpcNode = Node<Ipc>;
+
 /// A channel operation failed.
 #[derive(Debug, thiserror::Error)]
 #[error("{op} on service `{service}`: {detail}")]
@@ -77,7 +80,9 @@ pub fn plans_qos(decoders: usize) -> Qos {
 /// Channel settings of the batch services (decoder → trainer): `prefetch` decoded batches may
 /// wait ahead of the trainer per decoder; that bounds the shared memory a run uses.
 pub fn batches_qos(prefetch: usize) -> Qos {
-    Qos { max_publishers: 1, max_subscribers: 1, depth: prefetch.max(1), max_borrowed: 2, lossy: false }
+    // A trainer may hold a few batches at once (a Python client's step objects live until the
+    // garbage collector takes them, one is usually being copied to the device).
+    Qos { max_publishers: 1, max_subscribers: 1, depth: prefetch.max(1), max_borrowed: 4, lossy: false }
 }
 
 /// Channel settings of the feature-update service (trainer and refreshers → feature cache): a
@@ -523,13 +528,29 @@ impl<H: Debug + ZeroCopySend + Default + 'static> Receiver<[u8], H> {
     /// Hands the next message to `use_it` in place (header and payload borrowed from shared
     /// memory, released when it returns), waiting up to `timeout`. Returns whether one arrived.
     pub fn recv_with<R>(&self, timeout: Duration, use_it: impl FnOnce(&H, &[u8]) -> R) -> Result<Option<R>, IpcError> {
-        let mut use_it = Some(use_it);
-        self.wait_with(timeout, |sub| match sub.receive().map_err(|e| err("receive", &self.name)(&e))? {
-            Some(s) => Ok(Some((use_it.take().expect("called once"))(s.user_header(), s.payload()))),
-            None => Ok(None),
+        Ok(self.recv_held(timeout)?.map(|s| use_it(s.user_header(), s.payload())))
+    }
+
+    /// The next message, waiting up to `timeout`, still in shared memory: it stays borrowed
+    /// (the producer cannot reuse it) until the returned sample is dropped. A consumer holds at
+    /// most [`Qos::max_borrowed`] at once; one more is a clear error, not a wait.
+    pub fn recv_held(&self, timeout: Duration) -> Result<Option<HeldSample<H>>, IpcError> {
+        self.wait_with(timeout, |sub| {
+            sub.receive().map_err(|e| {
+                let detail = format!("{e:?}");
+                let hint = if detail.contains("Borrowed") {
+                    ": too many messages of this channel are held at once; drop (or release) earlier ones first"
+                } else {
+                    ""
+                };
+                IpcError { op: "receive", service: self.name.clone(), detail: format!("{detail}{hint}") }
+            })
         })
     }
 }
+
+/// A received header + bytes message still in shared memory (see [`Receiver::recv_held`]).
+pub type HeldSample<H> = iceoryx2::sample::Sample<Ipc, [u8], H>;
 
 /// Calls `attempt` (connect + try to receive) until it yields a message or `timeout` passes,
 /// sleeping on the channel's event in between (woken every 50 ms at most, to notice new producers).
@@ -717,8 +738,10 @@ pub fn create_run_dir(run_id: &str) -> std::io::Result<PathBuf> {
     Ok(dir)
 }
 
+mod features;
 mod steps;
-pub use steps::{StepError, StepInput, StepReader};
+pub use features::publish_rows;
+pub use steps::{HeldBatch, Routing, StepError, StepInput, StepReader};
 
 #[cfg(test)]
 mod tests;

@@ -1,0 +1,246 @@
+//! The Python client through `quarry launch` (`[trainer] kind = "python"`): a rank's images are
+//! the shared-memory sample itself; one rank trains (its loss goes down), checkpoints, and a
+//! resumed run continues at the right step with the same tuples and parameters as an
+//! uninterrupted one; two DDP ranks (Gloo) train every step exactly once between them with
+//! identical parameters after every step, equal (within float tolerance) to one process
+//! training the same tuples two steps at a time.
+//!
+//! The client is the workspace's `quarry-python` cdylib, which `.ci/setup` links into the
+//! venv's `quarry` package; the test build rebuilds it.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+mod common;
+
+fn repo() -> PathBuf {
+    // The run-time variable: a moved clone may reuse a test binary built at the old path.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+        .join("../..")
+}
+
+/// Newest modification time of the files under `dir`.
+fn newest(dir: &Path) -> std::time::SystemTime {
+    std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|e| {
+            let p = e.path();
+            if p.is_dir() {
+                newest(&p)
+            } else {
+                e.metadata().and_then(|m| m.modified()).unwrap_or(std::time::UNIX_EPOCH)
+            }
+        })
+        .max()
+        .unwrap_or(std::time::UNIX_EPOCH)
+}
+
+/// Checks that the venv's client is built from the current sources: `cargo test` does not build
+/// the cdylib (only `.ci/setup` and `cargo build -p quarry-python` do), and a stale one would
+/// test old code.
+fn client_is_fresh() {
+    let so = repo().join("shared/python/python/quarry/_native.abi3.so");
+    let built = std::fs::metadata(&so).and_then(|m| m.modified()).unwrap_or_else(|e| {
+        panic!("{}: {e}: run `bash .ci/setup` (it builds the Python client and links it there)", so.display())
+    });
+    for src in ["shared/python/src", "shared/ipc/src", "proto/src", "shared/store/src", "shared/features/src"] {
+        assert!(
+            newest(&repo().join(src)) <= built,
+            "the Python client is older than {src}: rebuild it with `cargo build --release -p quarry-python` (or `bash .ci/setup`)"
+        );
+    }
+}
+
+/// A tiny store and specs for python launches in a temporary directory.
+struct Fixture {
+    tmp: tempfile::TempDir,
+}
+
+impl Fixture {
+    fn new() -> Self {
+        client_is_fresh();
+        let tmp = tempfile::tempdir().unwrap();
+        common::tiny_store(&tmp.path().join("store"));
+        Self { tmp }
+    }
+
+    /// A spec whose `[trainer]` runs `script` on `ranks` ranks, `python` its `[python]` table.
+    /// Mining ignores the feature cache, so the tuple stream is a function of the seed alone and
+    /// runs can be compared step by step.
+    fn spec(&self, name: &str, steps: u64, ranks: usize, script: &Path, python: &str) -> PathBuf {
+        let text = format!(
+            "[run]\nstore = \"{}\"\nsteps = {steps}\nseed = 1\n\n[mining]\nnegatives = 4\nhard_negatives = 2\nuse_cache = false\n\n\
+             [miners]\ncount = 1\n\n[decoders]\ncount = 2\nprefetch = 2\n\n[cache]\ndim = 16\n\n\
+             [trainer]\nkind = \"python\"\ncommand = [\"python\", \"{}\"]\nranks = {ranks}\nthreads = 1\ncheckpoint_every = 10\n\n\
+             [supervise]\nbackoff_ms = 50\n\n[python]\n{python}",
+            self.tmp.path().join("store").display(),
+            script.display()
+        );
+        let p = self.tmp.path().join(format!("{name}.toml"));
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    fn logs(&self, name: &str) -> PathBuf {
+        self.tmp.path().join("logs").join(name)
+    }
+
+    fn launch(&self, spec: &Path, name: &str, extra: &[&str]) -> Output {
+        let run = format!("t{}-{name}", std::process::id());
+        let o = Command::new(env!("CARGO_BIN_EXE_quarry"))
+            .env("RUST_LOG", "warn")
+            .env("QUARRY_PYTHON", common::python())
+            .arg("launch")
+            .arg(spec)
+            .args(["--run-id", &run, "--no-progress", "--log-dir"])
+            .arg(self.logs(name))
+            .args(extra)
+            .output()
+            .expect("quarry runs");
+        let logs = self.logs(name);
+        let rank_logs: String = ["trainer.log", "trainer-1.log"]
+            .iter()
+            .filter_map(|f| std::fs::read_to_string(logs.join(f)).ok().map(|t| format!("--- {f}\n{t}")))
+            .collect();
+        assert!(
+            o.status.success(),
+            "launch {name} failed:\n{}{}\n{rank_logs}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        o
+    }
+}
+
+const TRAIN: &str = "arch = \"small\"\nloss = \"volume-log\"\nlr = 1e-3\ndevice = \"cpu\"\nparam_log = true\n";
+
+fn example() -> PathBuf {
+    repo().join("deploy/train_netvlad.py")
+}
+
+/// One record of a rank's `python-<rank>.jsonl`.
+#[derive(Debug, Clone)]
+struct Rec {
+    step: u64,
+    loss: f64,
+    ids: Vec<u64>,
+    params: String,
+}
+
+fn records(logs: &Path, rank: usize) -> Vec<Rec> {
+    let t = std::fs::read_to_string(logs.join(format!("python-{rank}.jsonl"))).expect("the rank logged its steps");
+    t.lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            Rec {
+                step: v["step"].as_u64().unwrap(),
+                loss: v["loss"].as_f64().unwrap(),
+                ids: v["ids"].as_array().unwrap().iter().map(|i| i.as_u64().unwrap()).collect(),
+                params: v["params"].as_str().unwrap_or_default().to_string(),
+            }
+        })
+        .collect()
+}
+
+/// Largest absolute difference between two `torch.save`d state dicts (the venv's torch).
+fn param_difference(a: &Path, b: &Path) -> f64 {
+    let code = "import sys, torch\na, b = torch.load(sys.argv[1]), torch.load(sys.argv[2])\nassert a.keys() == b.keys()\nprint(max((a[k] - b[k]).abs().max().item() for k in a))";
+    let o = Command::new(common::python()).args(["-c", code]).arg(a).arg(b).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
+}
+
+#[test]
+fn a_ranks_images_are_the_shared_memory_sample_and_the_borrowing_rule_holds() {
+    let fx = Fixture::new();
+    let spec = fx.spec("checks", 6, 2, &repo().join("tests/py/client_checks.py"), "");
+    fx.launch(&spec, "checks", &[]);
+    for rank in 0..2 {
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(fx.logs("checks").join(format!("checks-{rank}.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(v["steps"], serde_json::json!((0..6).filter(|s| s % 2 == rank).collect::<Vec<_>>()), "{v}");
+        assert_eq!(v["zero_copy"], true, "images.data_ptr() is the sample's address: {v}");
+        for m in v["maps"].as_array().unwrap() {
+            let m = m.as_str().unwrap_or("");
+            assert!(m.contains("/dev/shm/") && m.contains("iox2_q"), "the pixels lie in iceoryx2 shared memory: {m}");
+        }
+        assert_eq!(
+            (&v["release_with_view"], &v["view_still_reads"]),
+            (&serde_json::json!(false), &serde_json::json!(true)),
+            "{v}"
+        );
+        assert_eq!(v["release_without_view"], true, "{v}");
+        assert!(v["after_release"].as_str().unwrap().contains("released"), "{v}");
+        // 2 tuples of anchor + 12 positives + 4 negatives.
+        assert_eq!(v["split"], serde_json::json!([[2, 64], [2, 12, 64], [2, 4, 64], true, [2, 12]]), "{v}");
+        assert_eq!(v["rows_sent"], 34, "{v}");
+        assert_eq!(v["state"]["step"], 6, "every step before 6 is trained: {v}");
+    }
+}
+
+#[test]
+fn one_rank_trains_checkpoints_and_resumes_where_it_stopped() {
+    let fx = Fixture::new();
+    let whole = fx.spec("whole", 40, 1, &example(), TRAIN);
+    fx.launch(&whole, "whole", &[]);
+    let all = records(&fx.logs("whole"), 0);
+    assert_eq!(all.iter().map(|r| r.step).collect::<Vec<_>>(), (0..40).collect::<Vec<_>>());
+    let mean = |r: &[Rec]| r.iter().map(|r| r.loss).sum::<f64>() / r.len() as f64;
+    let (first, last) = (mean(&all[..10]), mean(&all[30..]));
+    assert!(last < first, "the loss goes down: first ten steps {first:.3}, last ten {last:.3}");
+    let metrics = std::fs::read_to_string(fx.logs("whole").join("metrics.jsonl")).unwrap();
+    let last_metrics: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    assert_eq!(last_metrics["step"], 40, "{last_metrics}");
+    assert!(last_metrics["loss"].as_f64().is_some_and(f64::is_finite), "report() feeds the metrics: {last_metrics}");
+    // The same run stopped at step 20 (its checkpoint) and resumed to 40.
+    let half = fx.spec("half", 20, 1, &example(), TRAIN);
+    fx.launch(&half, "parts", &[]);
+    let ckpts = fx.logs("parts").join("checkpoints");
+    assert_eq!(std::fs::read_to_string(ckpts.join("latest")).unwrap().trim(), "step-00000020");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ckpts.join("step-00000020/state.json")).unwrap()).unwrap();
+    assert_eq!(state["step"], 20, "{state}");
+    fx.launch(&whole, "parts", &["--resume"]);
+    let parts = records(&fx.logs("parts"), 0);
+    assert_eq!(parts.iter().map(|r| r.step).collect::<Vec<_>>(), (0..40).collect::<Vec<_>>(), "resumed at step 20");
+    for (a, b) in all.iter().zip(&parts) {
+        assert_eq!(a.ids, b.ids, "step {}: the same tuples", a.step);
+        assert_eq!(a.params, b.params, "step {}: the same parameters (weights and Adam restored)", a.step);
+    }
+}
+
+#[test]
+fn two_ddp_ranks_train_every_step_once_with_the_parameters_of_one_process() {
+    let fx = Fixture::new();
+    let two = fx.spec("two", 24, 2, &example(), TRAIN);
+    let o = fx.launch(&two, "two", &[]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("ranks: rank 0") && out.contains("rank 1"), "per-rank figures: {out}");
+    let ranks = [records(&fx.logs("two"), 0), records(&fx.logs("two"), 1)];
+    let mut by_step: BTreeMap<u64, &Rec> = BTreeMap::new();
+    for (r, recs) in ranks.iter().enumerate() {
+        for rec in recs {
+            assert_eq!(rec.step % 2, r as u64, "rank {r} trains the steps s mod 2 = {r}");
+            assert!(by_step.insert(rec.step, rec).is_none(), "step {} trained twice", rec.step);
+        }
+    }
+    assert_eq!(by_step.keys().copied().collect::<Vec<_>>(), (0..24).collect::<Vec<_>>(), "every step once");
+    for (a, b) in ranks[0].iter().zip(&ranks[1]) {
+        assert_eq!(a.params, b.params, "steps {} and {}: identical parameters on both ranks", a.step, b.step);
+    }
+    // One process training steps 2k and 2k+1 together (gradients averaged, as DDP does).
+    let one = fx.spec("one", 24, 1, &example(), &format!("{TRAIN}accumulate = 2\n"));
+    fx.launch(&one, "one", &[]);
+    let single = records(&fx.logs("one"), 0);
+    for rec in &single {
+        assert_eq!(rec.ids, by_step[&rec.step].ids, "step {}: the tuple stream does not depend on the ranks", rec.step);
+    }
+    let diff = param_difference(&fx.logs("two").join("final-params.pt"), &fx.logs("one").join("final-params.pt"));
+    assert!(diff < 1e-4, "DDP's parameters differ from one process's by {diff}");
+}
