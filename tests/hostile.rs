@@ -81,6 +81,9 @@ fn bad_plans(rng: &mut rand_chacha::ChaCha8Rng) -> Vec<TuplePlan> {
 fn decoder_config(dir: &std::path::Path, run: &str) -> quarry_decoder::DecoderConfig {
     quarry_decoder::DecoderConfig {
         ranks: 1,
+        nodes: 1,
+        node: 0,
+        done_ranks: Vec::new(),
         store: dir.join("s"),
         run_id: run.to_string(),
         worker: 0,
@@ -208,6 +211,7 @@ fn a_trainer_refuses_malformed_batches_and_trains_on_the_valid_ones() {
                     timeout_s: 60,
                     rank: 0,
                     ranks: 1,
+                    nodes: 1,
                 },
                 step_time: Duration::ZERO,
                 feature_dim: None,

@@ -9,11 +9,12 @@
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::sync::RwLock;
 use std::time::{Duration, Instant};
 
 mod common;
+use common::{kill9, metrics_step, pids_of, wait_for_step};
 
 /// Tests that compare /dev/shm before and after take it for writing, every other launch for
 /// reading: other launches run in parallel, never beside a before/after comparison.
@@ -104,50 +105,6 @@ fn digests(logs: &Path) -> Vec<String> {
     t.lines()
         .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["digest"].as_str().unwrap().to_string())
         .collect()
-}
-
-/// The latest step in the metrics file (0 before the first record).
-fn metrics_step(logs: &Path) -> u64 {
-    std::fs::read_to_string(logs.join("metrics.jsonl"))
-        .ok()
-        .and_then(|t| t.lines().last().and_then(|l| serde_json::from_str::<serde_json::Value>(l).ok()))
-        .and_then(|v| v["step"].as_u64())
-        .unwrap_or(0)
-}
-
-fn wait_for_step(logs: &Path, child: &mut Child, step: u64) {
-    let t = Instant::now();
-    while metrics_step(logs) < step {
-        assert!(child.try_wait().unwrap().is_none(), "the launch ended before step {step}");
-        assert!(t.elapsed() < Duration::from_secs(120), "watchdog: no step {step} after 120 s");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-/// Pids of the launch's processes of one role (`quarry serve <role> ... --run-id <run> --worker <w>`).
-fn pids_of(run: &str, role: &str, worker: usize) -> Vec<i32> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
-        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else { continue };
-        let args: Vec<String> = cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let has = |k: &str, v: &str| args.windows(2).any(|w| w[0] == k && w[1] == v);
-        if args.get(1).is_some_and(|a| a == "serve")
-            && args.get(2).is_some_and(|a| a == role)
-            && has("--run-id", run)
-            && (has("--worker", &worker.to_string()) || (worker == 0 && !args.iter().any(|a| a == "--worker")))
-        {
-            out.push(pid);
-        }
-    }
-    out
-}
-
-fn kill9(run: &str, role: &str, worker: usize) {
-    let pids = pids_of(run, role, worker);
-    assert_eq!(pids.len(), 1, "one {role} {worker} of run {run}");
-    // SAFETY: plain kill(2) of a process this test started (through the launcher).
-    unsafe { libc::kill(pids[0], libc::SIGKILL) };
 }
 
 fn shm_files() -> BTreeSet<String> {

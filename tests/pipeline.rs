@@ -47,7 +47,10 @@ fn serve_if_child() {
         "decoder" => {
             let cfg = quarry_decoder::DecoderConfig {
                 store: PathBuf::from(var("STORE")),
-                ranks: 1,
+                ranks: std::env::var("RANKS").map_or(1, |r| r.parse().unwrap()),
+                nodes: 1,
+                node: 0,
+                done_ranks: Vec::new(),
                 run_id: var("RUN"),
                 worker: num("WORKER"),
                 workers: num("WORKERS"),
@@ -124,6 +127,7 @@ fn run_pipeline(
             timeout_s: 60,
             rank: 0,
             ranks: 1,
+            nodes: 1,
         },
         step_time: Duration::ZERO,
         feature_dim: None,
@@ -135,6 +139,61 @@ fn run_pipeline(
         assert!(status.success(), "a service process failed: {status}");
     }
     report
+}
+
+#[test]
+fn a_rank_that_finishes_early_leaves_the_other_ranks_fed() {
+    serve_if_child();
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("s");
+    build_store(&store, Codec::Jpeg);
+    let test = "a_rank_that_finishes_early_leaves_the_other_ranks_fed";
+    let run = format!("t{}-early", std::process::id());
+    let env = |w: usize, n: usize| {
+        vec![
+            ("STORE", store.display().to_string()),
+            ("RUN", run.clone()),
+            ("WORKER", w.to_string()),
+            ("WORKERS", n.to_string()),
+            ("MINERS", "1".into()),
+            ("DECODERS", "3".into()),
+            ("STEPS", "60".into()),
+            ("RANKS", "2".into()),
+        ]
+    };
+    let mut children = vec![spawn(test, "miner", &env(0, 1))];
+    // 3 decoders for 2 ranks: every decoder feeds both.
+    children.extend((0..3).map(|j| spawn(test, "decoder", &env(j, 3))));
+    quarry_ipc::quiet_logs();
+    // Rank 1 leaves after its steps below 20 (as a finished rank does); rank 0 needs all 30 of its.
+    let rank = |r: usize, steps: u64| quarry_null_trainer::TrainerConfig {
+        input: quarry_ipc::StepInput {
+            store: store.clone(),
+            run_id: run.clone(),
+            decoders: 3,
+            steps,
+            prefetch: 2,
+            timeout_s: 20,
+            rank: r,
+            ranks: 2,
+            nodes: 1,
+        },
+        step_time: Duration::ZERO,
+        feature_dim: None,
+    };
+    let stop = AtomicBool::new(false);
+    let (r0, r1) = std::thread::scope(|s| {
+        let r1 = s.spawn(|| quarry_null_trainer::run(&rank(1, 20), &stop));
+        let r0 = s.spawn(|| quarry_null_trainer::run(&rank(0, 60), &stop));
+        (r0.join().unwrap(), r1.join().unwrap())
+    });
+    let (r0, r1) = (r0.expect("rank 0 gets every step"), r1.expect("rank 1 gets its steps"));
+    assert_eq!(r1.trained, (1..20).step_by(2).collect::<Vec<_>>());
+    assert_eq!(r0.trained, (0..60).step_by(2).collect::<Vec<_>>(), "the decoders went on without rank 1");
+    for mut c in children {
+        let status = c.wait().unwrap();
+        assert!(status.success(), "a service process failed: {status}");
+    }
 }
 
 #[test]
@@ -220,6 +279,9 @@ fn a_peer_with_another_message_layout_is_refused() {
     let cfg = quarry_decoder::DecoderConfig {
         store: store.clone(),
         ranks: 1,
+        nodes: 1,
+        node: 0,
+        done_ranks: Vec::new(),
         run_id: run,
         worker: 0,
         workers: 1,

@@ -89,18 +89,32 @@ impl Fixture {
         self.tmp.path().join("logs").join(name)
     }
 
-    fn launch(&self, spec: &Path, name: &str, extra: &[&str]) -> Output {
-        let run = format!("t{}-{name}", std::process::id());
-        let o = Command::new(env!("CARGO_BIN_EXE_quarry"))
-            .env("RUST_LOG", "warn")
+    /// The run id of launch `name`.
+    fn run_id(name: &str) -> String {
+        format!("t{}-{name}", std::process::id())
+    }
+
+    /// `quarry launch spec` as run `name` (its own run id and log directory), not started.
+    fn command(&self, spec: &Path, name: &str, extra: &[&str]) -> Command {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_quarry"));
+        c.env("RUST_LOG", "warn")
             .env("QUARRY_PYTHON", common::python())
             .arg("launch")
             .arg(spec)
-            .args(["--run-id", &run, "--no-progress", "--log-dir"])
+            .args(["--run-id", &Self::run_id(name), "--no-progress", "--log-dir"])
             .arg(self.logs(name))
-            .args(extra)
-            .output()
-            .expect("quarry runs");
+            .args(extra);
+        c
+    }
+
+    /// Runs launch `name` to its end; it must succeed (the failure shows the ranks' logs).
+    fn launch(&self, spec: &Path, name: &str, extra: &[&str]) -> Output {
+        let o = self.command(spec, name, extra).output().expect("quarry runs");
+        self.succeeded(&o, name);
+        o
+    }
+
+    fn succeeded(&self, o: &Output, name: &str) {
         let logs = self.logs(name);
         let rank_logs: String = ["trainer.log", "trainer-1.log"]
             .iter()
@@ -112,7 +126,6 @@ impl Fixture {
             String::from_utf8_lossy(&o.stdout),
             String::from_utf8_lossy(&o.stderr)
         );
-        o
     }
 }
 
@@ -243,4 +256,75 @@ fn two_ddp_ranks_train_every_step_once_with_the_parameters_of_one_process() {
     }
     let diff = param_difference(&fx.logs("two").join("final-params.pt"), &fx.logs("one").join("final-params.pt"));
     assert!(diff < 1e-4, "DDP's parameters differ from one process's by {diff}");
+}
+
+#[test]
+fn two_hosts_on_one_machine_train_every_step_once_and_survive_a_killed_decoder() {
+    let fx = Fixture::new();
+    let spec = fx.spec("hosts", 40, 1, &example(), TRAIN);
+    let port = std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port();
+    let master = format!("127.0.0.1:{port}");
+    // Two launches, each a "host" in its own run namespace, one DDP group over loopback.
+    let host = |h: usize| {
+        let extra = ["--nodes", "2", "--node-rank", if h == 0 { "0" } else { "1" }, "--master", master.as_str()];
+        fx.command(&spec, &format!("host{h}"), &extra)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (h0, mut h1) = (host(0), host(1));
+    common::wait_for_step(&fx.logs("host1"), &mut h1, 12);
+    common::kill9(&Fixture::run_id("host1"), "decoder", 1);
+    let (o0, o1) = (h0.wait_with_output().unwrap(), h1.wait_with_output().unwrap());
+    fx.succeeded(&o0, "host0");
+    fx.succeeded(&o1, "host1");
+    let t1 = String::from_utf8_lossy(&o1.stdout).to_string() + &String::from_utf8_lossy(&o1.stderr);
+    assert!(t1.contains("decoder-1 died") && t1.contains("restarts: data plane 1"), "{t1}");
+    let (r0, r1) = (records(&fx.logs("host0"), 0), records(&fx.logs("host1"), 1));
+    assert!(r0.iter().all(|r| r.step % 2 == 0) && r1.iter().all(|r| r.step % 2 == 1), "rank r on host r");
+    let mut steps: Vec<u64> = r0.iter().chain(&r1).map(|r| r.step).collect();
+    steps.sort();
+    assert_eq!(steps, (0..40).collect::<Vec<_>>(), "every global step once, across the hosts");
+    for (a, b) in r0.iter().zip(&r1) {
+        assert_eq!(a.params, b.params, "steps {} and {}: one DDP group, identical parameters", a.step, b.step);
+    }
+    // Each host's cache got every rank's rows (the client all-gathers them): 34 a step.
+    for h in 0..2 {
+        let cache = std::fs::read_to_string(fx.logs(&format!("host{h}")).join("feature-cache.log")).unwrap();
+        let written: u64 = cache
+            .split(" rows written")
+            .next()
+            .and_then(|head| head.rsplit(' ').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no row count in the cache's log: {cache}"));
+        assert!(written >= 40 * 34, "host {h}'s cache wrote {written} rows, not all 40 steps' 34: {cache}");
+    }
+}
+
+#[test]
+fn two_ranks_resume_from_rank_zeros_checkpoint_where_both_stopped() {
+    let fx = Fixture::new();
+    let whole = fx.spec("whole", 40, 2, &example(), TRAIN);
+    fx.launch(&whole, "whole", &[]);
+    let half = fx.spec("half", 20, 2, &example(), TRAIN);
+    fx.launch(&half, "parts", &[]);
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fx.logs("parts").join("checkpoints/step-00000020/state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!((&state["step"], &state["world_size"]), (&serde_json::json!(20), &serde_json::json!(2)), "{state}");
+    fx.launch(&whole, "parts", &["--resume"]);
+    for rank in 0..2 {
+        let (a, b) = (records(&fx.logs("whole"), rank), records(&fx.logs("parts"), rank));
+        let steps: Vec<u64> = b.iter().map(|r| r.step).collect();
+        assert_eq!(
+            steps,
+            (0..40).filter(|s| s % 2 == rank as u64).collect::<Vec<_>>(),
+            "rank {rank} resumed at its step"
+        );
+        for (a, b) in a.iter().zip(&b) {
+            assert_eq!((&a.ids, &a.params), (&b.ids, &b.params), "rank {rank} step {}: tuples and parameters", a.step);
+        }
+    }
 }

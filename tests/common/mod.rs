@@ -2,7 +2,8 @@
 #![allow(dead_code)] // each test crate uses its own share of them
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
 
 /// A small tmpfs mounted for a test (a disk that fills up); unmounted when dropped. Mounting
 /// needs root: the tests that use it are built ignored otherwise (see the build script).
@@ -65,4 +66,50 @@ pub fn python() -> PathBuf {
         .unwrap_or_else(|| Path::new(&std::env::var("HOME").expect("HOME")).join(".cache/quarry/venv/bin/python"));
     assert!(p.exists(), "{} not found: run `bash .ci/setup` (it installs the python venv)", p.display());
     p
+}
+
+/// The latest step in the metrics file (0 before the first record).
+pub fn metrics_step(logs: &Path) -> u64 {
+    std::fs::read_to_string(logs.join("metrics.jsonl"))
+        .ok()
+        .and_then(|t| t.lines().last().and_then(|l| serde_json::from_str::<serde_json::Value>(l).ok()))
+        .and_then(|v| v["step"].as_u64())
+        .unwrap_or(0)
+}
+
+/// Waits until the launch (`child`) has reported `step` in its metrics (it must not end first).
+pub fn wait_for_step(logs: &Path, child: &mut Child, step: u64) {
+    let t = Instant::now();
+    while metrics_step(logs) < step {
+        assert!(child.try_wait().unwrap().is_none(), "the launch ended before step {step}");
+        assert!(t.elapsed() < Duration::from_secs(120), "watchdog: no step {step} after 120 s");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// Pids of the launch's processes of one role (`quarry serve <role> ... --run-id <run> --worker <w>`).
+pub fn pids_of(run: &str, role: &str, worker: usize) -> Vec<i32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(cmd) = std::fs::read(format!("/proc/{pid}/cmdline")) else { continue };
+        let args: Vec<String> = cmd.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let has = |k: &str, v: &str| args.windows(2).any(|w| w[0] == k && w[1] == v);
+        if args.get(1).is_some_and(|a| a == "serve")
+            && args.get(2).is_some_and(|a| a == role)
+            && has("--run-id", run)
+            && (has("--worker", &worker.to_string()) || (worker == 0 && !args.iter().any(|a| a == "--worker")))
+        {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// `kill -9` of the one process of that role and worker.
+pub fn kill9(run: &str, role: &str, worker: usize) {
+    let pids = pids_of(run, role, worker);
+    assert_eq!(pids.len(), 1, "one {role} {worker} of run {run}");
+    // SAFETY: plain kill(2) of a process this test started (through the launcher).
+    unsafe { libc::kill(pids[0], libc::SIGKILL) };
 }

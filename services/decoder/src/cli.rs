@@ -25,9 +25,18 @@ struct Args {
     /// Number of miners.
     #[arg(long, default_value_t = 1)]
     miners: usize,
-    /// Data-parallel trainer ranks (step s goes to rank s mod ranks).
+    /// Data-parallel trainer ranks of the run, all hosts (step s goes to rank s mod ranks).
     #[arg(long, default_value_t = 1)]
     ranks: usize,
+    /// Hosts of the run.
+    #[arg(long, default_value_t = 1)]
+    nodes: usize,
+    /// This decoder's host (it builds the steps of this host's ranks only).
+    #[arg(long, default_value_t = 0)]
+    node_rank: usize,
+    /// Ranks that have finished (comma-separated): not waited for, sent nothing.
+    #[arg(long, value_delimiter = ',')]
+    done_ranks: Vec<usize>,
     /// Tuples per training step.
     #[arg(long, default_value_t = 2)]
     tuples_per_step: usize,
@@ -77,6 +86,9 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         worker: a.worker,
         workers: a.workers,
         ranks: a.ranks,
+        nodes: a.nodes,
+        node: a.node_rank,
+        done_ranks: a.done_ranks,
         miners: a.miners,
         tuples_per_step: a.tuples_per_step,
         steps: a.steps,

@@ -36,8 +36,15 @@ pub struct DecoderConfig {
     pub worker: usize,
     /// Number of decoders J.
     pub workers: usize,
-    /// Data-parallel trainer ranks R: step s goes to rank s mod R on `batches/<j>/<r>`.
+    /// Data-parallel trainer ranks R of the run (all hosts): step s goes to rank s mod R on
+    /// `batches/<j>/<r>`.
     pub ranks: usize,
+    /// Hosts of the run, and this decoder's: it builds only the steps of this host's ranks.
+    pub nodes: usize,
+    /// This decoder's host.
+    pub node: usize,
+    /// Ranks that have finished (a restarted decoder neither waits for nor sends to them).
+    pub done_ranks: Vec<usize>,
     /// Number of miners K.
     pub miners: usize,
     /// Tuples per training step.
@@ -114,7 +121,13 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
             cfg.worker, cfg.workers, cfg.miners, cfg.tuples_per_step, cfg.ranks
         )));
     }
-    let routing = quarry_ipc::Routing { decoders: cfg.workers, ranks: cfg.ranks };
+    if cfg.nodes == 0 || cfg.node >= cfg.nodes || !cfg.ranks.is_multiple_of(cfg.nodes) {
+        return Err(DecoderError::Bad(format!(
+            "host {} of {} with {} ranks: every host needs as many ranks",
+            cfg.node, cfg.nodes, cfg.ranks
+        )));
+    }
+    let routing = quarry_ipc::Routing { decoders: cfg.workers, ranks: cfg.ranks, nodes: cfg.nodes, node: cfg.node };
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
     let (w, h) = match cfg.size {
@@ -131,7 +144,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         .collect::<Result<_, _>>()?;
     // One service per rank this decoder's steps go to (None for the others).
     let mut txs: Vec<Option<SliceSender<BatchHeader>>> = (0..cfg.ranks).map(|_| None).collect();
-    for r in routing.ranks_of(cfg.worker) {
+    for r in routing.ranks_of(cfg.worker).into_iter().filter(|r| !cfg.done_ranks.contains(r)) {
         let tx = SliceSender::open_slice(
             &node,
             &batch_service(&cfg.run_id, cfg.worker, r),
@@ -142,6 +155,11 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         txs[r] = Some(tx);
     }
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::DECODER, cfg.worker)?;
+    // Ranks whose trainer has gone (its batch service has no consumer any more).
+    let mut gone: Vec<bool> = (0..cfg.ranks).map(|r| cfg.done_ranks.contains(&r)).collect();
+    if routing.ranks_of(cfg.worker).iter().all(|&r| gone[r]) {
+        return Ok(DecoderReport::default());
+    }
     let mut report = DecoderReport::default();
     let mut pending: Vec<TuplePlan> = Vec::new();
     let (mut batch, mut step) = cfg.start;
@@ -227,7 +245,8 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         }
         while pending.len() >= cfg.tuples_per_step && step < cfg.steps {
             let tuples: Vec<TuplePlan> = pending.drain(..cfg.tuples_per_step).collect();
-            if step % cfg.workers as u64 == cfg.worker as u64 && step >= cfg.publish_from {
+            let rank = routing.rank(step);
+            if routing.builds(cfg.worker, step) && step >= cfg.publish_from && !gone[rank] {
                 let images: Vec<(u64, u8, f32)> = tuples.iter().flat_map(tuple_images).collect();
                 if images.len() > MAX_BATCH_IMAGES {
                     return Err(DecoderError::Bad(format!(
@@ -236,7 +255,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                     )));
                 }
                 let mut corrupt = 0u64;
-                let tx = txs[routing.rank(step)].as_ref().expect("open for every rank of this decoder's steps");
+                let tx = txs[rank].as_ref().expect("open for every rank of this decoder's steps");
                 let sent = tx.send_with(images.len() * image_len, |hdr, px| {
                     corrupt = 0;
                     for (slot, &(id, r, dist)) in images.iter().enumerate() {
@@ -276,8 +295,15 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                     hdr.pixel_checksum = pixel_checksum(px);
                 })?;
                 if sent == 0 {
-                    // The trainer has gone: the run is over.
-                    return Ok(report);
+                    // This rank has gone: it finished (what is left for it are steps it already
+                    // trained, re-sent after a restart), or it failed and the run is over. The
+                    // other ranks still need their steps; once none is left, so is the run.
+                    gone[rank] = true;
+                    if routing.ranks_of(cfg.worker).iter().all(|&r| gone[r]) {
+                        return Ok(report);
+                    }
+                    step += 1;
+                    continue;
                 }
                 report.batches += 1;
                 report.images += images.len() as u64;

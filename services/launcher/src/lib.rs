@@ -41,7 +41,7 @@ use quarry_ipc::{control_qos, Receiver};
 use quarry_proto::{check_version, control_service, process, Control};
 
 pub use proc::{Child, Role};
-pub use spec::{Launch, Spec, SpecError, TrainerKind};
+pub use spec::{Hosts, Launch, Spec, SpecError, TrainerKind};
 
 /// Why a launch failed.
 #[derive(Debug, thiserror::Error)]
@@ -151,8 +151,8 @@ pub struct Summary {
     pub wall_s: f64,
     /// Trainer's input-stall fraction (the slowest rank's).
     pub stall: f64,
-    /// Per data-parallel rank: its input-stall fraction and steps/s (one entry per rank).
-    pub ranks: Vec<(f64, f64)>,
+    /// Per data-parallel rank of this host: (its global rank, input-stall fraction, steps/s).
+    pub ranks: Vec<(u32, f64, f64)>,
     /// Steps per second as the trainer measured them (from its first batch on; with several
     /// ranks, the sum of their rates).
     pub trainer_steps_per_s: f64,
@@ -182,8 +182,7 @@ impl std::fmt::Display for Summary {
             let per: Vec<String> = self
                 .ranks
                 .iter()
-                .enumerate()
-                .map(|(r, (stall, sps))| format!("rank {r} {sps:.2} steps/s, stall {:.1}%", 100.0 * stall))
+                .map(|(r, stall, sps)| format!("rank {r} {sps:.2} steps/s, stall {:.1}%", 100.0 * stall))
                 .collect();
             writeln!(f, "  ranks: {}", per.join("; "))?;
         }
@@ -356,14 +355,17 @@ impl<'a> Fleet<'a> {
     fn spawn_trainers(&mut self, resume: (u64, u64, u64)) -> Result<(), LaunchError> {
         let t = &self.launch.spec.trainer;
         if self.launch.trainer != TrainerKind::Python {
-            let ranks = if self.launch.trainer == TrainerKind::Null { t.ranks } else { 1 };
-            for r in 0..ranks {
+            for r in 0..self.launch.local_ranks() {
                 let c = self.spawn(Role::Trainer(r), resume)?;
                 self.trainers.push(c);
             }
             return Ok(());
         }
-        let env = proc::RankEnv { master_port: proc::rendezvous_port(t.master_port)?, resume };
+        let master = match &self.launch.hosts.master {
+            Some((addr, port)) => (addr.clone(), *port),
+            None => ("127.0.0.1".to_string(), proc::rendezvous_port(t.master_port)?),
+        };
+        let env = proc::RankEnv { master, resume };
         for r in 0..t.ranks {
             let role = Role::Trainer(r);
             let cmd = proc::python_rank(self.launch, r, &self.opts.log_dir, &env);
@@ -374,7 +376,22 @@ impl<'a> Fleet<'a> {
     }
 
     fn spawn(&self, role: Role, resume: (u64, u64, u64)) -> Result<Child, LaunchError> {
-        let args = proc::service_args(self.launch, role, &self.opts.log_dir, resume);
+        let mut args = proc::service_args(self.launch, role, &self.opts.log_dir, resume);
+        if let Role::Decoder(_) = role {
+            // Ranks that have finished take nothing more: a restarted decoder must not wait for
+            // them (what it would re-send them, they already trained).
+            let done: Vec<String> = self
+                .trainers
+                .iter()
+                .filter_map(|c| match (c.role, c.status()) {
+                    (Role::Trainer(r), Some(s)) if s.success() => Some(self.launch.global_rank(r).to_string()),
+                    _ => None,
+                })
+                .collect();
+            if !done.is_empty() {
+                args.extend(["--done-ranks".to_string(), done.join(",")]);
+            }
+        }
         let threads = match role {
             Role::Miner(_) => self.launch.spec.miners.threads,
             _ => 1,
@@ -503,8 +520,8 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
     let (state, restarts, cache_restarts) = result?;
     let steps = state.steps();
     let stall = state.trainer().map_or(0.0, |t| t.figures[0] as f64);
-    let mut ranks: Vec<(u32, (f64, f64))> =
-        state.trainers.iter().map(|(r, t)| (*r, (t.figures[0] as f64, t.figures[4] as f64))).collect();
+    let mut ranks: Vec<(u32, f64, f64)> =
+        state.trainers.iter().map(|(r, t)| (*r, t.figures[0] as f64, t.figures[4] as f64)).collect();
     ranks.sort_by_key(|r| r.0);
     Ok(Summary {
         run_id: launch.run_id.clone(),
@@ -514,11 +531,11 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
         stall,
         // The run's rate: each rank trains its own share of the steps.
         trainer_steps_per_s: if ranks.len() > 1 {
-            ranks.iter().map(|r| r.1 .1).sum()
+            ranks.iter().map(|r| r.2).sum()
         } else {
             state.trainer().map_or(0.0, |t| t.figures[4] as f64)
         },
-        ranks: ranks.into_iter().map(|r| r.1).collect(),
+        ranks,
         restarts,
         cache_restarts,
         cpu_s: fleet.cpu_by_kind(),
@@ -590,7 +607,7 @@ fn supervise(
     } else {
         (0, 0, 0)
     };
-    let ranks = if fleet.launch.trainer == TrainerKind::Torch { 1 } else { spec.trainer.ranks };
+    let ranks = fleet.launch.local_ranks();
     let mut state = State { start, ranks, max_age: spec.cache.max_age_steps, ..State::default() };
     fleet.cache = Some(fleet.spawn(Role::Cache, start)?);
     fleet.spawn_trainers(start)?;

@@ -168,6 +168,11 @@ impl Child {
     }
 
     /// The exit status once it has exited (reaped), else None.
+    pub fn status(&self) -> Option<ExitStatus> {
+        self.status
+    }
+
+    /// Whether it has exited (reaped now if so), and how.
     pub fn exited(&mut self) -> Option<ExitStatus> {
         if self.status.is_none() {
             let pid = self.pid();
@@ -342,7 +347,9 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("worker", j.to_string()),
                 ("workers", s.decoders.count.to_string()),
                 ("miners", s.miners.count.to_string()),
-                ("ranks", s.trainer.ranks.to_string()),
+                ("ranks", launch.world_ranks().to_string()),
+                ("nodes", launch.hosts.nodes.to_string()),
+                ("node-rank", launch.hosts.node_rank.to_string()),
                 ("tuples-per-step", s.run.tuples_per_step.to_string()),
                 ("steps", s.run.steps.to_string()),
                 ("prefetch", s.decoders.prefetch.to_string()),
@@ -404,8 +411,9 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                     ("step-ms", s.trainer.step_ms.to_string()),
                     ("timeout-s", s.trainer.timeout_s.to_string()),
                     ("feature-dim", s.cache.dim.to_string()),
-                    ("rank", rank.to_string()),
-                    ("ranks", s.trainer.ranks.to_string()),
+                    ("rank", launch.global_rank(rank).to_string()),
+                    ("ranks", launch.world_ranks().to_string()),
+                    ("nodes", launch.hosts.nodes.to_string()),
                     ("log", log_dir.join(steps_log(rank)).display().to_string()),
                 ]);
                 "null-trainer"
@@ -476,8 +484,8 @@ pub fn python_exe() -> PathBuf {
 /// What a python rank is told, beside its command: the run (for `quarry.attach()`) and the
 /// `torch.distributed` rendezvous, as `torchrun` sets it.
 pub struct RankEnv {
-    /// Rendezvous port on 127.0.0.1.
-    pub master_port: u16,
+    /// The ranks' rendezvous: address and port.
+    pub master: (String, u16),
     /// (mining batch, its first step, next step) the run starts from.
     pub resume: (u64, u64, u64),
 }
@@ -508,12 +516,15 @@ pub fn python_rank(launch: &Launch, rank: usize, log_dir: &Path, env: &RankEnv) 
         ("QUARRY_CHECKPOINT_EVERY", t.checkpoint_every.to_string()),
         ("QUARRY_RESUME", if next > 0 { "1" } else { "0" }.into()),
         ("QUARRY_START", format!("{batch},{first},{next}")),
-        ("RANK", rank.to_string()),
-        ("WORLD_SIZE", t.ranks.to_string()),
+        ("QUARRY_NODES", launch.hosts.nodes.to_string()),
+        ("QUARRY_NODE_RANK", launch.hosts.node_rank.to_string()),
+        ("RANK", launch.global_rank(rank).to_string()),
+        ("WORLD_SIZE", launch.world_ranks().to_string()),
         ("LOCAL_RANK", rank.to_string()),
         ("LOCAL_WORLD_SIZE", t.ranks.to_string()),
-        ("MASTER_ADDR", "127.0.0.1".into()),
-        ("MASTER_PORT", env.master_port.to_string()),
+        ("GROUP_RANK", launch.hosts.node_rank.to_string()),
+        ("MASTER_ADDR", env.master.0.clone()),
+        ("MASTER_PORT", env.master.1.to_string()),
         ("OMP_NUM_THREADS", t.threads.to_string()),
         // Output line by line, so the rank's log shows where it is.
         ("PYTHONUNBUFFERED", "1".into()),

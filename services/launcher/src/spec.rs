@@ -354,6 +354,25 @@ pub enum TrainerKind {
     Python,
 }
 
+/// The hosts a run spans and this launcher's place among them (`quarry launch --nodes M
+/// --node-rank h --master ADDR:PORT`): every host runs its own data plane for its own ranks,
+/// and the ranks of all hosts form one `torch.distributed` group.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Hosts {
+    /// Hosts of the run.
+    pub nodes: usize,
+    /// This host.
+    pub node_rank: usize,
+    /// The rendezvous of all hosts' ranks (rank 0's host); None on one host (a free local port).
+    pub master: Option<(String, u16)>,
+}
+
+impl Default for Hosts {
+    fn default() -> Self {
+        Self { nodes: 1, node_rank: 0, master: None }
+    }
+}
+
 /// A validated spec, ready to launch.
 #[derive(Clone, Debug)]
 pub struct Launch {
@@ -365,6 +384,8 @@ pub struct Launch {
     pub run_id: String,
     /// Trainer to start.
     pub trainer: TrainerKind,
+    /// The hosts of the run (one unless the command line says more).
+    pub hosts: Hosts,
 }
 
 impl Launch {
@@ -611,7 +632,57 @@ impl Launch {
                 return Err(invalid(format!("[run] synth = \"{p}\": presets are tiny, small, full")));
             }
         }
-        Ok(Self { spec_path: path.to_path_buf(), spec, run_id, trainer })
+        Ok(Self { spec_path: path.to_path_buf(), spec, run_id, trainer, hosts: Hosts::default() })
+    }
+
+    /// This launch as host `hosts.node_rank` of `hosts.nodes`, checked against the spec.
+    pub fn on_hosts(mut self, hosts: Hosts) -> Result<Self, SpecError> {
+        let invalid = |detail: String| SpecError::Invalid { path: self.spec_path.clone(), detail };
+        if hosts.nodes == 0 || hosts.nodes > 64 || hosts.node_rank >= hosts.nodes {
+            return Err(invalid(format!(
+                "--nodes {} --node-rank {}: use 1..=64 hosts and a node rank below them",
+                hosts.nodes, hosts.node_rank
+            )));
+        }
+        if hosts.nodes > 1 {
+            if hosts.master.is_none() {
+                return Err(invalid("--nodes above 1 needs --master ADDR:PORT (the rendezvous on host 0)".into()));
+            }
+            if self.trainer == TrainerKind::Torch {
+                return Err(invalid("several hosts need data-parallel ranks: [trainer] kind = \"python\"".into()));
+            }
+            if self.spec.refreshers.count > 0 {
+                return Err(invalid("several hosts with refreshers: not supported yet (the trainer's embeddings keep each host's cache)".into()));
+            }
+            let world = (self.spec.trainer.ranks * hosts.nodes) as u64;
+            if self.trainer == TrainerKind::Python && !self.spec.run.steps.is_multiple_of(world) {
+                return Err(invalid(format!(
+                    "[run] steps = {} on {} hosts of {} ranks: use a multiple of the {world} ranks (DDP needs every rank to train as many steps)",
+                    self.spec.run.steps, hosts.nodes, self.spec.trainer.ranks
+                )));
+            }
+        }
+        self.hosts = hosts;
+        Ok(self)
+    }
+
+    /// Data-parallel ranks on this host.
+    pub fn local_ranks(&self) -> usize {
+        if self.trainer == TrainerKind::Torch {
+            1
+        } else {
+            self.spec.trainer.ranks
+        }
+    }
+
+    /// Data-parallel ranks of the run, all hosts.
+    pub fn world_ranks(&self) -> usize {
+        self.local_ranks() * self.hosts.nodes
+    }
+
+    /// The global rank of this host's rank `local`.
+    pub fn global_rank(&self, local: usize) -> usize {
+        self.hosts.node_rank * self.local_ranks() + local
     }
 }
 
@@ -634,6 +705,24 @@ mod tests {
         assert_eq!(l.spec.run.tuples_per_step, 2);
         assert_eq!(l.trainer, TrainerKind::Null);
         assert_eq!(Launch::from_str(Path::new("a.toml"), GOOD, Some("other")).unwrap().run_id, "other");
+    }
+
+    #[test]
+    fn several_hosts_need_a_rendezvous_ranks_and_a_step_count_all_ranks_share() {
+        let py = format!("{GOOD}[trainer]\nkind = \"python\"\ncommand = [\"python\", \"t.py\"]\nranks = 1\n");
+        let hosts = |nodes, node_rank, master: bool| Hosts {
+            nodes,
+            node_rank,
+            master: master.then(|| ("10.0.0.1".to_string(), 29500)),
+        };
+        let l = parse(&py).unwrap().on_hosts(hosts(2, 1, true)).unwrap();
+        assert_eq!((l.local_ranks(), l.world_ranks(), l.global_rank(0)), (1, 2, 1));
+        let err = |text: &str, h: Hosts| parse(text).unwrap().on_hosts(h).unwrap_err().to_string();
+        assert!(err(&py, hosts(2, 0, false)).contains("--master"));
+        assert!(err(&py, hosts(2, 2, true)).contains("node rank"));
+        assert!(err(&py.replace("steps = 10", "steps = 11"), hosts(2, 0, true)).contains("multiple of the 2 ranks"));
+        assert!(err(&format!("{GOOD}[trainer]\nkind = \"torch\"\n"), hosts(2, 0, true)).contains("kind = \"python\""));
+        assert_eq!(parse(GOOD).unwrap().on_hosts(Hosts::default()).unwrap().world_ranks(), 1);
     }
 
     #[test]

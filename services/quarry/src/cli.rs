@@ -173,6 +173,25 @@ pub struct LaunchArgs {
     /// (they are removed; without this the launch refuses).
     #[arg(long)]
     pub force: bool,
+    /// Hosts of the run: each runs its own data plane for its own ranks (`[trainer] ranks`
+    /// each), and all ranks form one torch.distributed group.
+    #[arg(long, default_value_t = 1)]
+    pub nodes: usize,
+    /// This host's place among them (0: the one whose rank 0 holds the rendezvous).
+    #[arg(long, default_value_t = 0)]
+    pub node_rank: usize,
+    /// The rendezvous of all hosts' ranks, ADDR:PORT on host 0 (needed with --nodes above 1).
+    #[arg(long, value_parser = parse_master)]
+    pub master: Option<(String, u16)>,
+}
+
+fn parse_master(s: &str) -> Result<(String, u16), String> {
+    let (addr, port) = s.rsplit_once(':').ok_or_else(|| format!("`{s}`: expected ADDR:PORT, e.g. 10.0.0.1:29500"))?;
+    let port = port.parse::<u16>().map_err(|_| format!("`{s}`: the port must be 1..=65535"))?;
+    if addr.is_empty() || port == 0 {
+        return Err(format!("`{s}`: expected ADDR:PORT, e.g. 10.0.0.1:29500"));
+    }
+    Ok((addr.to_string(), port))
 }
 
 /// `quarry serve`.

@@ -34,7 +34,12 @@ pub fn serve(args: &[OsString]) -> ExitCode {
 /// `quarry launch`.
 pub fn run(args: &LaunchArgs) -> Result<()> {
     quarry_ipc::quiet_logs();
-    let launch = quarry_launcher::Launch::from_file(&args.spec, args.run_id.as_deref())?;
+    let launch =
+        quarry_launcher::Launch::from_file(&args.spec, args.run_id.as_deref())?.on_hosts(quarry_launcher::Hosts {
+            nodes: args.nodes,
+            node_rank: args.node_rank,
+            master: args.master.clone(),
+        })?;
     let run = &launch.spec.run;
     if let Some(preset) = &run.synth {
         if !run.store.join("manifest.toml").exists() {
@@ -63,8 +68,13 @@ pub fn run(args: &LaunchArgs) -> Result<()> {
         resume: args.resume,
         force: args.force,
     };
+    let host = if launch.hosts.nodes > 1 {
+        format!(" (host {} of {})", launch.hosts.node_rank, launch.hosts.nodes)
+    } else {
+        String::new()
+    };
     eprintln!(
-        "launching run `{}`: {} miner(s), {} decoder(s), feature cache, {} trainer; logs in {}",
+        "launching run `{}`{host}: {} miner(s), {} decoder(s), feature cache, {} trainer; logs in {}",
         launch.run_id,
         launch.spec.miners.count,
         launch.spec.decoders.count,

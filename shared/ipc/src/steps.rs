@@ -66,34 +66,50 @@ pub struct StepInput {
     /// This trainer's rank (data-parallel ranks train steps s with s mod ranks = rank).
     #[arg(long, default_value_t = 0)]
     pub rank: usize,
-    /// Data-parallel ranks of the run.
+    /// Data-parallel ranks of the run, all hosts together.
     #[arg(long, default_value_t = 1)]
     pub ranks: usize,
+    /// Hosts of the run (each runs its own data plane for its ranks: ranks / nodes each).
+    #[arg(long, default_value_t = 1)]
+    pub nodes: usize,
 }
 
 impl StepInput {
-    /// How this run's steps travel from decoders to ranks.
+    /// How this run's steps travel from this host's decoders to this rank.
     pub fn routing(&self) -> Routing {
-        Routing { decoders: self.decoders.max(1), ranks: self.ranks.max(1) }
+        let nodes = self.nodes.max(1);
+        let per_node = (self.ranks.max(1) / nodes).max(1);
+        Routing { decoders: self.decoders.max(1), ranks: self.ranks.max(1), nodes, node: self.rank / per_node }
     }
 }
 
-/// Which decoder builds step s (s mod decoders) and which data-parallel rank trains it
-/// (s mod ranks): every step is trained exactly once, and the tuple stream does not depend on
-/// either count. Decoder j and rank r share the batch service `batches/<j>/<r>` when some step
-/// goes from one to the other, that is when j and r agree modulo gcd(decoders, ranks).
+/// Which data-parallel rank trains step s (s mod ranks) and which decoder of that rank's host
+/// builds it: every step is trained exactly once, and the tuple stream depends on none of the
+/// counts. With several hosts (`nodes`, ranks / nodes on each), host h's decoders build only the
+/// steps of its ranks: a step's index among them, i = (s div ranks) · per_node + (s mod
+/// per_node), picks decoder i mod decoders. Decoder j and rank r share the batch service
+/// `batches/<j>/<r>` when some step goes from one to the other, that is when j and r's place on
+/// its host agree modulo gcd(decoders, per_node).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Routing {
-    /// Decoders of the run.
+    /// Decoders on this host.
     pub decoders: usize,
-    /// Data-parallel ranks of the run.
+    /// Data-parallel ranks of the run, all hosts together.
     pub ranks: usize,
+    /// Hosts of the run.
+    pub nodes: usize,
+    /// This host.
+    pub node: usize,
 }
 
 impl Routing {
-    /// The decoder that builds `step`.
-    pub fn decoder(&self, step: u64) -> usize {
-        (step % self.decoders as u64) as usize
+    /// One host: `decoders` decoders and `ranks` ranks.
+    pub fn local(decoders: usize, ranks: usize) -> Self {
+        Self { decoders: decoders.max(1), ranks: ranks.max(1), nodes: 1, node: 0 }
+    }
+
+    fn per_node(&self) -> usize {
+        (self.ranks / self.nodes).max(1)
     }
 
     /// The rank that trains `step`.
@@ -101,22 +117,41 @@ impl Routing {
         (step % self.ranks as u64) as usize
     }
 
+    /// Whether `step` is trained on this host.
+    pub fn is_local(&self, step: u64) -> bool {
+        self.rank(step) / self.per_node() == self.node
+    }
+
+    /// The decoder of this host that builds `step` (a step of this host's ranks).
+    pub fn decoder(&self, step: u64) -> usize {
+        let per = self.per_node() as u64;
+        let index = step / self.ranks as u64 * per + step % per;
+        (index % self.decoders as u64) as usize
+    }
+
+    /// Whether this host's decoder `j` builds `step`.
+    pub fn builds(&self, j: usize, step: u64) -> bool {
+        self.is_local(step) && self.decoder(step) == j
+    }
+
     fn gcd(&self) -> usize {
-        let (mut a, mut b) = (self.decoders, self.ranks);
+        let (mut a, mut b) = (self.decoders, self.per_node());
         while b != 0 {
             (a, b) = (b, a % b);
         }
         a.max(1)
     }
 
-    /// The ranks decoder `decoder` sends steps to.
+    /// The ranks (global numbers, all on this host) decoder `decoder` sends steps to.
     pub fn ranks_of(&self, decoder: usize) -> Vec<usize> {
-        (0..self.ranks).filter(|r| r % self.gcd() == decoder % self.gcd()).collect()
+        let per = self.per_node();
+        (self.node * per..(self.node + 1) * per).filter(|r| (r % per) % self.gcd() == decoder % self.gcd()).collect()
     }
 
-    /// The decoders rank `rank` receives steps from.
+    /// The decoders (of its host) rank `rank` receives steps from.
     pub fn decoders_of(&self, rank: usize) -> Vec<usize> {
-        (0..self.decoders).filter(|j| j % self.gcd() == rank % self.gcd()).collect()
+        let g = self.gcd();
+        (0..self.decoders).filter(|j| j % g == (rank % self.per_node()) % g).collect()
     }
 
     /// The first step at or after `from` that `rank` trains.
@@ -275,33 +310,45 @@ mod tests {
     use super::Routing;
 
     #[test]
-    fn every_step_goes_from_one_open_decoder_to_one_rank() {
-        for decoders in 1..=6 {
-            for ranks in 1..=6 {
-                let r = Routing { decoders, ranks };
-                let mut trained = vec![0u32; 600];
-                for rank in 0..ranks {
-                    let mut s = r.first_of(rank, 0);
-                    while s < 600 {
-                        assert_eq!(r.rank(s), rank);
-                        let j = r.decoder(s);
-                        assert!(r.decoders_of(rank).contains(&j) && r.ranks_of(j).contains(&rank), "{r:?} step {s}");
-                        trained[s as usize] += 1;
-                        s += ranks as u64;
+    fn every_step_goes_from_one_open_decoder_of_its_host_to_one_rank() {
+        for decoders in 1..=5 {
+            for per_node in 1..=4 {
+                for nodes in 1..=3 {
+                    let ranks = per_node * nodes;
+                    let mut trained = vec![0u32; 240];
+                    for node in 0..nodes {
+                        let r = Routing { decoders, ranks, nodes, node };
+                        for rank in node * per_node..(node + 1) * per_node {
+                            let mut s = r.first_of(rank, 0);
+                            while s < 240 {
+                                assert_eq!(r.rank(s), rank);
+                                assert!(r.is_local(s), "{r:?} step {s}");
+                                let j = r.decoder(s);
+                                assert!(r.builds(j, s) && (0..decoders).filter(|&k| r.builds(k, s)).count() == 1);
+                                assert!(
+                                    r.decoders_of(rank).contains(&j) && r.ranks_of(j).contains(&rank),
+                                    "{r:?} step {s}"
+                                );
+                                trained[s as usize] += 1;
+                                s += ranks as u64;
+                            }
+                        }
+                        // Every open pair carries some step: no service waits for a peer that never comes.
+                        for j in 0..decoders {
+                            for rank in r.ranks_of(j) {
+                                assert!((0..240).any(|s| r.builds(j, s) && r.rank(s) == rank), "{r:?} {j} {rank}");
+                            }
+                        }
+                        // Each decoder's share of this host's steps is even.
+                        let mine: Vec<usize> =
+                            (0..decoders).map(|j| (0..240).filter(|&s| r.builds(j, s)).count()).collect();
+                        assert!(mine.iter().max().unwrap() - mine.iter().min().unwrap() <= 1, "{r:?}: {mine:?}");
                     }
-                }
-                assert!(trained.iter().all(|&n| n == 1), "{r:?}: every step exactly once");
-                for from in 0..20 {
-                    let f = r.first_of(2 % ranks, from);
-                    assert!(f >= from && f < from + ranks as u64 && r.rank(f) == 2 % ranks);
-                }
-                // Every open pair carries some step: no service waits for a peer that never comes.
-                for j in 0..decoders {
-                    for rank in r.ranks_of(j) {
-                        assert!((0..(decoders * ranks) as u64).any(|s| r.decoder(s) == j && r.rank(s) == rank));
-                    }
+                    assert!(trained.iter().all(|&n| n == 1), "{decoders} decoders, {ranks} ranks on {nodes} hosts");
                 }
             }
         }
+        let one = Routing::local(3, 2);
+        assert_eq!((0..6).map(|s| one.decoder(s)).collect::<Vec<_>>(), [0, 1, 2, 0, 1, 2], "s mod J on one host");
     }
 }

@@ -101,6 +101,8 @@ impl Client {
             timeout_s: number(&env, "QUARRY_TIMEOUT_S")?,
             rank,
             ranks,
+            // One host unless the launcher says more.
+            nodes: env.get("QUARRY_NODES").map_or(Ok(1), |_| number(&env, "QUARRY_NODES"))?,
         };
         let start = {
             let v = var(&env, "QUARRY_START")?;

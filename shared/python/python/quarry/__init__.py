@@ -163,16 +163,37 @@ class Client:
             self._projection[key] = m.to(device)
         return self._projection[key]
 
-    def publish(self, ids, desc, step):
-        """Sends embeddings of `ids` computed at `step` to the feature cache: `desc` (B, D) is
-        projected to the cache's d and L2-normalised first, as the tch trainer does."""
+    def publish(self, ids, desc, step, gather=None):
+        """Sends embeddings of `ids` computed at `step` to this host's feature cache: `desc`
+        (B, D) is projected to the cache's d and L2-normalised first, as the tch trainer does.
+
+        With several hosts every host's cache should see every rank's rows, so by default
+        (`gather=None`: when torch.distributed is initialised and the run spans hosts) the rows
+        are all-gathered over the ranks' process group and local rank 0 also publishes the other
+        hosts' rows. That makes publish a collective: every rank calls it every step."""
         with torch.no_grad():
             d = desc.detach()
             e = d.float() @ self.projection(d.shape[1], d.device)
             e = torch.nn.functional.normalize(e, dim=1)
             rows = e.cpu().contiguous().numpy().tobytes()
         ids = ids.tolist() if hasattr(ids, "tolist") else list(ids)
-        return self._native.publish_rows(ids, rows, step)
+        sent = self._native.publish_rows(ids, rows, step)
+        nodes = int(self._env.get("QUARRY_NODES", "1"))
+        if gather is None:
+            import torch.distributed as dist
+
+            gather = nodes > 1 and dist.is_available() and dist.is_initialized()
+        if gather:
+            import torch.distributed as dist
+
+            everyone = [None] * dist.get_world_size()
+            dist.all_gather_object(everyone, (self.rank, ids, rows, step))
+            per_node = self.world_size // nodes
+            if int(self._env.get("LOCAL_RANK", "0")) == 0:
+                for rank, other_ids, other_rows, other_step in everyone:
+                    if rank // per_node != self.rank // per_node:
+                        sent += self._native.publish_rows(other_ids, other_rows, other_step)
+        return sent
 
     def report(self, step, loss=None):
         """Marks `step` trained, with its loss, for the launcher's progress and metrics."""
