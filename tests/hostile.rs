@@ -286,6 +286,71 @@ fn a_trainer_refuses_malformed_batches_and_trains_on_the_valid_ones() {
 }
 
 #[test]
+fn a_trainer_that_misses_a_step_asks_for_it_again_instead_of_failing() {
+    quarry_ipc::quiet_logs();
+    let tmp = tempfile::tempdir().unwrap();
+    let st = store(&tmp.path().join("s"));
+    let e = st.entry(0).unwrap();
+    let (w, h) = (e.width as u32, e.height as u32);
+    let run = run_id("lost-step");
+    let stop = AtomicBool::new(false);
+    // The launcher's side: the control service, where the trainer asks for the lost step.
+    let launcher = quarry_ipc::node("hostile-launcher").unwrap();
+    let control: quarry_ipc::Receiver<quarry_proto::Control> =
+        quarry_ipc::Receiver::open(&launcher, &quarry_proto::control_service(&run), quarry_ipc::control_qos()).unwrap();
+    std::thread::scope(|s| {
+        let trainer = s.spawn(|| {
+            let cfg = quarry_null_trainer::TrainerConfig {
+                input: quarry_ipc::StepInput {
+                    store: tmp.path().join("s"),
+                    run_id: run.clone(),
+                    decoders: 1,
+                    steps: 3,
+                    prefetch: 4,
+                    timeout_s: 60,
+                    rank: 0,
+                    ranks: 1,
+                    nodes: 1,
+                },
+                step_time: Duration::ZERO,
+                feature_dim: None,
+            };
+            quarry_null_trainer::run(&cfg, &stop)
+        });
+        let node = quarry_ipc::node("hostile-decoder").unwrap();
+        let one = (w * h * 3) as usize;
+        let tx: SliceSender<BatchHeader> =
+            SliceSender::open_slice(&node, &batch_service(&run, 0, 0), batches_qos(4), 4 * one).unwrap();
+        tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
+        let send = |step: u64| {
+            tx.send_with(2 * one, |hd, px| {
+                *hd = header(step, 2, 2, (w, h));
+                hd.pixel_checksum = quarry_proto::pixel_checksum(px);
+            })
+            .unwrap()
+        };
+        // Step 1 is lost on the way: 0, then 2.
+        send(0);
+        send(2);
+        let t = std::time::Instant::now();
+        let asked = loop {
+            assert!(t.elapsed() < Duration::from_secs(30), "the trainer never asked for the lost step");
+            match control.recv_timeout(Duration::from_millis(100)).unwrap() {
+                Some(c) if c.kind == quarry_proto::control::RESYNC => break c,
+                _ => {}
+            }
+        };
+        assert_eq!((asked.process, asked.step), (quarry_proto::process::TRAINER, 1), "it asks for step 1");
+        // What a restarted data plane does: everything from the trainer's position again.
+        send(1);
+        send(2);
+        let r = trainer.join().unwrap().expect("the trainer finishes instead of failing on the gap");
+        assert_eq!(r.trained, [0, 1, 2]);
+        tx.linger(&AtomicBool::new(true));
+    });
+}
+
+#[test]
 fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
     quarry_ipc::quiet_logs();
     let tmp = tempfile::tempdir().unwrap();

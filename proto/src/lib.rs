@@ -360,6 +360,9 @@ pub mod control {
     pub const HEARTBEAT: u32 = 0;
     /// A process finished its work.
     pub const DONE: u32 = 2;
+    /// A trainer received a later step than the one it waits for (`step`): that batch was lost
+    /// in transit, so the launcher restarts the data plane at the trainer's position.
+    pub const RESYNC: u32 = 3;
 }
 
 /// Which kind of process sent a [`Control`] message.

@@ -38,7 +38,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use quarry_ipc::{control_qos, Receiver};
-use quarry_proto::{check_version, control_service, process, Control};
+use quarry_proto::{check_version, control, control_service, process, Control};
 
 pub use proc::{Child, Role};
 pub use spec::{Hosts, Launch, Spec, SpecError, TrainerKind};
@@ -210,6 +210,10 @@ struct State {
     start: (u64, u64, u64),
     /// When each process (by pid) was last heard from: a silent one is hung.
     last_seen: HashMap<u32, Instant>,
+    /// A trainer rank's request to re-send a step lost in transit: (rank, step).
+    resync: Option<(u32, u64)>,
+    /// The last step each rank's request was acted on (a request repeats until the step comes).
+    resynced: HashMap<u32, u64>,
 }
 
 impl State {
@@ -217,6 +221,14 @@ impl State {
         self.last_seen.insert(c.pid, Instant::now());
         match c.process {
             // Keep the furthest position: an older heartbeat never moves it back.
+            process::TRAINER if c.kind == control::RESYNC => {
+                if self.resynced.get(&c.worker) != Some(&c.step) {
+                    self.resync = Some((c.worker, c.step));
+                }
+                if self.trainers.get(&c.worker).is_none_or(|t| c.step >= t.step) {
+                    self.trainers.insert(c.worker, c);
+                }
+            }
             process::TRAINER if self.trainers.get(&c.worker).is_none_or(|t| c.step >= t.step) => {
                 self.trainers.insert(c.worker, c);
             }
@@ -708,6 +720,36 @@ fn supervise(
                 }
             }
         }
+        if let Some((rank, step)) = state.resync.take() {
+            // A batch was lost between a decoder and a trainer rank: the decoders cannot send
+            // it again by themselves, a restart at the trainer's position does.
+            state.resynced.insert(rank, step);
+            restarts += 1;
+            if !data_budget.allow() {
+                return Err(LaunchError::TooManyRestarts {
+                    role: format!("the data plane (rank {rank} kept missing steps)"),
+                    restarts: data_budget.times.len() as u32,
+                    window_s: data_budget.window.as_secs(),
+                    status: format!("step {step} lost in transit"),
+                    log: log_path(&fleet.opts.log_dir, &Role::Trainer(0).name()),
+                });
+            }
+            fleet.stop_data_plane();
+            quarry_ipc::cleanup_dead_nodes();
+            while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
+                state.absorb(c);
+            }
+            let resume = state.resume_point();
+            bar.println(&format!(
+                "rank {rank} never received step {step} (lost in transit); restarting miners and decoders at mining batch {}, step {} (restart {restarts})",
+                resume.0, resume.2
+            ));
+            state.decoders.clear();
+            state.miners.clear();
+            std::thread::sleep(backoff(spec.supervise.backoff_ms, restarts));
+            fleet.spawn_data_plane(resume)?;
+            continue;
+        }
         let failed = fleet.data.iter_mut().position(|c| c.exited().is_some_and(|s| !s.success()));
         if let Some(i) = failed {
             let c = &mut fleet.data[i];
@@ -841,6 +883,14 @@ mod tests {
         two.absorb(c1);
         assert_eq!(two.resume_point(), (2, 12, 14), "the slowest rank's position");
         assert_eq!(two.steps(), 14);
+        let mut r = Control::heartbeat(process::TRAINER, 1);
+        (r.kind, r.step, r.batch, r.batch_first_step) = (control::RESYNC, 15, 2, 12);
+        two.absorb(r);
+        assert_eq!(two.resync.take(), Some((1, 15)), "a lost step asks for a restart");
+        two.resynced.insert(1, 15);
+        two.absorb(r);
+        assert_eq!(two.resync, None, "the same request again is not a second restart");
+        assert_eq!(two.resume_point(), (2, 12, 15), "the restart starts where the asking rank waits");
         assert_eq!(backoff(250, 1), Duration::from_millis(250));
         assert_eq!(backoff(250, 3), Duration::from_millis(1000));
         assert_eq!(backoff(250, 30), Duration::from_secs(10));

@@ -648,6 +648,27 @@ pub fn keepalive() {
     });
 }
 
+/// Asks the launcher, from this thread's heartbeat (its process, worker and last position),
+/// to restart the data plane so that `step` is sent again ([`control::RESYNC`]); a thread
+/// without a [`Heartbeat`] cannot ask, and says so in its log.
+pub fn request_resync(step: u64) {
+    let sent = BEATING.with(|b| {
+        let Ok(mut b) = b.try_borrow_mut() else { return false };
+        let Some(b) = b.as_mut() else { return false };
+        let mut c = b.last;
+        c.kind = control::RESYNC;
+        c.step = step;
+        c.time_us = Control::heartbeat(c.process, c.worker as usize).time_us;
+        b.send(c);
+        // Back to an ordinary heartbeat for the keepalives that follow.
+        b.last.kind = control::HEARTBEAT;
+        true
+    });
+    if !sent {
+        tracing::warn!(step, "no heartbeat on this thread: cannot ask the launcher to re-send step {step}");
+    }
+}
+
 impl Heartbeat {
     /// Opens the control service of run `run_id` for process kind `process` ([`quarry_proto::process`]).
     pub fn open(node: &Node<Ipc>, run_id: &str, process: u32, worker: usize) -> Result<Self, IpcError> {

@@ -197,6 +197,10 @@ pub struct StepReader {
     pub duplicates: u64,
     /// Malformed batches refused ([`BatchHeader::check`]); the wait for the step goes on.
     pub rejected: u64,
+    /// Steps found missing (a later one came first: lost in transit), each asked for again.
+    pub gaps: u64,
+    /// The step asked for again, until it comes.
+    resyncing: Option<u64>,
     /// Images in the store (ids at or above it are refused).
     n_store: u64,
 }
@@ -238,6 +242,8 @@ impl StepReader {
             stall_s: 0.0,
             duplicates: 0,
             rejected: 0,
+            gaps: 0,
+            resyncing: None,
             n_store,
         })
     }
@@ -250,7 +256,9 @@ impl StepReader {
     }
 
     /// The batch of `step`, left in shared memory until the result is dropped. Batches of older
-    /// steps are dropped; a newer step is returned too (the caller decides it is an error). A
+    /// steps are dropped (re-sent after a restart). A newer step means this one was lost in
+    /// transit: it is dropped, the launcher is asked once to restart the data plane at this step
+    /// ([`crate::request_resync`]), and the wait goes on until the step comes. A
     /// malformed batch (its header copied out of shared memory and checked against its payload
     /// first) is refused and counted, and the wait for the step goes on: only batches that
     /// passed [`BatchHeader::check`] are returned.
@@ -282,6 +290,21 @@ impl StepReader {
                 self.duplicates += 1;
                 continue;
             }
+            if header.step > step {
+                if self.resyncing != Some(step) {
+                    self.resyncing = Some(step);
+                    self.gaps += 1;
+                    tracing::warn!(
+                        step,
+                        received = header.step,
+                        decoder = j,
+                        "step {step} never came (a later one did: lost in transit); asking for a restart of the data plane"
+                    );
+                    crate::request_resync(step);
+                }
+                continue;
+            }
+            self.resyncing = None;
             let waited = arrived.duration_since(wait).as_secs_f64();
             match self.first_at {
                 None => {
