@@ -190,6 +190,25 @@ fn header(step: u64, n: u32, per: u32, (w, h): (u32, u32)) -> BatchHeader {
     hd
 }
 
+/// One null trainer of `steps` steps reading decoder 0 of run `run` over the store in `dir`/s.
+fn null_trainer(dir: &std::path::Path, run: &str, steps: u64) -> quarry_null_trainer::TrainerConfig {
+    quarry_null_trainer::TrainerConfig {
+        input: quarry_ipc::StepInput {
+            store: dir.join("s"),
+            run_id: run.to_string(),
+            decoders: 1,
+            steps,
+            prefetch: 4,
+            timeout_s: 60,
+            rank: 0,
+            ranks: 1,
+            nodes: 1,
+        },
+        step_time: Duration::ZERO,
+        feature_dim: None,
+    }
+}
+
 #[test]
 fn a_trainer_refuses_malformed_batches_and_trains_on_the_valid_ones() {
     quarry_ipc::quiet_logs();
@@ -200,24 +219,7 @@ fn a_trainer_refuses_malformed_batches_and_trains_on_the_valid_ones() {
     let run = run_id("trainer");
     let stop = AtomicBool::new(false);
     std::thread::scope(|s| {
-        let trainer = s.spawn(|| {
-            let cfg = quarry_null_trainer::TrainerConfig {
-                input: quarry_ipc::StepInput {
-                    store: tmp.path().join("s"),
-                    run_id: run.clone(),
-                    decoders: 1,
-                    steps: 2,
-                    prefetch: 4,
-                    timeout_s: 60,
-                    rank: 0,
-                    ranks: 1,
-                    nodes: 1,
-                },
-                step_time: Duration::ZERO,
-                feature_dim: None,
-            };
-            quarry_null_trainer::run(&cfg, &stop)
-        });
+        let trainer = s.spawn(|| quarry_null_trainer::run(&null_trainer(tmp.path(), &run, 2), &stop));
         let node = quarry_ipc::node("hostile-decoder").unwrap();
         let tx: SliceSender<BatchHeader> =
             SliceSender::open_slice(&node, &batch_service(&run, 0, 0), batches_qos(4), 4 * (w * h * 3) as usize)
@@ -299,24 +301,7 @@ fn a_trainer_that_misses_a_step_asks_for_it_again_instead_of_failing() {
     let control: quarry_ipc::Receiver<quarry_proto::Control> =
         quarry_ipc::Receiver::open(&launcher, &quarry_proto::control_service(&run), quarry_ipc::control_qos()).unwrap();
     std::thread::scope(|s| {
-        let trainer = s.spawn(|| {
-            let cfg = quarry_null_trainer::TrainerConfig {
-                input: quarry_ipc::StepInput {
-                    store: tmp.path().join("s"),
-                    run_id: run.clone(),
-                    decoders: 1,
-                    steps: 3,
-                    prefetch: 4,
-                    timeout_s: 60,
-                    rank: 0,
-                    ranks: 1,
-                    nodes: 1,
-                },
-                step_time: Duration::ZERO,
-                feature_dim: None,
-            };
-            quarry_null_trainer::run(&cfg, &stop)
-        });
+        let trainer = s.spawn(|| quarry_null_trainer::run(&null_trainer(tmp.path(), &run, 3), &stop));
         let node = quarry_ipc::node("hostile-decoder").unwrap();
         let one = (w * h * 3) as usize;
         let tx: SliceSender<BatchHeader> =

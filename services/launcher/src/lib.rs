@@ -734,20 +734,8 @@ fn supervise(
                     log: log_path(&fleet.opts.log_dir, &Role::Trainer(0).name()),
                 });
             }
-            fleet.stop_data_plane();
-            quarry_ipc::cleanup_dead_nodes();
-            while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
-                state.absorb(c);
-            }
-            let resume = state.resume_point();
-            bar.println(&format!(
-                "rank {rank} never received step {step} (lost in transit); restarting miners and decoders at mining batch {}, step {} (restart {restarts})",
-                resume.0, resume.2
-            ));
-            state.decoders.clear();
-            state.miners.clear();
-            std::thread::sleep(backoff(spec.supervise.backoff_ms, restarts));
-            fleet.spawn_data_plane(resume)?;
+            let why = format!("rank {rank} never received step {step} (lost in transit)");
+            restart_data_plane(fleet, &mut state, heartbeats, &bar, &why, restarts)?;
             continue;
         }
         let failed = fleet.data.iter_mut().position(|c| c.exited().is_some_and(|s| !s.success()));
@@ -761,23 +749,14 @@ fn supervise(
             if !data_budget.allow() {
                 return Err(too_many(c, &data_budget, &status));
             }
-            fleet.stop_data_plane();
-            // The dead process's ports hold slots in the services until cleaned.
-            quarry_ipc::cleanup_dead_nodes();
-            while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
-                state.absorb(c);
-            }
-            let resume = state.resume_point();
-            bar.println(&format!(
-                "{} died ({status}); restarting miners and decoders at mining batch {}, step {} (restart {restarts})",
-                role.name(),
-                resume.0,
-                resume.2
-            ));
-            state.decoders.clear();
-            state.miners.clear();
-            std::thread::sleep(backoff(spec.supervise.backoff_ms, restarts));
-            fleet.spawn_data_plane(resume)?;
+            restart_data_plane(
+                fleet,
+                &mut state,
+                heartbeats,
+                &bar,
+                &format!("{} died ({status})", role.name()),
+                restarts,
+            )?;
         }
         if last_tick.elapsed() >= PROGRESS_PERIOD {
             last_tick = Instant::now();
@@ -791,6 +770,33 @@ fn supervise(
             metrics.record(&line.json(t0.elapsed().as_secs_f64(), steps))?;
         }
     }
+}
+
+/// Stops every miner and decoder and starts them again at the trainer's position (`why`, the
+/// cause, goes into the run's output with that position and the restart count).
+fn restart_data_plane(
+    fleet: &mut Fleet<'_>,
+    state: &mut State,
+    heartbeats: &Receiver<Control>,
+    bar: &progress::Bar,
+    why: &str,
+    restarts: u32,
+) -> Result<(), LaunchError> {
+    fleet.stop_data_plane();
+    // A dead process's ports hold slots in the services until cleaned.
+    quarry_ipc::cleanup_dead_nodes();
+    while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
+        state.absorb(c);
+    }
+    let resume = state.resume_point();
+    bar.println(&format!(
+        "{why}; restarting miners and decoders at mining batch {}, step {} (restart {restarts})",
+        resume.0, resume.2
+    ));
+    state.decoders.clear();
+    state.miners.clear();
+    std::thread::sleep(backoff(fleet.launch.spec.supervise.backoff_ms, restarts));
+    fleet.spawn_data_plane(resume)
 }
 
 /// The run's end when `c` exited with [`quarry_ipc::EXIT_FATAL`]: its error, not a restart.
