@@ -25,10 +25,12 @@ read-only: writing into `step.images` in place is an error (copy first).
 """
 import json
 import os
+import shutil
 import sys
 import warnings
 
 import torch
+import torch.distributed as dist
 
 from . import losses
 from ._native import LAYOUT_VERSION, Client as _NativeClient
@@ -180,12 +182,8 @@ class Client:
         sent = self._native.publish_rows(ids, rows, step)
         nodes = int(self._env.get("QUARRY_NODES", "1"))
         if gather is None:
-            import torch.distributed as dist
-
             gather = nodes > 1 and dist.is_available() and dist.is_initialized()
         if gather:
-            import torch.distributed as dist
-
             everyone = [None] * dist.get_world_size()
             dist.all_gather_object(everyone, (self.rank, ids, rows, step))
             per_node = self.world_size // nodes
@@ -244,8 +242,6 @@ def save_checkpoint(client, objects, keep=3):
     name = f"step-{state['step']:08}"
     tmp = os.path.join(root, name + ".tmp")
     if os.path.isdir(tmp):
-        import shutil
-
         shutil.rmtree(tmp)
     os.makedirs(tmp)
     torch.save(objects, os.path.join(tmp, "torch.pt"))
@@ -258,8 +254,6 @@ def save_checkpoint(client, objects, keep=3):
     _fsync_dir(tmp)
     final = os.path.join(root, name)
     if os.path.isdir(final):
-        import shutil
-
         shutil.rmtree(final)
     os.rename(tmp, final)
     latest_tmp = os.path.join(root, "latest.tmp")
@@ -274,8 +268,6 @@ def save_checkpoint(client, objects, keep=3):
         for n in os.listdir(root)
         if n.startswith("step-") and not n.endswith(".tmp") and n != name
     )
-    import shutil
-
     for _, n in others[: max(0, len(others) - (keep - 1))]:
         shutil.rmtree(os.path.join(root, n), ignore_errors=True)
     return final
