@@ -132,6 +132,74 @@ fn a_decoder_stops_at_a_gap_in_a_batch_s_plans_instead_of_shifting_its_steps() {
 }
 
 #[test]
+fn a_decoder_waiting_for_its_trainer_loses_no_plan_of_a_miner_that_started_after_it() {
+    quarry_ipc::quiet_logs();
+    let tmp = tempfile::tempdir().unwrap();
+    let _st = store(&tmp.path().join("s"));
+    let run = run_id("late-miner");
+    let stop = AtomicBool::new(false);
+    // Decoder 0 of 2 builds steps 0 and 2; the test stands in for decoder 1 (it drains its
+    // copy of the plans), for the miner and, late, for the trainer.
+    let cfg = quarry_decoder::DecoderConfig { workers: 2, ..decoder_config(tmp.path(), &run) };
+    let per = quarry_proto::PLANS_PER_BATCH;
+    let drained = AtomicBool::new(false);
+    std::thread::scope(|s| {
+        let decoder = s.spawn(|| quarry_decoder::run(&cfg, &stop));
+        // The decoder is up before the miner, as when the launcher starts it first.
+        std::thread::sleep(Duration::from_millis(300));
+        s.spawn(|| {
+            let node = quarry_ipc::node("other-decoder").unwrap();
+            let other: quarry_ipc::Receiver<TuplePlan> =
+                quarry_ipc::Receiver::open(&node, &plan_service(&run, 0), plans_qos(2)).unwrap();
+            while !drained.load(Ordering::Relaxed) {
+                let _ = other.recv_timeout(Duration::from_millis(20));
+            }
+        });
+        // Three batches of plans, more than a plan queue holds (1024), while the decoder still
+        // waits for its trainer; the steps' tuples come last, in batch 2.
+        let miner = s.spawn(|| {
+            let node = quarry_ipc::node("late-miner").unwrap();
+            let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&run, 0), plans_qos(2)).unwrap();
+            tx.wait_for_subscribers(2, Duration::from_secs(30)).unwrap();
+            for i in 0..3 * per {
+                let last = (i + 1) % per == 0;
+                let mut p = if (2 * per..2 * per + 4).contains(&i) {
+                    plan(i, i / per, last)
+                } else {
+                    TuplePlan::skip(0, i, i / per)
+                };
+                if last {
+                    p.flags |= PLAN_LAST_IN_BATCH;
+                }
+                if tx.send(p).unwrap() == 0 {
+                    break;
+                }
+            }
+        });
+        std::thread::sleep(Duration::from_millis(500));
+        let node = quarry_ipc::node("late-trainer").unwrap();
+        let rx: SliceReceiver<BatchHeader> =
+            SliceReceiver::open_slice(&node, &batch_service(&run, 0, 0), batches_qos(4)).unwrap();
+        let mut steps = Vec::new();
+        while steps.len() < 2 {
+            match rx.recv_with(Duration::from_secs(5), |h, _| h.step).unwrap() {
+                Some(step) => steps.push(step),
+                None => break,
+            }
+        }
+        // The decoder leaves once its trainer has gone; the miner's last plans then go to the
+        // stand-in alone.
+        drop(rx);
+        stop.store(true, Ordering::Relaxed);
+        miner.join().unwrap();
+        drained.store(true, Ordering::Relaxed);
+        let report = decoder.join().unwrap();
+        assert_eq!(steps, vec![0, 2], "every plan reached the decoder");
+        report.expect("the decoder ends well");
+    });
+}
+
+#[test]
 fn a_decoder_refuses_malformed_plans_and_decodes_the_valid_ones() {
     quarry_ipc::quiet_logs();
     let tmp = tempfile::tempdir().unwrap();

@@ -50,7 +50,8 @@ fn serve_if_child() {
                 ranks: std::env::var("RANKS").map_or(1, |r| r.parse().unwrap()),
                 nodes: 1,
                 node: 0,
-                done_ranks: Vec::new(),
+                done_ranks: std::env::var("DONE_RANKS")
+                    .map_or(Vec::new(), |d| d.split(',').map(|r| r.parse().unwrap()).collect()),
                 run_id: var("RUN"),
                 worker: num("WORKER"),
                 workers: num("WORKERS"),
@@ -134,11 +135,83 @@ fn run_pipeline(
     };
     let report = quarry_null_trainer::run(&cfg, &AtomicBool::new(false)).expect("the trainer gets every step");
     // Once the trainer has gone, decoders and then miners see no consumer and exit by themselves.
+    wait_all(children);
+    report
+}
+
+/// One miner and `decoders` decoder processes feeding `ranks` null-trainer ranks run here.
+struct Ranked {
+    store: PathBuf,
+    run: String,
+    decoders: usize,
+    ranks: usize,
+    steps: u64,
+    /// `--done-ranks` of the decoders (what the launcher passes one it restarts).
+    done: &'static str,
+}
+
+impl Ranked {
+    fn start(&self, test: &str) -> Vec<Child> {
+        let env = |w: usize, n: usize| {
+            let mut v = vec![
+                ("STORE", self.store.display().to_string()),
+                ("RUN", self.run.clone()),
+                ("WORKER", w.to_string()),
+                ("WORKERS", n.to_string()),
+                ("MINERS", "1".into()),
+                ("DECODERS", self.decoders.to_string()),
+                ("STEPS", self.steps.to_string()),
+                ("RANKS", self.ranks.to_string()),
+            ];
+            if !self.done.is_empty() {
+                v.push(("DONE_RANKS", self.done.to_string()));
+            }
+            v
+        };
+        let mut children = vec![spawn(test, "miner", &env(0, 1))];
+        children.extend((0..self.decoders).map(|j| spawn(test, "decoder", &env(j, self.decoders))));
+        quarry_ipc::quiet_logs();
+        children
+    }
+
+    /// Rank `r`, which leaves once the run's steps below `steps` that are its own are trained.
+    fn rank(&self, r: usize, steps: u64) -> quarry_null_trainer::TrainerConfig {
+        quarry_null_trainer::TrainerConfig {
+            input: quarry_ipc::StepInput {
+                store: self.store.clone(),
+                run_id: self.run.clone(),
+                decoders: self.decoders,
+                steps,
+                prefetch: 2,
+                timeout_s: 20,
+                rank: r,
+                ranks: self.ranks,
+                nodes: 1,
+            },
+            step_time: Duration::ZERO,
+            feature_dim: None,
+        }
+    }
+
+    /// Trains ranks `a` and `b` (to `steps_a` and `steps_b`) at once; their steps, in order.
+    fn train(&self, (a, steps_a): (usize, u64), (b, steps_b): (usize, u64)) -> (Vec<u64>, Vec<u64>) {
+        let stop = AtomicBool::new(false);
+        let (ra, rb) = std::thread::scope(|s| {
+            let ra = s.spawn(|| quarry_null_trainer::run(&self.rank(a, steps_a), &stop));
+            let rb = s.spawn(|| quarry_null_trainer::run(&self.rank(b, steps_b), &stop));
+            (ra.join().unwrap(), rb.join().unwrap())
+        });
+        let ra = ra.unwrap_or_else(|e| panic!("rank {a} gets its steps: {e}"));
+        let rb = rb.unwrap_or_else(|e| panic!("rank {b} gets its steps: {e}"));
+        (ra.trained, rb.trained)
+    }
+}
+
+fn wait_all(children: Vec<Child>) {
     for mut c in children {
         let status = c.wait().unwrap();
         assert!(status.success(), "a service process failed: {status}");
     }
-    report
 }
 
 #[test]
@@ -147,53 +220,30 @@ fn a_rank_that_finishes_early_leaves_the_other_ranks_fed() {
     let tmp = tempfile::tempdir().unwrap();
     let store = tmp.path().join("s");
     build_store(&store, Codec::Jpeg);
-    let test = "a_rank_that_finishes_early_leaves_the_other_ranks_fed";
-    let run = format!("t{}-early", std::process::id());
-    let env = |w: usize, n: usize| {
-        vec![
-            ("STORE", store.display().to_string()),
-            ("RUN", run.clone()),
-            ("WORKER", w.to_string()),
-            ("WORKERS", n.to_string()),
-            ("MINERS", "1".into()),
-            ("DECODERS", "3".into()),
-            ("STEPS", "60".into()),
-            ("RANKS", "2".into()),
-        ]
-    };
-    let mut children = vec![spawn(test, "miner", &env(0, 1))];
     // 3 decoders for 2 ranks: every decoder feeds both.
-    children.extend((0..3).map(|j| spawn(test, "decoder", &env(j, 3))));
-    quarry_ipc::quiet_logs();
+    let p = Ranked { store, run: format!("t{}-early", std::process::id()), decoders: 3, ranks: 2, steps: 60, done: "" };
+    let children = p.start("a_rank_that_finishes_early_leaves_the_other_ranks_fed");
     // Rank 1 leaves after its steps below 20 (as a finished rank does); rank 0 needs all 30 of its.
-    let rank = |r: usize, steps: u64| quarry_null_trainer::TrainerConfig {
-        input: quarry_ipc::StepInput {
-            store: store.clone(),
-            run_id: run.clone(),
-            decoders: 3,
-            steps,
-            prefetch: 2,
-            timeout_s: 20,
-            rank: r,
-            ranks: 2,
-            nodes: 1,
-        },
-        step_time: Duration::ZERO,
-        feature_dim: None,
-    };
-    let stop = AtomicBool::new(false);
-    let (r0, r1) = std::thread::scope(|s| {
-        let r1 = s.spawn(|| quarry_null_trainer::run(&rank(1, 20), &stop));
-        let r0 = s.spawn(|| quarry_null_trainer::run(&rank(0, 60), &stop));
-        (r0.join().unwrap(), r1.join().unwrap())
-    });
-    let (r0, r1) = (r0.expect("rank 0 gets every step"), r1.expect("rank 1 gets its steps"));
-    assert_eq!(r1.trained, (1..20).step_by(2).collect::<Vec<_>>());
-    assert_eq!(r0.trained, (0..60).step_by(2).collect::<Vec<_>>(), "the decoders went on without rank 1");
-    for mut c in children {
-        let status = c.wait().unwrap();
-        assert!(status.success(), "a service process failed: {status}");
-    }
+    let (r0, r1) = p.train((0, 60), (1, 20));
+    assert_eq!(r1, (1..20).step_by(2).collect::<Vec<_>>());
+    assert_eq!(r0, (0..60).step_by(2).collect::<Vec<_>>(), "the decoders went on without rank 1");
+    wait_all(children);
+}
+
+#[test]
+fn a_decoder_restarted_after_a_rank_finished_feeds_the_others_without_waiting_for_it() {
+    serve_if_child();
+    let tmp = tempfile::tempdir().unwrap();
+    let store = tmp.path().join("s");
+    build_store(&store, Codec::Jpeg);
+    // Decoders started as the launcher restarts them once rank 1 has exited successfully.
+    let p = Ranked { store, run: format!("t{}-done", std::process::id()), decoders: 2, ranks: 3, steps: 40, done: "1" };
+    let children = p.start("a_decoder_restarted_after_a_rank_finished_feeds_the_others_without_waiting_for_it");
+    // Rank 1 never comes back: a decoder that waited for its consumer would fail after 60 s.
+    let (r0, r2) = p.train((0, 40), (2, 40));
+    assert_eq!(r0, (0..40).step_by(3).collect::<Vec<_>>());
+    assert_eq!(r2, (2..40).step_by(3).collect::<Vec<_>>());
+    wait_all(children);
 }
 
 #[test]

@@ -25,6 +25,9 @@ use quarry_proto::{
 };
 use quarry_store::{codec, RgbImage, Store};
 
+/// How long a starting decoder waits for each miner's plan channel to have its producer.
+const MINER_WAIT: Duration = Duration::from_secs(60);
+
 /// Settings of one decoder.
 #[derive(Clone, Debug)]
 pub struct DecoderConfig {
@@ -140,7 +143,11 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
     let image_len = w as usize * h as usize * 3;
     let node = quarry_ipc::node(&format!("decoder-{}", cfg.worker))?;
     let plans: Vec<Receiver<TuplePlan>> = (0..cfg.miners)
-        .map(|k| Receiver::open(&node, &plan_service(&cfg.run_id, k), plans_qos(cfg.workers)))
+        .map(|k| {
+            // After the miner's producer: this decoder then takes every plan, however long it
+            // waits for its trainer below while the miner is already sending.
+            Receiver::open_after_producer(&node, &plan_service(&cfg.run_id, k), plans_qos(cfg.workers), MINER_WAIT)
+        })
         .collect::<Result<_, _>>()?;
     // One service per rank this decoder's steps go to (None for the others).
     let mut txs: Vec<Option<SliceSender<BatchHeader>>> = (0..cfg.ranks).map(|_| None).collect();

@@ -126,6 +126,10 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     if cfg.workers == 0 || cfg.worker >= cfg.workers {
         return Err(MinerError::Config(format!("worker {} of {}", cfg.worker, cfg.workers)));
     }
+    // The producer first: decoders subscribe once it exists (so that they are connected to it
+    // from its first plan), and must not wait for the index below.
+    let node = quarry_ipc::node(&format!("miner-{}", cfg.worker))?;
+    let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&cfg.run_id, cfg.worker), plans_qos(cfg.decoders))?;
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
     let geo = GeoIndex::from_store(&store, Split::Train)?;
@@ -146,8 +150,6 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     let scorer = quarry_features::search::scorer_for(cfg.search).map_err(MinerError::Config)?;
     tracing::info!(route = scorer.name(), "feature search route");
     let miner = Miner::new(&geo, mining)?.with_scorer(scorer.as_ref());
-    let node = quarry_ipc::node(&format!("miner-{}", cfg.worker))?;
-    let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&cfg.run_id, cfg.worker), plans_qos(cfg.decoders))?;
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::MINER, cfg.worker)?;
     let shared = match &cfg.features {
         Some(p) => match open_shared(p, geo.len(), stop)? {

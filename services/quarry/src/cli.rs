@@ -51,6 +51,15 @@ pub enum Command {
     Serve(ServeArgs),
 }
 
+/// The query set of `quarry eval`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum EvalSplit {
+    /// The test region: queries of the set-aside traversals against the reference traversal.
+    Test,
+    /// The validation set: the same traversals outside the test region.
+    Val,
+}
+
 /// `quarry eval`.
 #[derive(Debug, Args)]
 pub struct EvalArgs {
@@ -81,6 +90,11 @@ pub struct EvalArgs {
     /// Queries per condition (evenly subsampled).
     #[arg(long, default_value_t = 1500)]
     pub max_queries: usize,
+    /// Which queries: the test region's (the figures to report), or the validation set (the
+    /// query traversals outside the test region against the reference traversal's train
+    /// images: for choosing settings and checkpoints without looking at the test region).
+    #[arg(long, value_enum, default_value_t = EvalSplit::Test)]
+    pub split: EvalSplit,
     /// Thresholds in metres, comma-separated (default 5,10,15; 0.5,1,1.5 for COLD stores).
     #[arg(long)]
     pub thresholds: Option<String>,

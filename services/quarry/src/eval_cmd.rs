@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use tch::{Device, Kind, Tensor};
 
-use crate::cli::EvalArgs;
+use crate::cli::{EvalArgs, EvalSplit};
 use crate::store_cmd::{raw_pixel_descriptors, QuerySet};
 use quarry_eval::AccuracyTable;
 use quarry_store::{Split, Store};
@@ -119,9 +119,14 @@ pub fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
 /// The table for `args` (also used by the demo).
 pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
     let store = crate::open_store(&args.store)?;
-    let set = QuerySet::of(&store, args.max_queries)
-        .with_context(|| format!("{} has no reference traversal or no queries to evaluate", args.store.display()))?
-        .with_spacing(&store, args.spacing);
+    let set = match args.split {
+        EvalSplit::Test => QuerySet::of(&store, args.max_queries),
+        EvalSplit::Val => QuerySet::validation(&store, args.max_queries),
+    }
+    .with_context(|| {
+        format!("{} has no reference traversal or no {:?} queries to evaluate", args.store.display(), args.split)
+    })?
+    .with_spacing(&store, args.spacing);
     let thresholds = match args.thresholds.as_deref() {
         Some(t) => t
             .split(',')

@@ -113,6 +113,7 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
             dim: 256,
             pca_images: args.pca_images,
             max_queries: 1500,
+            split: cli::EvalSplit::Test,
             thresholds: None,
             spacing: 0.0,
             batch: 32,

@@ -216,6 +216,39 @@ impl QuerySet {
         (!columns.is_empty()).then_some(Self { refs, columns })
     }
 
+    /// The validation set of `store`, at most `max_queries` per column: the query traversals'
+    /// images outside the test region (split `val`) that lie within 5 m of a train-split
+    /// image of the reference traversal, against those reference images. Never trained on,
+    /// never the test region: settings and checkpoints are chosen on it, the test set reports.
+    /// None without a reference traversal or such queries.
+    pub fn validation(store: &Store, max_queries: usize) -> Option<Self> {
+        let entries = store.entries();
+        let first_ref = entries.iter().find(|e| e.split == Split::Reference as u8)?;
+        let (ref_seq, ref_cond) = (first_ref.sequence, first_ref.condition);
+        let refs: Vec<u64> = entries
+            .iter()
+            .filter(|e| e.sequence == ref_seq && e.split == Split::Train as u8)
+            .map(|e| e.image_id)
+            .collect();
+        let ref_pos: Vec<[f64; 2]> = refs.iter().map(|&id| pos(store, id)).collect();
+        let index = quarry_geo::GeoIndex::new(refs.clone(), ref_pos, vec![0.0; refs.len()]).ok()?;
+        let query_seqs: std::collections::BTreeSet<u32> =
+            entries.iter().filter(|e| e.split == Split::Query as u8).map(|e| e.sequence).collect();
+        let mut columns: Vec<(String, Vec<u64>)> = Vec::new();
+        for c in (0..store.manifest().conditions.len() as u8).filter(|&c| c != ref_cond) {
+            let q: Vec<u64> = entries
+                .iter()
+                .filter(|e| e.split == Split::Val as u8 && e.condition == c && query_seqs.contains(&e.sequence))
+                .filter(|e| !index.within([e.easting, e.northing], 5.0).is_empty())
+                .map(|e| e.image_id)
+                .collect();
+            if !q.is_empty() {
+                columns.push((store.condition_name(c).to_string(), subsample(q, max_queries)));
+            }
+        }
+        (!columns.is_empty()).then_some(Self { refs, columns })
+    }
+
     /// Keeps references at least `spacing` metres apart along each reference sequence (the
     /// paper's reference spacing L; 0 keeps all).
     pub fn with_spacing(mut self, store: &Store, spacing: f64) -> Self {
@@ -384,5 +417,39 @@ mod tests {
             assert!(((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt() >= 5.0);
         }
         assert!(all.columns.iter().all(|c| c.1.len() <= 100), "queries are capped per column");
+    }
+
+    #[test]
+    fn the_validation_set_never_touches_the_test_region_or_trained_queries() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("s");
+        let opts = BuildOptions { encode: Default::default(), metadata_only: true, source: "test".into() };
+        World::generate(WorldConfig::new(3, 3000)).write_store(&dir, opts, false, &|_, _| {}).unwrap();
+        let store = crate::open_store(&dir).unwrap();
+        let test = QuerySet::of(&store, 10_000).unwrap();
+        let val = QuerySet::validation(&store, 10_000).expect("the world has query traversals outside the test region");
+        let e = store.entries();
+        // The test region's easting: every test reference lies east of every validation image.
+        let test_west = test.refs.iter().map(|&id| e[id as usize].easting).fold(f64::INFINITY, f64::min);
+        let names: Vec<&str> = val.columns.iter().map(|c| c.0.as_str()).collect();
+        assert_eq!(names, ["sun", "night", "rain", "snow", "roadworks"], "one column per query condition, no control");
+        for (_, ids) in &val.columns {
+            assert!(!ids.is_empty());
+            for &id in ids {
+                let q = &e[id as usize];
+                assert_eq!(q.split, Split::Val as u8, "never a train or test image");
+                assert!(q.easting < test_west, "outside the test region");
+                let near = val.refs.iter().any(|&r| {
+                    let p = pos(&store, r);
+                    ((p[0] - q.easting).powi(2) + (p[1] - q.northing).powi(2)).sqrt() <= 5.0
+                });
+                assert!(near, "query {id} has a reference within 5 m");
+            }
+        }
+        let ref_seq = e[test.refs[0] as usize].sequence;
+        assert!(val
+            .refs
+            .iter()
+            .all(|&r| e[r as usize].split == Split::Train as u8 && e[r as usize].sequence == ref_seq));
     }
 }

@@ -262,6 +262,8 @@ pub struct Sender<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopy
     publisher: Publisher<Ipc, P, H>,
     notifier: Notifier<Ipc>,
     _events: EventFactory<Ipc>,
+    /// Whether a message has reached fewer consumers than are registered (warned once).
+    missed: std::cell::Cell<bool>,
 }
 
 /// Producer of a `#[repr(C)]` header plus a byte payload (decoded batches, feature updates).
@@ -277,7 +279,7 @@ impl<P: Debug + IceoryxSend + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
     ) -> Result<Self, IpcError> {
         let ev = events(node, name, qos)?;
         let notifier = ev.notifier_builder().create().map_err(|e| err("create notifier", name)(&e))?;
-        Ok(Self { name: name.to_string(), service, publisher, notifier, _events: ev })
+        Ok(Self { name: name.to_string(), service, publisher, notifier, _events: ev, missed: Default::default() })
     }
 
     fn subscribers(&self) -> usize {
@@ -341,6 +343,14 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Sender<T> {
             || {
                 let n = self.publisher.send_copy(msg).map_err(|e| err("send", &self.name)(&e))?;
                 self.notify()?;
+                if n > 0 && n < self.subscribers() && !self.missed.replace(true) {
+                    tracing::warn!(
+                        service = %self.name,
+                        delivered = n,
+                        consumers = self.subscribers(),
+                        "a consumer did not take a message (gone, or not connected while its queue was full); said once"
+                    );
+                }
                 Ok(n)
             },
         )
@@ -509,6 +519,20 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Receiver<T> {
     /// Opens (or creates) the channel `name` of fixed-size messages as a consumer.
     pub fn open(node: &Node<Ipc>, name: &str, qos: Qos) -> Result<Self, IpcError> {
         let service = fixed_service::<T>(node, name, &qos)?;
+        Self::with_service(node, name, &qos, service)
+    }
+
+    /// Opens the channel `name` as a consumer once a producer is registered on it (waiting up
+    /// to `timeout`), so that the consumer is connected to that producer from its first message.
+    ///
+    /// A consumer that exists before its producer connects to it only when it next receives;
+    /// until then the producer fills the consumer's queue, and once it is full iceoryx2 drops
+    /// the producer's messages for that consumer while counting them delivered to the others.
+    /// A consumer that blocks elsewhere first (a decoder waits for its trainer while the miners
+    /// already mine) would lose messages in the middle of a channel that must lose none.
+    pub fn open_after_producer(node: &Node<Ipc>, name: &str, qos: Qos, timeout: Duration) -> Result<Self, IpcError> {
+        let service = fixed_service::<T>(node, name, &qos)?;
+        wait_for(1, timeout, || service.dynamic_config().number_of_publishers(), name)?;
         Self::with_service(node, name, &qos, service)
     }
 

@@ -65,6 +65,30 @@ fn a_slow_consumer_slows_the_producer_and_loses_nothing() {
 }
 
 #[test]
+fn a_consumer_opened_before_its_producer_loses_what_overflows_its_queue_one_opened_after_loses_nothing() {
+    quiet_logs();
+    let name = service_name(&unique("early"), quarry_proto::SERVICE_PLANS);
+    let qos = Qos { depth: 4, max_subscribers: 2, ..Qos::default() };
+    let node = node("decoders").unwrap();
+    // Exists before the producer and does not receive while it sends (a decoder waiting for its
+    // trainer while the miner mines).
+    let early: Receiver<TuplePlan> = Receiver::open(&node, &name, qos).unwrap();
+    let miner = super::node("miner").unwrap();
+    let tx: Sender<TuplePlan> = Sender::open(&miner, &name, qos).unwrap();
+    let late = Receiver::<TuplePlan>::open_after_producer(&node, &name, qos, Duration::from_secs(5)).unwrap();
+    tx.wait_for_subscribers(2, Duration::from_secs(5)).unwrap();
+    for i in 0..10 {
+        assert_eq!(tx.send(plan(i)).unwrap(), if i < 4 { 2 } else { 1 }, "message {i}");
+        assert_eq!(late.recv_timeout(Duration::from_secs(5)).unwrap().map(|p| p.index), Some(i));
+    }
+    // iceoryx2 connects a consumer to a newer producer on its next receive; until then a full
+    // queue drops the producer's messages for it and counts them delivered to the other one.
+    let got: Vec<u64> =
+        std::iter::from_fn(|| early.recv_timeout(Duration::from_millis(50)).unwrap().map(|p| p.index)).collect();
+    assert_eq!(got, vec![0, 1, 2, 3]);
+}
+
+#[test]
 fn slices_are_written_in_place_and_arrive_intact() {
     quiet_logs();
     let name = service_name(&unique("batches"), quarry_proto::SERVICE_BATCHES);
