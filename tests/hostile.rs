@@ -145,7 +145,8 @@ fn a_decoder_waiting_for_its_trainer_loses_no_plan_of_a_miner_that_started_after
     let drained = AtomicBool::new(false);
     std::thread::scope(|s| {
         let decoder = s.spawn(|| quarry_decoder::run(&cfg, &stop));
-        // The decoder is up before the miner, as when the launcher starts it first.
+        // The decoder is up before the miner, as when the launcher starts it first (the order in
+        // which a decoder that subscribed at once lost plans; the fixed one waits for the miner).
         std::thread::sleep(Duration::from_millis(300));
         s.spawn(|| {
             let node = quarry_ipc::node("other-decoder").unwrap();
@@ -162,13 +163,12 @@ fn a_decoder_waiting_for_its_trainer_loses_no_plan_of_a_miner_that_started_after
             let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&run, 0), plans_qos(2)).unwrap();
             tx.wait_for_subscribers(2, Duration::from_secs(30)).unwrap();
             for i in 0..3 * per {
-                let last = (i + 1) % per == 0;
                 let mut p = if (2 * per..2 * per + 4).contains(&i) {
-                    plan(i, i / per, last)
+                    plan(i, i / per, false)
                 } else {
                     TuplePlan::skip(0, i, i / per)
                 };
-                if last {
+                if (i + 1) % per == 0 {
                     p.flags |= PLAN_LAST_IN_BATCH;
                 }
                 if tx.send(p).unwrap() == 0 {
