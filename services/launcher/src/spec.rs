@@ -265,10 +265,13 @@ pub struct TrainerSpec {
     pub timeout_s: u64,
     /// Torch: network (small, vgg16-netvlad, vgg16-flat).
     pub arch: String,
-    /// Torch: loss (triplet, quadruplet, lazy-*, evil-*, triplet-distance, triplet-huber, volume).
+    /// Torch: loss (triplet, quadruplet, lazy-*, evil-*, triplet-distance, triplet-huber, volume,
+    /// volume-triplet).
     pub loss: String,
     /// Torch: volume loss form (plain, log, hinged).
     pub volume_form: String,
+    /// Torch: weight of the triplet term of `volume-triplet`.
+    pub triplet_weight: f64,
     /// Torch: learning rate of epoch 0.
     pub lr: f64,
     /// Torch: learning-rate factor per epoch.
@@ -306,6 +309,7 @@ impl Default for TrainerSpec {
             arch: "small".into(),
             loss: "triplet".into(),
             volume_form: "plain".into(),
+            triplet_weight: 1.0,
             lr: 5e-6,
             lr_decay: 0.5,
             device: "auto".into(),
@@ -521,7 +525,7 @@ impl Launch {
             }));
         }
         const ARCHS: [&str; 3] = ["small", "vgg16-netvlad", "vgg16-flat"];
-        const LOSSES: [&str; 9] = [
+        const LOSSES: [&str; 10] = [
             "triplet",
             "quadruplet",
             "lazy-triplet",
@@ -531,6 +535,7 @@ impl Launch {
             "triplet-distance",
             "triplet-huber",
             "volume",
+            "volume-triplet",
         ];
         if !ARCHS.contains(&t.arch.as_str()) {
             return Err(invalid(format!("[trainer] arch = \"{}\": use one of {}", t.arch, ARCHS.join(", "))));
@@ -540,6 +545,9 @@ impl Launch {
         }
         if t.loss.contains("quadruplet") && !spec.mining.quadruplet {
             return Err(invalid(format!("[trainer] loss = \"{}\" needs [mining] quadruplet = true", t.loss)));
+        }
+        if !(t.triplet_weight >= 0.0 && t.triplet_weight.is_finite()) {
+            return Err(invalid(format!("[trainer] triplet_weight = {}: use a finite weight >= 0", t.triplet_weight)));
         }
         if !(t.lr > 0.0 && t.lr.is_finite() && t.lr_decay > 0.0 && t.lr_decay <= 1.0) {
             return Err(invalid(format!(

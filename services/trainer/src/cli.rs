@@ -19,12 +19,15 @@ struct Args {
     #[arg(long, default_value = "small")]
     arch: String,
     /// Loss: triplet, quadruplet, lazy-triplet, lazy-quadruplet, evil-triplet, evil-quadruplet,
-    /// triplet-distance, triplet-huber, volume.
+    /// triplet-distance, triplet-huber, volume, volume-triplet.
     #[arg(long, default_value = "triplet")]
     loss: String,
     /// Volume loss form: plain (as released), log, hinged.
     #[arg(long, default_value = "plain")]
     volume_form: String,
+    /// Weight of the triplet term of volume-triplet.
+    #[arg(long, default_value_t = 1.0)]
+    triplet_weight: f64,
     /// Learning rate of the first epoch.
     #[arg(long, default_value_t = 5e-6)]
     lr: f64,
@@ -95,6 +98,9 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
         "hinged" => VolumeForm::Hinged,
         other => return Err(format!("--volume-form {other}: use plain, log or hinged")),
     };
+    if !(a.triplet_weight >= 0.0 && a.triplet_weight.is_finite()) {
+        return Err(format!("--triplet-weight {}: use a finite weight >= 0", a.triplet_weight));
+    }
     if !(a.lr > 0.0 && a.lr.is_finite()) {
         return Err(format!("--lr {}: must be positive", a.lr));
     }
@@ -110,7 +116,7 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
         setup: TrainSetup {
             arch,
             loss,
-            loss_cfg: LossConfig { volume_form, ..LossConfig::default() },
+            loss_cfg: LossConfig { volume_form, triplet_weight: a.triplet_weight, ..LossConfig::default() },
             lr: a.lr,
             lr_decay: a.lr_decay,
             seed: a.seed,

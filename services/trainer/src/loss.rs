@@ -27,11 +27,15 @@ pub enum LossKind {
     TripletHuber,
     /// Product of the top-r singular values of P − a minus that of N − a, plus the margin.
     Volume,
+    /// The volume loss plus `triplet_weight` × the triplet loss: the volume terms shape the
+    /// spread of positives and negatives, the hinges keep every negative beyond the closest
+    /// positive (the volume loss alone lets one negative sit nearer than every positive).
+    VolumeTriplet,
 }
 
 impl LossKind {
     /// Every loss, in the order tables show them.
-    pub const ALL: [LossKind; 9] = [
+    pub const ALL: [LossKind; 10] = [
         Self::Triplet,
         Self::Quadruplet,
         Self::LazyTriplet,
@@ -41,6 +45,7 @@ impl LossKind {
         Self::TripletDistance,
         Self::TripletHuber,
         Self::Volume,
+        Self::VolumeTriplet,
     ];
 
     /// The spec/CLI name (kebab-case).
@@ -55,6 +60,7 @@ impl LossKind {
             Self::TripletDistance => "triplet-distance",
             Self::TripletHuber => "triplet-huber",
             Self::Volume => "volume",
+            Self::VolumeTriplet => "volume-triplet",
         }
     }
 
@@ -102,6 +108,8 @@ pub struct LossConfig {
     pub volume_margin: f64,
     /// Form of the volume loss.
     pub volume_form: VolumeForm,
+    /// Weight of the triplet term of `volume-triplet`.
+    pub triplet_weight: f64,
 }
 
 impl Default for LossConfig {
@@ -116,6 +124,7 @@ impl Default for LossConfig {
             rank: 10,
             volume_margin: 0.1,
             volume_form: VolumeForm::Plain,
+            triplet_weight: 1.0,
         }
     }
 }
@@ -163,6 +172,19 @@ fn top_singular(s: &Tensor, rank: i64, log: bool) -> Tensor {
     }
 }
 
+/// The volume loss of each tuple (T), in the form `c.volume_form`.
+fn volume(t: &Tuples<'_>, c: &LossConfig) -> Tensor {
+    let log = c.volume_form == VolumeForm::Log;
+    let plus = top_singular(&(t.p - t.a.unsqueeze(1)), c.rank, log);
+    let minus = top_singular(&(t.n - t.a.unsqueeze(1)), c.rank, log);
+    let v = plus - minus + c.volume_margin;
+    if c.volume_form == VolumeForm::Hinged {
+        v.clamp_min(0.0)
+    } else {
+        v
+    }
+}
+
 /// The loss `kind` of a batch (a scalar tensor with gradient): the mean of [`per_tuple`].
 pub fn loss(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     per_tuple(kind, t, c).mean(None::<Kind>)
@@ -174,10 +196,10 @@ pub fn per_tuple(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     use LossKind::*;
     let need_other = || t.o.expect("quadruplet losses need the other negative (mine with quadruplet = true)");
     if kind == Volume {
-        let plus = top_singular(&(t.p - t.a.unsqueeze(1)), c.rank, c.volume_form == VolumeForm::Log);
-        let minus = top_singular(&(t.n - t.a.unsqueeze(1)), c.rank, c.volume_form == VolumeForm::Log);
-        let v = plus - minus + c.volume_margin;
-        return if c.volume_form == VolumeForm::Hinged { v.clamp_min(0.0) } else { v };
+        return volume(t, c);
+    }
+    if kind == VolumeTriplet {
+        return volume(t, c) + per_tuple(Triplet, t, c) * c.triplet_weight;
     }
     let dp = sqdist(t.p, t.a); // (T, P)
     let dn = sqdist(t.n, t.a); // (T, N)

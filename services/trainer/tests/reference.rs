@@ -87,6 +87,8 @@ fn check_losses(inputs: [(String, Tensor); 5], what: &str) {
     for (name, form) in [("volume-log", VolumeForm::Log), ("volume-hinged", VolumeForm::Hinged)] {
         cases.push((name.into(), LossKind::Volume, LossConfig { volume_form: form, ..LossConfig::default() }));
     }
+    let log = LossConfig { volume_form: VolumeForm::Log, ..LossConfig::default() };
+    cases.push(("volume-triplet-log".into(), LossKind::VolumeTriplet, log));
     for (name, kind, cfg) in cases {
         // Fresh leaves per case, so gradients do not accumulate across losses.
         let xs: Vec<Tensor> = ["a", "p", "n", "o"].iter().map(|k| get(k).copy().set_requires_grad(true)).collect();

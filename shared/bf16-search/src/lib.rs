@@ -1,7 +1,9 @@
 //! The bf16 scoring route of the feature search: each block of f16 rows is multiplied against
 //! the queries as bf16 by libtorch (oneDNN), which runs on the CPU's AMX tiles where it has
 //! them (Intel Sapphire Rapids and later: several times the f32 GEMM rate). The result stays
-//! exact: the search keeps every candidate within this route's error bound of the top k and
+//! exact: the search keeps every candidate whose error interval (the bound of
+//! [`quarry_features::search::bf16_queries`] and [`quarry_features::search::Bf16Rows`], per query
+//! and per row) reaches the top k, and
 //! re-scores them in f32 ([`quarry_features::search`]).
 //!
 //! # Layout
@@ -12,7 +14,9 @@
 //! thread, as the f32 route does.
 
 use half::f16;
-use quarry_features::search::{cpu_has_amx_bf16, BlockScorer, Scorer};
+use quarry_features::search::{
+    bf16_queries, bf16_to_f32, cpu_has_amx_bf16, Bf16Rows, BlockScorer, ErrorTerms, Scorer, BLOCK,
+};
 use tch::{Device, Kind, Tensor};
 
 /// bf16 matrix products through libtorch.
@@ -35,12 +39,19 @@ impl Default for TorchBf16 {
     }
 }
 
-/// Unit roundoff of bf16 (8 significant bits).
-const BF16_U: f32 = 1.0 / 256.0;
-
 struct Prepared {
     q: Tensor,
     d: usize,
+    m: usize,
+    terms: ErrorTerms,
+    /// The block's rows as bf16 bits, converted here (libtorch's f16 → bf16 copy is scalar and
+    /// took as long as the product itself), with their error terms.
+    rows: Bf16Rows,
+    /// The product, m × nb bf16 bits, written by libtorch in place (no allocation per block).
+    out: Vec<u16>,
+    /// Kept alive for the query tensor, which borrows it.
+    _bits: Vec<u16>,
+    arch: pulp::Arch,
 }
 
 impl Scorer for TorchBf16 {
@@ -48,30 +59,59 @@ impl Scorer for TorchBf16 {
         format!("bf16 libtorch{}", if cpu_has_amx_bf16() { " (AMX)" } else { " (no AMX: emulated, slow)" })
     }
 
-    fn dot_error(&self, d: usize) -> f32 {
-        // Queries and rows rounded to bf16 (u each), products summed in f32 (d·u32), the sum
-        // rounded to bf16 (u): 3u + O(u²) of Σ|q_i r_i| ≤ |q||r|; 4u leaves room for the rest.
-        4.0 * BF16_U + d as f32 * f32::EPSILON
-    }
-
     fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q> {
-        let m = (queries.len() / d) as i64;
-        let q = Tensor::from_slice(queries).view([m, d as i64]).to_kind(Kind::BFloat16);
-        Box::new(Prepared { q, d })
+        let m = queries.len() / d;
+        // oneDNN sums the exact bf16 products in f32 and rounds the sum to bf16: the error terms
+        // of `bf16_queries` (the queries rounded here, so their rounding error is known).
+        let (bits, terms) = bf16_queries(queries, d);
+        // SAFETY: `bits` holds m·d bf16 values and moves into `Prepared` with the tensor, which
+        // only reads it; a Vec's heap buffer does not move when the Vec does.
+        let q = unsafe {
+            Tensor::from_blob(bits.as_ptr() as *const u8, &[m as i64, d as i64], &[], Kind::BFloat16, Device::Cpu)
+        };
+        Box::new(Prepared {
+            q,
+            d,
+            m,
+            terms,
+            rows: Bf16Rows::default(),
+            out: vec![0; m * BLOCK],
+            _bits: bits,
+            arch: quarry_features::search::arch(),
+        })
     }
 }
 
 impl BlockScorer for Prepared {
-    fn score(&mut self, block: &[f16], nb: usize, scores: &mut [f32]) {
-        let d = self.d as i64;
-        // SAFETY: `block` holds nb·d f16 values and outlives `rows`, which is only read by the
-        // conversion on the next line (a copy) and dropped with this call.
-        let rows =
-            unsafe { Tensor::from_blob(block.as_ptr() as *const u8, &[nb as i64, d], &[], Kind::Half, Device::Cpu) };
-        let rows = rows.to_kind(Kind::BFloat16);
-        let s = self.q.mm(&rows.tr()).to_kind(Kind::Float).contiguous();
-        let n = scores.len().min(s.numel());
-        s.copy_data(&mut scores[..n], n);
+    fn terms(&self) -> &ErrorTerms {
+        &self.terms
+    }
+
+    fn score(&mut self, block: &[f16], rnorm: &[f32], scores: &mut [f32], rb: &mut [f32], re: &mut [f32]) {
+        let (d, m, nb) = (self.d, self.m, rnorm.len());
+        self.rows.convert(self.arch, &block[..nb * d], rnorm, d, rb, re);
+        // SAFETY: `rows.bits` holds nb·d and `out` m·nb bf16 values (both sized for BLOCK rows, nb ≤
+        // BLOCK); both outlive the two tensors, which are dropped at the end of this block, and
+        // nothing else touches the buffers meanwhile. mm_out writes exactly m × nb values.
+        unsafe {
+            let rows = Tensor::from_blob(
+                self.rows.bits.as_ptr() as *const u8,
+                &[nb as i64, d as i64],
+                &[],
+                Kind::BFloat16,
+                Device::Cpu,
+            );
+            let out = Tensor::from_blob(
+                self.out.as_mut_ptr() as *const u8,
+                &[m as i64, nb as i64],
+                &[],
+                Kind::BFloat16,
+                Device::Cpu,
+            );
+            let _ = self.q.mm_out(&out, &rows.tr());
+        }
+        let n = scores.len().min(m * nb);
+        bf16_to_f32(self.arch, &self.out[..n], &mut scores[..n]);
     }
 }
 

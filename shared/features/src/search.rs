@@ -3,9 +3,9 @@
 //! Two passes. The first processes rows in fixed blocks of [`BLOCK`]: a [`Scorer`] multiplies
 //! each block against all queries (by default [`F32Gemm`]: the block converted from f16 to f32
 //! once, one single-threaded GEMM), and squared distances `|q|² + |r|² − 2 q·r` feed one bounded
-//! heap per query plus every candidate within the scorer's error margin of that heap's
-//! threshold. Threads take disjoint ranges of blocks; heaps and candidates are merged. The
-//! second pass re-scores the candidates with [`exact_dist`], so the result is exact and the same
+//! heap per query plus every candidate whose error interval reaches that heap's threshold.
+//! Threads take disjoint ranges of blocks; heaps and candidates are merged. The second pass
+//! re-scores the candidates with [`exact_dist`], so the result is exact and the same
 //! for any scorer (f32, or bf16 on matrix units) and any number of threads (ties by row index).
 
 use std::cmp::Ordering;
@@ -186,10 +186,104 @@ impl RowSource for FeatureCache {
 }
 
 /// The distance every search ranks by: Σ (q − r)² over the f16 row's values, summed in f32 in
-/// index order. Deterministic, so every scoring route ([`Scorer`]) returns the same neighbours.
+/// 16 lanes (element i into lane i mod 16, in index order) and then over the lanes in order.
+/// Deterministic, so every scoring route ([`Scorer`]) returns the same neighbours; the lanes let
+/// the compiler vectorise it (the re-scoring of candidates runs it hundreds of times a query).
 #[inline]
 pub fn exact_dist(query: &[f32], row: &[f16]) -> f32 {
-    row.iter().zip(query).map(|(r, x)| (r.to_f32() - x) * (r.to_f32() - x)).sum()
+    arch().dispatch(
+        #[inline(always)]
+        || {
+            let mut acc = [0f32; LANES];
+            let mut buf = [0f32; LANES];
+            let (rows, rows_tail) = row.split_at(row.len() / LANES * LANES);
+            let (qs, qs_tail) = query.split_at(rows.len().min(query.len()));
+            for (r, q) in rows.chunks_exact(LANES).zip(qs.chunks_exact(LANES)) {
+                r.convert_to_f32_slice(&mut buf);
+                for l in 0..LANES {
+                    let t = buf[l] - q[l];
+                    acc[l] += t * t;
+                }
+            }
+            for (l, (r, x)) in rows_tail.iter().zip(qs_tail).enumerate() {
+                let t = r.to_f32() - x;
+                acc[l] += t * t;
+            }
+            acc.iter().sum()
+        },
+    )
+}
+
+/// The CPU's vector instruction set, detected once (detecting it per call cost as much as a
+/// short distance).
+pub fn arch() -> pulp::Arch {
+    static ARCH: std::sync::OnceLock<pulp::Arch> = std::sync::OnceLock::new();
+    *ARCH.get_or_init(pulp::Arch::new)
+}
+
+/// Width of the scan's vectorised test.
+const LANES: usize = 16;
+
+/// One query's error bound on the keys of a block, scaled for the key (see [`ErrorTerms`]).
+struct Bound<'a> {
+    qa: f32,
+    qc: f32,
+    rel: f32,
+    fixed: f32,
+    rb: &'a [f32],
+    re: &'a [f32],
+}
+
+impl Bound<'_> {
+    /// The bound on the key of row `j` whose score is `s`.
+    #[inline(always)]
+    fn at(&self, j: usize, s: f32) -> f32 {
+        self.qa * self.rb[j] + self.qc * self.re[j] + self.rel * s.abs() + self.fixed
+    }
+}
+
+/// The start of the first whole chunk of [`LANES`] scores at or after `from` (a multiple of
+/// LANES) holding a lower bound `sign·(qn + rnorm − 2·score) − bound` ≤ `limit`, or the start of
+/// the last partial chunk, or `nb`. Compiled for AVX-512 / AVX2 and chosen at run time (`arch`):
+/// without it the baseline x86-64 build tests 4 lanes at a time and the scan cost more than the
+/// GEMM. It computes exactly what the caller does (no fused multiply-add), so it skips only
+/// what the caller would skip.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn first_hit(
+    arch: pulp::Arch,
+    srow: &[f32],
+    rnorm: &[f32],
+    qn: f32,
+    sign: f32,
+    bound: &Bound<'_>,
+    limit: f32,
+    from: usize,
+) -> usize {
+    arch.dispatch(
+        #[inline(always)]
+        || {
+            let nb = srow.len().min(rnorm.len()).min(bound.rb.len()).min(bound.re.len());
+            let mut a = from;
+            while a + LANES <= nb {
+                let rn: &[f32; LANES] = rnorm[a..a + LANES].try_into().expect("LANES wide");
+                let sr: &[f32; LANES] = srow[a..a + LANES].try_into().expect("LANES wide");
+                let rb: &[f32; LANES] = bound.rb[a..a + LANES].try_into().expect("LANES wide");
+                let re: &[f32; LANES] = bound.re[a..a + LANES].try_into().expect("LANES wide");
+                let mut hit = 0u32;
+                for l in 0..LANES {
+                    let key = sign * (qn + rn[l] - 2.0 * sr[l]);
+                    let e = bound.qa * rb[l] + bound.qc * re[l] + bound.rel * sr[l].abs() + bound.fixed;
+                    hit |= (key - e <= limit) as u32;
+                }
+                if hit != 0 {
+                    return a;
+                }
+                a += LANES;
+            }
+            a.min(nb)
+        },
+    )
 }
 
 /// `dst (m×n, row-major) = lhs (m×k, row-major) · rhsᵀ` where `rhs` is n×k row-major; one thread.
@@ -229,21 +323,147 @@ pub fn gemm_nt(m: usize, n: usize, k: usize, lhs: &[f32], rhs: &[f32], dst: &mut
 }
 
 /// How the first pass of a search scores blocks of rows against every query. It may be
-/// approximate within [`Scorer::dot_error`]: candidates are kept with a margin that covers the
-/// error and re-scored with [`exact_dist`], so every route returns the same neighbours.
+/// approximate within the bound of its [`ErrorTerms`]: each score's key gets its own interval,
+/// candidates whose interval reaches the k-th best upper bound are kept and re-scored with
+/// [`exact_dist`], so every route returns the same neighbours.
 pub trait Scorer: Sync {
     /// What runs, for reports (e.g. "f32 gemm (AVX2)").
     fn name(&self) -> String;
-    /// c such that |scored q·r − q·r| ≤ c·|q|·|r| for `d`-dimensional rows.
-    fn dot_error(&self, d: usize) -> f32;
     /// Per-thread state for one batch of `queries` (row-major, `d` wide).
     fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q>;
 }
 
+/// The error bound of a prepared batch: |score_ij − q_i·r_j| ≤ qa[i]·rb[j] + qc[i]·re[j] +
+/// rel·|score_ij|, with the per-row rb, re filled by [`BlockScorer::score`]. Per query and per
+/// row, not one worst case, because the margin decides how many candidates are re-scored and
+/// how often the scan leaves its vectorised test (the bf16 route ran at a third of its GEMM
+/// rate with a worst-case margin).
+#[derive(Clone, Debug, Default)]
+pub struct ErrorTerms {
+    /// Per query: the factor of the row's rb term.
+    pub qa: Vec<f32>,
+    /// Per query: the factor of the row's re term.
+    pub qc: Vec<f32>,
+    /// Relative error of a score on its own magnitude (an output rounded to a short format).
+    pub rel: f32,
+}
+
 /// A [`Scorer`] prepared for one batch of queries.
 pub trait BlockScorer {
-    /// `scores[i · nb + j]` ≈ q_i · r_j for the `nb` rows of `block` (row-major f16).
-    fn score(&mut self, block: &[f16], nb: usize, scores: &mut [f32]);
+    /// The batch's error terms.
+    fn terms(&self) -> &ErrorTerms;
+    /// `scores[i · nb + j]` ≈ q_i · r_j for the `nb` rows of `block` (row-major f16, squared
+    /// norms `rnorm`), and the rows' terms of the bound (`rb[j]`, `re[j]`, see [`ErrorTerms`]).
+    fn score(&mut self, block: &[f16], rnorm: &[f32], scores: &mut [f32], rb: &mut [f32], re: &mut [f32]);
+}
+
+/// Euclidean norm, in f32 (the bound's slack covers its rounding).
+fn norm(v: impl Iterator<Item = f32>) -> f32 {
+    v.map(|x| x * x).sum::<f32>().sqrt()
+}
+
+/// Σ x² of each row of `rows` (`d` wide) into `out`, in [`LANES`] partial sums: a single running
+/// sum is one dependent add per element and cost more than a block's GEMM.
+fn row_sq_norms(arch: pulp::Arch, rows: &[f32], d: usize, out: &mut [f32]) {
+    arch.dispatch(
+        #[inline(always)]
+        || {
+            for (r, o) in rows.chunks_exact(d).zip(out.iter_mut()) {
+                let mut acc = [0f32; LANES];
+                let (body, tail) = r.split_at(d / LANES * LANES);
+                for c in body.chunks_exact(LANES) {
+                    for l in 0..LANES {
+                        acc[l] += c[l] * c[l];
+                    }
+                }
+                *o = acc.iter().sum::<f32>() + tail.iter().map(|x| x * x).sum::<f32>();
+            }
+        },
+    )
+}
+
+/// Unit roundoff of bf16 (8 significant bits).
+pub const BF16_U: f32 = 1.0 / 256.0;
+
+/// Rounds f32 to bf16 bits, to nearest, ties to even (finite values: features are finite).
+#[inline]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
+}
+
+/// Queries rounded to bf16 for a matrix unit that sums exact bf16 products in f32 and rounds the
+/// sum to bf16, with that unit's [`ErrorTerms`]: |q̃ − q|·|r̃| + |q|·|r̃ − r| for the inputs'
+/// rounding, d·u₃₂·|q̃||r̃| for the f32 sums, u/(1 − u)·|score| for the output's rounding.
+pub fn bf16_queries(queries: &[f32], d: usize) -> (Vec<u16>, ErrorTerms) {
+    let bits: Vec<u16> = queries.iter().map(|&x| bf16_bits(x)).collect();
+    let back = |b: u16| f32::from_bits((b as u32) << 16);
+    let (mut qa, mut qc) = (Vec::new(), Vec::new());
+    for (q, b) in queries.chunks_exact(d).zip(bits.chunks_exact(d)) {
+        let rounded = norm(b.iter().map(|&x| back(x)));
+        let residual = norm(q.iter().zip(b).map(|(&x, &y)| back(y) - x));
+        qa.push(residual + d as f32 * F32_U * rounded);
+        qc.push(norm(q.iter().copied()));
+    }
+    (bits, ErrorTerms { qa, qc, rel: BF16_U / (1.0 - BF16_U) })
+}
+
+/// Blocks of rows rounded to bf16, with their terms of the bound (rb = |r̃|, re = |r̃ − r|);
+/// holds its buffers, so converting a block allocates nothing (fresh megabyte buffers per block
+/// cost page faults on every block).
+#[derive(Debug, Default)]
+pub struct Bf16Rows {
+    /// The last block's rows as bf16 bits, row-major.
+    pub bits: Vec<u16>,
+    wide: Vec<f32>,
+    rounded: Vec<f32>,
+}
+
+impl Bf16Rows {
+    /// Converts `block` (`d` wide, squared norms `rnorm`) into [`Self::bits`] and fills `rb`,
+    /// `re` for its rows (rb = (1 + u)·|r| ≥ |r̃|, from the norms: each value rounds by at most u).
+    pub fn convert(
+        &mut self,
+        arch: pulp::Arch,
+        block: &[f16],
+        rnorm: &[f32],
+        d: usize,
+        rb: &mut [f32],
+        re: &mut [f32],
+    ) {
+        let n = block.len() / d;
+        for v in [&mut self.wide, &mut self.rounded] {
+            v.resize(n * d, 0.0);
+        }
+        self.bits.resize(n * d, 0);
+        let (wide, rounded, bits) = (&mut self.wide[..n * d], &mut self.rounded[..n * d], &mut self.bits[..n * d]);
+        block[..n * d].convert_to_f32_slice(wide);
+        arch.dispatch(
+            #[inline(always)]
+            || {
+                for ((o, y), &x) in bits.iter_mut().zip(rounded.iter_mut()).zip(wide.iter()) {
+                    *o = bf16_bits(x);
+                    *y = f32::from_bits((*o as u32) << 16);
+                }
+            },
+        );
+        rb[..n].iter_mut().zip(rnorm).for_each(|(b, &x)| *b = (1.0 + BF16_U) * x.sqrt());
+        // The residuals r̃ − r in place of r.
+        arch.dispatch(
+            #[inline(always)]
+            || wide.iter_mut().zip(rounded.iter()).for_each(|(w, &y)| *w = y - *w),
+        );
+        row_sq_norms(arch, wide, d, re);
+        re[..n].iter_mut().for_each(|x| *x = x.sqrt());
+    }
+}
+
+/// bf16 bits to f32 (exact).
+pub fn bf16_to_f32(arch: pulp::Arch, bits: &[u16], out: &mut [f32]) {
+    arch.dispatch(
+        #[inline(always)]
+        || out.iter_mut().zip(bits).for_each(|(o, &b)| *o = f32::from_bits((b as u32) << 16)),
+    )
 }
 
 /// Unit roundoff of f32.
@@ -258,6 +478,7 @@ struct F32Block<'q> {
     queries: &'q [f32],
     d: usize,
     rows: Vec<f32>,
+    terms: ErrorTerms,
 }
 
 impl Scorer for F32Gemm {
@@ -265,20 +486,27 @@ impl Scorer for F32Gemm {
         "f32 gemm".into()
     }
 
-    fn dot_error(&self, d: usize) -> f32 {
-        // Blocked f32 accumulation of exact f16 × f32 products: at most d·u of Σ|q_i r_i|.
-        (d as f32 + 2.0) * F32_U
-    }
-
     fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q> {
-        Box::new(F32Block { queries, d, rows: vec![0f32; BLOCK * d] })
+        // Blocked f32 accumulation of exact f16 × f32 products: at most (d + 2)·u of
+        // Σ|q_i r_i| ≤ |q||r|; the rows are exact, so re = 0.
+        let qa = queries.chunks_exact(d).map(|q| (d as f32 + 2.0) * F32_U * norm(q.iter().copied())).collect();
+        let terms = ErrorTerms { qc: vec![0.0; queries.len() / d], qa, rel: 0.0 };
+        Box::new(F32Block { queries, d, rows: vec![0f32; BLOCK * d], terms })
     }
 }
 
 impl BlockScorer for F32Block<'_> {
-    fn score(&mut self, block: &[f16], nb: usize, scores: &mut [f32]) {
-        let d = self.d;
+    fn terms(&self) -> &ErrorTerms {
+        &self.terms
+    }
+
+    fn score(&mut self, block: &[f16], rnorm: &[f32], scores: &mut [f32], rb: &mut [f32], re: &mut [f32]) {
+        let (d, nb) = (self.d, rnorm.len());
         block[..nb * d].convert_to_f32_slice(&mut self.rows[..nb * d]);
+        // The rows' norms from the cache: a pass over the block to recompute them doubled the
+        // cost of the paper window's searches, whose GEMM has only a batch's few anchors.
+        rb[..nb].iter_mut().zip(rnorm).for_each(|(b, &n)| *b = n.sqrt());
+        re[..nb].fill(0.0);
         gemm_nt(self.queries.len() / d, nb, d, self.queries, &self.rows[..nb * d], scores);
     }
 }
@@ -376,6 +604,9 @@ pub fn rescored_total() -> u64 {
 struct Pass {
     heaps: Vec<TopK>,
     cands: Vec<Vec<Entry>>,
+    /// The same for the [`Lists`].
+    list_heaps: Vec<TopK>,
+    list_cands: Vec<Vec<Entry>>,
 }
 
 /// [`search`] through `scorer`, plus [`Lists`]: returns (main results, per-list results).
@@ -406,8 +637,11 @@ pub fn search_with_lists(
             .collect()
     };
     // The lists, exactly: a few rows per query.
+    // The lists are scored exactly here only when the main search does not run (k = 0);
+    // otherwise from the main search's blocks, like the main results (an exact pass over each
+    // anchor's thousands of positives, at random rows, cost a third of a bf16 search).
     let listed = match lists {
-        Some(l) if l.k > 0 => {
+        Some(l) if l.k > 0 && (k == 0 || q == 0) => {
             let sign = sign_of(l.order);
             let heaps: Vec<TopK> = (0..q)
                 .into_par_iter()
@@ -436,17 +670,33 @@ pub fn search_with_lists(
     if q == 0 || k == 0 {
         return (vec![Vec::new(); q], listed);
     }
+    // Each list sorted, so a block's entries are a run that a cursor per query walks.
+    let sorted: Option<(Vec<Vec<u32>>, usize, f32)> = lists.filter(|l| l.k > 0).map(|l| {
+        let ls = l
+            .lists
+            .iter()
+            .map(|v| {
+                let mut v = v.clone();
+                v.sort_unstable();
+                v.dedup();
+                v
+            })
+            .collect();
+        (ls, l.k, sign_of(l.order))
+    });
+    let list_k = sorted.as_ref().map_or(0, |s| s.1);
     let qnorm: Vec<f32> = queries.chunks_exact(d).map(|v| v.iter().map(|x| x * x).sum()).collect();
     let n_rows = match rows {
         Rows::All => cache.len(),
         Rows::Subset(s) => s.len(),
     };
-    // |approximate key − exact key| ≤ (c + 3·d·u)(|q|² + |r|²) (the dot product's error, twice,
-    // bounded by Cauchy–Schwarz; the norms' and exact_dist's own f32 rounding), so keeping every
-    // candidate within twice that of the approximate k-th key keeps the exact top k.
+    // Each approximate key k̂ = sign·(|q|² + |r|² − 2·score) is within e of the exact one:
+    // twice the scorer's bound on the score ([`ErrorTerms`]) plus the norms' and exact_dist's
+    // own f32 rounding (3·d·u·(|q|² + |r|²)), with a quarter of slack. The heaps keep the k
+    // smallest upper bounds k̂ + e of valid rows, so the exact k-th key is at most the heap's
+    // threshold, and every row whose lower bound k̂ − e reaches it is a candidate.
     let rmax = cache.max_norm();
-    let c = scorer.dot_error(d) + 3.0 * d as f32 * F32_U;
-    let margin: Vec<f32> = qnorm.iter().map(|qn| 2.5 * c * (qn + rmax)).collect();
+    let fixed: Vec<f32> = qnorm.iter().map(|qn| 1.25 * 3.0 * d as f32 * F32_U * (qn + rmax)).collect();
     let sign = sign_of(order);
     let n_blocks = n_rows.div_ceil(BLOCK);
     let threads = rayon::current_num_threads().clamp(1, n_blocks.max(1));
@@ -454,7 +704,13 @@ pub fn search_with_lists(
     let pass = (0..threads)
         .into_par_iter()
         .map(|t| {
-            let mut pass = Pass { heaps: (0..q).map(|_| TopK::new(k)).collect(), cands: vec![Vec::new(); q] };
+            let mut pass = Pass {
+                heaps: (0..q).map(|_| TopK::new(k)).collect(),
+                cands: vec![Vec::new(); q],
+                list_heaps: (0..q).map(|_| TopK::new(list_k)).collect(),
+                list_cands: vec![Vec::new(); q],
+            };
+            let mut cursor: Option<Vec<usize>> = None;
             let mut prune_at = vec![4 * k + 64; q];
             let mut prepared = scorer.prepare(queries, d);
             let mut gathered = vec![f16::ZERO; BLOCK * d];
@@ -462,6 +718,8 @@ pub fn search_with_lists(
             let mut ids = vec![0u32; BLOCK];
             let mut rnorm = vec![0f32; BLOCK];
             let mut present = vec![false; BLOCK];
+            let (mut rb, mut re) = (vec![0f32; BLOCK], vec![0f32; BLOCK]);
+            let arch = arch();
             for b in (t * per)..((t + 1) * per).min(n_blocks) {
                 let lo = b * BLOCK;
                 let hi = (lo + BLOCK).min(n_rows);
@@ -497,93 +755,133 @@ pub fn search_with_lists(
                         &gathered[..nb * d]
                     }
                 };
-                prepared.score(block, nb, &mut scores[..q * nb]);
+                prepared.score(block, &rnorm[..nb], &mut scores[..q * nb], &mut rb[..nb], &mut re[..nb]);
+                let terms = prepared.terms();
                 for i in 0..q {
                     let (heap, cands) = (&mut pass.heaps[i], &mut pass.cands[i]);
                     let srow = &scores[i * nb..(i + 1) * nb];
-                    let (qn, m) = (qnorm[i], margin[i]);
-                    let mut limit = heap.threshold() + m;
-                    // Lanes of 16: a branch-free lane-wise test (vectorised) rules out whole
-                    // chunks; only chunks holding a candidate are walked one by one.
-                    const LANES: usize = 16;
-                    for a in (0..nb).step_by(LANES) {
-                        let z = (a + LANES).min(nb);
-                        if z - a == LANES {
-                            let mut over = true;
-                            for l in a..z {
-                                over &= sign * (qn + rnorm[l] - 2.0 * srow[l]) > limit;
-                            }
-                            if over {
-                                continue;
-                            }
+                    let qn = qnorm[i];
+                    let bound = Bound {
+                        qa: 2.5 * terms.qa[i],
+                        qc: 2.5 * terms.qc[i],
+                        rel: 2.5 * terms.rel,
+                        fixed: fixed[i],
+                        rb: &rb[..nb],
+                        re: &re[..nb],
+                    };
+                    let mut limit = heap.threshold();
+                    // Whole chunks whose keys all exceed the limit are skipped by a vectorised
+                    // test ([`first_hit`]); only chunks holding a candidate are walked one by one.
+                    let mut a = 0;
+                    loop {
+                        a = first_hit(arch, srow, &rnorm[..nb], qn, sign, &bound, limit, a);
+                        if a >= nb {
+                            break;
                         }
+                        let z = (a + LANES).min(nb);
                         for j in a..z {
                             let key = sign * (qn + rnorm[j] - 2.0 * srow[j]);
-                            if key > limit {
+                            let e = bound.at(j, srow[j]);
+                            if key - e > limit {
                                 continue;
                             }
                             let r = ids[j];
                             if !present[j] || !accept(i, r) {
                                 continue;
                             }
-                            cands.push(Entry { key, row: r });
-                            if heap.would_take(key, r) {
-                                heap.push(key, r);
-                                limit = heap.threshold() + m;
+                            // Candidates carry their lower bound, the heap their upper bound.
+                            cands.push(Entry { key: key - e, row: r });
+                            if heap.would_take(key + e, r) {
+                                heap.push(key + e, r);
+                                limit = heap.threshold();
                             }
                             if cands.len() > prune_at[i] {
                                 cands.retain(|e| e.key <= limit);
                                 prune_at[i] = (2 * cands.len()).max(4 * k + 64);
                             }
                         }
+                        a = z;
                     }
+                    // This query's list rows in the block, bounded like the main keys; no
+                    // `accept` (the lists are the caller's choice of rows).
+                    let Some((ls, _, lsign)) = &sorted else { continue };
+                    let (list, first, last) = (&ls[i], ids[0], ids[nb - 1]);
+                    let at =
+                        cursor.get_or_insert_with(|| ls.iter().map(|l| l.partition_point(|&r| r < first)).collect());
+                    let (heap, cands) = (&mut pass.list_heaps[i], &mut pass.list_cands[i]);
+                    let mut p = at[i];
+                    while p < list.len() && list[p] <= last {
+                        let r = list[p];
+                        p += 1;
+                        let j = match rows {
+                            Rows::All => (r - first) as usize,
+                            Rows::Subset(_) => match ids[..nb].binary_search(&r) {
+                                Ok(j) => j,
+                                Err(_) => continue,
+                            },
+                        };
+                        let key = lsign * (qn + rnorm[j] - 2.0 * srow[j]);
+                        let e = bound.at(j, srow[j]);
+                        if !present[j] || key - e > heap.threshold() {
+                            continue;
+                        }
+                        cands.push(Entry { key: key - e, row: r });
+                        if heap.would_take(key + e, r) {
+                            heap.push(key + e, r);
+                        }
+                    }
+                    at[i] = p;
                 }
             }
             pass
         })
         .reduce_with(|mut a, b| {
-            for (x, y) in a.heaps.iter_mut().zip(b.heaps) {
+            for (x, y) in a.heaps.iter_mut().zip(b.heaps).chain(a.list_heaps.iter_mut().zip(b.list_heaps)) {
                 x.merge(y);
             }
-            for (x, y) in a.cands.iter_mut().zip(b.cands) {
+            for (x, y) in a.cands.iter_mut().zip(b.cands).chain(a.list_cands.iter_mut().zip(b.list_cands)) {
                 x.extend(y);
             }
             a
         })
         .expect("at least one thread");
-    // Second pass: the candidates near the approximate top k, re-scored exactly.
-    let rescored: usize = pass
-        .cands
-        .iter()
-        .zip(&pass.heaps)
-        .enumerate()
-        .map(|(i, (c, h))| {
-            let limit = h.threshold() + margin[i];
-            c.iter().filter(|e| e.key <= limit).count()
-        })
-        .sum();
-    RESCORED.fetch_add(rescored as u64, std::sync::atomic::Ordering::Relaxed);
-    let main: Vec<TopK> = pass
-        .heaps
-        .into_par_iter()
-        .zip(pass.cands)
-        .enumerate()
-        .map(|(i, (heap, cands))| {
-            let limit = heap.threshold() + margin[i];
-            let mut top = TopK::new(k);
-            let mut buf = vec![f16::ZERO; d];
-            for e in cands.into_iter().filter(|e| e.key <= limit) {
-                // A row rewritten since the first pass is scored as it is now; one gone is dropped.
-                let Some(dist) = exact(query(i), e.row, &mut buf) else { continue };
-                let key = sign * dist;
-                if top.would_take(key, e.row) {
-                    top.push(key, e.row);
+    // Second pass: the candidates whose interval reaches the k-th upper bound, re-scored exactly.
+    let rescore = |heaps: Vec<TopK>, cands: Vec<Vec<Entry>>, k: usize, sign: f32| -> Vec<Vec<Neighbour>> {
+        let rescored: usize = cands
+            .iter()
+            .zip(&heaps)
+            .map(|(c, h)| {
+                let limit = h.threshold();
+                c.iter().filter(|e| e.key <= limit).count()
+            })
+            .sum();
+        RESCORED.fetch_add(rescored as u64, std::sync::atomic::Ordering::Relaxed);
+        let tops: Vec<TopK> = heaps
+            .into_par_iter()
+            .zip(cands)
+            .enumerate()
+            .map(|(i, (heap, cands))| {
+                let limit = heap.threshold();
+                let mut top = TopK::new(k);
+                let mut buf = vec![f16::ZERO; d];
+                for e in cands.into_iter().filter(|e| e.key <= limit) {
+                    // A row rewritten since the first pass is scored as it is now; one gone is dropped.
+                    let Some(dist) = exact(query(i), e.row, &mut buf) else { continue };
+                    let key = sign * dist;
+                    if top.would_take(key, e.row) {
+                        top.push(key, e.row);
+                    }
                 }
-            }
-            top
-        })
-        .collect();
-    (finish(main, sign), listed)
+                top
+            })
+            .collect();
+        finish(tops, sign)
+    };
+    let listed = match &sorted {
+        Some((_, lk, lsign)) => rescore(pass.list_heaps, pass.list_cands, *lk, *lsign),
+        None => listed,
+    };
+    (rescore(pass.heaps, pass.cands, k, sign), listed)
 }
 
 #[cfg(test)]
@@ -646,10 +944,17 @@ mod tests {
     fn per_query_lists_match_brute_force() {
         let c = random_cache(5000, 12, 9, 11);
         let q: Vec<f32> = (0..36).map(|i| (i as f32 * 0.91).cos()).collect();
-        let lists: Vec<Vec<u32>> = (0..3u32).map(|i| (0..5000).filter(|r| r % (7 + i) == 0).collect()).collect();
-        for rows in [Rows::All, Rows::Subset(&(0..5000u32).filter(|r| r % 2 == 0).collect::<Vec<_>>())] {
+        // Unsorted lists (the search walks them sorted, block by block).
+        let lists: Vec<Vec<u32>> = (0..3u32).map(|i| (0..5000).rev().filter(|r| r % (7 + i) == 0).collect()).collect();
+        let subset: Vec<u32> = (0..5000u32).filter(|r| r % 2 == 0).collect();
+        for (rows, scorer) in [
+            (Rows::All, &F32Gemm as &dyn Scorer),
+            (Rows::Subset(&subset), &F32Gemm),
+            (Rows::All, &SoftBf16),
+            (Rows::Subset(&subset), &SoftBf16),
+        ] {
             let (main, extra) = search_with_lists(
-                &F32Gemm,
+                scorer,
                 &c,
                 &q,
                 3,
@@ -673,39 +978,78 @@ mod tests {
     }
 
     /// bf16 arithmetic in software: inputs rounded to bf16, products summed in f32, the sum
-    /// rounded to bf16 (what a bf16 matrix unit with a bf16 output does), as a test scorer.
+    /// rounded to bf16 (what a bf16 matrix unit with a bf16 output does), with the bf16 route's
+    /// error terms ([`bf16_queries`], [`Bf16Rows`]), as a test scorer.
     struct SoftBf16;
 
-    struct SoftBlock<'q> {
-        q: Vec<f32>,
+    struct SoftBlock {
+        q: Vec<u16>,
         d: usize,
-        _queries: &'q [f32],
+        terms: ErrorTerms,
+        rows: Bf16Rows,
     }
 
-    fn bf(x: f32) -> f32 {
-        half::bf16::from_f32(x).to_f32()
+    fn back(b: u16) -> f32 {
+        f32::from_bits((b as u32) << 16)
     }
 
     impl Scorer for SoftBf16 {
         fn name(&self) -> String {
             "soft bf16".into()
         }
-        fn dot_error(&self, d: usize) -> f32 {
-            4.0 / 256.0 + d as f32 * F32_U
-        }
         fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q> {
-            Box::new(SoftBlock { q: queries.iter().map(|&x| bf(x)).collect(), d, _queries: queries })
+            let (q, terms) = bf16_queries(queries, d);
+            Box::new(SoftBlock { q, d, terms, rows: Bf16Rows::default() })
         }
     }
 
-    impl BlockScorer for SoftBlock<'_> {
-        fn score(&mut self, block: &[f16], nb: usize, scores: &mut [f32]) {
-            let d = self.d;
+    impl BlockScorer for SoftBlock {
+        fn terms(&self) -> &ErrorTerms {
+            &self.terms
+        }
+        fn score(&mut self, block: &[f16], rnorm: &[f32], scores: &mut [f32], rb: &mut [f32], re: &mut [f32]) {
+            let (d, nb) = (self.d, rnorm.len());
+            self.rows.convert(arch(), &block[..nb * d], rnorm, d, rb, re);
             for (i, q) in self.q.chunks_exact(d).enumerate() {
                 for j in 0..nb {
-                    let r = &block[j * d..(j + 1) * d];
-                    scores[i * nb + j] = bf(q.iter().zip(r).map(|(a, b)| a * bf(b.to_f32())).sum());
+                    let r = &self.rows.bits[j * d..(j + 1) * d];
+                    let s: f32 = q.iter().zip(r).map(|(&a, &b)| back(a) * back(b)).sum();
+                    scores[i * nb + j] = back(bf16_bits(s));
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn bf16_rounding_matches_the_half_crates() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        // Ties of bf16 rounding (1 + 2⁻⁸ rounds to even, 1 + 3·2⁻⁸ up), the f16 range, tiny values.
+        let edge = [0.0f32, -0.0, 1.0, -1.0, 1.0 + 1.0 / 256.0, 1.0 + 3.0 / 256.0, 65504.0, 1e-30, f32::MIN_POSITIVE];
+        let random = (0..100_000).map(|_| rng.random_range(-4.0f32..4.0) * 10f32.powi(rng.random_range(-8..8)));
+        for x in edge.into_iter().chain(random) {
+            assert_eq!(bf16_bits(x), half::bf16::from_f32(x).to_bits(), "{x:e}");
+        }
+    }
+
+    #[test]
+    fn the_bf16_error_terms_bound_every_score() {
+        // The bound of [`ErrorTerms`] against the f64 dot product of the unrounded values.
+        let (d, n) = (48, 300);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let q: Vec<f32> = (0..3 * d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        let block: Vec<f16> = (0..n * d).map(|_| f16::from_f32(rng.random_range(-1.0f32..1.0))).collect();
+        let mut p = SoftBf16.prepare(&q, d);
+        let (mut scores, mut rb, mut re) = (vec![0f32; 3 * n], vec![0f32; n], vec![0f32; n]);
+        let rnorm: Vec<f32> = block.chunks_exact(d).map(|r| r.iter().map(|x| x.to_f32() * x.to_f32()).sum()).collect();
+        p.score(&block, &rnorm, &mut scores, &mut rb, &mut re);
+        let t = p.terms();
+        for i in 0..3 {
+            for j in 0..n {
+                let exact: f64 = (0..d).map(|k| q[i * d + k] as f64 * block[j * d + k].to_f64()).sum();
+                let s = scores[i * n + j];
+                let bound = t.qa[i] * rb[j] + t.qc[i] * re[j] + t.rel * s.abs();
+                assert!((s as f64 - exact).abs() <= bound as f64, "q {i} row {j}: {s} vs {exact}, bound {bound}");
+                assert!(bound < 0.05 * (d as f32).sqrt(), "a bound this loose would re-score everything: {bound}");
             }
         }
     }

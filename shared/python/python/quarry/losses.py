@@ -1,6 +1,6 @@
 """The paper's losses in PyTorch, on L2-normalised descriptors of a step's tuples: triplet,
 quadruplet, lazy and "evil" (farthest positive) variants, the distance and Huber terms, and the
-volume loss in its plain, log and hinged forms (squared Euclidean distances, mean over tuples).
+volume loss in its plain, log and hinged forms, and the volume loss plus the triplet loss (squared Euclidean distances, mean over tuples).
 
 They are the same functions as the tch trainer's (`services/trainer/src/loss.rs`): its tests
 (`services/trainer/tests/reference.rs`) run both on the same random and degenerate tuples and
@@ -18,8 +18,9 @@ import sys
 import torch
 
 #: Margins (triplet, quadruplet), the distance term's weight, the squared feature distance and
-#: the metric distance it is scaled by, the Huber delta, the volume loss's rank and margin.
-M1, M2, LAM, FMAX2, DMAX, HUBER, RANK, VMARGIN = 0.1, 0.2, 0.5, 2.0, 10.0, 0.1, 10, 0.1
+#: the metric distance it is scaled by, the Huber delta, the volume loss's rank and margin, and
+#: the weight of volume-triplet's triplet term.
+M1, M2, LAM, FMAX2, DMAX, HUBER, RANK, VMARGIN, TW = 0.1, 0.2, 0.5, 2.0, 10.0, 0.1, 10, 0.1, 1.0
 
 
 def d2(x, y):
@@ -81,12 +82,16 @@ LOSSES = {
     "volume": lambda a, p, n, o, d: volume(a, p, n, "plain"),
     "volume-log": lambda a, p, n, o, d: volume(a, p, n, "log"),
     "volume-hinged": lambda a, p, n, o, d: volume(a, p, n, "hinged"),
+    # The volume loss plus TW x the triplet loss (the hinges keep every negative beyond the
+    # closest positive, which the volume terms alone do not).
+    "volume-triplet": lambda a, p, n, o, d: volume(a, p, n, "plain") + TW * triplet_like(a, p, n),
+    "volume-triplet-log": lambda a, p, n, o, d: volume(a, p, n, "log") + TW * triplet_like(a, p, n),
 }
 
 
 def loss(name, a, p, n, o=None, dist=None):
     """The loss `name` (a key of LOSSES, the names of the spec's `[trainer] loss`, with
-    volume-log and volume-hinged for the other volume forms)."""
+    volume-log, volume-hinged and volume-triplet-log for the other volume forms)."""
     try:
         fn = LOSSES[name]
     except KeyError:
