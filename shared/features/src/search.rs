@@ -1033,23 +1033,38 @@ mod tests {
 
     #[test]
     fn the_bf16_error_terms_bound_every_score() {
-        // The bound of [`ErrorTerms`] against the f64 dot product of the unrounded values.
+        // The bound of [`ErrorTerms`] against the f64 dot product of the unrounded values, on
+        // random values and on values exact in bf16 (k/128), where only the f32 sums and the
+        // output's rounding remain: a bound without its output term fails there.
         let (d, n) = (48, 300);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let q: Vec<f32> = (0..3 * d).map(|_| rng.random_range(-1.0f32..1.0)).collect();
-        let block: Vec<f16> = (0..n * d).map(|_| f16::from_f32(rng.random_range(-1.0f32..1.0))).collect();
-        let mut p = SoftBf16.prepare(&q, d);
-        let (mut scores, mut rb, mut re) = (vec![0f32; 3 * n], vec![0f32; n], vec![0f32; n]);
-        let rnorm: Vec<f32> = block.chunks_exact(d).map(|r| r.iter().map(|x| x.to_f32() * x.to_f32()).sum()).collect();
-        p.score(&block, &rnorm, &mut scores, &mut rb, &mut re);
-        let t = p.terms();
-        for i in 0..3 {
-            for j in 0..n {
-                let exact: f64 = (0..d).map(|k| q[i * d + k] as f64 * block[j * d + k].to_f64()).sum();
-                let s = scores[i * n + j];
-                let bound = t.qa[i] * rb[j] + t.qc[i] * re[j] + t.rel * s.abs();
-                assert!((s as f64 - exact).abs() <= bound as f64, "q {i} row {j}: {s} vs {exact}, bound {bound}");
-                assert!(bound < 0.05 * (d as f32).sqrt(), "a bound this loose would re-score everything: {bound}");
+        for exact_inputs in [false, true] {
+            let mut value = || {
+                if exact_inputs {
+                    rng.random_range(-128i32..=128) as f32 / 128.0
+                } else {
+                    rng.random_range(-1.0f32..1.0)
+                }
+            };
+            let q: Vec<f32> = (0..3 * d).map(|_| value()).collect();
+            let block: Vec<f16> = (0..n * d).map(|_| f16::from_f32(value())).collect();
+            let mut p = SoftBf16.prepare(&q, d);
+            let (mut scores, mut rb, mut re) = (vec![0f32; 3 * n], vec![0f32; n], vec![0f32; n]);
+            let rnorm: Vec<f32> =
+                block.chunks_exact(d).map(|r| r.iter().map(|x| x.to_f32() * x.to_f32()).sum()).collect();
+            p.score(&block, &rnorm, &mut scores, &mut rb, &mut re);
+            let t = p.terms();
+            for i in 0..3 {
+                for j in 0..n {
+                    let exact: f64 = (0..d).map(|k| q[i * d + k] as f64 * block[j * d + k].to_f64()).sum();
+                    let s = scores[i * n + j];
+                    let bound = t.qa[i] * rb[j] + t.qc[i] * re[j] + t.rel * s.abs();
+                    assert!(
+                        (s as f64 - exact).abs() <= bound as f64,
+                        "exact inputs {exact_inputs}, q {i} row {j}: {s} vs {exact}, bound {bound}"
+                    );
+                    assert!(bound < 0.05 * (d as f32).sqrt(), "a bound this loose would re-score everything: {bound}");
+                }
             }
         }
     }
