@@ -636,12 +636,11 @@ pub fn search_with_lists(
             .map(|h| h.into_sorted().into_iter().map(|e| Neighbour { row: e.row, dist: sign * e.key }).collect())
             .collect()
     };
-    // The lists, exactly: a few rows per query.
     // The lists are scored exactly here only when the main search does not run (k = 0);
     // otherwise from the main search's blocks, like the main results (an exact pass over each
     // anchor's thousands of positives, at random rows, cost a third of a bf16 search).
     let listed = match lists {
-        Some(l) if l.k > 0 && (k == 0 || q == 0) => {
+        Some(l) if l.k > 0 && k == 0 => {
             let sign = sign_of(l.order);
             let heaps: Vec<TopK> = (0..q)
                 .into_par_iter()
