@@ -10,14 +10,21 @@
 //! - [`TorchBf16`]: the [`Scorer`]; [`register`] hands it to `quarry_features::search::scorer_for`,
 //!   which picks it where AMX-BF16 exists (route `auto`) and f32 elsewhere.
 //!
-//! libtorch's intra-op threads are set to 1: the search already runs one block per rayon
-//! thread, as the f32 route does.
+//! libtorch's intra-op threads are set to 1 on every thread that multiplies: the search already
+//! runs one block per rayon thread, as the f32 route does. OpenMP keeps that count per calling
+//! thread, so setting it once in the process left each rayon worker's products on a team of all
+//! cores: a "1-thread" search used both cores of this machine, and 2 search threads ran 4.
 
 use half::f16;
 use quarry_features::search::{
-    bf16_queries, bf16_to_f32, cpu_has_amx_bf16, Bf16Rows, BlockScorer, ErrorTerms, Scorer, BLOCK,
+    bf16_queries, cpu_has_amx_bf16, Bf16Rows, BlockScorer, ErrorTerms, Scorer, Scores, BLOCK,
 };
 use tch::{Device, Kind, Tensor};
+
+thread_local! {
+    /// libtorch (OpenMP) limited to this thread for its products, once per thread.
+    static ONE_THREAD: () = tch::set_num_threads(1);
+}
 
 /// bf16 matrix products through libtorch.
 #[derive(Debug)]
@@ -60,6 +67,7 @@ impl Scorer for TorchBf16 {
     }
 
     fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q> {
+        ONE_THREAD.with(|_| ());
         let m = queries.len() / d;
         // oneDNN sums the exact bf16 products in f32 and rounds the sum to bf16: the error terms
         // of `bf16_queries` (the queries rounded here, so their rounding error is known).
@@ -87,7 +95,7 @@ impl BlockScorer for Prepared {
         &self.terms
     }
 
-    fn score(&mut self, block: &[f16], rnorm: &[f32], scores: &mut [f32], rb: &mut [f32], re: &mut [f32]) {
+    fn score(&mut self, block: &[f16], rnorm: &[f32], rb: &mut [f32], re: &mut [f32]) -> Scores<'_> {
         let (d, m, nb) = (self.d, self.m, rnorm.len());
         self.rows.convert(self.arch, &block[..nb * d], rnorm, d, rb, re);
         // SAFETY: `rows.bits` holds nb·d and `out` m·nb bf16 values (both sized for BLOCK rows, nb ≤
@@ -110,8 +118,7 @@ impl BlockScorer for Prepared {
             );
             let _ = self.q.mm_out(&out, &rows.tr());
         }
-        let n = scores.len().min(m * nb);
-        bf16_to_f32(self.arch, &self.out[..n], &mut scores[..n]);
+        Scores::Bf16(&self.out[..m * nb])
     }
 }
 

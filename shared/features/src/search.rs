@@ -144,8 +144,13 @@ pub trait RowSource: Sync {
     fn block(&self, _lo: usize, _hi: usize) -> Option<(&[f16], &[f32])> {
         None
     }
-    /// Largest squared norm of any row (bounds the first pass's rounding error).
+    /// An upper bound on every row's squared norm (bounds the first pass's rounding error).
     fn max_norm(&self) -> f32;
+    /// [`exact_dist`] of `query` to row `i` as it is now (`None`: absent, or changing under the
+    /// read); `buf` holds the copy where the storage may change.
+    fn dist(&self, i: usize, query: &[f32], buf: &mut [f16]) -> Option<f32> {
+        self.read(i, buf).map(|_| exact_dist(query, buf))
+    }
     /// Row `i` as f32, when present.
     fn row_f32(&self, i: usize) -> Option<Vec<f32>> {
         let mut h = vec![f16::ZERO; self.dim()];
@@ -181,7 +186,12 @@ impl RowSource for FeatureCache {
     }
 
     fn max_norm(&self) -> f32 {
-        self.norms().iter().copied().fold(0f32, f32::max)
+        FeatureCache::max_norm(self)
+    }
+
+    fn dist(&self, i: usize, query: &[f32], _: &mut [f16]) -> Option<f32> {
+        // Immutable while borrowed: scored in place, no copy.
+        (self.versions()[i] != NEVER).then(|| exact_dist(query, self.row(i)))
     }
 }
 
@@ -191,27 +201,38 @@ impl RowSource for FeatureCache {
 /// the compiler vectorise it (the re-scoring of candidates runs it hundreds of times a query).
 #[inline]
 pub fn exact_dist(query: &[f32], row: &[f16]) -> f32 {
-    arch().dispatch(
-        #[inline(always)]
-        || {
-            let mut acc = [0f32; LANES];
-            let mut buf = [0f32; LANES];
-            let (rows, rows_tail) = row.split_at(row.len() / LANES * LANES);
-            let (qs, qs_tail) = query.split_at(rows.len().min(query.len()));
-            for (r, q) in rows.chunks_exact(LANES).zip(qs.chunks_exact(LANES)) {
-                r.convert_to_f32_slice(&mut buf);
-                for l in 0..LANES {
-                    let t = buf[l] - q[l];
-                    acc[l] += t * t;
-                }
-            }
-            for (l, (r, x)) in rows_tail.iter().zip(qs_tail).enumerate() {
-                let t = r.to_f32() - x;
+    arch().dispatch(ExactDist { query, row })
+}
+
+/// [`exact_dist`]'s body as a [`pulp::WithSimd`] op, so that it is compiled inside the
+/// dispatch's AVX-512 / AVX2 function: rustc 1.95 does not honour `#[inline(always)]` on a
+/// closure, and LLVM left closures this size as baseline x86-64 calls (SSE, 4 lanes).
+struct ExactDist<'a> {
+    query: &'a [f32],
+    row: &'a [f16],
+}
+
+impl pulp::WithSimd for ExactDist<'_> {
+    type Output = f32;
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) -> f32 {
+        let (query, row) = (self.query, self.row);
+        let mut acc = [0f32; LANES];
+        let (rows, rows_tail) = row.split_at(row.len() / LANES * LANES);
+        let (qs, qs_tail) = query.split_at(rows.len().min(query.len()));
+        for (r, q) in rows.chunks_exact(LANES).zip(qs.chunks_exact(LANES)) {
+            for l in 0..LANES {
+                let t = widen(r[l]) - q[l];
                 acc[l] += t * t;
             }
-            acc.iter().sum()
-        },
-    )
+        }
+        for (l, (r, x)) in rows_tail.iter().zip(qs_tail).enumerate() {
+            let t = widen(*r) - x;
+            acc[l] += t * t;
+        }
+        acc.iter().sum()
+    }
 }
 
 /// The CPU's vector instruction set, detected once (detecting it per call cost as much as a
@@ -219,6 +240,21 @@ pub fn exact_dist(query: &[f32], row: &[f16]) -> f32 {
 pub fn arch() -> pulp::Arch {
     static ARCH: std::sync::OnceLock<pulp::Arch> = std::sync::OnceLock::new();
     *ARCH.get_or_init(pulp::Arch::new)
+}
+
+/// f16 to f32, exactly (as `f16::to_f32`), in integer and float operations the compiler
+/// vectorises inside [`arch`]'s dispatch (the `half` crate's slice conversion runs 8 lanes per
+/// call through F16C and was a tenth of a bf16 search).
+#[inline(always)]
+pub fn widen(h: f16) -> f32 {
+    let h = h.to_bits() as u32;
+    let sign = (h & 0x8000) << 16;
+    let mag = (h & 0x7FFF) << 13;
+    // Finite values (normal and subnormal): the bits as an f32 scaled by 2^(127 − 15), exact.
+    let finite = (f32::from_bits(mag) * f32::from_bits(0x7780_0000)).to_bits();
+    // Infinity and NaN keep their payload with the f32 exponent all ones.
+    let bits = if mag >= 0x0F80_0000 { mag | 0x7F80_0000 } else { finite };
+    f32::from_bits(bits | sign)
 }
 
 /// Width of the scan's vectorised test.
@@ -352,9 +388,21 @@ pub struct ErrorTerms {
 pub trait BlockScorer {
     /// The batch's error terms.
     fn terms(&self) -> &ErrorTerms;
-    /// `scores[i · nb + j]` ≈ q_i · r_j for the `nb` rows of `block` (row-major f16, squared
-    /// norms `rnorm`), and the rows' terms of the bound (`rb[j]`, `re[j]`, see [`ErrorTerms`]).
-    fn score(&mut self, block: &[f16], rnorm: &[f32], scores: &mut [f32], rb: &mut [f32], re: &mut [f32]);
+    /// Scores `[i · nb + j]` ≈ q_i · r_j for the `nb` rows of `block` (row-major f16, squared
+    /// norms `rnorm`), in the scorer's own buffer, and the rows' terms of the bound (`rb[j]`,
+    /// `re[j]`, see [`ErrorTerms`]).
+    fn score(&mut self, block: &[f16], rnorm: &[f32], rb: &mut [f32], re: &mut [f32]) -> Scores<'_>;
+}
+
+/// A block's scores, query-major, in the format the scorer produced: bf16 scores are widened
+/// one query's row at a time by the scan, where the row stays in L1 (widening the whole block
+/// first wrote 2 MB a block and cost a tenth of a bf16 search).
+#[derive(Clone, Copy, Debug)]
+pub enum Scores<'a> {
+    /// f32 values.
+    F32(&'a [f32]),
+    /// bf16 bits (the upper half of an f32).
+    Bf16(&'a [u16]),
 }
 
 /// Euclidean norm, in f32 (the bound's slack covers its rounding).
@@ -362,31 +410,11 @@ fn norm(v: impl Iterator<Item = f32>) -> f32 {
     v.map(|x| x * x).sum::<f32>().sqrt()
 }
 
-/// Σ x² of each row of `rows` (`d` wide) into `out`, in [`LANES`] partial sums: a single running
-/// sum is one dependent add per element and cost more than a block's GEMM.
-fn row_sq_norms(arch: pulp::Arch, rows: &[f32], d: usize, out: &mut [f32]) {
-    arch.dispatch(
-        #[inline(always)]
-        || {
-            for (r, o) in rows.chunks_exact(d).zip(out.iter_mut()) {
-                let mut acc = [0f32; LANES];
-                let (body, tail) = r.split_at(d / LANES * LANES);
-                for c in body.chunks_exact(LANES) {
-                    for l in 0..LANES {
-                        acc[l] += c[l] * c[l];
-                    }
-                }
-                *o = acc.iter().sum::<f32>() + tail.iter().map(|x| x * x).sum::<f32>();
-            }
-        },
-    )
-}
-
 /// Unit roundoff of bf16 (8 significant bits).
 pub const BF16_U: f32 = 1.0 / 256.0;
 
 /// Rounds f32 to bf16 bits, to nearest, ties to even (finite values: features are finite).
-#[inline]
+#[inline(always)]
 pub fn bf16_bits(x: f32) -> u16 {
     let b = x.to_bits();
     ((b + 0x7FFF + ((b >> 16) & 1)) >> 16) as u16
@@ -415,8 +443,6 @@ pub fn bf16_queries(queries: &[f32], d: usize) -> (Vec<u16>, ErrorTerms) {
 pub struct Bf16Rows {
     /// The last block's rows as bf16 bits, row-major.
     pub bits: Vec<u16>,
-    wide: Vec<f32>,
-    rounded: Vec<f32>,
 }
 
 impl Bf16Rows {
@@ -432,29 +458,51 @@ impl Bf16Rows {
         re: &mut [f32],
     ) {
         let n = block.len() / d;
-        for v in [&mut self.wide, &mut self.rounded] {
-            v.resize(n * d, 0.0);
-        }
         self.bits.resize(n * d, 0);
-        let (wide, rounded, bits) = (&mut self.wide[..n * d], &mut self.rounded[..n * d], &mut self.bits[..n * d]);
-        block[..n * d].convert_to_f32_slice(wide);
-        arch.dispatch(
-            #[inline(always)]
-            || {
-                for ((o, y), &x) in bits.iter_mut().zip(rounded.iter_mut()).zip(wide.iter()) {
-                    *o = bf16_bits(x);
-                    *y = f32::from_bits((*o as u32) << 16);
-                }
-            },
-        );
+        let bits = &mut self.bits[..n * d];
+        // One pass per row: widen, round, and the residual's squared norm in LANES partial sums
+        // (four passes through f32 buffers cost as much as the block's product).
+        arch.dispatch(RoundRows { block, bits, re, d });
         rb[..n].iter_mut().zip(rnorm).for_each(|(b, &x)| *b = (1.0 + BF16_U) * x.sqrt());
-        // The residuals r̃ − r in place of r.
-        arch.dispatch(
-            #[inline(always)]
-            || wide.iter_mut().zip(rounded.iter()).for_each(|(w, &y)| *w = y - *w),
-        );
-        row_sq_norms(arch, wide, d, re);
-        re[..n].iter_mut().for_each(|x| *x = x.sqrt());
+    }
+}
+
+/// `bits` = `block` rounded to bf16, `re[j]` = |r̃_j − r_j| (see [`Bf16Rows::convert`]), as a
+/// [`pulp::WithSimd`] op for the reason given at [`ExactDist`].
+struct RoundRows<'a> {
+    block: &'a [f16],
+    bits: &'a mut [u16],
+    re: &'a mut [f32],
+    d: usize,
+}
+
+impl pulp::WithSimd for RoundRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let d = self.d;
+        for ((src, dst), e) in self.block.chunks_exact(d).zip(self.bits.chunks_exact_mut(d)).zip(self.re.iter_mut()) {
+            let mut acc = [0f32; LANES];
+            let (body, tail) = src.split_at(d / LANES * LANES);
+            let (out, out_tail) = dst.split_at_mut(body.len());
+            for (c, o) in body.chunks_exact(LANES).zip(out.chunks_exact_mut(LANES)) {
+                for l in 0..LANES {
+                    let x = widen(c[l]);
+                    o[l] = bf16_bits(x);
+                    let t = f32::from_bits((o[l] as u32) << 16) - x;
+                    acc[l] += t * t;
+                }
+            }
+            let mut sum: f32 = acc.iter().sum();
+            for (c, o) in tail.iter().zip(out_tail.iter_mut()) {
+                let x = widen(*c);
+                *o = bf16_bits(x);
+                let t = f32::from_bits((*o as u32) << 16) - x;
+                sum += t * t;
+            }
+            *e = sum.sqrt();
+        }
     }
 }
 
@@ -478,6 +526,7 @@ struct F32Block<'q> {
     queries: &'q [f32],
     d: usize,
     rows: Vec<f32>,
+    scores: Vec<f32>,
     terms: ErrorTerms,
 }
 
@@ -491,7 +540,8 @@ impl Scorer for F32Gemm {
         // Σ|q_i r_i| ≤ |q||r|; the rows are exact, so re = 0.
         let qa = queries.chunks_exact(d).map(|q| (d as f32 + 2.0) * F32_U * norm(q.iter().copied())).collect();
         let terms = ErrorTerms { qc: vec![0.0; queries.len() / d], qa, rel: 0.0 };
-        Box::new(F32Block { queries, d, rows: vec![0f32; BLOCK * d], terms })
+        let m = queries.len() / d;
+        Box::new(F32Block { queries, d, rows: vec![0f32; BLOCK * d], scores: vec![0f32; m * BLOCK], terms })
     }
 }
 
@@ -500,14 +550,16 @@ impl BlockScorer for F32Block<'_> {
         &self.terms
     }
 
-    fn score(&mut self, block: &[f16], rnorm: &[f32], scores: &mut [f32], rb: &mut [f32], re: &mut [f32]) {
+    fn score(&mut self, block: &[f16], rnorm: &[f32], rb: &mut [f32], re: &mut [f32]) -> Scores<'_> {
         let (d, nb) = (self.d, rnorm.len());
+        let m = self.queries.len() / d;
         block[..nb * d].convert_to_f32_slice(&mut self.rows[..nb * d]);
         // The rows' norms from the cache: a pass over the block to recompute them doubled the
         // cost of the paper window's searches, whose GEMM has only a batch's few anchors.
         rb[..nb].iter_mut().zip(rnorm).for_each(|(b, &n)| *b = n.sqrt());
         re[..nb].fill(0.0);
-        gemm_nt(self.queries.len() / d, nb, d, self.queries, &self.rows[..nb * d], scores);
+        gemm_nt(m, nb, d, self.queries, &self.rows[..nb * d], &mut self.scores[..m * nb]);
+        Scores::F32(&self.scores[..m * nb])
     }
 }
 
@@ -630,7 +682,7 @@ pub fn search_with_lists(
     let query = |i: usize| &queries[i * d..(i + 1) * d];
     let sign_of = |o: SearchOrder| if o == SearchOrder::Nearest { 1.0f32 } else { -1.0 };
     // The exact distance of a row as it is now (None: absent, or changing under the read).
-    let exact = |q: &[f32], r: u32, buf: &mut Vec<f16>| cache.read(r as usize, buf).map(|_| exact_dist(q, buf));
+    let exact = |q: &[f32], r: u32, buf: &mut Vec<f16>| cache.dist(r as usize, q, buf);
     let finish = |hs: Vec<TopK>, sign: f32| -> Vec<Vec<Neighbour>> {
         hs.into_iter()
             .map(|h| h.into_sorted().into_iter().map(|e| Neighbour { row: e.row, dist: sign * e.key }).collect())
@@ -712,8 +764,10 @@ pub fn search_with_lists(
             let mut cursor: Option<Vec<usize>> = None;
             let mut prune_at = vec![4 * k + 64; q];
             let mut prepared = scorer.prepare(queries, d);
+            // The batch's terms, fixed for the search (the scores borrow the scorer).
+            let terms = prepared.terms().clone();
             let mut gathered = vec![f16::ZERO; BLOCK * d];
-            let mut scores = vec![0f32; q * BLOCK];
+            let mut widened = vec![0f32; BLOCK];
             let mut ids = vec![0u32; BLOCK];
             let mut rnorm = vec![0f32; BLOCK];
             let mut present = vec![false; BLOCK];
@@ -754,11 +808,16 @@ pub fn search_with_lists(
                         &gathered[..nb * d]
                     }
                 };
-                prepared.score(block, &rnorm[..nb], &mut scores[..q * nb], &mut rb[..nb], &mut re[..nb]);
-                let terms = prepared.terms();
+                let scores = prepared.score(block, &rnorm[..nb], &mut rb[..nb], &mut re[..nb]);
                 for i in 0..q {
                     let (heap, cands) = (&mut pass.heaps[i], &mut pass.cands[i]);
-                    let srow = &scores[i * nb..(i + 1) * nb];
+                    let srow = match scores {
+                        Scores::F32(s) => &s[i * nb..(i + 1) * nb],
+                        Scores::Bf16(s) => {
+                            bf16_to_f32(arch, &s[i * nb..(i + 1) * nb], &mut widened[..nb]);
+                            &widened[..nb]
+                        }
+                    };
                     let qn = qnorm[i];
                     let bound = Bound {
                         qa: 2.5 * terms.qa[i],
@@ -986,6 +1045,7 @@ mod tests {
         d: usize,
         terms: ErrorTerms,
         rows: Bf16Rows,
+        out: Vec<u16>,
     }
 
     fn back(b: u16) -> f32 {
@@ -998,7 +1058,7 @@ mod tests {
         }
         fn prepare<'q>(&self, queries: &'q [f32], d: usize) -> Box<dyn BlockScorer + 'q> {
             let (q, terms) = bf16_queries(queries, d);
-            Box::new(SoftBlock { q, d, terms, rows: Bf16Rows::default() })
+            Box::new(SoftBlock { q, d, terms, rows: Bf16Rows::default(), out: Vec::new() })
         }
     }
 
@@ -1006,16 +1066,26 @@ mod tests {
         fn terms(&self) -> &ErrorTerms {
             &self.terms
         }
-        fn score(&mut self, block: &[f16], rnorm: &[f32], scores: &mut [f32], rb: &mut [f32], re: &mut [f32]) {
+        fn score(&mut self, block: &[f16], rnorm: &[f32], rb: &mut [f32], re: &mut [f32]) -> Scores<'_> {
             let (d, nb) = (self.d, rnorm.len());
             self.rows.convert(arch(), &block[..nb * d], rnorm, d, rb, re);
+            self.out.resize(self.q.len() / d * nb, 0);
             for (i, q) in self.q.chunks_exact(d).enumerate() {
                 for j in 0..nb {
                     let r = &self.rows.bits[j * d..(j + 1) * d];
                     let s: f32 = q.iter().zip(r).map(|(&a, &b)| back(a) * back(b)).sum();
-                    scores[i * nb + j] = back(bf16_bits(s));
+                    self.out[i * nb + j] = bf16_bits(s);
                 }
             }
+            Scores::Bf16(&self.out)
+        }
+    }
+
+    #[test]
+    fn widening_matches_the_half_crates_on_every_f16() {
+        for h in 0..=u16::MAX {
+            let (a, b) = (widen(f16::from_bits(h)), f16::from_bits(h).to_f32());
+            assert!(a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()), "{h:#06x}: {a} vs {b}");
         }
     }
 
@@ -1048,10 +1118,13 @@ mod tests {
             let q: Vec<f32> = (0..3 * d).map(|_| value()).collect();
             let block: Vec<f16> = (0..n * d).map(|_| f16::from_f32(value())).collect();
             let mut p = SoftBf16.prepare(&q, d);
-            let (mut scores, mut rb, mut re) = (vec![0f32; 3 * n], vec![0f32; n], vec![0f32; n]);
+            let (mut rb, mut re) = (vec![0f32; n], vec![0f32; n]);
             let rnorm: Vec<f32> =
                 block.chunks_exact(d).map(|r| r.iter().map(|x| x.to_f32() * x.to_f32()).sum()).collect();
-            p.score(&block, &rnorm, &mut scores, &mut rb, &mut re);
+            let scores: Vec<f32> = match p.score(&block, &rnorm, &mut rb, &mut re) {
+                Scores::F32(s) => s.to_vec(),
+                Scores::Bf16(s) => s.iter().map(|&b| back(b)).collect(),
+            };
             let t = p.terms();
             for i in 0..3 {
                 for j in 0..n {

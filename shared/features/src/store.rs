@@ -54,6 +54,9 @@ pub struct FeatureCache {
     n: usize,
     d: usize,
     rows: Rows,
+    /// An upper bound on every row's squared norm, kept as rows are written (a search over a
+    /// 1,250-row window scanned all N norms for it).
+    max_norm: f32,
 }
 
 fn align(x: usize) -> usize {
@@ -89,6 +92,7 @@ impl FeatureCache {
             n,
             d,
             rows: Rows::Owned { rows: vec![f16::ZERO; n * d], versions: vec![NEVER; n], norms: vec![0.0; n] },
+            max_norm: 0.0,
         })
     }
 
@@ -144,6 +148,12 @@ impl FeatureCache {
         self.parts().1
     }
 
+    /// An upper bound on the squared norm of every stored row (a rewritten row may leave it
+    /// above the largest one now stored).
+    pub fn max_norm(&self) -> f32 {
+        self.max_norm
+    }
+
     /// Squared norms of the stored (f16-rounded) rows.
     pub fn norms(&self) -> &[f32] {
         self.parts().2
@@ -167,6 +177,7 @@ impl FeatureCache {
         row.convert_from_f32_slice(feature);
         norms[i] = row.iter().map(|v| v.to_f32() * v.to_f32()).sum();
         versions[i] = step;
+        self.max_norm = self.max_norm.max(norms[i]);
         Ok(())
     }
 
@@ -289,7 +300,9 @@ impl FeatureCache {
         if map.len() < end {
             return Err(bad(format!("truncated: {} bytes, {n}×{d} needs {end}", map.len())));
         }
-        Ok(Self { n, d, rows: Rows::Mapped(map) })
+        let mut cache = Self { n, d, rows: Rows::Mapped(map), max_norm: 0.0 };
+        cache.max_norm = cache.norms().iter().copied().fold(0f32, f32::max);
+        Ok(cache)
     }
 }
 
