@@ -430,6 +430,7 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                     ("loss", t.loss.clone()),
                     ("volume-form", t.volume_form.clone()),
                     ("triplet-weight", t.triplet_weight.to_string()),
+                    ("margin", t.margin.to_string()),
                     ("lr", t.lr.to_string()),
                     ("lr-decay", t.lr_decay.to_string()),
                     ("seed", s.run.seed.to_string()),

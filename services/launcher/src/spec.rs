@@ -272,6 +272,8 @@ pub struct TrainerSpec {
     pub volume_form: String,
     /// Torch: weight of the triplet term of `volume-triplet`.
     pub triplet_weight: f64,
+    /// Torch: margin of the triplet terms, in squared feature distance (the paper's 0.1).
+    pub margin: f64,
     /// Torch: learning rate of epoch 0.
     pub lr: f64,
     /// Torch: learning-rate factor per epoch.
@@ -310,6 +312,7 @@ impl Default for TrainerSpec {
             loss: "triplet".into(),
             volume_form: "plain".into(),
             triplet_weight: 1.0,
+            margin: 0.1,
             lr: 5e-6,
             lr_decay: 0.5,
             device: "auto".into(),
@@ -549,6 +552,9 @@ impl Launch {
         if !(t.triplet_weight >= 0.0 && t.triplet_weight.is_finite()) {
             return Err(invalid(format!("[trainer] triplet_weight = {}: use a finite weight >= 0", t.triplet_weight)));
         }
+        if !(t.margin >= 0.0 && t.margin.is_finite()) {
+            return Err(invalid(format!("[trainer] margin = {}: use a finite margin >= 0", t.margin)));
+        }
         if !(t.lr > 0.0 && t.lr.is_finite() && t.lr_decay > 0.0 && t.lr_decay <= 1.0) {
             return Err(invalid(format!(
                 "[trainer] lr = {} and lr_decay = {}: lr > 0, 0 < lr_decay <= 1",
@@ -762,6 +768,7 @@ mod tests {
             (format!("{GOOD}[mining]\nmax_yaw_deg = 0.0\n"), "max_yaw_deg"),
             (format!("{GOOD}[decoders]\nclutter = 1.5\n"), "clutter = 1.5"),
             (format!("{GOOD}[trainer]\ndiagnostics_every = 0\n"), "diagnostics_every"),
+            (format!("{GOOD}[trainer]\nmargin = -0.1\n"), "margin = -0.1"),
         ];
         for (text, needle) in cases {
             let e = parse(&text).unwrap_err().to_string();

@@ -28,6 +28,9 @@ struct Args {
     /// Weight of the triplet term of volume-triplet.
     #[arg(long, default_value_t = 1.0)]
     triplet_weight: f64,
+    /// Margin of the triplet terms, in squared feature distance (the paper's 0.1).
+    #[arg(long, default_value_t = 0.1)]
+    margin: f64,
     /// Learning rate of the first epoch.
     #[arg(long, default_value_t = 5e-6)]
     lr: f64,
@@ -101,6 +104,9 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
     if !(a.triplet_weight >= 0.0 && a.triplet_weight.is_finite()) {
         return Err(format!("--triplet-weight {}: use a finite weight >= 0", a.triplet_weight));
     }
+    if !(a.margin >= 0.0 && a.margin.is_finite()) {
+        return Err(format!("--margin {}: use a finite margin >= 0", a.margin));
+    }
     if !(a.lr > 0.0 && a.lr.is_finite()) {
         return Err(format!("--lr {}: must be positive", a.lr));
     }
@@ -116,7 +122,12 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
         setup: TrainSetup {
             arch,
             loss,
-            loss_cfg: LossConfig { volume_form, triplet_weight: a.triplet_weight, ..LossConfig::default() },
+            loss_cfg: LossConfig {
+                volume_form,
+                triplet_weight: a.triplet_weight,
+                m1: a.margin,
+                ..LossConfig::default()
+            },
             lr: a.lr,
             lr_decay: a.lr_decay,
             seed: a.seed,
