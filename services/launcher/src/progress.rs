@@ -167,7 +167,8 @@ impl Line {
             _ => String::new(),
         };
         let no_room = if self.no_room > 0 {
-            format!(" ({} anchors skipped: no room for the negatives; lower negatives or r2)", self.no_room)
+            let noun = if self.no_room == 1 { "anchor" } else { "anchors" };
+            format!(" ({} {noun} skipped: no room for the negatives; lower negatives or r2)", self.no_room)
         } else {
             String::new()
         };

@@ -266,13 +266,14 @@ pub struct TrainerSpec {
     /// Torch: network (small, vgg16-netvlad, vgg16-flat).
     pub arch: String,
     /// Torch: loss (triplet, quadruplet, lazy-*, evil-*, triplet-distance, triplet-huber, volume,
-    /// volume-triplet).
+    /// volume-triplet, volume-ratio).
     pub loss: String,
     /// Torch: volume loss form (plain, log, hinged).
     pub volume_form: String,
-    /// Torch: weight of the triplet term of `volume-triplet`.
+    /// Torch: weight of the triplet term of `volume-triplet` and `volume-ratio`.
     pub triplet_weight: f64,
-    /// Torch: margin of the triplet terms, in squared feature distance (the paper's 0.1).
+    /// Torch: margin of the triplet terms, in squared feature distance (the paper's 0.1;
+    /// volume-ratio: of log distances).
     pub margin: f64,
     /// Torch: learning rate of epoch 0.
     pub lr: f64,
@@ -528,7 +529,7 @@ impl Launch {
             }));
         }
         const ARCHS: [&str; 3] = ["small", "vgg16-netvlad", "vgg16-flat"];
-        const LOSSES: [&str; 10] = [
+        const LOSSES: [&str; 11] = [
             "triplet",
             "quadruplet",
             "lazy-triplet",
@@ -539,6 +540,7 @@ impl Launch {
             "triplet-huber",
             "volume",
             "volume-triplet",
+            "volume-ratio",
         ];
         if !ARCHS.contains(&t.arch.as_str()) {
             return Err(invalid(format!("[trainer] arch = \"{}\": use one of {}", t.arch, ARCHS.join(", "))));

@@ -19,16 +19,17 @@ struct Args {
     #[arg(long, default_value = "small")]
     arch: String,
     /// Loss: triplet, quadruplet, lazy-triplet, lazy-quadruplet, evil-triplet, evil-quadruplet,
-    /// triplet-distance, triplet-huber, volume, volume-triplet.
+    /// triplet-distance, triplet-huber, volume, volume-triplet, volume-ratio.
     #[arg(long, default_value = "triplet")]
     loss: String,
     /// Volume loss form: plain (as released), log, hinged.
     #[arg(long, default_value = "plain")]
     volume_form: String,
-    /// Weight of the triplet term of volume-triplet.
+    /// Weight of the triplet term of volume-triplet and volume-ratio.
     #[arg(long, default_value_t = 1.0)]
     triplet_weight: f64,
-    /// Margin of the triplet terms, in squared feature distance (the paper's 0.1).
+    /// Margin of the triplet terms, in squared feature distance (the paper's 0.1; volume-ratio:
+    /// of log distances).
     #[arg(long, default_value_t = 0.1)]
     margin: f64,
     /// Learning rate of the first epoch.

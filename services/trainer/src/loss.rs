@@ -31,11 +31,16 @@ pub enum LossKind {
     /// spread of positives and negatives, the hinges keep every negative beyond the closest
     /// positive (the volume loss alone lets one negative sit nearer than every positive).
     VolumeTriplet,
+    /// The volume loss plus `triplet_weight` × hinges on log distances, Σ max(0, m1 + log d⁺ −
+    /// log dₙ): each negative must sit a factor e^m1 beyond the closest positive. Scale-free like
+    /// the log volume loss, whose gradients grow as 1/scale when features shrink and swamp an
+    /// absolute hinge (volume-triplet: the ordering stayed wrong at every weight tried).
+    VolumeRatio,
 }
 
 impl LossKind {
     /// Every loss, in the order tables show them.
-    pub const ALL: [LossKind; 10] = [
+    pub const ALL: [LossKind; 11] = [
         Self::Triplet,
         Self::Quadruplet,
         Self::LazyTriplet,
@@ -46,6 +51,7 @@ impl LossKind {
         Self::TripletHuber,
         Self::Volume,
         Self::VolumeTriplet,
+        Self::VolumeRatio,
     ];
 
     /// The spec/CLI name (kebab-case).
@@ -61,6 +67,7 @@ impl LossKind {
             Self::TripletHuber => "triplet-huber",
             Self::Volume => "volume",
             Self::VolumeTriplet => "volume-triplet",
+            Self::VolumeRatio => "volume-ratio",
         }
     }
 
@@ -108,7 +115,7 @@ pub struct LossConfig {
     pub volume_margin: f64,
     /// Form of the volume loss.
     pub volume_form: VolumeForm,
-    /// Weight of the triplet term of `volume-triplet`.
+    /// Weight of the triplet term of `volume-triplet` and `volume-ratio`.
     pub triplet_weight: f64,
 }
 
@@ -203,6 +210,12 @@ pub fn per_tuple(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     }
     let dp = sqdist(t.p, t.a); // (T, P)
     let dn = sqdist(t.n, t.a); // (T, N)
+    if kind == VolumeRatio {
+        let log = |x: Tensor| x.clamp_min(1e-12).log();
+        let d_plus = log(dp.min_dim(1, true).0);
+        let h = (d_plus + c.m1 - log(dn)).clamp_min(0.0).sum_dim_intlist(1i64, false, None::<Kind>);
+        return volume(t, c) + h * c.triplet_weight;
+    }
     let d_plus = match kind {
         EvilTriplet | EvilQuadruplet => dp.max_dim(1, true).0,
         _ => dp.min_dim(1, true).0,

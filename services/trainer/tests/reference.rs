@@ -89,6 +89,7 @@ fn check_losses(inputs: [(String, Tensor); 5], what: &str) {
     }
     let log = LossConfig { volume_form: VolumeForm::Log, ..LossConfig::default() };
     cases.push(("volume-triplet-log".into(), LossKind::VolumeTriplet, log));
+    cases.push(("volume-ratio-log".into(), LossKind::VolumeRatio, log));
     for (name, kind, cfg) in cases {
         // Fresh leaves per case, so gradients do not accumulate across losses.
         let xs: Vec<Tensor> = ["a", "p", "n", "o"].iter().map(|k| get(k).copy().set_requires_grad(true)).collect();
@@ -119,6 +120,30 @@ fn every_loss_and_gradient_matches_python_torch_on_random_tuples() {
 fn every_loss_and_gradient_matches_python_torch_on_degenerate_tuples() {
     let _rng = rng_lock();
     check_losses(tuples(2, 12, 12, 16, 9, true), "degenerate");
+}
+
+#[test]
+fn the_log_volume_loss_with_ratio_hinges_is_scale_free_and_with_plain_hinges_is_not() {
+    // Features that shrink (the log volume loss lets them) must not silence the hinges.
+    let _rng = rng_lock();
+    let x = tuples(3, 12, 12, 32, 11, false);
+    let log = LossConfig { volume_form: VolumeForm::Log, ..LossConfig::default() };
+    let at = |kind: LossKind, s: f64| {
+        let (a, p, n, dist) = (&x[0].1 * s, &x[1].1 * s, &x[2].1 * s, x[4].1.shallow_clone());
+        let t = Tuples { a: &a, p: &p, n: &n, o: None, dist_m: &dist };
+        loss::loss(kind, &t, &log).double_value(&[])
+    };
+    let (ratio, ratio_small) = (at(LossKind::VolumeRatio, 1.0), at(LossKind::VolumeRatio, 0.01));
+    assert!(
+        (ratio - ratio_small).abs() <= 1e-9 * ratio.abs().max(1.0),
+        "volume-ratio: {ratio} vs {ratio_small} at 1/100 scale"
+    );
+    assert!(ratio > at(LossKind::Volume, 1.0) + 1e-3, "the ratio hinges are active on random tuples");
+    let (plain, plain_small) = (at(LossKind::VolumeTriplet, 1.0), at(LossKind::VolumeTriplet, 0.01));
+    assert!(
+        (plain - plain_small).abs() > 1e-3,
+        "volume-triplet's hinges scale with the features: {plain} vs {plain_small}"
+    );
 }
 
 #[test]

@@ -1,6 +1,7 @@
 """The paper's losses in PyTorch, on L2-normalised descriptors of a step's tuples: triplet,
 quadruplet, lazy and "evil" (farthest positive) variants, the distance and Huber terms, and the
-volume loss in its plain, log and hinged forms, and the volume loss plus the triplet loss (squared Euclidean distances, mean over tuples).
+volume loss in its plain, log and hinged forms, and the volume loss plus the triplet loss or
+plus hinges on log distances (squared Euclidean distances, mean over tuples).
 
 They are the same functions as the tch trainer's (`services/trainer/src/loss.rs`): its tests
 (`services/trainer/tests/reference.rs`) run both on the same random and degenerate tuples and
@@ -54,6 +55,12 @@ def distance_term(a, p, dist, huber):
     return ((f - m) ** 2).mean()
 
 
+def ratio_hinges(a, p, n):
+    """Summed hinges max(0, M1 + log d(a, closest positive) - log d(a, negative)), mean over tuples."""
+    dplus = torch.log(d2(p, a).min(1).values.clamp_min(1e-12))
+    return torch.relu(M1 + dplus[:, None] - torch.log(d2(n, a).clamp_min(1e-12))).sum(1).mean()
+
+
 def volume(a, p, n, form="plain"):
     """The volume loss: product of the top singular values of P - a minus that of N - a
     (`form`: "plain"; "log", their log sum; "hinged", the plain form clipped at 0)."""
@@ -86,12 +93,16 @@ LOSSES = {
     # closest positive, which the volume terms alone do not).
     "volume-triplet": lambda a, p, n, o, d: volume(a, p, n, "plain") + TW * triplet_like(a, p, n),
     "volume-triplet-log": lambda a, p, n, o, d: volume(a, p, n, "log") + TW * triplet_like(a, p, n),
+    # The same with hinges on log distances (scale-free, like the log volume loss).
+    "volume-ratio": lambda a, p, n, o, d: volume(a, p, n, "plain") + TW * ratio_hinges(a, p, n),
+    "volume-ratio-log": lambda a, p, n, o, d: volume(a, p, n, "log") + TW * ratio_hinges(a, p, n),
 }
 
 
 def loss(name, a, p, n, o=None, dist=None):
     """The loss `name` (a key of LOSSES, the names of the spec's `[trainer] loss`, with
-    volume-log, volume-hinged and volume-triplet-log for the other volume forms)."""
+    volume-log, volume-hinged, volume-triplet-log and volume-ratio-log for the other volume
+    forms)."""
     try:
         fn = LOSSES[name]
     except KeyError:
