@@ -12,7 +12,6 @@ use std::cmp::Ordering;
 use std::collections::BinaryHeap;
 
 use half::f16;
-use half::slice::HalfFloatSliceExt;
 use rayon::prelude::*;
 
 use crate::shared::RowRead;
@@ -506,6 +505,22 @@ impl pulp::WithSimd for RoundRows<'_> {
     }
 }
 
+/// `dst` = `src` widened to f32 ([`widen`]), as a [`pulp::WithSimd`] op for the reason given at
+/// [`ExactDist`]: the f32 route's conversion of each block, vectorised like the bf16 route's.
+struct Widen<'a> {
+    src: &'a [f16],
+    dst: &'a mut [f32],
+}
+
+impl pulp::WithSimd for Widen<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        self.dst.iter_mut().zip(self.src).for_each(|(o, &h)| *o = widen(h));
+    }
+}
+
 /// bf16 bits to f32 (exact).
 pub fn bf16_to_f32(arch: pulp::Arch, bits: &[u16], out: &mut [f32]) {
     arch.dispatch(
@@ -553,7 +568,7 @@ impl BlockScorer for F32Block<'_> {
     fn score(&mut self, block: &[f16], rnorm: &[f32], rb: &mut [f32], re: &mut [f32]) -> Scores<'_> {
         let (d, nb) = (self.d, rnorm.len());
         let m = self.queries.len() / d;
-        block[..nb * d].convert_to_f32_slice(&mut self.rows[..nb * d]);
+        arch().dispatch(Widen { src: &block[..nb * d], dst: &mut self.rows[..nb * d] });
         // The rows' norms from the cache: a pass over the block to recompute them doubled the
         // cost of the paper window's searches, whose GEMM has only a batch's few anchors.
         rb[..nb].iter_mut().zip(rnorm).for_each(|(b, &n)| *b = n.sqrt());
