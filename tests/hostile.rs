@@ -98,6 +98,7 @@ fn decoder_config(dir: &std::path::Path, run: &str) -> quarry_decoder::DecoderCo
         augment: 0.0,
         clutter: 0.0,
         fog: 0.0,
+        fog_density: 1.0,
     }
 }
 

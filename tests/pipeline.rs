@@ -65,6 +65,7 @@ fn serve_if_child() {
                 augment: 0.0,
                 clutter: 0.0,
                 fog: 0.0,
+                fog_density: 1.0,
             };
             quarry_decoder::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())
         }
@@ -345,6 +346,7 @@ fn a_peer_with_another_message_layout_is_refused() {
         augment: 0.0,
         clutter: 0.0,
         fog: 0.0,
+        fog_density: 1.0,
     };
     let decoder = std::thread::spawn(move || {
         quarry_decoder::run(&cfg, &AtomicBool::new(false)).map(|_| ()).map_err(|e| e.to_string())

@@ -47,10 +47,21 @@ fn synth_inspect_verify_and_bench_store() {
     // What the small CNN sees of each condition: the reference condition correlates perfectly
     // with itself at the same place, and the sheet has a row per condition.
     let (sheet, json) = (tmp.path().join("look.png"), tmp.path().join("look.json"));
-    let out = ok(&["look", "--store", dir.to_str().unwrap(), "--places", "20", "--threads", "1", "--out"]
-        .into_iter()
-        .chain([sheet.to_str().unwrap(), "--json", json.to_str().unwrap()])
-        .collect::<Vec<_>>());
+    let out = ok(&[
+        "look",
+        "--store",
+        dir.to_str().unwrap(),
+        "--places",
+        "20",
+        "--threads",
+        "1",
+        "--counterfactual",
+        "rain",
+        "--out",
+    ]
+    .into_iter()
+    .chain([sheet.to_str().unwrap(), "--json", json.to_str().unwrap()])
+    .collect::<Vec<_>>());
     assert!(out.contains("standardised") && out.contains("first layer"), "{out}");
     let look: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let conds = look["conditions"].as_array().unwrap();
@@ -63,6 +74,21 @@ fn synth_inspect_verify_and_bench_store() {
         }
     }
     assert!(conds[0]["other"][0].as_f64().unwrap() < 0.99, "{look}");
+    // Rain re-rendered with all of overcast's look is the overcast view of the same pose: nearer
+    // the same place's reference view, in pixels, than rain as rendered; and each of rain's image
+    // effects added to overcast views leaves them less alike than without.
+    let cf = look["counterfactual"].as_array().unwrap();
+    let row = |rows: &[serde_json::Value], name: &str| {
+        rows.iter().find(|r| r["condition"] == name).unwrap_or_else(|| panic!("no row {name}: {look}")).clone()
+    };
+    assert_eq!(cf.len(), 9, "re-rendered, one row per part, all parts: {look}");
+    let image_same = |r: &serde_json::Value| r["same"][0].as_f64().unwrap();
+    assert!(image_same(&row(cf, "rain, all overcast's")) > image_same(&row(cf, "rain (re-rendered)")) + 0.05, "{look}");
+    let perturbed = look["perturbed"].as_array().unwrap();
+    let plain = image_same(&row(perturbed, "overcast (other traversals)"));
+    for r in &perturbed[1..] {
+        assert!(image_same(r) < plain, "{r} vs {plain}");
+    }
     let png = image::open(&sheet).unwrap();
     assert_eq!(png.height(), 90 * conds.len() as u32, "one row of 2 x 45 px per condition");
     let out = ok(&["store", "verify", "--decode", dir.to_str().unwrap()]);

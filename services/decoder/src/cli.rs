@@ -64,6 +64,9 @@ struct Args {
     /// Share of images with fog (a grey blend densest around the vanishing point; 0: off).
     #[arg(long, default_value_t = 0.0)]
     fog: f32,
+    /// The fog's optical depth as a multiple of the default fog's (1: the default).
+    #[arg(long, default_value_t = 1.0)]
+    fog_density: f32,
     /// Output image size WxH (default: the store's).
     #[arg(long, value_parser = parse_size)]
     size: Option<(u32, u32)>,
@@ -99,6 +102,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         augment: a.augment,
         clutter: a.clutter,
         fog: a.fog,
+        fog_density: a.fog_density,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {

@@ -75,6 +75,10 @@ pub struct DecoderConfig {
     /// vanishing point, where a street camera sees farthest (as albumentations' `RandomFog`),
     /// so the network learns to place an image from what is near when the distance is hidden.
     pub fog: f32,
+    /// The fog's optical depth as a multiple of the default fog's (1: the default; the light
+    /// getting through, 1 − blend, is raised to this power): 3 brings its peak near the
+    /// renderer's rain fog, whose 55 m visibility leaves little beyond the nearest facades.
+    pub fog_density: f32,
 }
 
 /// Why a decoder stopped with an error.
@@ -276,7 +280,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                                 jitter(out, cfg.augment, step, slot as u64);
                             }
                             if cfg.fog > 0.0 {
-                                fog(out, w as usize, h as usize, cfg.fog, step, slot as u64);
+                                fog(out, w as usize, h as usize, cfg.fog, cfg.fog_density, step, slot as u64);
                             }
                             if cfg.clutter > 0.0 {
                                 clutter(out, w as usize, h as usize, cfg.clutter, step, slot as u64);
@@ -358,8 +362,10 @@ fn uniforms(step: u64, slot: u64, salt: &[u8; 8]) -> impl FnMut() -> f32 {
 
 /// Fog on an RGB image of `w` × `h`: with probability `share` (per image, seeded by (step,
 /// slot)), a blend toward a grey of 45–75 % whose strength (30–80 % at its peak) falls off as
-/// a Gaussian around the vanishing point (centre, 45 % down), plus up to 15 % everywhere.
-fn fog(px: &mut [u8], w: usize, h: usize, share: f32, step: u64, slot: u64) {
+/// a Gaussian around the vanishing point (centre, 45 % down), plus up to 15 % everywhere; at
+/// `density` d the light getting through, 1 − blend, is raised to the power d (d times the
+/// optical depth). Public for `quarry look`, which applies the same fog to reference views.
+pub fn fog(px: &mut [u8], w: usize, h: usize, share: f32, density: f32, step: u64, slot: u64) {
     let mut unit = uniforms(step, slot, b"fog.fog.");
     if w == 0 || h == 0 || unit() >= share {
         return;
@@ -371,7 +377,7 @@ fn fog(px: &mut [u8], w: usize, h: usize, share: f32, step: u64, slot: u64) {
     for y in 0..h {
         for x in 0..w {
             let (dx, dy) = ((x as f32 - cx) / sx, (y as f32 - cy) / sy);
-            let a = (base + peak * (-0.5 * (dx * dx + dy * dy)).exp()).min(1.0);
+            let a = 1.0 - (1.0 - (base + peak * (-0.5 * (dx * dx + dy * dy)).exp()).min(1.0)).powf(density);
             for c in &mut px[(y * w + x) * 3..(y * w + x) * 3 + 3] {
                 *c = (*c as f32 + (grey - *c as f32) * a) as u8;
             }
@@ -462,7 +468,7 @@ mod tests {
         let fogged: Vec<Vec<u8>> = (0..100)
             .map(|k| {
                 let mut px = base.clone();
-                super::fog(&mut px, w, h, 0.5, k, 2);
+                super::fog(&mut px, w, h, 0.5, 1.0, k, 2);
                 px
             })
             .filter(|p| *p != base)
@@ -479,9 +485,26 @@ mod tests {
             );
         }
         let (mut a, mut b) = (base.clone(), base.clone());
-        super::fog(&mut a, w, h, 1.0, 9, 9);
-        super::fog(&mut b, w, h, 1.0, 9, 9);
+        super::fog(&mut a, w, h, 1.0, 1.0, 9, 9);
+        super::fog(&mut b, w, h, 1.0, 1.0, 9, 9);
         assert_eq!(a, b, "seeded by (step, slot)");
+    }
+
+    #[test]
+    fn a_denser_fog_lets_through_the_light_to_the_power_of_its_density() {
+        let (w, h) = (60, 45);
+        let black = vec![0u8; w * h * 3];
+        let (mut one, mut three) = (black.clone(), black.clone());
+        super::fog(&mut one, w, h, 1.0, 1.0, 4, 1);
+        super::fog(&mut three, w, h, 1.0, 3.0, 4, 1);
+        // The same draw (grey level, peak, centre) at both densities: on black the blend shows as
+        // grey · a, and 1 − a₃ = (1 − a₁)³.
+        let grey = (0..w * h * 3).map(|i| three[i].max(one[i])).max().unwrap() as f32 / 0.999;
+        for i in (0..w * h * 3).step_by(37) {
+            let (a1, a3) = (one[i] as f32 / grey, three[i] as f32 / grey);
+            assert!(a3 >= a1, "denser fog is never thinner: {a3} < {a1} at {i}");
+            assert!(((1.0 - a1).powi(3) - (1.0 - a3)).abs() < 0.03, "at {i}: a1 {a1}, a3 {a3}");
+        }
     }
 
     #[test]

@@ -368,6 +368,9 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
             }
             if s.decoders.fog > 0.0 {
                 flags.push(("fog", s.decoders.fog.to_string()));
+                if s.decoders.fog_density != 1.0 {
+                    flags.push(("fog-density", s.decoders.fog_density.to_string()));
+                }
             }
             "decoder"
         }

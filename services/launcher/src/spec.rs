@@ -183,11 +183,13 @@ pub struct DecodersSpec {
     pub clutter: f32,
     /// Share of images with fog (a grey blend densest around the vanishing point; 0: off).
     pub fog: f32,
+    /// The fog's optical depth as a multiple of the default fog's (1: the default).
+    pub fog_density: f32,
 }
 
 impl Default for DecodersSpec {
     fn default() -> Self {
-        Self { count: 1, prefetch: 4, size: None, augment: 0.0, clutter: 0.0, fog: 0.0 }
+        Self { count: 1, prefetch: 4, size: None, augment: 0.0, clutter: 0.0, fog: 0.0, fog_density: 1.0 }
     }
 }
 
@@ -479,6 +481,12 @@ impl Launch {
         if !(0.0..=1.0).contains(&spec.decoders.fog) {
             return Err(invalid(format!("[decoders] fog = {}: a share, use 0..=1", spec.decoders.fog)));
         }
+        if !(0.1..=10.0).contains(&spec.decoders.fog_density) {
+            return Err(invalid(format!(
+                "[decoders] fog_density = {}: a multiple of the default fog's optical depth, use 0.1..=10",
+                spec.decoders.fog_density
+            )));
+        }
         if spec.decoders.prefetch == 0 || spec.decoders.prefetch > 64 {
             return Err(invalid(format!("[decoders] prefetch = {}: use 1..=64", spec.decoders.prefetch)));
         }
@@ -769,6 +777,7 @@ mod tests {
             (format!("{GOOD}[mining]\nr1 = 30.0\nr2 = 25.0\n"), "must be below"),
             (format!("{GOOD}[mining]\nmax_yaw_deg = 0.0\n"), "max_yaw_deg"),
             (format!("{GOOD}[decoders]\nclutter = 1.5\n"), "clutter = 1.5"),
+            (format!("{GOOD}[decoders]\nfog_density = 0.0\n"), "fog_density = 0"),
             (format!("{GOOD}[trainer]\ndiagnostics_every = 0\n"), "diagnostics_every"),
             (format!("{GOOD}[trainer]\nmargin = -0.1\n"), "margin = -0.1"),
         ];

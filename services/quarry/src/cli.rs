@@ -42,8 +42,10 @@ pub enum Command {
     /// demo's bar on each world.
     EvalWorlds(EvalWorldsArgs),
     /// What a network sees of each condition: for places of the test region, how much of the
-    /// place survives the small CNN's input stages (image at 60 × 45, per-image
-    /// standardisation, first layer) under each condition, and a sheet of those stages.
+    /// place survives each stage of the small CNN (image at 60 × 45, per-image
+    /// standardisation, first layer, whitened descriptor) under each condition, with rain's
+    /// image effects added to overcast views, and (--counterfactual) with one part of a
+    /// condition's look re-rendered at a time; and a sheet of the input stages.
     Look(LookArgs),
     /// Run one process of a run (what `quarry launch` starts): miner, decoder, feature-cache,
     /// null-trainer. `quarry serve <role> --help` lists its flags.
@@ -157,6 +159,12 @@ pub struct LookArgs {
     /// Also write the figures as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Re-render this condition's views (e.g. rain) with one part of their look at a time
+    /// (light, sky, fog, wet road, tint, noise, streaks) taken from the reference condition's,
+    /// and measure each: which part the network is sensitive to. Needs a store `quarry synth`
+    /// built (its world is regenerated from the manifest).
+    #[arg(long)]
+    pub counterfactual: Option<String>,
     /// cpu, cuda or auto.
     #[arg(long, default_value = "auto")]
     pub device: String,

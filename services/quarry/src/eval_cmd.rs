@@ -68,8 +68,8 @@ fn to_vec(t: &Tensor) -> Vec<f32> {
     Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, 1)).expect("f32 tensor")
 }
 
-/// Evenly spaced train images, at most `max`.
-fn pca_ids(store: &Store, max: usize) -> Vec<u64> {
+/// Evenly spaced train images, at most `max` (the PCA set of `quarry eval` and `quarry look`).
+pub(crate) fn pca_ids(store: &Store, max: usize) -> Vec<u64> {
     let train: Vec<u64> =
         store.entries().iter().filter(|e| e.split == Split::Train as u8).map(|e| e.image_id).collect();
     let step = (train.len() as f64 / max.max(1) as f64).max(1.0);

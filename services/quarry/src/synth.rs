@@ -33,13 +33,23 @@ pub fn source_of(args: &SynthArgs) -> String {
     )
 }
 
+/// The world a store was built from, read back from the provenance [`source_of`] recorded in
+/// its manifest; `None` for a store `quarry synth` did not build.
+pub fn world_of(source: &str) -> Option<WorldConfig> {
+    let args: Vec<&str> = source.strip_prefix("quarry synth ")?.split_whitespace().collect();
+    let value = |flag: &str| args.iter().position(|a| *a == flag).and_then(|i| args.get(i + 1)?.parse::<u64>().ok());
+    let (seed, images, width) = (value("--seed")?, value("--images")?, value("--width")? as u32);
+    let mut config = WorldConfig::new(seed, images);
+    config.camera = Camera { width, height: width * 3 / 4, ..Camera::default() };
+    Some(config)
+}
+
 /// Builds the world and writes the store, reporting size and speed.
 pub fn run(args: &SynthArgs) -> Result<()> {
     let images = images_of(args);
     anyhow::ensure!(images >= 100, "--images must be at least 100 (got {images})");
     anyhow::ensure!((32..=4096).contains(&args.width), "--width must be within 32..=4096");
-    let mut config = WorldConfig::new(args.seed, images);
-    config.camera = Camera { width: args.width, height: args.width * 3 / 4, ..Camera::default() };
+    let config = world_of(&source_of(args)).context("reading back the world's settings")?;
     let t0 = Instant::now();
     let world = World::generate(config);
     let enc = crate::encode_options(&args.encode);
@@ -83,4 +93,17 @@ pub fn run(args: &SynthArgs) -> Result<()> {
         bytes as f64 / manifest.image_count as f64 * 1e6 / 1073741824.0
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_synth_stores_world_is_read_back_from_its_manifest_and_no_other_stores_is() {
+        let c = world_of("quarry synth --seed 5 --images 50000 --width 240 --codec Jpeg --quality 90").unwrap();
+        assert_eq!((c.seed, c.images, c.camera.width, c.camera.height), (5, 50000, 240, 180));
+        assert!(world_of("quarry store import cold --dir /data/cold").is_none());
+        assert!(world_of("quarry synth --seed x --images 50000 --width 240").is_none(), "a bad number");
+    }
 }

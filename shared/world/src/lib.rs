@@ -370,6 +370,32 @@ mod tests {
     }
 
     #[test]
+    fn a_swapped_render_changes_only_the_parts_it_swaps() {
+        use render::LookPart;
+        let w = World::generate(WorldConfig::new(4, Preset::Tiny.images()));
+        let pose = w.poses.iter().find(|p| w.traversals[p.traversal as usize].condition == Condition::Rain).unwrap();
+        let plain = w.render(pose);
+        // Nothing swapped, or every part swapped with the traversal's own condition: the same image.
+        assert_eq!(w.render_swapped(pose, Condition::Overcast, &[]).pixels, plain.pixels);
+        assert_eq!(w.render_swapped(pose, Condition::Rain, &LookPart::ALL).pixels, plain.pixels);
+        let mean_abs = |a: &[u8], b: &[u8]| {
+            a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).sum::<f64>() / a.len() as f64
+        };
+        // Each of rain's parts differs from overcast's, and swapping it changes the image.
+        for part in LookPart::ALL {
+            let swapped = w.render_swapped(pose, Condition::Overcast, &[part]);
+            assert!(mean_abs(&swapped.pixels, &plain.pixels) > 0.05, "{}: unchanged", part.name());
+        }
+        // Rain with all of overcast's parts is much nearer the overcast view than rain is.
+        let mut over = w.traversals[pose.traversal as usize].clone();
+        over.condition = Condition::Overcast;
+        let mut want = quarry_store::RgbImage::new(plain.width, plain.height);
+        render::render(&w.town, &over, pose, &w.config.camera, &mut want);
+        let all = w.render_swapped(pose, Condition::Overcast, &LookPart::ALL);
+        assert_eq!(all.pixels, want.pixels, "every part swapped: the overcast render of the same pose");
+    }
+
+    #[test]
     fn same_seed_same_poses() {
         let a = World::generate(WorldConfig::new(9, 3000));
         let b = World::generate(WorldConfig::new(9, 3000));

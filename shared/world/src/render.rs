@@ -46,7 +46,42 @@ struct Look {
     fog_dist: f32,
     tint: [f32; 3],
     noise: f32,
+    /// A darker road with a sheen of the sky (rain).
+    wet_road: bool,
+    /// Light streaks over the frame (rain).
+    streaks: bool,
     condition: Condition,
+}
+
+/// A part of a condition's look, swapped by [`render_swapped`] for counterfactual renders: which
+/// of a condition's parts a network keys on (`quarry look --world-seed`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LookPart {
+    /// Ambient and diffuse light and the light's direction (how strongly facades are shaded).
+    Light,
+    /// Sky colours.
+    Sky,
+    /// Fog colour and distance.
+    Fog,
+    /// The road's wet sheen.
+    Road,
+    /// Colour cast.
+    Tint,
+    /// Sensor noise.
+    Noise,
+    /// Streaks over the frame.
+    Streaks,
+}
+
+impl LookPart {
+    /// Every part, in order.
+    pub const ALL: [LookPart; 7] =
+        [Self::Light, Self::Sky, Self::Fog, Self::Road, Self::Tint, Self::Noise, Self::Streaks];
+
+    /// Lower-case name.
+    pub fn name(self) -> &'static str {
+        ["light", "sky", "fog", "road", "tint", "noise", "streaks"][self as usize]
+    }
 }
 
 impl Look {
@@ -73,6 +108,8 @@ impl Look {
                 fog_dist: 400.0,
                 tint: [1.0, 1.0, 1.0],
                 noise: 0.012,
+                wet_road: false,
+                streaks: false,
                 condition: tr.condition,
             },
             Condition::Roadworks => Look {
@@ -86,6 +123,8 @@ impl Look {
                 fog_dist: 250.0,
                 tint: [1.05, 1.03, 0.92],
                 noise: 0.012,
+                wet_road: false,
+                streaks: false,
                 condition: tr.condition,
             },
             Condition::Sun => Look {
@@ -99,6 +138,8 @@ impl Look {
                 fog_dist: 500.0,
                 tint: [1.2, 0.98, 0.75],
                 noise: 0.01,
+                wet_road: false,
+                streaks: false,
                 condition: tr.condition,
             },
             Condition::Night => Look {
@@ -111,6 +152,8 @@ impl Look {
                 fog_dist: 120.0,
                 tint: [1.0, 0.92, 0.75],
                 noise: 0.045,
+                wet_road: false,
+                streaks: false,
                 condition: tr.condition,
             },
             Condition::Rain => Look {
@@ -123,6 +166,8 @@ impl Look {
                 fog_dist: 55.0,
                 tint: [0.86, 0.93, 1.08],
                 noise: 0.03,
+                wet_road: false,
+                streaks: false,
                 condition: tr.condition,
             },
             Condition::Snow => Look {
@@ -135,11 +180,31 @@ impl Look {
                 fog_dist: 80.0,
                 tint: [0.95, 0.98, 1.06],
                 noise: 0.02,
+                wet_road: false,
+                streaks: false,
                 condition: tr.condition,
             },
         };
         look.tint = [look.tint[0] * jitter(4), look.tint[1] * jitter(5), look.tint[2] * jitter(6)];
+        look.wet_road = tr.condition == Condition::Rain;
+        look.streaks = tr.condition == Condition::Rain;
         look
+    }
+
+    /// This look with `parts` taken from `other`.
+    fn swap(mut self, other: &Look, parts: &[LookPart]) -> Self {
+        for p in parts {
+            match p {
+                LookPart::Light => (self.ambient, self.diffuse, self.sun) = (other.ambient, other.diffuse, other.sun),
+                LookPart::Sky => (self.sky_hor, self.sky_top) = (other.sky_hor, other.sky_top),
+                LookPart::Fog => (self.fog, self.fog_dist) = (other.fog, other.fog_dist),
+                LookPart::Road => self.wet_road = other.wet_road,
+                LookPart::Tint => self.tint = other.tint,
+                LookPart::Noise => self.noise = other.noise,
+                LookPart::Streaks => self.streaks = other.streaks,
+            }
+        }
+        self
     }
 }
 
@@ -158,9 +223,28 @@ struct Hit {
 
 /// Renders the view at `pose` into `out` (whose size must match `cam`).
 pub fn render(town: &Town, tr: &Traversal, pose: &Pose, cam: &Camera, out: &mut RgbImage) {
+    render_look(town, tr, pose, cam, &Look::new(tr), out);
+}
+
+/// Renders like [`render`], with the `parts` of the traversal's look taken from how the same
+/// traversal would look under condition `from` (everything else, objects and all, unchanged):
+/// for counterfactual views, e.g. a rain image with overcast's fog.
+pub fn render_swapped(
+    town: &Town,
+    tr: &Traversal,
+    pose: &Pose,
+    cam: &Camera,
+    from: Condition,
+    parts: &[LookPart],
+    out: &mut RgbImage,
+) {
+    let other = Look::new(&Traversal { condition: from, ..tr.clone() });
+    render_look(town, tr, pose, cam, &Look::new(tr).swap(&other, parts), out);
+}
+
+fn render_look(town: &Town, tr: &Traversal, pose: &Pose, cam: &Camera, look: &Look, out: &mut RgbImage) {
     let (w, h) = (cam.width as usize, cam.height as usize);
     assert_eq!(out.pixels.len(), w * h * 3, "output buffer does not match the camera size");
-    let look = Look::new(tr);
     let f = (w as f32 / 2.0) / (cam.fov_deg.to_radians() / 2.0).tan();
     let hor = h as f32 * 0.47;
     let (px, py, yaw) = (pose.true_x, pose.true_y, pose.true_yaw);
@@ -180,11 +264,11 @@ pub fn render(town: &Town, tr: &Traversal, pose: &Pose, cam: &Camera, out: &mut 
         for (y, px_out) in col.iter_mut().enumerate() {
             let yc = y as f32 + 0.5;
             *px_out = if yc < hor {
-                sky(&look, a, (hor - yc) / hor)
+                sky(look, a, (hor - yc) / hor)
             } else {
                 let d = f * cam.height_m / (yc - hor);
                 let t = d / cosr;
-                ground(town, &look, px + t * dx, py + t * dy, t, off)
+                ground(town, look, px + t * dx, py + t * dy, t, off)
             };
         }
         // Buildings, far to near.
@@ -196,15 +280,15 @@ pub fn render(town: &Town, tr: &Traversal, pose: &Pose, cam: &Camera, out: &mut 
             let (y0, y1) = (top.max(0.0) as usize, (bot.ceil().max(0.0) as usize).min(h));
             for (y, px_out) in col.iter_mut().enumerate().take(y1).skip(y0) {
                 let v = cam.height_m + (hor - (y as f32 + 0.5)) * hit.d / f;
-                *px_out = facade(town, tr, &look, hit, b, v, off, at);
+                *px_out = facade(town, tr, look, hit, b, v, off, at);
             }
         }
         for y in 0..h {
             frame[y * w + c] = col[y];
         }
     }
-    occluders(tr, pose, &look, &nearest, f, hor, cam, &mut frame);
-    finish(tr, pose, &look, f, hor, cam, &frame, out);
+    occluders(tr, pose, look, &nearest, f, hor, cam, &mut frame);
+    finish(tr, pose, look, f, hor, cam, &frame, out);
 }
 
 /// Marches a ray through the building map, returning up to [`MAX_HITS`] facades, nearest first,
@@ -359,7 +443,7 @@ fn ground(town: &Town, look: &Look, gx: f32, gy: f32, t: f32, off: f32) -> [f32;
         _ => look.ambient + look.diffuse * look.sun[2],
     };
     let mut c = scale(albedo, light);
-    if look.condition == Condition::Rain {
+    if look.wet_road {
         // Wet road: darker, with a sheen of the sky.
         c = lerp3(scale(c, 0.7), look.sky_hor, 0.15);
     }
@@ -575,8 +659,8 @@ fn finish(
         }
     }
     let seed = hash3(pose.image_id, tr.seed, 0x9015E);
-    let mut streak = vec![false; if look.condition == Condition::Rain { w * h } else { 0 }];
-    if look.condition == Condition::Rain {
+    let mut streak = vec![false; if look.streaks { w * h } else { 0 }];
+    if look.streaks {
         for k in 0..180u64 {
             let hk = hash3(seed, k, 4);
             let (x, y) = ((unit(hk) * w as f32) as i64, (unit(mix(hk)) * h as f32) as i64);

@@ -39,6 +39,16 @@ impl World {
         img
     }
 
+    /// Renders the image of a pose with `parts` of its look taken from condition `from`
+    /// ([`crate::render::render_swapped`]): a counterfactual view of the same place and moment.
+    pub fn render_swapped(&self, pose: &Pose, from: crate::Condition, parts: &[crate::render::LookPart]) -> RgbImage {
+        let cam = &self.config.camera;
+        let mut img = RgbImage::new(cam.width, cam.height);
+        let tr = &self.traversals[pose.traversal as usize];
+        crate::render::render_swapped(&self.town, tr, pose, cam, from, parts, &mut img);
+        img
+    }
+
     /// The manifest parts describing this world's sequences and conditions.
     pub fn manifest_parts(&self) -> ManifestParts {
         ManifestParts {
