@@ -14,6 +14,7 @@
 #            -fogP sets [decoders] fog = P, -fogPdD also fog_density = D (e.g. -fog0.5d3)
 #   EVAL_SPLIT=val evaluates each cell on the store's validation split (500 queries) instead of
 #   its test region: for choosing settings on a world whose test region is reported.
+#   ARCH=small-relu trains that network instead of the demo's (the |·| layer's ablation).
 #
 # A fixed step count, not the demo's 15 minutes, so the cells see the same number of tuples
 # whatever else the machine does, and a cell is comparable to a rerun. Cells already evaluated
@@ -63,6 +64,7 @@ for cell in "${cells[@]}"; do
       -e "s|^hp = .*|hp = $([ "$hp" = hp ] && echo true || echo false)|" \
       -e "s|^pn = .*|pn = $([ "$pn" = pn ] && echo true || echo false)|" \
       -e "s|^loss = .*|loss = \"$loss\"|" -e "s|^max_minutes = .*|max_minutes = 60|" \
+      -e "s|^arch = .*|arch = \"${ARCH:-small}\"|" \
       -e "s|^augment = .*|augment = 0.0\nclutter = $clutter\nfog = $fog\nfog_density = $density|" \
       deploy/demo.toml > "$dir/spec.toml"
   echo "== $cell: $steps steps ($(date -u +%H:%M:%S))"

@@ -265,7 +265,7 @@ pub struct TrainerSpec {
     pub step_ms: u64,
     /// Give up when a step's batch does not arrive within this many seconds.
     pub timeout_s: u64,
-    /// Torch: network (small, vgg16-netvlad, vgg16-flat).
+    /// Torch: network (small, small-relu, vgg16-netvlad, vgg16-flat).
     pub arch: String,
     /// Torch: loss (triplet, quadruplet, lazy-*, evil-*, triplet-distance, triplet-huber, volume,
     /// volume-triplet, volume-ratio).
@@ -536,7 +536,7 @@ impl Launch {
                 format!("[trainer] command is only for kind = \"python\" (kind = \"{}\")", t.kind)
             }));
         }
-        const ARCHS: [&str; 3] = ["small", "vgg16-netvlad", "vgg16-flat"];
+        const ARCHS: [&str; 4] = ["small", "small-relu", "vgg16-netvlad", "vgg16-flat"];
         const LOSSES: [&str; 11] = [
             "triplet",
             "quadruplet",

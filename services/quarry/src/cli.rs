@@ -74,7 +74,7 @@ pub struct EvalArgs {
     /// Row names of the checkpoints, in order (default: "trained <arch>").
     #[arg(long = "name")]
     pub names: Vec<String>,
-    /// Add a row for a randomly initialised network: small, vgg16-netvlad, vgg16-flat.
+    /// Add a row for a randomly initialised network: small, small-relu, vgg16-netvlad, vgg16-flat.
     #[arg(long)]
     pub untrained: Option<String>,
     /// Seed of the untrained network.

@@ -145,8 +145,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
         set.add_row(&store, &mut table, "raw pixels", &refs, &raw_pixel_descriptors(&store, &set.queries()), dim);
     }
     if let Some(arch) = &args.untrained {
-        let arch =
-            Arch::parse(arch).with_context(|| format!("--untrained {arch}: use small, vgg16-netvlad or vgg16-flat"))?;
+        let arch = Arch::parse(arch).with_context(|| format!("--untrained {arch}: use {}", Arch::NAMES))?;
         tch::manual_seed(args.seed as i64);
         let net = Network::new(arch, device);
         network_row(&net, &store, &set, &mut table, &format!("untrained {}", arch.name()), args)?;

@@ -214,7 +214,7 @@ pub fn run(args: &LookArgs) -> Result<()> {
     let (net, what) = match &args.checkpoint {
         Some(p) => {
             let (net, step) = crate::eval_cmd::load_checkpoint(p, device)?;
-            if net.arch != Arch::Small {
+            if !matches!(net.arch, Arch::Small | Arch::SmallRelu) {
                 bail!(
                     "{}: quarry look shows the small CNN's stages; this checkpoint is {}",
                     p.display(),

@@ -19,7 +19,7 @@ struct Args {
     /// This refresher's index.
     #[arg(long, default_value_t = 0)]
     worker: usize,
-    /// The trainer's network: small, vgg16-netvlad, vgg16-flat.
+    /// The trainer's network: small, small-relu, vgg16-netvlad, vgg16-flat.
     #[arg(long, default_value = "small")]
     arch: String,
     /// The run's seed (the projection to the cache).
@@ -45,7 +45,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
     let _ = tracing_subscriber::fmt().with_writer(std::io::stderr).with_ansi(false).try_init();
     quarry_ipc::quiet_logs();
     let Some(arch) = quarry_trainer::Arch::parse(&a.arch) else {
-        eprintln!("error: refresher: --arch {}: use small, vgg16-netvlad or vgg16-flat", a.arch);
+        eprintln!("error: refresher: --arch {}: use {}", a.arch, quarry_trainer::Arch::NAMES);
         return ExitCode::FAILURE;
     };
     tch::set_num_threads(a.threads.max(1));

@@ -15,7 +15,7 @@ use crate::{Arch, LossConfig, LossKind, TrainSetup, TrainerConfig, VolumeForm};
 struct Args {
     #[command(flatten)]
     input: quarry_ipc::StepInput,
-    /// Network: small, vgg16-netvlad, vgg16-flat.
+    /// Network: small, small-relu, vgg16-netvlad, vgg16-flat.
     #[arg(long, default_value = "small")]
     arch: String,
     /// Loss: triplet, quadruplet, lazy-triplet, lazy-quadruplet, evil-triplet, evil-quadruplet,
@@ -90,8 +90,7 @@ struct Args {
 }
 
 fn config(a: Args) -> Result<TrainerConfig, String> {
-    let arch =
-        Arch::parse(&a.arch).ok_or_else(|| format!("--arch {}: use small, vgg16-netvlad or vgg16-flat", a.arch))?;
+    let arch = Arch::parse(&a.arch).ok_or_else(|| format!("--arch {}: use {}", a.arch, Arch::NAMES))?;
     let loss = LossKind::parse(&a.loss).ok_or_else(|| {
         let names: Vec<&str> = LossKind::ALL.iter().map(|k| k.name()).collect();
         format!("--loss {}: use one of {}", a.loss, names.join(", "))

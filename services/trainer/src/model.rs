@@ -17,6 +17,9 @@ pub enum Arch {
     /// conv 3-32-64-64-64 (|·| after the first) with two max-pools at quarter resolution, each
     /// image standardised, + NetVLAD (64 × 64 = 4096-d).
     Small,
+    /// The small CNN with a ReLU after its first conv instead of |·| (the same parameters): the
+    /// ablation of the |·| layer.
+    SmallRelu,
 }
 
 impl Arch {
@@ -26,6 +29,7 @@ impl Arch {
             "vgg16-netvlad" => Some(Self::Vgg16Netvlad),
             "vgg16-flat" => Some(Self::Vgg16Flat),
             "small" => Some(Self::Small),
+            "small-relu" => Some(Self::SmallRelu),
             _ => None,
         }
     }
@@ -36,8 +40,12 @@ impl Arch {
             Self::Vgg16Netvlad => "vgg16-netvlad",
             Self::Vgg16Flat => "vgg16-flat",
             Self::Small => "small",
+            Self::SmallRelu => "small-relu",
         }
     }
+
+    /// The CLI/spec names, for error messages.
+    pub const NAMES: &'static str = "small, small-relu, vgg16-netvlad or vgg16-flat";
 }
 
 /// NetVLAD clusters.
@@ -183,8 +191,8 @@ impl Network {
                 Some(NetVlad::new(&(&root / "netvlad"), 512, CLUSTERS)),
             ),
             Arch::Vgg16Flat => (ConvStack::new(&root, &VGG16_CONVS, &VGG16_POOL_AFTER), None),
-            Arch::Small => (
-                ConvStack { abs_first: true, ..ConvStack::new(&root, &SMALL_CONVS, &SMALL_POOL_AFTER) },
+            Arch::Small | Arch::SmallRelu => (
+                ConvStack { abs_first: arch == Arch::Small, ..ConvStack::new(&root, &SMALL_CONVS, &SMALL_POOL_AFTER) },
                 Some(NetVlad::new(&(&root / "netvlad"), 64, CLUSTERS)),
             ),
         };
@@ -210,7 +218,7 @@ impl Network {
             // same time, which retrieval gained more from (sun, snow) than it lost in detail. Each
             // image is also standardised per channel (zero mean, unit variance): a from-scratch
             // network gets invariance to global brightness and contrast (night, snow, low sun).
-            Arch::Small => {
+            Arch::Small | Arch::SmallRelu => {
                 let x = x.avg_pool2d_default(4);
                 let mean = x.mean_dim([2i64, 3].as_slice(), true, Kind::Float);
                 let std = x.std_dim([2i64, 3].as_slice(), true, true).clamp_min(1e-3);
@@ -258,7 +266,7 @@ impl Network {
     pub fn dim(&self) -> i64 {
         match self.arch {
             Arch::Vgg16Netvlad => CLUSTERS * 512,
-            Arch::Small => CLUSTERS * 64,
+            Arch::Small | Arch::SmallRelu => CLUSTERS * 64,
             Arch::Vgg16Flat => 11 * 15 * 512,
         }
     }
@@ -289,5 +297,25 @@ mod tests {
         assert!(gap(&stack) > 1e-3, "a ReLU stack tells x from -x");
         stack.abs_first = true;
         assert!(gap(&stack) < 1e-5, "with |·| first, -x looks like x");
+    }
+
+    #[test]
+    fn the_relu_small_cnn_has_the_small_cnns_parameters_and_tells_contrast_polarities_apart() {
+        assert_eq!(Arch::parse("small-relu"), Some(Arch::SmallRelu));
+        assert_eq!(Arch::SmallRelu.name(), "small-relu");
+        tch::manual_seed(3);
+        let (abs, relu) = (Network::new(Arch::Small, Device::Cpu), Network::new(Arch::SmallRelu, Device::Cpu));
+        let names = |n: &Network| {
+            let mut v: Vec<(String, Vec<i64>)> = n.vs.variables().into_iter().map(|(k, t)| (k, t.size())).collect();
+            v.sort();
+            v
+        };
+        assert_eq!(names(&abs), names(&relu), "the same parameters: checkpoints are interchangeable");
+        assert_eq!(relu.dim(), abs.dim());
+        let x = Tensor::randn([2, 3, 45, 60], (Kind::Float, Device::Cpu));
+        let first = |n: &Network, x: &Tensor| n.first_layer(x);
+        let gap = |n: &Network| (first(n, &x) - first(n, &-&x)).abs().max().double_value(&[]);
+        assert!(gap(&abs) < 1e-5, "|·|: -x looks like x");
+        assert!(gap(&relu) > 1e-3, "ReLU: -x does not");
     }
 }
