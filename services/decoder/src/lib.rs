@@ -377,7 +377,10 @@ pub fn fog(px: &mut [u8], w: usize, h: usize, share: f32, density: f32, step: u6
     for y in 0..h {
         for x in 0..w {
             let (dx, dy) = ((x as f32 - cx) / sx, (y as f32 - cy) / sy);
-            let a = 1.0 - (1.0 - (base + peak * (-0.5 * (dx * dx + dy * dy)).exp()).min(1.0)).powf(density);
+            let a = (base + peak * (-0.5 * (dx * dx + dy * dy)).exp()).min(1.0);
+            // The default density skips the power: the same pixels as before the knob, and no
+            // powf per pixel on the decoders' path.
+            let a = if density == 1.0 { a } else { 1.0 - (1.0 - a).powf(density) };
             for c in &mut px[(y * w + x) * 3..(y * w + x) * 3 + 3] {
                 *c = (*c as f32 + (grey - *c as f32) * a) as u8;
             }

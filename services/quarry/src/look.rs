@@ -150,8 +150,8 @@ fn stages(net: &Network, images: &Tensor, white: &Whitening) -> [Tensor; 4] {
         let image = x.avg_pool2d([4, 4], [4, 4], [0, 0], false, true, None::<i64>);
         let standardised = net.preprocess(images);
         let first = net.first_layer(&standardised);
-        let descriptor = net.forward_preprocessed(&standardised).to_device(Device::Cpu);
-        let descriptor = white.apply(&descriptor);
+        // On the CPU first: the whitening was fitted there.
+        let descriptor = white.apply(&net.forward_preprocessed(&standardised).to_device(Device::Cpu));
         [image, standardised, first, descriptor].map(|t| t.to_device(Device::Cpu).flatten(1, -1))
     })
 }

@@ -386,7 +386,7 @@ mod tests {
             let swapped = w.render_swapped(pose, Condition::Overcast, &[part]);
             assert!(mean_abs(&swapped.pixels, &plain.pixels) > 0.05, "{}: unchanged", part.name());
         }
-        // Rain with all of overcast's parts is much nearer the overcast view than rain is.
+        // Rain with every part of overcast's look is the overcast render of the same pose.
         let mut over = w.traversals[pose.traversal as usize].clone();
         over.condition = Condition::Overcast;
         let mut want = quarry_store::RgbImage::new(plain.width, plain.height);

@@ -54,7 +54,7 @@ struct Look {
 }
 
 /// A part of a condition's look, swapped by [`render_swapped`] for counterfactual renders: which
-/// of a condition's parts a network keys on (`quarry look --world-seed`).
+/// of a condition's parts a network keys on (`quarry look --counterfactual`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum LookPart {
     /// Ambient and diffuse light and the light's direction (how strongly facades are shaded).
@@ -166,8 +166,8 @@ impl Look {
                 fog_dist: 55.0,
                 tint: [0.86, 0.93, 1.08],
                 noise: 0.03,
-                wet_road: false,
-                streaks: false,
+                wet_road: true,
+                streaks: true,
                 condition: tr.condition,
             },
             Condition::Snow => Look {
@@ -186,8 +186,6 @@ impl Look {
             },
         };
         look.tint = [look.tint[0] * jitter(4), look.tint[1] * jitter(5), look.tint[2] * jitter(6)];
-        look.wet_road = tr.condition == Condition::Rain;
-        look.streaks = tr.condition == Condition::Rain;
         look
     }
 
