@@ -429,7 +429,8 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
                 seed: 1,
                 tuples_per_step: 2,
                 paper_lead_steps: 500,
-                start_batch: 0,
+                start: Default::default(),
+                max_lead_steps: 512,
                 refresh_margin: 2.0,
             };
             quarry_feature_cache::run(&cfg, &stop)
@@ -460,6 +461,8 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
             (good(1), 2 * d * 2 - 2),
             (good(1), 4 * MAX_UPDATE_ROWS * d * 2),
             (FeatureUpdateHeader { step: u64::MAX, ..good(1) }, 2 * d * 2),
+            // A far-future stamp (the trainer is at step 0, the allowed lead 512 steps).
+            (FeatureUpdateHeader { step: 1_000_000, ..good(1) }, 2 * d * 2),
         ];
         for (h, len) in bad {
             send(h, len, 0.5);
@@ -479,6 +482,7 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
         assert!(row.iter().all(|v| v.to_f32() == 0.25), "only the valid update landed");
         stop.store(true, Ordering::SeqCst);
         let r = cache.join().unwrap().unwrap();
-        assert_eq!((r.refused, r.updates), (6, 1), "{r:?}");
+        assert_eq!((r.refused, r.future, r.updates), (7, 1, 1), "{r:?}");
+        assert_eq!(m.newest_step(), 7, "the refused stamp left no trace");
     });
 }

@@ -288,6 +288,89 @@ fn bad_specs_and_missing_stores_give_clear_errors() {
 }
 
 #[test]
+fn a_planted_run_directory_is_refused_and_nothing_it_points_to_is_deleted() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let spec = fx.spec("planted", 20, 0, "");
+    // A symlink where the run's directory goes, pointing at someone's files.
+    let run = unique("planted");
+    let victim = fx.tmp.path().join("victim");
+    std::fs::create_dir_all(&victim).unwrap();
+    std::fs::write(victim.join("precious.txt"), "keep me").unwrap();
+    let dir = quarry_ipc::run_dir(&run);
+    std::os::unix::fs::symlink(&victim, &dir).unwrap();
+    let o = output(fx.launch(&spec, &run));
+    let t = text(&o);
+    std::fs::remove_file(&dir).unwrap();
+    assert!(!o.status.success() && t.contains("symlink"), "{t}");
+    assert_eq!(std::fs::read_to_string(victim.join("precious.txt")).unwrap(), "keep me", "{t}");
+    // A directory of another user (root can plant one for any uid).
+    // SAFETY: geteuid cannot fail and has no preconditions.
+    if unsafe { libc::geteuid() } == 0 {
+        let run = unique("foreign");
+        let dir = quarry_ipc::run_dir(&run);
+        std::fs::create_dir(&dir).unwrap();
+        std::fs::write(dir.join("theirs.txt"), "not yours").unwrap();
+        std::os::unix::fs::chown(&dir, Some(54_321), None).unwrap();
+        let o = output(fx.launch(&spec, &run));
+        let t = text(&o);
+        let kept = dir.join("theirs.txt").is_file();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(!o.status.success() && t.contains("belongs to uid 54321"), "{t}");
+        assert!(kept, "a foreign directory's files were deleted: {t}");
+    }
+}
+
+#[test]
+fn a_miners_configuration_error_ends_the_run_at_once_with_its_own_message() {
+    let _g = shared();
+    let tmp = tempfile::tempdir().unwrap();
+    // Two traversals of places 100 m apart: the epoch's anchors (one per metre of the
+    // reference track, gaps of at most 20 m) are none, which no restart can change.
+    let images = tmp.path().join("img");
+    std::fs::create_dir_all(&images).unwrap();
+    let mut csv = String::from("name,easting,northing,yaw,timestamp,sequence,condition\n");
+    for seq in 0..2 {
+        for k in 0..30 {
+            let name = format!("{seq}-{k}.png");
+            image::RgbImage::from_pixel(16, 12, image::Rgb([k as u8 * 8, 90, 40 * seq as u8]))
+                .save(images.join(&name))
+                .unwrap();
+            csv += &format!("{name},{},0,0,{},s{seq},c{seq}\n", 100 * k, 1_000_000 * k + seq);
+        }
+    }
+    std::fs::write(tmp.path().join("places.csv"), csv).unwrap();
+    let store = tmp.path().join("sparse");
+    let o = quarry()
+        .args(["store", "import", "csv"])
+        .arg(tmp.path().join("places.csv"))
+        .arg("--images")
+        .arg(&images)
+        .arg("--out")
+        .arg(&store)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let spec = tmp.path().join("sparse.toml");
+    std::fs::write(
+        &spec,
+        format!(
+            "[run]\nstore = \"{}\"\nsteps = 10\n\n[mining]\nnegatives = 2\nhard_negatives = 1\n\n[trainer]\nkind = \"null\"\n",
+            store.display()
+        ),
+    )
+    .unwrap();
+    let run = unique("sparse");
+    let mut c = quarry();
+    c.arg("launch").arg(&spec).args(["--run-id", &run, "--no-progress", "--log-dir"]).arg(tmp.path().join("logs"));
+    let o = output(c);
+    let t = text(&o);
+    assert!(!o.status.success(), "{t}");
+    assert!(t.contains("miner-0 cannot run") && t.contains("no anchors") && t.contains("not restarting it"), "{t}");
+    assert!(!t.contains("restarting miners and decoders") && !t.contains("the trainer failed"), "{t}");
+}
+
+#[test]
 fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     let _g = exclusive();
     let fx = Fixture::new();
@@ -302,7 +385,8 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let o = child.wait_with_output().unwrap();
     let t = text(&o);
-    assert!(!o.status.success() && t.contains("interrupted"), "{t}");
+    assert!(t.contains("interrupted"), "{t}");
+    assert_eq!(o.status.code(), Some(130), "Ctrl-C ends with 128 + SIGINT: {t}");
     let left: Vec<String> = shm_files().difference(&before).cloned().collect();
     assert!(left.is_empty(), "shared memory left after Ctrl-C: {left:?}");
     assert!(!quarry_ipc::run_dir(&run).exists());
@@ -615,6 +699,156 @@ fn refreshers_keep_the_whole_cache_fresh_and_a_killed_one_is_restarted() {
     assert!(rows > 100 && fresh * 10 >= rows * 9, "the bound recovered: {fresh} of {rows} rows within it");
     let cache = std::fs::read_to_string(logs.join("feature-cache.log")).unwrap();
     assert!(cache.lines().last().is_some_and(|l| l.contains("by refreshers")), "{cache}");
+}
+
+/// A step log's (step, the stamp of its oldest hard row, the miners' bound on its step).
+fn trained_rows(logs: &Path) -> Vec<(u64, Option<u64>, Option<u64>)> {
+    let t = std::fs::read_to_string(logs.join("steps.jsonl")).expect("the trainer wrote its step log");
+    t.lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            (v["step"].as_u64().unwrap(), v["oldest_row_step"].as_u64(), v["train_step_bound"].as_u64())
+        })
+        .collect()
+}
+
+/// Every trained step's oldest hard row lies within `max_age` of the step that trained it, and
+/// no step came later than its miners promised; returns the steps trained on hard rows.
+fn assert_trained_within(logs: &Path, max_age: u64) -> Vec<u64> {
+    let rows = trained_rows(logs);
+    let mut hard = Vec::new();
+    for &(step, oldest, bound) in &rows {
+        let bound = bound.unwrap_or_else(|| panic!("step {step} carries no bound on its trained step"));
+        assert!(step <= bound, "step {step} trained after its miners' bound {bound}");
+        if let Some(o) = oldest {
+            assert!(
+                step - o <= max_age,
+                "step {step} trained on a row of step {o}: {} steps old > {max_age}",
+                step - o
+            );
+            hard.push(step);
+        }
+    }
+    hard
+}
+
+#[test]
+fn the_staleness_bound_holds_at_the_trained_step_and_a_future_stamp_is_refused() {
+    let _g = shared();
+    let fx = Fixture::new();
+    // A tight bound, miners held to 16 steps ahead: hard rows are found, each within the bound
+    // of the step that trains it (read from the batches the trainer received).
+    let run = unique("clock");
+    let spec = fx.spec_cache(
+        "clock",
+        900,
+        "",
+        "max_age_steps = 80
+",
+        "kind = \"null\"\nstep_ms = 5\n",
+    );
+    let body = std::fs::read_to_string(&spec).unwrap();
+    std::fs::write(&spec, body.replace("[miners]\ncount = 2\n", "[miners]\ncount = 2\nmax_lead_steps = 16\n")).unwrap();
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 300);
+    // A far-future stamp, as a buggy client could send one: refused, and hard mining goes on
+    // (it used to make every row stale for the rest of the run).
+    let node = quarry_ipc::node("future-stamp").unwrap();
+    let tx = quarry_ipc::SliceSender::<quarry_proto::FeatureUpdateHeader>::open_slice(
+        &node,
+        &quarry_proto::features_service(&run),
+        quarry_ipc::features_qos(),
+        16 * 2,
+    )
+    .unwrap();
+    let mut h = quarry_proto::FeatureUpdateHeader { n_rows: 1, dim: 16, step: 1 << 40, ..Default::default() };
+    h.ids[0] = 0;
+    let at = metrics_step(&logs);
+    tx.send_with(16 * 2, |hd, px| {
+        *hd = h;
+        px.fill(0);
+    })
+    .unwrap();
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    let hard = assert_trained_within(&logs, 80);
+    assert!(hard.len() >= 90, "hard rows found in {} of 900 steps", hard.len());
+    assert!(
+        hard.iter().filter(|&&s| s > at + 100).count() >= 30,
+        "hard mining went on after the stamp of step 2^40 (sent at step {at}): {hard:?}"
+    );
+    let cache = std::fs::read_to_string(logs.join("feature-cache.log")).unwrap();
+    assert!(cache.contains("1 of them stamped ahead of the trainer's clock"), "{cache}");
+    assert!(t.contains("at most 16 steps ahead of the trainer"), "the lead is shown: {t}");
+    // Miners allowed far ahead: the bound still holds where the rows are trained.
+    let run = unique("clockfar");
+    let body = std::fs::read_to_string(&spec).unwrap();
+    std::fs::write(&spec, body.replace("max_lead_steps = 16", "max_lead_steps = 100000")).unwrap();
+    let o = output(fx.launch(&spec, &run));
+    assert!(o.status.success(), "{}", text(&o));
+    assert_trained_within(&fx.logs(&run), 80);
+}
+
+#[test]
+fn a_resumed_run_drops_the_rows_its_discarded_trajectory_stamped() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("resumerows");
+    let trainer = TORCH_SMALL.replace("checkpoint_every = 1000", "checkpoint_every = 50");
+    let spec = fx.spec_cache("resumerows", 200, "", "snapshot_s = 0.5\n", &trainer);
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let ckpts = logs.join("checkpoints");
+    let snapshot = logs.join("features.snapshot");
+    // The launcher dies (kill -9) once the snapshot holds rows of steps after the checkpoint of
+    // step 50: the steps it trained since are a trajectory the resume discards.
+    let t = Instant::now();
+    let after = |ckpt: u64| {
+        // SAFETY: snapshots are replaced by rename, never written in place.
+        let snap = unsafe { quarry_features::FeatureCache::open(&snapshot) }.ok()?;
+        Some(snap.versions().iter().filter(|&&v| v != quarry_features::NEVER && v > ckpt as i64).count())
+    };
+    loop {
+        assert!(
+            child.try_wait().unwrap().is_none() && t.elapsed() < Duration::from_secs(240),
+            "no checkpoint and rows after it"
+        );
+        if ckpts.join("latest").is_file() && after(50).is_some_and(|n| n > 0) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // Its processes die with it; the cache may write a last snapshot on the way out.
+    let t = Instant::now();
+    while !pids_of(&run, "feature-cache", 0).is_empty() || !pids_of(&run, "trainer", 0).is_empty() {
+        assert!(t.elapsed() < Duration::from_secs(30), "the run's processes outlived their launcher");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let latest = std::fs::read_to_string(ckpts.join("latest")).unwrap();
+    let ckpt: u64 = latest.trim().trim_start_matches("step-").parse().unwrap();
+    let discarded = after(ckpt).unwrap();
+    assert!(discarded > 0, "the snapshot holds rows stamped after step {ckpt}");
+    // The processes die with their launcher; the resume waits for the run to be free.
+    let t = Instant::now();
+    let o = loop {
+        let mut c = fx.launch(&spec, &run);
+        c.arg("--resume");
+        let o = output(c);
+        if o.status.success() || !text(&o).contains("already running") || t.elapsed() > Duration::from_secs(30) {
+            break o;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(o.status.success(), "{}", text(&o));
+    let cache = std::fs::read_to_string(logs.join("feature-cache.log")).unwrap();
+    assert!(
+        cache.contains(&format!("({discarded} dropped: stamped after the start)")),
+        "the resumed cache dropped the {discarded} rows stamped after step {ckpt}: {cache}"
+    );
 }
 
 #[test]

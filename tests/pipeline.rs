@@ -39,6 +39,8 @@ fn serve_if_child() {
                 search: quarry_features::search::Route::F32,
                 features: None,
                 max_age: None,
+                max_lead_steps: 512,
+                tuples_per_step: 2,
                 paper: false,
                 start_batch: 0,
             };

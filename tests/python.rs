@@ -258,6 +258,51 @@ fn two_ddp_ranks_train_every_step_once_with_the_parameters_of_one_process() {
     assert!(diff < 1e-4, "DDP's parameters differ from one process's by {diff}");
 }
 
+/// The share of hard slots that fell back to random examples over the run's last 200 steps,
+/// from the launcher's last metrics record.
+fn last_fallback(logs: &Path) -> f64 {
+    let t = std::fs::read_to_string(logs.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(t.lines().last().unwrap()).unwrap();
+    last["hard_fallback"].as_f64().unwrap()
+}
+
+#[test]
+fn the_python_example_finds_hard_examples_at_the_tch_trainers_rate() {
+    let fx = Fixture::new();
+    // Mining against the cache, which both trainers fill with the embeddings of their batches.
+    let spec = |name: &str, trainer: &str, python: &str| {
+        let text = format!(
+            "[run]\nstore = \"{}\"\nsteps = 240\nseed = 1\n\n[mining]\nnegatives = 4\nhard_negatives = 2\n\n\
+             [miners]\ncount = 1\n\n[decoders]\ncount = 2\nprefetch = 2\n\n[cache]\ndim = 16\n\n\
+             [trainer]\n{trainer}threads = 1\ncheckpoint_every = 1000\n\n[supervise]\nbackoff_ms = 50\n{python}",
+            fx.tmp.path().join("store").display()
+        );
+        let p = fx.tmp.path().join(format!("{name}.toml"));
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let py = spec(
+        "pyhard",
+        &format!("kind = \"python\"\ncommand = [\"python\", \"{}\"]\nranks = 2\n", example().display()),
+        &format!("\n[python]\n{TRAIN}"),
+    );
+    fx.launch(&py, "pyhard", &[]);
+    let tch = spec(
+        "tchhard",
+        "kind = \"torch\"\narch = \"small\"\nloss = \"volume\"\nvolume_form = \"log\"\nlr = 1e-3\ndevice = \"cpu\"\nrefresh_per_step = 0\n",
+        "",
+    );
+    fx.launch(&tch, "tchhard", &[]);
+    let (p, t) = (last_fallback(&fx.logs("pyhard")), last_fallback(&fx.logs("tchhard")));
+    assert!(p < 0.9, "the Python ranks' tuples got hard examples: {:.0} % fell back", 100.0 * p);
+    assert!(
+        p <= t + 0.15,
+        "Python {:.0} % against the tch trainer's {:.0} % of hard slots fallen back",
+        100.0 * p,
+        100.0 * t
+    );
+}
+
 #[test]
 fn two_hosts_on_one_machine_train_every_step_once_and_survive_a_killed_decoder() {
     let fx = Fixture::new();

@@ -19,7 +19,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every message layout in this crate.
-pub const LAYOUT_VERSION: u32 = 3;
+pub const LAYOUT_VERSION: u32 = 4;
 /// Most positives a plan carries.
 pub const MAX_POSITIVES: usize = 16;
 /// Most negatives a plan carries.
@@ -33,7 +33,7 @@ pub const NO_STEP: u64 = u64::MAX;
 /// the distance losses. Ids are store image ids.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::TuplePlan::v3")]
+#[type_name("quarry::TuplePlan::v4")]
 pub struct TuplePlan {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -63,6 +63,10 @@ pub struct TuplePlan {
     pub cache_version: u64,
     /// Step of the oldest cache row its hard examples came from, [`NO_STEP`] when none was used.
     pub oldest_row_step: u64,
+    /// The miner's upper bound on the step that trains this tuple (from the trainer's position
+    /// when it was mined; [`NO_STEP`] when mined without a trainer clock): the staleness bound
+    /// holds for `train_step_bound − oldest_row_step`, so it holds at the step that trains it.
+    pub train_step_bound: u64,
     /// Anchor image id.
     pub anchor: u64,
     /// Positive image ids (hard ones first), [`NO_IMAGE`] past `n_positives`.
@@ -92,6 +96,7 @@ impl TuplePlan {
             batch,
             cache_version: 0,
             oldest_row_step: NO_STEP,
+            train_step_bound: NO_STEP,
             anchor: NO_IMAGE,
             positives: [NO_IMAGE; MAX_POSITIVES],
             negatives: [NO_IMAGE; MAX_NEGATIVES],
@@ -169,7 +174,7 @@ pub mod role {
 /// u8 (HWC RGB), image k at byte `k × height × width × 3`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::BatchHeader::v3")]
+#[type_name("quarry::BatchHeader::v4")]
 pub struct BatchHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -196,6 +201,9 @@ pub struct BatchHeader {
     pub cache_version: u64,
     /// Step of the oldest cache row used in mining them, [`NO_STEP`] when none was.
     pub oldest_row_step: u64,
+    /// The smallest [`TuplePlan::train_step_bound`] of its tuples ([`NO_STEP`]: none had one):
+    /// the miners promised this step would be trained no later.
+    pub train_step_bound: u64,
     /// [`pixel_checksum`] of the pixel payload, so a consumer can check what it received.
     pub pixel_checksum: u64,
     /// Hard slots its tuples asked for ([`TuplePlan::hard_wanted`], summed).
@@ -226,6 +234,7 @@ impl Default for BatchHeader {
             batch_first_step: 0,
             cache_version: 0,
             oldest_row_step: NO_STEP,
+            train_step_bound: NO_STEP,
             pixel_checksum: 0,
             hard_wanted: 0,
             hard_found: 0,
@@ -284,7 +293,7 @@ pub const MAX_FEATURE_DIM: usize = 4096;
 /// little-endian), row k belonging to `ids[k]`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::FeatureUpdateHeader::v3")]
+#[type_name("quarry::FeatureUpdateHeader::v4")]
 pub struct FeatureUpdateHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -313,7 +322,7 @@ pub const NO_WINDOW: u64 = u64::MAX;
 /// the rows back as a feature update naming this request.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::RefreshRequest::v3")]
+#[type_name("quarry::RefreshRequest::v4")]
 pub struct RefreshRequest {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -379,6 +388,10 @@ pub mod process {
     pub const REFRESHER: u32 = 4;
 }
 
+/// Steps over which a trainer reports the age of the rows it trained on and the hard slots
+/// that fell back to random examples.
+pub const TRAINED_AGE_WINDOW: usize = 200;
+
 /// Number of role-specific figures a [`Control`] message carries.
 pub const CONTROL_FIGURES: usize = 8;
 
@@ -386,22 +399,28 @@ pub const CONTROL_FIGURES: usize = 8;
 /// metrics file, and the trainer's position, from which the launcher restarts the data plane.
 ///
 /// Field meaning by sender (`figures` indices in brackets):
-/// - miner: `step` = mining batches published, `count` = tuples; [0] skipped anchors.
-/// - decoder: `step` = last step it published + 1, `count` = images; [0] corrupt records.
+/// - miner: `step` = mining batches published, `count` = tuples; [0] skipped anchors,
+///   [1] anchors with no room for their negatives, [2] its lead when it last mined: the bound on
+///   the trained step of its newest plans minus the trainer's step (−1: no trainer clock).
+/// - decoder: `step` = last step it published + 1, `count` = images, `batch` = the mining
+///   batch it is reading plans of, `batch_first_step` = plans of that batch it has; [0]
+///   corrupt records, [1] tuples replaced, [2] plans refused.
 /// - cache: `step` = cache version (newest row's step), `count` = rows present, `batch` = rows
-///   of the matrix;
-///   [0] mean row age, [1] max row age, [2] snapshots written, [3] p50 and [4] p99 row age
+///   of the matrix, `batch_first_step` = updates refused (malformed, or stamped ahead of the
+///   trainer's clock); [0] mean row age (on the trainer's clock), [1] max row age, [2] snapshots written, [3] p50 and [4] p99 row age
 ///   (steps), [5] rows within the staleness bound, [6] rows/s refreshed by the refreshers,
 ///   [7] paper windows refreshed.
 /// - refresher: `step` = step of the weights it embeds with, `count` = rows embedded;
 ///   [0] rows/s.
 /// - trainer: `step` = steps done, `count` = images; `batch`/`batch_first_step` of its last
-///   step; [0] input stall fraction, [1] loss, [2] learning rate, [3] age of the oldest row
-///   its last batch was mined with (steps, −1: none), [4] steps/s since its first batch,
-///   [5] share of the hard slots of its last 200 steps' tuples that fell back to random examples.
+///   step; [0] input stall fraction, [1] loss, [2] learning rate, [3] the largest age, over
+///   the last [`TRAINED_AGE_WINDOW`] steps' oldest hard rows at the step that trained them (steps, −1:
+///   none), [4] steps/s since its first batch, [5] share of the hard slots of those steps'
+///   tuples that fell back to random examples, [6] and [7] the median and 99th percentile of
+///   those ages.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("quarry::Control::v3")]
+#[type_name("quarry::Control::v4")]
 pub struct Control {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -538,13 +557,13 @@ mod tests {
         c[..16].rotate_left(8);
         assert_ne!(pixel_checksum(&a), pixel_checksum(&c));
         // SAFETY: type_name only returns the static string set by the derive.
-        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v3");
+        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v4");
     }
 
     #[test]
     fn layout_is_fixed_and_names_are_namespaced() {
-        // 4 + 4×1 + 2 + 6 + 6×8 + 16×8 + 16×8 + 8 + 16×4 bytes, no hidden padding.
-        assert_eq!(std::mem::size_of::<TuplePlan>(), 16 + 48 + 128 + 128 + 8 + 64);
+        // 4 + 4×1 + 2 + 6 + 7×8 + 16×8 + 16×8 + 8 + 16×4 bytes, no hidden padding.
+        assert_eq!(std::mem::size_of::<TuplePlan>(), 16 + 56 + 128 + 128 + 8 + 64);
         assert_eq!(service_name("r1", SERVICE_PLANS), "quarry/r1/plans");
         assert_ne!(service_name("r1", SERVICE_PLANS), service_name("r2", SERVICE_PLANS));
     }

@@ -185,10 +185,14 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         if stop.load(Ordering::Relaxed) {
             break;
         }
+        // The plans this decoder has of its current mining batch: miners always mine what a
+        // decoder waits for, whatever their lead (the cache passes this on in its clock).
+        let have = prev.map_or(0, |(_, i)| i % PLANS_PER_BATCH + 1);
         beat.maybe(|c| {
             c.step = published;
             c.count = report.images;
             c.batch = batch;
+            c.batch_first_step = have;
             c.figures[0] = report.corrupt as f32;
             c.figures[1] = report.replaced as f32;
             c.figures[2] = report.rejected as f32;
@@ -301,6 +305,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                     hdr.batch_first_step = batch_first_step;
                     hdr.cache_version = tuples.iter().map(|t| t.cache_version).max().unwrap_or(0);
                     hdr.oldest_row_step = tuples.iter().map(|t| t.oldest_row_step).min().unwrap_or(NO_STEP);
+                    hdr.train_step_bound = tuples.iter().map(|t| t.train_step_bound).min().unwrap_or(NO_STEP);
                     hdr.hard_wanted = tuples.iter().map(|t| t.hard_wanted as u32).sum();
                     hdr.hard_found = tuples.iter().map(|t| t.hard_found as u32).sum();
                     hdr.pixel_checksum = pixel_checksum(px);

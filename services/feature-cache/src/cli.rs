@@ -51,6 +51,17 @@ struct Args {
     /// Mining batch the run (re)starts at.
     #[arg(long, default_value_t = 0)]
     start_batch: u64,
+    /// First step of that mining batch.
+    #[arg(long, default_value_t = 0)]
+    start_first_step: u64,
+    /// The trainer's next step when the run (re)starts: the clock until the trainer reports;
+    /// rows a reloaded snapshot holds from after it (a discarded trajectory) are dropped.
+    #[arg(long, default_value_t = 0)]
+    start_step: u64,
+    /// The miners' lead: rows stamped more than this many steps ahead of the trainer's clock
+    /// (plus a slack for the clock's lag) are refused.
+    #[arg(long, default_value_t = 128)]
+    max_lead_steps: u64,
     /// Whole policy with a bound: refresh at this many times the rate the bound needs (0: flat out).
     #[arg(long, default_value_t = 2.0)]
     refresh_margin: f64,
@@ -88,15 +99,21 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         seed: a.seed,
         tuples_per_step: a.tuples_per_step,
         paper_lead_steps: a.paper_lead_steps,
-        start_batch: a.start_batch,
+        start: quarry_features::Clock {
+            step: a.start_step,
+            batch: a.start_batch,
+            batch_first_step: a.start_first_step,
+            wanted: (a.start_batch, 0),
+        },
+        max_lead_steps: a.max_lead_steps,
         refresh_margin: a.refresh_margin,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {
             println!(
-                "feature cache: {} updates ({} refused), {} rows written ({} by refreshers, {} outside the train split), \
-                 {} reloaded at start, {} snapshots, version {}",
-                r.updates, r.refused, r.rows, r.refreshed, r.ignored, r.reloaded, r.snapshots, r.version
+                "feature cache: {} updates ({} refused, {} of them stamped ahead of the trainer's clock), {} rows written ({} by refreshers, {} outside the train split), \
+                 {} reloaded at start ({} dropped: stamped after the start), {} snapshots, version {}",
+                r.updates, r.refused, r.future, r.rows, r.refreshed, r.ignored, r.reloaded, r.dropped, r.snapshots, r.version
             );
             ExitCode::SUCCESS
         }

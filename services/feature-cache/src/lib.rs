@@ -22,13 +22,13 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use quarry_features::{FeatureCache, SharedCache, NEVER};
+use quarry_features::{Clock, FeatureCache, SharedCache, NEVER};
 use quarry_geo::{reference_track, GeoIndex};
-use quarry_ipc::{features_qos, refresh_qos, Heartbeat, Sender, SliceReceiver};
+use quarry_ipc::{control_qos, features_qos, refresh_qos, Heartbeat, Receiver, Sender, SliceReceiver};
 use quarry_mining::PaperWindows;
 use quarry_proto::{
-    check_version, control, features_service, process, refresh_service, FeatureUpdateHeader, RefreshRequest,
-    MAX_UPDATE_ROWS, NO_REQUEST, NO_WINDOW,
+    check_version, control, control_service, features_service, process, refresh_service, Control, FeatureUpdateHeader,
+    RefreshRequest, MAX_UPDATE_ROWS, NO_REQUEST, NO_WINDOW,
 };
 use quarry_store::{Split, Store};
 
@@ -96,8 +96,12 @@ pub struct CacheConfig {
     /// every `max_age` steps at the trainer's pace) rather than flat out, so refreshers leave
     /// the rest of the CPU to the trainer (0: flat out).
     pub refresh_margin: f64,
-    /// The mining batch the run (re)starts at: paper windows before it are not refreshed again.
-    pub start_batch: u64,
+    /// The trainer's position the run (re)starts at: the clock until the trainer reports (its
+    /// mining batch: paper windows before it are not refreshed again; its step: rows a
+    /// reloaded snapshot holds from after it are dropped).
+    pub start: Clock,
+    /// Rows stamped more than this many steps ahead of the trainer's clock are refused.
+    pub max_lead_steps: u64,
 }
 
 /// Why the cache stopped with an error.
@@ -128,6 +132,8 @@ pub struct BadUpdate {
     pub step: u64,
     /// What is wrong.
     pub detail: String,
+    /// Stamped ahead of the trainer's clock (the rest are malformed).
+    pub ahead: bool,
 }
 
 /// What the cache did.
@@ -135,8 +141,12 @@ pub struct BadUpdate {
 pub struct CacheReport {
     /// Updates applied.
     pub updates: u64,
-    /// Updates refused (malformed).
+    /// Updates refused (malformed, or stamped ahead of the trainer's clock).
     pub refused: u64,
+    /// Of those, updates stamped more than the allowed lead ahead of the trainer's clock.
+    pub future: u64,
+    /// Rows of a reloaded snapshot stamped after the start step, dropped.
+    pub dropped: u64,
     /// Rows written (an image can be written many times).
     pub rows: u64,
     /// Of which from refreshers.
@@ -156,18 +166,34 @@ pub struct Cache {
     matrix: SharedCache,
     row_of: HashMap<u64, usize>,
     ids: Vec<u64>,
+    /// The newest stamp accepted: the trainer's clock plus the allowed lead (None: any).
+    stamp_limit: Option<u64>,
+    /// When the clock was first seen, at which step: the trainer's pace, which the allowed
+    /// lead of a stamp covers (heartbeats lag the trainer by up to their period).
+    clock_origin: Option<(Instant, u64)>,
+    /// Whether rows that answer no refresh request (the trainer's own) are written: not under
+    /// the paper policy, whose windows must each come from one network.
+    pub own_rows: bool,
 }
+
+/// Steps a stamp may lie ahead of the trainer's clock beyond the miners' lead and the steps the
+/// trainer makes in [`STAMP_LAG`] at its pace: a stamp further ahead is not the run's clock.
+pub const STAMP_SLACK: u64 = 1024;
+/// How long the clock may lag the trainer (a few heartbeat periods).
+const STAMP_LAG: Duration = Duration::from_secs(2);
 
 impl Cache {
     /// The train split's rows in `shared`: re-opened when it is there and matches (a restart),
-    /// else created, and then filled from `snapshot` when that matches; returns the cache and
-    /// the rows it starts with.
+    /// else created, and then filled from `snapshot` when that matches, without its rows
+    /// stamped after `start_step` (a resumed run's discarded trajectory); returns the cache, the
+    /// rows it starts with and the snapshot rows dropped.
     pub fn open(
         store: &Store,
         dim: usize,
         shared: &std::path::Path,
         snapshot: Option<&std::path::Path>,
-    ) -> Result<(Self, usize), CacheError> {
+        start_step: u64,
+    ) -> Result<(Self, usize, usize), CacheError> {
         let geo = GeoIndex::from_store(store, Split::Train)?;
         let ids: Vec<u64> = (0..geo.len()).map(|i| geo.image_id(i as u32)).collect();
         let row_of = ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
@@ -175,6 +201,7 @@ impl Cache {
         // by rename, never truncated.
         let reopened =
             unsafe { SharedCache::open(shared, true) }.ok().filter(|m| (m.len(), m.dim()) == (ids.len(), dim));
+        let mut dropped = 0;
         let matrix = match reopened {
             Some(m) => m,
             None => {
@@ -182,7 +209,15 @@ impl Cache {
                 // SAFETY: snapshots are written by rename and never modified in place.
                 if let Some(snap) = snapshot.and_then(|p| unsafe { FeatureCache::open(p) }.ok()) {
                     match m.load(&snap) {
-                        Ok(n) => tracing::info!(rows = n, "reloaded the last snapshot"),
+                        Ok(n) => {
+                            dropped = m.drop_after(start_step.min(i64::MAX as u64) as i64);
+                            tracing::info!(
+                                rows = n - dropped,
+                                dropped,
+                                start_step,
+                                "reloaded the last snapshot, without its rows stamped after the start step"
+                            )
+                        }
                         Err(e) => tracing::warn!(%e, "snapshot ignored"),
                     }
                 }
@@ -190,7 +225,7 @@ impl Cache {
             }
         };
         let present = (0..matrix.len()).filter(|&i| matrix.step(i) != NEVER).count();
-        Ok((Self { matrix, row_of, ids }, present))
+        Ok((Self { matrix, row_of, ids, stamp_limit: None, clock_origin: None, own_rows: true }, present, dropped))
     }
 
     /// The matrix.
@@ -198,10 +233,32 @@ impl Cache {
         &self.matrix
     }
 
+    /// Merges `c` into the clock in the shared matrix (where miners read it): the trainer's
+    /// position when `c`'s is ahead of the one there, the decoders' need when `c`'s is
+    /// further; from now on rows stamped more than `lead` + [`STAMP_SLACK`] steps (and what the
+    /// trainer makes in the clock's lag at its pace) ahead of the trainer are refused. Returns
+    /// the clock in force.
+    pub fn advance_clock(&mut self, c: Clock, lead: u64) -> Clock {
+        let old = self.matrix.clock();
+        let mut now = old.unwrap_or(c);
+        if (c.step, c.batch) > (now.step, now.batch) {
+            (now.step, now.batch, now.batch_first_step) = (c.step, c.batch, c.batch_first_step);
+        }
+        now.wanted = now.wanted.max(c.wanted);
+        if old != Some(now) {
+            self.matrix.set_clock(now);
+        }
+        let (t0, s0) = *self.clock_origin.get_or_insert((Instant::now(), now.step));
+        let pace = now.step.saturating_sub(s0) as f64 / t0.elapsed().as_secs_f64().max(1.0);
+        let lag = (pace * STAMP_LAG.as_secs_f64()) as u64;
+        self.stamp_limit = Some(now.step.saturating_add(lead).saturating_add(STAMP_SLACK).saturating_add(lag));
+        now
+    }
+
     /// Applies one update (header + little-endian f16 rows); returns (rows written, ignored).
     /// Every count and length is checked against the header's bounds before anything is read.
     pub fn apply(&mut self, h: &FeatureUpdateHeader, payload: &[u8]) -> Result<(u64, u64), BadUpdate> {
-        let bad = |detail: String| BadUpdate { step: h.step, detail };
+        let bad = |detail: String| BadUpdate { step: h.step, detail, ahead: false };
         let (n, d) = (h.n_rows as usize, h.dim as usize);
         if d != self.matrix.dim() {
             return Err(bad(format!("rows of dimension {d}, the cache holds {}", self.matrix.dim())));
@@ -211,6 +268,19 @@ impl Cache {
         }
         if h.step > i64::MAX as u64 {
             return Err(bad("step out of range".into()));
+        }
+        if let Some(limit) = self.stamp_limit {
+            if h.step > limit {
+                return Err(BadUpdate {
+                    ahead: true,
+                    ..bad(format!(
+                        "stamped ahead of the trainer's clock (rows may be stamped at most {limit}); refused"
+                    ))
+                });
+            }
+        }
+        if h.request == NO_REQUEST && !self.own_rows {
+            return Ok((0, n as u64));
         }
         let (mut written, mut ignored) = (0, 0);
         let mut row = vec![0f32; d];
@@ -273,7 +343,7 @@ impl Pace {
     /// Rows/s to request (None: flat out, with no bound, no margin or no trainer pace yet).
     fn rate(&mut self, cache: &Cache, cfg: &CacheConfig) -> Option<f64> {
         let s = cfg.max_age.filter(|_| cfg.refresh_margin > 0.0)?;
-        let step = cache.matrix.newest_step();
+        let step = cache.matrix.clock().map_or(cache.matrix.newest_step(), |c| c.step as i64);
         let (t0, s0) = *self.origin.get_or_insert((Instant::now(), step));
         let dt = t0.elapsed().as_secs_f64();
         // The trainer's pace over at least 20 s and 20 steps; flat out until then.
@@ -325,8 +395,8 @@ impl Refresh<'_> {
                 // The next window once the trainer is within the lead of its first anchor,
                 // at most two windows open at a time.
                 let first_step = windows.anchors_before(self.next_window) / cfg.tuples_per_step.max(1) as u64;
-                let newest = cache.matrix.newest_step().max(0) as u64;
-                if self.open_windows.len() < 2 && first_step <= newest + cfg.paper_lead_steps {
+                let now = cache.matrix.clock().map_or(0, |c| c.step);
+                if self.open_windows.len() < 2 && first_step <= now + cfg.paper_lead_steps {
                     let w = self.next_window;
                     let members: Vec<u64> = windows.members(w).iter().map(|&r| cache.ids[r as usize]).collect();
                     self.open_windows.insert(w, members.iter().copied().collect());
@@ -421,9 +491,10 @@ pub struct AgeStats {
     pub mean: f64,
 }
 
-/// Ages of every present row of `m` (one pass, one partial selection per percentile).
+/// Ages of every present row of `m` on the trainer's clock (the newest row's step without
+/// one): one pass, one partial selection per percentile.
 pub fn age_stats(m: &SharedCache, max_age: Option<u64>, ages: &mut Vec<i64>) -> AgeStats {
-    let now = m.newest_step();
+    let now = m.clock().map_or(m.newest_step(), |c| c.step.min(i64::MAX as u64) as i64);
     ages.clear();
     ages.extend((0..m.len()).map(|i| m.step(i)).filter(|&s| s != NEVER).map(|s| now - s));
     if ages.is_empty() {
@@ -444,11 +515,20 @@ pub fn age_stats(m: &SharedCache, max_age: Option<u64>, ages: &mut Vec<i64>) -> 
 pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheError> {
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
-    let (mut cache, present) = Cache::open(&store, cfg.dim, &cfg.shared, cfg.snapshot.as_deref())?;
+    let (mut cache, present, dropped) =
+        Cache::open(&store, cfg.dim, &cfg.shared, cfg.snapshot.as_deref(), cfg.start.step)?;
+    // The run's clock from the start: miners bound the trained step with it, and rows stamped
+    // ahead of it are refused.
+    cache.advance_clock(cfg.start, cfg.max_lead_steps);
+    // A paper window is embedded whole by the refreshers with one network: the trainer's rows
+    // of other weights must not land among them.
+    cache.own_rows = cfg.policy != Policy::Paper;
     tracing::info!(rows = cache.ids.len(), present, policy = ?cfg.policy, bytes = cache.matrix.bytes(), "feature cache ready");
     let node = quarry_ipc::node("feature-cache")?;
     let rx: SliceReceiver<FeatureUpdateHeader> =
         SliceReceiver::open_slice(&node, &features_service(&cfg.run_id), features_qos())?;
+    // The trainers' heartbeats carry their position: the run's own clock.
+    let clock_rx: Receiver<Control> = Receiver::open(&node, &control_service(&cfg.run_id), control_qos())?;
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::CACHE, 0)?;
     let geo = GeoIndex::from_store(&store, Split::Train)?;
     let track = reference_track(&store);
@@ -470,7 +550,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
         let w = PaperWindows::new(&geo, &track, cfg.seed, quarry_features::policy::CachePolicy::PAPER);
         // Resume at the window of the run's (re)start, or after the windows already done.
         let batches_per_epoch = w.anchors(0).len().div_ceil(quarry_mining::BATCH).max(1) as u64;
-        let (e, b) = (cfg.start_batch / batches_per_epoch, cfg.start_batch % batches_per_epoch);
+        let (e, b) = (cfg.start.batch / batches_per_epoch, cfg.start.batch % batches_per_epoch);
         let start = w.window_of(e, b * quarry_mining::BATCH as u64);
         refresh.next_window = start.max(cache.matrix.windows_done());
         cache.matrix.set_windows_done(refresh.next_window);
@@ -478,6 +558,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
     }
     let mut report = CacheReport {
         reloaded: present as u64,
+        dropped: dropped as u64,
         version: cache.matrix.newest_step().max(0) as u64,
         ..Default::default()
     };
@@ -485,6 +566,20 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
     let mut ages = Vec::new();
     let mut stats = (Instant::now() - Duration::from_secs(5), AgeStats::default());
     while !stop.load(Ordering::Relaxed) {
+        while let Some(c) = clock_rx.recv_timeout(Duration::ZERO)? {
+            // Another layout's heartbeat is not this cache's to judge (the launcher names it).
+            if c.layout_version != quarry_proto::LAYOUT_VERSION || c.kind == control::RESYNC {
+                continue;
+            }
+            let seen = match c.process {
+                process::TRAINER if c.batch_first_step <= c.step => {
+                    Clock { step: c.step, batch: c.batch, batch_first_step: c.batch_first_step, wanted: (0, 0) }
+                }
+                process::DECODER => Clock { wanted: (c.batch, c.batch_first_step), ..Clock::default() },
+                _ => continue,
+            };
+            cache.advance_clock(seen, cfg.max_lead_steps);
+        }
         refresh.plan(&cache, cfg);
         refresh.send()?;
         let got = rx.recv_with(Duration::from_millis(20), |h, px| {
@@ -512,6 +607,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
                 }
                 Err(e) => {
                     report.refused += 1;
+                    report.future += u64::from(e.ahead);
                     if report.refused == 1 || report.refused.is_multiple_of(1000) {
                         tracing::warn!(refused = report.refused, "{e}");
                     }
@@ -546,6 +642,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
             c.step = report.version;
             c.count = s.present as u64;
             c.batch = rows;
+            c.batch_first_step = report.refused;
             c.figures = [
                 s.mean as f32,
                 s.max as f32,
@@ -597,7 +694,7 @@ mod tests {
         // SAFETY: private test store.
         let store = unsafe { Store::open(&dir) }.unwrap();
         let shared = tmp.path().join(SHARED);
-        let (mut cache, present) = Cache::open(&store, 4, &shared, None).unwrap();
+        let (mut cache, present, _) = Cache::open(&store, 4, &shared, None, 0).unwrap();
         assert_eq!(present, 0);
         let geo = GeoIndex::from_store(&store, Split::Train).unwrap();
         let (a, b) = (geo.image_id(3), geo.image_id(10));
@@ -617,16 +714,48 @@ mod tests {
         assert!(cache.apply(&h, &px).is_err(), "a huge row count is refused, not read");
         let (h, px) = update(9, &[a], 4, f32::NAN);
         assert_eq!(cache.apply(&h, &px).unwrap(), (0, 1), "non-finite rows are not stored");
-        // A restarted cache re-opens the shared matrix with its rows; without it, the snapshot.
+        // Once the trainer's clock is known, a stamp beyond it and the allowed lead is refused
+        // (one far-future stamp would otherwise pass for the freshest row of the run), and the
+        // clock never goes back.
+        let c = Clock { step: 20, batch: 0, batch_first_step: 0, wanted: (0, 3) };
+        assert_eq!(cache.advance_clock(c, 10), c);
+        assert_eq!(cache.matrix().clock(), Some(c), "miners read the clock from the matrix");
+        assert_eq!(cache.advance_clock(Clock { step: 5, ..c }, 10), c, "an older position is ignored");
+        let need = Clock { wanted: (1, 7), ..Clock::default() };
+        assert_eq!(cache.advance_clock(need, 10), Clock { wanted: (1, 7), ..c }, "a decoder's need, further");
+        let (h, px) = update(i64::MAX as u64, &[b], 4, 0.25);
+        let e = cache.apply(&h, &px).unwrap_err();
+        assert!(e.ahead && e.to_string().contains("ahead of the trainer's clock"), "{e}");
+        let (h, px) = update(31 + STAMP_SLACK, &[b], 4, 0.25);
+        assert!(cache.apply(&h, &px).unwrap_err().ahead);
+        let (h, px) = update(30, &[b], 4, 0.25);
+        assert_eq!(cache.apply(&h, &px).unwrap(), (1, 0), "within the lead");
+        assert_eq!(cache.matrix().step(10), 30);
+        // Under the paper policy only refreshers' rows land (a window is one network's).
+        cache.own_rows = false;
+        let (h, px) = update(31, &[a], 4, 0.75);
+        assert_eq!(cache.apply(&h, &px).unwrap(), (0, 1));
+        let (h, px) = update(31, &[a], 4, 0.75);
+        assert_eq!(cache.apply(&FeatureUpdateHeader { request: 5, window: 0, ..h }, &px).unwrap(), (1, 0));
+        assert_eq!(cache.matrix().step(3), 31);
+        let (h, px) = update(7, &[a], 4, 0.5);
+        cache.apply(&FeatureUpdateHeader { request: 6, window: 0, ..h }, &px).unwrap();
+        cache.own_rows = true;
+        // A restarted cache re-opens the shared matrix with its rows; without it, the snapshot,
+        // less its rows stamped after the step the run restarts at.
         let snap = tmp.path().join("snap.bin");
         cache.matrix().save_snapshot(&snap).unwrap();
         drop(cache);
-        let (_, present) = Cache::open(&store, 4, &shared, Some(&snap)).unwrap();
-        assert_eq!(present, 2);
+        let (_, present, dropped) = Cache::open(&store, 4, &shared, Some(&snap), 10).unwrap();
+        assert_eq!((present, dropped), (2, 0), "a live matrix is the same trajectory: kept whole");
         std::fs::remove_file(&shared).unwrap();
-        let (_, present) = Cache::open(&store, 4, &shared, Some(&snap)).unwrap();
-        assert_eq!(present, 2, "reloaded from the snapshot");
-        let (_, present) = Cache::open(&store, 8, &tmp.path().join("other.shm"), Some(&snap)).unwrap();
+        let (_, present, dropped) = Cache::open(&store, 4, &shared, Some(&snap), 40).unwrap();
+        assert_eq!((present, dropped), (2, 0), "reloaded from the snapshot");
+        std::fs::remove_file(&shared).unwrap();
+        let (reloaded, present, dropped) = Cache::open(&store, 4, &shared, Some(&snap), 10).unwrap();
+        assert_eq!((present, dropped), (1, 1), "a resume at step 10 drops the row of step 30");
+        assert_eq!((reloaded.matrix().step(3), reloaded.matrix().step(10)), (7, NEVER));
+        let (_, present, _) = Cache::open(&store, 8, &tmp.path().join("other.shm"), Some(&snap), 40).unwrap();
         assert_eq!(present, 0, "a snapshot of another dimension is ignored");
     }
 

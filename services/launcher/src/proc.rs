@@ -313,6 +313,8 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("hard-negatives", s.mining.hard_negatives.to_string()),
                 ("start-batch", batch.to_string()),
                 ("search", s.miners.search.clone()),
+                ("max-lead-steps", s.miners.lead_steps(s.run.tuples_per_step, s.cache.max_age_steps).to_string()),
+                ("tuples-per-step", s.run.tuples_per_step.to_string()),
             ]);
             if s.mining.use_cache {
                 flags.push(("features", snapshot.display().to_string()));
@@ -387,6 +389,9 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("paper-lead-steps", s.cache.paper_lead_steps.to_string()),
                 ("refresh-margin", s.cache.refresh_margin.to_string()),
                 ("start-batch", batch.to_string()),
+                ("start-first-step", first.to_string()),
+                ("start-step", next.to_string()),
+                ("max-lead-steps", s.miners.lead_steps(s.run.tuples_per_step, s.cache.max_age_steps).to_string()),
             ]);
             if let Some(a) = s.cache.max_age_steps {
                 flags.push(("max-age-steps", a.to_string()));
@@ -435,7 +440,11 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                     ("triplet-weight", t.triplet_weight.to_string()),
                     ("margin", t.margin.to_string()),
                     ("lr", t.lr.to_string()),
+                    ("lr-schedule", t.lr_schedule.clone()),
                     ("lr-decay", t.lr_decay.to_string()),
+                    ("lr-decay-steps", t.lr_decay_steps.to_string()),
+                    ("lr-steps", t.lr_steps.unwrap_or(s.run.steps).to_string()),
+                    ("lr-min", t.lr_min.to_string()),
                     ("seed", s.run.seed.to_string()),
                     ("cache-dim", s.cache.dim.to_string()),
                     ("device", t.device.clone()),
@@ -455,6 +464,11 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 }
                 if let Some(w) = &t.weights {
                     flags.push(("weights", w.display().to_string()));
+                }
+                // The paper's windows are embedded by the refreshers, each with one network:
+                // the trainer's rows are not wanted (the cache would drop them anyway).
+                if s.cache.policy == "paper" {
+                    switches.push("--no-publish");
                 }
                 if next > 0 {
                     switches.push("--resume");

@@ -118,7 +118,13 @@ pub struct Line {
     windows: u64,
     /// Share of the hard slots that fell back to random examples.
     hard_fallback: f64,
-    row_age: f64,
+    /// Age of the rows trained on at the step that trained them (each step's oldest hard
+    /// row, over the trainer's last steps): p50, p99, max; −1 without hard rows.
+    trained_age: [f64; 3],
+    /// The miners' lead: their trained-step bound minus the trainer's step (−1: no clock).
+    lead: f64,
+    /// Feature updates the cache refused (malformed, or stamped ahead of the clock).
+    refused: u64,
     corrupt: u64,
     restarts: u32,
     cpu: Vec<(&'static str, f64)>,
@@ -149,7 +155,9 @@ impl Line {
             refresh_needed: needed_rate(state, state.max_age),
             windows: state.cache.map_or(0, |c| c.figures[7] as u64),
             hard_fallback: t.map_or(0.0, |t| t.figures[5] as f64),
-            row_age: t.map_or(-1.0, |t| t.figures[3] as f64),
+            trained_age: t.map_or([-1.0; 3], |t| [t.figures[6] as f64, t.figures[7] as f64, t.figures[3] as f64]),
+            lead: state.miners.values().map(|m| m.figures[2] as f64).fold(-1.0, f64::max),
+            refused: state.cache.map_or(0, |c| c.batch_first_step),
             corrupt: state.decoders.values().map(|d| d.figures[1] as u64).sum(),
             restarts,
             cpu: cpu.to_vec(),
@@ -177,8 +185,18 @@ impl Line {
             None if self.refresh_rate > 0.0 => format!(", refresh {:.0}/s", self.refresh_rate),
             None => String::new(),
         };
+        let trained = if self.trained_age[2] >= 0.0 {
+            format!(
+                ", trained rows p50/p99/max {:.0}/{:.0}/{:.0} steps old",
+                self.trained_age[0], self.trained_age[1], self.trained_age[2]
+            )
+        } else {
+            String::new()
+        };
+        let lead = if self.lead >= 0.0 { format!(", lead {:.0}", self.lead) } else { String::new() };
+        let refused = if self.refused > 0 { format!(", {} updates refused", self.refused) } else { String::new() };
         format!(
-            "{loss}{:.1} tuples/s | stall {:.1}% | ahead {} | mined {}{no_room}, hard fallback {:.0}% | cache v{} ({} rows, {} fresh, age p50/p99/max {:.0}/{:.0}/{:.0}{refresh}) | CPU {} | restarts {}",
+            "{loss}{:.1} tuples/s | stall {:.1}% | ahead {} | mined {}{no_room}{lead}, hard fallback {:.0}%{trained} | cache v{} ({} rows, {} fresh, age p50/p99/max {:.0}/{:.0}/{:.0}{refresh}{refused}) | CPU {} | restarts {}",
             self.tuples_per_s,
             100.0 * self.stall,
             self.decoded_ahead,
@@ -218,7 +236,11 @@ impl Line {
             "refresh_needed_rows_per_s": self.refresh_needed,
             "paper_windows": self.windows,
             "hard_fallback": self.hard_fallback,
-            "mined_row_age": self.row_age,
+            "trained_row_age_p50": self.trained_age[0],
+            "trained_row_age_p99": self.trained_age[1],
+            "trained_row_age_max": self.trained_age[2],
+            "miner_lead_steps": self.lead,
+            "cache_refused_updates": self.refused,
             "tuples_replaced": self.corrupt,
             "restarts": self.restarts,
             "cpu_percent": cpu,

@@ -159,11 +159,28 @@ pub struct MinersSpec {
     /// Scoring route of the feature search: "auto" (bf16 on AMX where present, else f32),
     /// "f32" or "bf16"; the tuples are the same.
     pub search: String,
+    /// How far ahead of the trainer miners may mine, in steps (default: two chunks of 128
+    /// anchors per miner, 2 × count × 128 / tuples_per_step, or half of `[cache] max_age_steps`
+    /// when that is less).
+    /// The staleness bound is applied at the miners' bound on the trained step, so a longer
+    /// lead costs fresh rows (a lead beyond the bound leaves none), never correctness; what a
+    /// decoder waits for is always mined, so the run never stalls on it.
+    pub max_lead_steps: Option<u64>,
 }
 
 impl Default for MinersSpec {
     fn default() -> Self {
-        Self { count: 1, threads: 1, search: "auto".into() }
+        Self { count: 1, threads: 1, search: "auto".into(), max_lead_steps: None }
+    }
+}
+
+impl MinersSpec {
+    /// The lead in force for `tuples_per_step` tuples a step under the staleness bound `max_age`.
+    pub fn lead_steps(&self, tuples_per_step: usize, max_age: Option<u64>) -> u64 {
+        // A miner's chunk of anchors (quarry_miner::CHUNK) in steps.
+        let chunk = 128 / tuples_per_step.max(1) as u64;
+        let chunks = 2 * self.count.max(1) as u64 * chunk.max(1);
+        self.max_lead_steps.unwrap_or_else(|| max_age.map_or(chunks, |a| chunks.min((a / 2).max(1))))
     }
 }
 
@@ -277,10 +294,21 @@ pub struct TrainerSpec {
     /// Torch: margin of the triplet terms, in squared feature distance (the paper's 0.1;
     /// volume-ratio: of log distances).
     pub margin: f64,
-    /// Torch: learning rate of epoch 0.
+    /// Torch: learning rate at step 0.
     pub lr: f64,
-    /// Torch: learning-rate factor per epoch.
+    /// Torch: learning-rate schedule: `epoch` (lr · lr_decay^epoch, the released code's),
+    /// `step` (lr · lr_decay^(step / lr_decay_steps)), `cosine` (lr to lr_min over lr_steps),
+    /// `constant`; every form stops at `lr_min`.
+    pub lr_schedule: String,
+    /// Torch: learning-rate factor per epoch (`epoch`) or per `lr_decay_steps` (`step`).
     pub lr_decay: f64,
+    /// Torch: steps between two decays of the `step` schedule.
+    pub lr_decay_steps: u64,
+    /// Torch: steps of the `cosine` fall (default: `[run] steps`; set it to the steps a
+    /// time-budgeted run reaches).
+    pub lr_steps: Option<u64>,
+    /// Torch: the lowest learning rate of any schedule.
+    pub lr_min: f64,
     /// Torch: cpu, cuda or auto.
     pub device: String,
     /// Torch: libtorch CPU threads.
@@ -317,7 +345,11 @@ impl Default for TrainerSpec {
             triplet_weight: 1.0,
             margin: 0.1,
             lr: 5e-6,
+            lr_schedule: "epoch".into(),
             lr_decay: 0.5,
+            lr_decay_steps: 0,
+            lr_steps: None,
+            lr_min: 0.0,
             device: "auto".into(),
             threads: 1,
             weights: None,
@@ -328,6 +360,19 @@ impl Default for TrainerSpec {
             weights_every: 50,
             diagnostics_every: 100,
         }
+    }
+}
+
+impl TrainerSpec {
+    /// The learning-rate schedule these keys describe, for a run of `run_steps` steps.
+    pub fn lr_schedule_of(&self, run_steps: u64) -> Result<quarry_schedule::LrSchedule, String> {
+        quarry_schedule::LrSchedule::parse(
+            &self.lr_schedule,
+            self.lr_decay,
+            self.lr_decay_steps,
+            self.lr_steps.unwrap_or(run_steps),
+            self.lr_min,
+        )
     }
 }
 
@@ -565,12 +610,11 @@ impl Launch {
         if !(t.margin >= 0.0 && t.margin.is_finite()) {
             return Err(invalid(format!("[trainer] margin = {}: use a finite margin >= 0", t.margin)));
         }
-        if !(t.lr > 0.0 && t.lr.is_finite() && t.lr_decay > 0.0 && t.lr_decay <= 1.0) {
-            return Err(invalid(format!(
-                "[trainer] lr = {} and lr_decay = {}: lr > 0, 0 < lr_decay <= 1",
-                t.lr, t.lr_decay
-            )));
+        if !(t.lr > 0.0 && t.lr.is_finite()) {
+            return Err(invalid(format!("[trainer] lr = {}: use a finite rate above 0", t.lr)));
         }
+        t.lr_schedule_of(spec.run.steps)
+            .map_err(|e| invalid(format!("[trainer] lr_schedule = \"{}\": {e}", t.lr_schedule)))?;
         if spec.trainer.timeout_s == 0 {
             return Err(invalid("[trainer] timeout_s must be at least 1".into()));
         }
@@ -631,6 +675,12 @@ impl Launch {
         }
         if c.max_age_steps == Some(0) {
             return Err(invalid("[cache] max_age_steps = 0: use at least 1 (or leave it out: no bound)".into()));
+        }
+        if spec.miners.max_lead_steps == Some(0) {
+            return Err(invalid(
+                "[miners] max_lead_steps = 0: use at least 1 (the mining batch after the trainer's is mined regardless)"
+                    .into(),
+            ));
         }
         if t.weights_every == 0 {
             return Err(invalid("[trainer] weights_every must be at least 1".into()));
@@ -780,6 +830,11 @@ mod tests {
             (format!("{GOOD}[decoders]\nfog_density = 0.0\n"), "fog_density = 0"),
             (format!("{GOOD}[trainer]\ndiagnostics_every = 0\n"), "diagnostics_every"),
             (format!("{GOOD}[trainer]\nmargin = -0.1\n"), "margin = -0.1"),
+            (format!("{GOOD}[trainer]\nlr_schedule = \"step\"\n"), "lr_decay_steps"),
+            (format!("{GOOD}[trainer]\nlr_schedule = \"linear\"\n"), "lr_schedule = \"linear\""),
+            (format!("{GOOD}[trainer]\nlr_schedule = \"step\"\nlr_decay_steps = 10\nlr_decay = 2.0\n"), "decay 2"),
+            (format!("{GOOD}[trainer]\nlr_min = -1.0\n"), "lr min -1"),
+            (format!("{GOOD}[miners]\nmax_lead_steps = 0\n"), "max_lead_steps = 0"),
         ];
         for (text, needle) in cases {
             let e = parse(&text).unwrap_err().to_string();

@@ -76,9 +76,17 @@ struct Args {
     /// negatives).
     #[arg(long)]
     features: Option<PathBuf>,
-    /// Staleness bound: rows older than this many steps count as absent.
+    /// Staleness bound: rows more than this many steps older than the step that will train a
+    /// tuple (the miner's bound on it) count as absent for it.
     #[arg(long)]
     max_age_steps: Option<u64>,
+    /// Mine at most this many steps ahead of the trainer (plans of the mining batch right after
+    /// the trainer's are never held back).
+    #[arg(long, default_value_t = 128)]
+    max_lead_steps: u64,
+    /// Tuples per training step.
+    #[arg(long, default_value_t = 2)]
+    tuples_per_step: usize,
     /// Mine each anchor against its paper window (the `paper` cache policy).
     #[arg(long)]
     paper: bool,
@@ -117,6 +125,8 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         search: a.search,
         features: a.features,
         max_age: a.max_age_steps,
+        max_lead_steps: a.max_lead_steps,
+        tuples_per_step: a.tuples_per_step,
         paper: a.paper,
         start_batch: a.start_batch,
     };
@@ -130,6 +140,9 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         }
         Err(e) => {
             eprintln!("error: miner {}: {e}", cfg.worker);
+            if e.is_configuration() {
+                return ExitCode::from(quarry_ipc::EXIT_FATAL);
+            }
             ExitCode::FAILURE
         }
     }

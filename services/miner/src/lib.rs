@@ -8,6 +8,10 @@
 //!   publishes them in order on `plans/<k>`, each batch's last plan flagged. Consumers read the
 //!   miners' services in the same round-robin order, so the tuple stream is the same for any K,
 //!   bounded by the channel depth (back-pressure), with no reorder buffer.
+//! - The run's clock ([`quarry_features::Clock`], in the shared matrix): a batch is mined and
+//!   published in chunks of [`CHUNK`] anchors, each once the trainer is within
+//!   [`MinerConfig::max_lead_steps`] of the chunk's [`TrainedBound`] (or a decoder waits for
+//!   it); the staleness bound is applied at that bound, and every plan carries it.
 
 pub mod cli;
 
@@ -15,11 +19,11 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use quarry_features::{FeatureCache, RowSource, SharedCache};
+use quarry_features::{Clock, FeatureCache, RowSource, SharedCache};
 use quarry_geo::{epoch_anchors, reference_track, EpochMode, GeoConfig, GeoError, GeoIndex, Radii};
 use quarry_ipc::{plans_qos, Heartbeat, Sender};
 use quarry_mining::{CacheView, Miner, MiningConfig, MiningError, PaperWindows, BATCH};
-use quarry_proto::{plan_service, process, TuplePlan, PLAN_LAST_IN_BATCH};
+use quarry_proto::{plan_service, process, TuplePlan, NO_STEP, PLAN_LAST_IN_BATCH};
 use quarry_store::{Split, Store};
 
 /// Settings of one miner.
@@ -49,9 +53,16 @@ pub struct MinerConfig {
     /// The run's shared feature matrix for hard positives/negatives (None: random positives and
     /// negatives). The feature-cache service writes it in place; the miner maps it once.
     pub features: Option<PathBuf>,
-    /// Rows older than this many steps (behind the newest step in the cache) count as absent:
-    /// their hard slots fall back to random examples (None: no bound).
+    /// Rows more than this many steps older than the step that will train a tuple count as
+    /// absent for it: their hard slots fall back to random examples (None: no bound). The step
+    /// is the miner's upper bound on it ([`TrainedBound`]), so the bound holds when trained.
     pub max_age: Option<u64>,
+    /// How far ahead of the trainer a miner may mine, in steps: plans whose trained-step bound
+    /// lies more than this ahead of the trainer's step wait (plans of the mining batch right
+    /// after the trainer's are never held back, so the run cannot stall on it).
+    pub max_lead_steps: u64,
+    /// Tuples per training step (turns anchors into steps for the bound).
+    pub tuples_per_step: usize,
     /// Mine each anchor against its paper window only, waiting for the window's refresh
     /// (the `paper` cache policy); otherwise against every fresh row.
     pub paper: bool,
@@ -83,6 +94,15 @@ pub enum MinerError {
     Config(String),
 }
 
+impl MinerError {
+    /// True when a restart would only repeat the failure (the store, the settings or the
+    /// geometry they give): the launcher then ends the run with this miner's message instead
+    /// of restarting it until its budget runs out.
+    pub fn is_configuration(&self) -> bool {
+        matches!(self, MinerError::Store(_) | MinerError::Mining(_) | MinerError::Geo(_) | MinerError::Config(_))
+    }
+}
+
 /// What a miner did.
 #[derive(Debug, Default, Clone, PartialEq, Eq)]
 pub struct MinerReport {
@@ -95,6 +115,38 @@ pub struct MinerReport {
     pub no_room: u64,
     /// Mining batches published.
     pub batches: u64,
+}
+
+/// Anchors mined and published together: the bound on the trained step (and the wait for the
+/// trainer) is per chunk, so a chunk's first anchors are judged at most `CHUNK /
+/// tuples_per_step` steps more strictly than they need to be, and a lead of a few chunks keeps
+/// a short run's first steps from being mined against an empty cache.
+pub const CHUNK: usize = 128;
+
+/// The upper bound on the step that trains a plan, from the trainer's clock: the first step of
+/// mining batch g is at most the first step of the trainer's batch plus the steps each batch
+/// in between can make (its anchors / tuples per step: skipped anchors and replaced tuples only
+/// make fewer), and the plan at position k of its batch is trained at most k / tuples_per_step
+/// steps after that.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TrainedBound {
+    /// Tuples per step.
+    pub tuples_per_step: u64,
+}
+
+impl TrainedBound {
+    /// The bound for the plan at position `k` of mining batch `batch`, under `clock`;
+    /// `anchors_of(h)` is an upper bound on the anchors of batch h.
+    pub fn of(&self, clock: Clock, batch: u64, k: u64, anchors_of: impl Fn(u64) -> u64) -> u64 {
+        let tps = self.tuples_per_step.max(1);
+        if batch < clock.batch {
+            // Already behind the trainer (a replay after a restart): every step it made lies
+            // before the trainer's batch.
+            return clock.batch_first_step.max(clock.step);
+        }
+        let before: u64 = (clock.batch..batch).map(|h| anchors_of(h) / tps).sum();
+        clock.batch_first_step + before + k / tps
+    }
 }
 
 /// Waits (at most a minute, heartbeats going) for the feature cache to create its shared matrix.
@@ -118,6 +170,44 @@ fn open_shared(path: &Path, rows: usize, stop: &AtomicBool) -> Result<Option<Sha
                 std::thread::sleep(Duration::from_millis(20));
             }
         }
+    }
+}
+
+/// Waits until the trainer (its clock in the shared matrix) is within the lead of the plan at
+/// position `k` of mining batch `batch`, or a decoder waits for the chunk that starts at
+/// position `first`; returns (the bound on the step that trains the plan, the trainer's step),
+/// None when stopped.
+#[allow(clippy::too_many_arguments)]
+fn wait_for_trainer(
+    m: &SharedCache,
+    cfg: &MinerConfig,
+    bound: &TrainedBound,
+    batch: u64,
+    first: u64,
+    k: u64,
+    anchors_of: &dyn Fn(u64) -> u64,
+    stop: &AtomicBool,
+) -> Option<(u64, u64)> {
+    let mut said = std::time::Instant::now();
+    loop {
+        // The cache sets the clock when it creates the matrix, so it is there from the start.
+        let clock = m.clock().unwrap_or_default();
+        let u = bound.of(clock, batch, k, anchors_of);
+        // A chunk a decoder waits for is mined whatever the lead: the trainer cannot move
+        // until it is (skipped anchors make fewer steps than the bound counts).
+        let wanted = (batch, first) <= clock.wanted;
+        if u.saturating_sub(clock.step) <= cfg.max_lead_steps || wanted {
+            return Some((u, clock.step));
+        }
+        if stop.load(Ordering::Relaxed) {
+            return None;
+        }
+        if said.elapsed() > Duration::from_secs(60) {
+            tracing::info!(batch, first, bound = u, ?clock, "waiting for the trainer (max_lead_steps)");
+            said = std::time::Instant::now();
+        }
+        quarry_ipc::keepalive();
+        std::thread::sleep(Duration::from_millis(2));
     }
 }
 
@@ -166,6 +256,11 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     let mut report = MinerReport::default();
     let mut global_batch = 0u64;
     let mut epoch = 0u64;
+    let bound = TrainedBound { tuples_per_step: cfg.tuples_per_step.max(1) as u64 };
+    // (first global batch, anchors) of this epoch and the one before: the anchors of the
+    // batches between the trainer's and the one being mined.
+    let mut epochs_seen: [(u64, u64); 2] = [(0, 0); 2];
+    let mut lead = -1.0f32;
     while cfg.epochs.is_none_or(|e| epoch < e) {
         let anchors = epoch_anchors(&geo, &track, EpochMode::ReferenceMetre, cfg.seed, epoch);
         if anchors.is_empty() {
@@ -173,6 +268,16 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                 "the epoch has no anchors (no reference traversal in the train split?)".into(),
             ));
         }
+        epochs_seen = [epochs_seen[1], (global_batch, anchors.len() as u64)];
+        let anchors_of = |h: u64| {
+            for &(first, n) in epochs_seen.iter().rev() {
+                if h >= first && n > 0 {
+                    let i = h - first;
+                    return n.saturating_sub(i * BATCH as u64).min(BATCH as u64);
+                }
+            }
+            BATCH as u64
+        };
         for start in (0..anchors.len()).step_by(BATCH) {
             let batch = global_batch;
             global_batch += 1;
@@ -183,84 +288,120 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                 return Ok(report);
             }
             let end = (start + BATCH).min(anchors.len());
-            let fresh = shared.as_ref().map(|m| m.fresh(cfg.max_age));
-            let source: &dyn RowSource = match &fresh {
-                Some(f) => f,
-                None => &empty,
-            };
-            let results = match &windows {
-                Some(w) => {
-                    let items: Vec<(u64, u32)> = (start..end).map(|i| (i as u64, anchors[i])).collect();
-                    let m = shared.as_ref().expect("the paper policy mines against the shared matrix");
-                    let mut waited = std::time::Instant::now();
-                    let mut ready = |window: u64| loop {
-                        if m.windows_done() > window {
-                            return true;
-                        }
-                        if stop.load(Ordering::Relaxed) {
-                            return false;
-                        }
-                        if waited.elapsed() > Duration::from_secs(30) {
-                            tracing::warn!(
-                                window,
-                                done = m.windows_done(),
-                                "still waiting for the paper window's refresh"
-                            );
-                            waited = std::time::Instant::now();
-                        }
-                        quarry_ipc::keepalive();
-                        std::thread::sleep(Duration::from_millis(5));
-                    };
-                    match miner.mine_paper(w, source, cfg.seed, epoch, &items, &mut ready) {
-                        Some(r) => r,
+            for c0 in (start..end).step_by(CHUNK) {
+                let c1 = (c0 + CHUNK).min(end);
+                // The trained-step bound of the chunk's last plan, once the trainer is close
+                // enough; None without a trainer clock (no features: nothing to age).
+                let trained = match &shared {
+                    Some(m) => match wait_for_trainer(
+                        m,
+                        cfg,
+                        &bound,
+                        batch,
+                        (c0 - start) as u64,
+                        (c1 - 1 - start) as u64,
+                        &anchors_of,
+                        stop,
+                    ) {
+                        Some(t) => Some(t),
                         None => return Ok(report),
-                    }
-                }
-                None => {
-                    let version = shared.as_ref().map_or(0, |m| m.newest_step().max(0) as u64);
-                    let view = CacheView::whole(source, version);
-                    miner.mine_range(&view, cfg.seed, epoch, &anchors, start..end)
-                }
-            };
-            for (k, r) in results.into_iter().enumerate() {
-                let index = (start + k) as u64;
-                let tuple = match r {
-                    Ok(None) => {
-                        report.skipped += 1;
-                        None
-                    }
-                    Ok(t) => t,
-                    Err(MiningError::Geo(e @ GeoError::NoNegative { .. })) => {
-                        report.no_room += 1;
-                        // Said once, then every 1000th: a world too small for the settings
-                        // otherwise only shows as a trainer starved of steps.
-                        if report.no_room == 1 || report.no_room.is_multiple_of(1000) {
-                            tracing::warn!(skipped = report.no_room, "anchor skipped: {e}");
-                        }
-                        None
-                    }
-                    Err(e) => return Err(e.into()),
+                    },
+                    None => None,
                 };
-                let mut plan = match &tuple {
-                    Some(t) => t.to_plan(&geo, batch)?,
-                    None => TuplePlan::skip(epoch, index, batch),
-                };
-                if start + k + 1 == end {
-                    plan.flags |= PLAN_LAST_IN_BATCH;
+                if let Some((u, t)) = trained {
+                    lead = u as f32 - t as f32;
                 }
-                if tx.send(plan)? == 0 {
-                    // Every consumer is gone: the run is over downstream.
-                    return Ok(report);
-                }
-                if tuple.is_some() {
-                    report.tuples += 1;
-                }
-                beat.maybe(|c| {
-                    c.step = report.batches;
-                    c.count = report.tuples;
-                    c.figures[0] = report.skipped as f32;
-                    c.figures[1] = report.no_room as f32;
+                let trained = trained.map(|(u, _)| u);
+                let fresh = shared.as_ref().map(|m| {
+                    let at = trained.unwrap_or_else(|| m.newest_step().max(0) as u64);
+                    m.fresh(cfg.max_age, at)
                 });
+                let source: &dyn RowSource = match &fresh {
+                    Some(f) => f,
+                    None => &empty,
+                };
+                let mined = match &windows {
+                    Some(w) => {
+                        let items: Vec<(u64, u32)> = (c0..c1).map(|i| (i as u64, anchors[i])).collect();
+                        let m = shared.as_ref().expect("the paper policy mines against the shared matrix");
+                        let mut waited = std::time::Instant::now();
+                        let mut ready = |window: u64| loop {
+                            if m.windows_done() > window {
+                                return true;
+                            }
+                            if stop.load(Ordering::Relaxed) {
+                                return false;
+                            }
+                            if waited.elapsed() > Duration::from_secs(30) {
+                                tracing::warn!(
+                                    window,
+                                    done = m.windows_done(),
+                                    "still waiting for the paper window's refresh"
+                                );
+                                waited = std::time::Instant::now();
+                            }
+                            quarry_ipc::keepalive();
+                            std::thread::sleep(Duration::from_millis(5));
+                        };
+                        match miner.mine_paper(w, source, cfg.seed, epoch, &items, &mut ready) {
+                            Some(r) => r,
+                            None => return Ok(report),
+                        }
+                    }
+                    None => {
+                        let version = shared.as_ref().map_or(0, |m| m.newest_step().max(0) as u64);
+                        let view = CacheView::whole(source, version);
+                        // Each tuple depends on its (seed, epoch, index) and the exact search
+                        // only, so chunks give the tuples a whole batch would.
+                        let items: Vec<(u64, u32)> = (c0..c1).map(|i| (i as u64, anchors[i])).collect();
+                        miner.mine_batch(&view, cfg.seed, epoch, &items)
+                    }
+                };
+                // Published chunk by chunk: the decoders' need for the next chunk is what
+                // lets a miner past its lead.
+                let trained = trained.unwrap_or(NO_STEP);
+                for (k, r) in mined.into_iter().enumerate() {
+                    let index = (c0 + k) as u64;
+                    let tuple = match r {
+                        Ok(None) => {
+                            report.skipped += 1;
+                            None
+                        }
+                        Ok(t) => t,
+                        Err(MiningError::Geo(e @ GeoError::NoNegative { .. })) => {
+                            report.no_room += 1;
+                            // Said once, then every 1000th: a world too small for the settings
+                            // otherwise only shows as a trainer starved of steps.
+                            if report.no_room == 1 || report.no_room.is_multiple_of(1000) {
+                                tracing::warn!(skipped = report.no_room, "anchor skipped: {e}");
+                            }
+                            None
+                        }
+                        Err(e) => return Err(e.into()),
+                    };
+                    let mut plan = match &tuple {
+                        Some(t) => t.to_plan(&geo, batch)?,
+                        None => TuplePlan::skip(epoch, index, batch),
+                    };
+                    plan.train_step_bound = trained;
+                    if c0 + k + 1 == end {
+                        plan.flags |= PLAN_LAST_IN_BATCH;
+                    }
+                    if tx.send(plan)? == 0 {
+                        // Every consumer is gone: the run is over downstream.
+                        return Ok(report);
+                    }
+                    if tuple.is_some() {
+                        report.tuples += 1;
+                    }
+                    beat.maybe(|c| {
+                        c.step = report.batches;
+                        c.count = report.tuples;
+                        c.figures[0] = report.skipped as f32;
+                        c.figures[1] = report.no_room as f32;
+                        c.figures[2] = lead;
+                    });
+                }
             }
             report.batches += 1;
         }
@@ -268,4 +409,66 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     }
     tx.linger(stop);
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_trained_step_bound_counts_every_batch_between_at_its_most_steps() {
+        let b = TrainedBound { tuples_per_step: 2 };
+        let full = |_: u64| BATCH as u64;
+        let clock = Clock { step: 300, batch: 1, batch_first_step: 250, wanted: (1, 100) };
+        // Batch 1 starts at 250; its plan 0 is trained at most then, plan 511 at 250 + 255.
+        assert_eq!(b.of(clock, 1, 0, full), 250);
+        assert_eq!(b.of(clock, 1, 511, full), 505);
+        // Batch 3: two batches of at most 256 steps each in between.
+        assert_eq!(b.of(clock, 3, 10, full), 250 + 512 + 5);
+        // A short batch in between (an epoch's last) makes fewer steps.
+        assert_eq!(b.of(clock, 3, 10, |h| if h == 2 { 100 } else { 512 }), 250 + 256 + 50 + 5);
+        // A batch behind the trainer's: every step it made is behind the trainer.
+        assert_eq!(b.of(clock, 0, 511, full), 300);
+    }
+
+    #[test]
+    fn the_bound_holds_for_every_plan_whatever_is_skipped() {
+        // Simulate the decoders' rule (steps never span batches; skipped plans make no tuple)
+        // over random skip patterns, with the clock taken at every batch start.
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for tps in 1..=3u64 {
+            let b = TrainedBound { tuples_per_step: tps };
+            let sizes: Vec<u64> = (0..8).map(|h| if h % 3 == 2 { rng.random_range(1..=512) } else { 512 }).collect();
+            let mut first = vec![0u64; sizes.len() + 1];
+            let mut trained_at: Vec<Vec<Option<u64>>> = Vec::new();
+            for (h, &n) in sizes.iter().enumerate() {
+                let mut tuples = 0u64;
+                let mut steps = Vec::new();
+                for _ in 0..n {
+                    let skip = rng.random_bool(0.2);
+                    steps.push((!skip).then(|| first[h] + tuples / tps));
+                    tuples += u64::from(!skip);
+                }
+                first[h + 1] = first[h] + tuples / tps;
+                trained_at.push(steps);
+            }
+            for trainer in 0..sizes.len() {
+                let clock = Clock {
+                    step: first[trainer] + 1,
+                    batch: trainer as u64,
+                    batch_first_step: first[trainer],
+                    wanted: (0, 0),
+                };
+                for g in trainer..sizes.len() {
+                    for (k, s) in trained_at[g].iter().enumerate() {
+                        if let Some(s) = s.filter(|&s| s < first[g + 1]) {
+                            let u = b.of(clock, g as u64, k as u64, |h| sizes[h as usize]);
+                            assert!(s <= u, "tps {tps}: batch {g} plan {k} trained at {s} > bound {u}");
+                        }
+                    }
+                }
+            }
+        }
+    }
 }

@@ -42,13 +42,17 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
                     .iter()
                     .zip(&r.layout)
                     .zip(&r.trained)
-                    .map(|((d, (batch, first, anchors)), s)| {
+                    .zip(&r.rows)
+                    .map(|(((d, (batch, first, anchors)), s), (oldest, bound))| {
+                        let step_or_null = |x: u64| (x != quarry_proto::NO_STEP).then_some(x);
                         serde_json::json!({
                             "step": s,
                             "digest": format!("{d:016x}"),
                             "batch": batch,
                             "batch_first_step": first,
                             "anchors": anchors,
+                            "oldest_row_step": step_or_null(*oldest),
+                            "train_step_bound": step_or_null(*bound),
                         })
                         .to_string()
                             + "\n"
@@ -70,6 +74,13 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
                 100.0 * r.stall_fraction(),
                 r.startup_s
             );
+            if let Some((p50, p99, max)) = r.trained_rows.percentiles() {
+                println!(
+                    "null trainer: hard rows trained on were {p50} / {p99} / {max} steps old (p50 / p99 / max, last steps; max over the run {}), {} steps after their bound",
+                    r.trained_rows.max_age.unwrap_or(-1),
+                    r.trained_rows.late
+                );
+            }
             ExitCode::SUCCESS
         }
         Err(e) => {

@@ -15,7 +15,7 @@ use std::time::Duration;
 use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepInput, StepReader};
 use quarry_proto::{
     control, features_service, pixel_checksum, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS,
-    NO_IMAGE, NO_REQUEST, NO_STEP, NO_WINDOW,
+    NO_IMAGE, NO_REQUEST, NO_WINDOW,
 };
 use quarry_store::Store;
 
@@ -75,6 +75,11 @@ pub struct TrainerReport {
     /// Per step: its mining batch, that batch's first step and its tuples' anchors (what a
     /// restart realigns on, kept for the step log).
     pub layout: Vec<(u64, u64, Vec<u64>)>,
+    /// Per step: the stamp of its oldest hard row and its miners' bound on the step that
+    /// trains it ([`quarry_proto::NO_STEP`]: none), for the step log.
+    pub rows: Vec<(u64, u64)>,
+    /// The hard rows trained on ([`quarry_ipc::TrainedRows`]): ages, fallback, late steps.
+    pub trained_rows: quarry_ipc::TrainedRows,
     /// Batches received twice (re-sent by a restarted decoder) and dropped.
     pub duplicates: u64,
     /// Feature rows published to the cache.
@@ -133,6 +138,7 @@ struct Received {
     batch: u64,
     batch_first_step: u64,
     oldest_row_step: u64,
+    train_step_bound: u64,
 }
 
 /// Consumes this rank's batches of the run's `steps` in order; fails on the first bad batch or a starved step. A batch
@@ -174,11 +180,13 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
                 batch: h.batch,
                 batch_first_step: h.batch_first_step,
                 oldest_row_step: h.oldest_row_step,
+                train_step_bound: h.train_step_bound,
             })
         })??;
         report.trained.push(step);
         report.digests.push(r.digest);
         report.layout.push((r.batch, r.batch_first_step, r.anchors.clone()));
+        report.rows.push((r.oldest_row_step, r.train_step_bound));
         report.images += r.ids.len() as u64;
         report.missing += r.missing;
         report.steps += 1;
@@ -189,14 +197,14 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             report.feature_rows += publish_random_features(tx, *d, step, &r.ids)?;
         }
         step += routing.ranks as u64;
-        let (batch, first, oldest) = (r.batch, r.batch_first_step, r.oldest_row_step);
+        let (batch, first) = (r.batch, r.batch_first_step);
         let elapsed = input.elapsed_s().max(1e-9);
         let beat_fill = |c: &mut quarry_proto::Control| {
             c.step = step;
             c.count = report.images;
             c.batch = batch;
             c.batch_first_step = first;
-            c.figures[3] = if oldest == NO_STEP { -1.0 } else { step.saturating_sub(oldest) as f32 };
+            input.trained.fill(c);
             c.figures[0] = input.stall_fraction() as f32;
             c.figures[4] = (step as f64 / elapsed) as f32;
         };
@@ -211,6 +219,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     report.startup_s = input.startup_s;
     report.stall_s = input.stall_s;
     report.duplicates = input.duplicates;
+    report.trained_rows = input.trained.clone();
     Ok(report)
 }
 

@@ -74,7 +74,7 @@ fn writer(path: &Path, seconds: f64, rate: f64) -> Result<()> {
 fn search_rate(m: &SharedCache, queries: &[f32], seconds: f64) -> f64 {
     let (t, mut q) = (Instant::now(), 0usize);
     while t.elapsed().as_secs_f64() < seconds {
-        let fresh = m.fresh(None);
+        let fresh = m.fresh(None, 0);
         let r = search(&fresh, queries, 40, SearchOrder::Nearest, Rows::All, &|_, _| true);
         q += r.len();
         std::hint::black_box(r);

@@ -73,12 +73,18 @@ pub fn run(args: &LaunchArgs) -> Result<()> {
     } else {
         String::new()
     };
+    let s = &launch.spec;
+    let bound = match s.cache.max_age_steps {
+        Some(a) => format!("rows at most {a} steps older than the step that trains them, "),
+        None => String::new(),
+    };
     eprintln!(
-        "launching run `{}`{host}: {} miner(s), {} decoder(s), feature cache, {} trainer; logs in {}",
+        "launching run `{}`{host}: {} miner(s) ({bound}at most {} steps ahead of the trainer), {} decoder(s), feature cache, {} trainer; logs in {}",
         launch.run_id,
-        launch.spec.miners.count,
-        launch.spec.decoders.count,
-        launch.spec.trainer.kind,
+        s.miners.count,
+        s.miners.lead_steps(s.run.tuples_per_step, s.cache.max_age_steps),
+        s.decoders.count,
+        s.trainer.kind,
         opts.log_dir.display()
     );
     let summary = quarry_launcher::run(&launch, &opts, quarry_ipc::stop_flag())?;

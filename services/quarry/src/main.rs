@@ -26,6 +26,10 @@ fn main() -> ExitCode {
             for cause in err.chain().skip(1) {
                 eprintln!("  caused by: {cause}");
             }
+            // Ctrl-C (or SIGTERM) ends a run with the shell's convention, 128 + SIGINT.
+            if err.chain().any(|c| matches!(c.downcast_ref(), Some(quarry_launcher::LaunchError::Interrupted))) {
+                return ExitCode::from(130);
+            }
             ExitCode::FAILURE
         }
     }

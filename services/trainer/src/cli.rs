@@ -32,12 +32,25 @@ struct Args {
     /// of log distances).
     #[arg(long, default_value_t = 0.1)]
     margin: f64,
-    /// Learning rate of the first epoch.
+    /// Learning rate at step 0.
     #[arg(long, default_value_t = 5e-6)]
     lr: f64,
-    /// Learning-rate factor per epoch.
+    /// Learning-rate schedule: epoch (lr · decay^epoch, the released code's), step (lr ·
+    /// decay^(step / --lr-decay-steps)), cosine (from lr to --lr-min over --lr-steps), constant.
+    #[arg(long, default_value = "epoch")]
+    lr_schedule: String,
+    /// Learning-rate factor per epoch (epoch) or per --lr-decay-steps steps (step).
     #[arg(long, default_value_t = 0.5)]
     lr_decay: f64,
+    /// Steps between two decays of the step schedule.
+    #[arg(long, default_value_t = 0)]
+    lr_decay_steps: u64,
+    /// Steps over which the cosine schedule falls to --lr-min (default: the run's --steps).
+    #[arg(long)]
+    lr_steps: Option<u64>,
+    /// The lowest learning rate any schedule reaches.
+    #[arg(long, default_value_t = 0.0)]
+    lr_min: f64,
     /// Seed of the initialisation.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -110,6 +123,14 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
     if !(a.lr > 0.0 && a.lr.is_finite()) {
         return Err(format!("--lr {}: must be positive", a.lr));
     }
+    let lr_schedule = crate::LrSchedule::parse(
+        &a.lr_schedule,
+        a.lr_decay,
+        a.lr_decay_steps,
+        a.lr_steps.unwrap_or(a.input.steps),
+        a.lr_min,
+    )
+    .map_err(|e| format!("--lr-schedule {}: {e}", a.lr_schedule))?;
     tch::set_num_threads(a.threads.max(1));
     let device = crate::device::choose(&a.device)?;
     let resume = match (a.resume, a.resume_from) {
@@ -129,7 +150,7 @@ fn config(a: Args) -> Result<TrainerConfig, String> {
                 ..LossConfig::default()
             },
             lr: a.lr,
-            lr_decay: a.lr_decay,
+            lr_schedule,
             seed: a.seed,
             cache_dim: a.cache_dim,
             weights: a.weights,
@@ -162,11 +183,12 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         }
     };
     println!(
-        "trainer: {} on {:?}, loss {}, lr {:e}, checkpoints in {}",
+        "trainer: {} on {:?}, loss {}, lr {:e} ({:?}), checkpoints in {}",
         cfg.setup.arch.name(),
         cfg.setup.device,
         cfg.setup.loss.name(),
         cfg.setup.lr,
+        cfg.setup.lr_schedule,
         cfg.checkpoint_dir.display()
     );
     match crate::run(&cfg, quarry_ipc::stop_flag()) {

@@ -32,14 +32,14 @@ use tch::{Device, Kind, Tensor};
 
 use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepInput, StepReader};
 use quarry_proto::{
-    control, features_service, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_REQUEST, NO_STEP,
-    NO_WINDOW,
+    control, features_service, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_REQUEST, NO_WINDOW,
 };
 
 pub use adam::Adam;
 pub use checkpoint::{CheckpointError, TrainState};
 pub use loss::{LossConfig, LossKind, Tuples, VolumeForm};
 pub use model::{Arch, Network};
+pub use quarry_schedule::LrSchedule;
 
 /// What the network is trained with.
 #[derive(Clone, Debug)]
@@ -50,10 +50,10 @@ pub struct TrainSetup {
     pub loss: LossKind,
     /// Loss constants.
     pub loss_cfg: LossConfig,
-    /// Learning rate of epoch 0.
+    /// Learning rate at step 0.
     pub lr: f64,
-    /// Factor applied to the learning rate each epoch (the paper: 0.5).
-    pub lr_decay: f64,
+    /// How the rate falls over the run ([`LrSchedule`]).
+    pub lr_schedule: LrSchedule,
     /// Seed of the initialisation and the projection.
     pub seed: u64,
     /// Dimension of the embeddings published to the cache.
@@ -177,9 +177,9 @@ impl Trainer {
         Ok(Self { net, adam, setup, projection })
     }
 
-    /// Learning rate in `epoch`.
-    pub fn lr_at(&self, epoch: u64) -> f64 {
-        self.setup.lr * self.setup.lr_decay.powi(epoch.min(1000) as i32)
+    /// Learning rate of `step` (in mining epoch `epoch`) under the setup's schedule.
+    pub fn lr_at(&self, step: u64, epoch: u64) -> f64 {
+        self.setup.lr_schedule.rate(self.setup.lr, step, epoch)
     }
 
     /// Projects descriptors to the cache's embeddings (L2-normalised, CPU f32).
@@ -187,9 +187,10 @@ impl Trainer {
         embed::project(desc, &self.projection)
     }
 
-    /// One Adam step on a batch: `x` preprocessed images (n, 3, H, W) laid out as `layout`,
-    /// `dist_m` (tuples, positives) anchor–positive distances in metres.
-    pub fn step(&mut self, x: &Tensor, layout: Layout, dist_m: &Tensor, epoch: u64) -> StepOut {
+    /// One Adam step on a batch of training step `step` (in mining epoch `epoch`): `x`
+    /// preprocessed images (n, 3, H, W) laid out as `layout`, `dist_m` (tuples, positives)
+    /// anchor–positive distances in metres.
+    pub fn step(&mut self, x: &Tensor, layout: Layout, dist_m: &Tensor, step: u64, epoch: u64) -> StepOut {
         let desc = self.net.forward_preprocessed(x);
         // A diverged network gives non-finite descriptors, on which the volume loss's SVD would
         // abort; report it as a non-finite loss (the caller's clear error) without a step.
@@ -203,7 +204,7 @@ impl Trainer {
         let per = loss::per_tuple(self.setup.loss, &t, &self.setup.loss_cfg);
         let l = per.mean(None::<Kind>);
         l.backward();
-        let lr = self.lr_at(epoch);
+        let lr = self.lr_at(step, epoch);
         self.adam.step(&self.net.vs, lr);
         let (dp, dn) = tch::no_grad(|| loss::distances(&t));
         let embeddings = tch::no_grad(|| self.embed(&desc.detach()));
@@ -228,7 +229,7 @@ pub struct TrainerConfig {
     pub publish_features: bool,
     /// Extra train images forwarded (no gradient) and published each step, round-robin over
     /// the train split, so cache rows of images not in recent tuples stay fresh (the paper's
-    /// cache refreshes 1250 rows every 125 batches: 10 a step).
+    /// cache re-embeds 1250 rows every 125 training batches: 10 a step).
     pub refresh_per_step: usize,
     /// Stop (cleanly, with a checkpoint) after this long.
     pub max_time: Option<Duration>,
@@ -275,9 +276,6 @@ struct Received {
     epoch: u64,
     batch: u64,
     batch_first_step: u64,
-    oldest_row_step: u64,
-    /// Hard slots (asked for, filled) of its tuples.
-    hard: (u32, u32),
     /// Images per tuple.
     per_tuple: usize,
 }
@@ -315,8 +313,6 @@ fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize)
         epoch: h.epoch,
         batch: h.batch,
         batch_first_step: h.batch_first_step,
-        oldest_row_step: h.oldest_row_step,
-        hard: (h.hard_wanted, h.hard_found.min(h.hard_wanted)),
         per_tuple: per,
     })
 }
@@ -327,7 +323,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     let store = unsafe { quarry_store::Store::open(&cfg.input.store) }?;
     let mut trainer = Trainer::new(cfg.setup.clone())?;
     let mut report = TrainerReport::default();
-    let mut position = (0u64, 0u64, 0u64, 0u64); // (epoch, batch, batch_first_step, oldest_row_step)
+    let mut position = (0u64, 0u64, 0u64); // (epoch, batch, batch_first_step)
     if let Some(from) = &cfg.resume {
         let ckpt = match from {
             Some(p) => p.clone(),
@@ -337,7 +333,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         tracing::info!(step = s.step, ckpt = %ckpt.display(), "resumed");
         report.first_step = s.step;
         report.last_loss = s.last_loss;
-        position = (s.epoch, s.batch, s.batch_first_step, NO_STEP);
+        position = (s.epoch, s.batch, s.batch_first_step);
     }
     let node = quarry_ipc::node("trainer")?;
     let mut input = StepReader::open(&node, &cfg.input, store.len() as u64)?;
@@ -352,7 +348,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         None
     };
     let mut beat = Heartbeat::open(&node, &cfg.input.run_id, process::TRAINER, 0)?;
-    let save = |trainer: &Trainer, step: u64, loss: f64, pos: (u64, u64, u64, u64)| {
+    let save = |trainer: &Trainer, step: u64, loss: f64, pos: (u64, u64, u64)| {
         let state = TrainState {
             format: 1,
             step,
@@ -360,7 +356,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             batch: pos.1,
             batch_first_step: pos.2,
             adam_t: trainer.adam.t,
-            lr: trainer.lr_at(pos.0),
+            lr: trainer.lr_at(step, pos.0),
             seed: trainer.setup.seed,
             arch: trainer.setup.arch,
             loss: trainer.setup.loss.name().to_string(),
@@ -385,8 +381,6 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             .map_err(|e| tracing::warn!("{e}; training goes on without per-condition diagnostics"))
             .ok()
     });
-    let (mut hard_wanted, mut hard_found) = (0u64, 0u64);
-    let mut recent_hard: std::collections::VecDeque<(u32, u32)> = Default::default();
     while step < cfg.input.steps && !stop.load(Ordering::Relaxed) {
         if cfg.max_time.is_some_and(|m| started.elapsed() >= m) {
             tracing::info!(step, "time budget reached; stopping with a checkpoint");
@@ -394,7 +388,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         }
         let r = input.next(step, |h, px| receive(&trainer.net, h, px, step, store.len()))??;
         let tc = Instant::now();
-        let out = trainer.step(&r.x, r.layout, &r.dist, r.epoch);
+        let out = trainer.step(&r.x, r.layout, &r.dist, step, r.epoch);
         report.compute_s += tc.elapsed().as_secs_f64();
         if !out.loss.is_finite() {
             return Err(TrainerError::BadBatch {
@@ -436,14 +430,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         if let Some(dir) = cfg.weights_dir.as_ref().filter(|_| cfg.weights_every > 0 && step % cfg.weights_every == 0) {
             embed::publish_weights(dir, &trainer.net, step)?;
         }
-        // The share over the last 200 steps: what the miners find now, not since the start.
-        recent_hard.push_back(r.hard);
-        (hard_wanted, hard_found) = (hard_wanted + r.hard.0 as u64, hard_found + r.hard.1 as u64);
-        if recent_hard.len() > 200 {
-            let (w, f) = recent_hard.pop_front().expect("non-empty");
-            (hard_wanted, hard_found) = (hard_wanted - w as u64, hard_found - f as u64);
-        }
-        position = (r.epoch, r.batch, r.batch_first_step, r.oldest_row_step);
+        position = (r.epoch, r.batch, r.batch_first_step);
         report.last_loss = out.loss;
         recent.push_back(out.loss);
         if recent.len() > 50 {
@@ -458,7 +445,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             }
         }
         let elapsed = input.elapsed_s().max(1e-9);
-        let lr = trainer.lr_at(r.epoch);
+        let lr = trainer.lr_at(step - 1, r.epoch);
         let fill = |c: &mut quarry_proto::Control| {
             c.step = step;
             c.count = (step - report.first_step) * r.layout.tuples as u64;
@@ -467,9 +454,10 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             c.figures[0] = input.stall_fraction() as f32;
             c.figures[1] = out.loss as f32;
             c.figures[2] = lr as f32;
-            c.figures[3] = if position.3 == NO_STEP { -1.0 } else { step.saturating_sub(position.3) as f32 };
             c.figures[4] = ((step - report.first_step) as f64 / elapsed) as f32;
-            c.figures[5] = if hard_wanted > 0 { 1.0 - hard_found as f32 / hard_wanted as f32 } else { 0.0 };
+            // The age of the rows trained on, at the step that trained them, and the hard
+            // slots that fell back, over the last steps (what the miners find now).
+            input.trained.fill(c);
         };
         if step == cfg.input.steps {
             beat.now(control::DONE, fill);

@@ -172,7 +172,7 @@ fn setup() -> TrainSetup {
         loss: LossKind::Triplet,
         loss_cfg: LossConfig::default(),
         lr: 1e-3,
-        lr_decay: 0.5,
+        lr_schedule: quarry_trainer::LrSchedule::Epoch { decay: 0.5, min: 0.0 },
         seed: 3,
         cache_dim: 32,
         weights: None,
@@ -193,7 +193,7 @@ fn train(tr: &mut Trainer, steps: std::ops::Range<u64>) -> Vec<f64> {
         .map(|s| {
             let (img, layout, dist) = batch(s);
             let x = tr.net.preprocess(&img);
-            tr.step(&x, layout, &dist, s / 3).loss
+            tr.step(&x, layout, &dist, s, s / 3).loss
         })
         .collect()
 }
@@ -206,7 +206,7 @@ fn state(tr: &Trainer, step: u64) -> quarry_trainer::TrainState {
         batch: 0,
         batch_first_step: 0,
         adam_t: tr.adam.t,
-        lr: tr.lr_at(step / 3),
+        lr: tr.lr_at(step, step / 3),
         seed: 3,
         arch: Arch::Small,
         loss: "triplet".into(),
@@ -289,11 +289,11 @@ fn a_diverged_network_reports_a_non_finite_loss_instead_of_aborting_in_the_svd()
     let before: Vec<f64> =
         tr.net.vs.trainable_variables().iter().map(|v| v.sum(Kind::Double).double_value(&[])).collect();
     let bad = x.fill(f64::NAN);
-    let out = tr.step(&bad, layout, &dist, 0);
+    let out = tr.step(&bad, layout, &dist, 0, 0);
     assert!(out.loss.is_nan(), "loss {}", out.loss);
     let after: Vec<f64> =
         tr.net.vs.trainable_variables().iter().map(|v| v.sum(Kind::Double).double_value(&[])).collect();
     assert_eq!(before, after, "no step is taken on a diverged batch");
     // A finite batch still trains.
-    assert!(tr.step(&x, layout, &dist, 0).loss.is_finite());
+    assert!(tr.step(&x, layout, &dist, 0, 0).loss.is_finite());
 }

@@ -1,17 +1,21 @@
 //! Which training images the cache holds, and when rows are refreshed.
+//!
+//! Vocabulary: an *anchor* is one tuple's anchor image; a *training batch* (a step) is
+//! `tuples_per_step` tuples (the paper's 2: 50 images); a *mining batch* is 512 anchors mined
+//! together. The paper's window serves its `lookahead` anchors (250 = 125 training batches of
+//! 2 tuples) and is re-embedded once for them.
 
 /// A cache policy.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum CachePolicy {
     /// The paper's: a sliding window of `window` train images plus the next `lookahead` anchors,
-    /// recomputed every `refresh_batches` batches (defaults 1000 + 250, every 125 batches).
+    /// re-embedded once for those anchors (defaults 1000 + 250: every 125 training batches of 2
+    /// tuples).
     PaperWindow {
         /// Train images in the sliding window.
         window: usize,
-        /// Upcoming anchors added to the window.
+        /// Upcoming anchors added to the window (the anchors it serves).
         lookahead: usize,
-        /// Batches between two refreshes.
-        refresh_batches: usize,
     },
     /// Every train image, each row updated whenever the trainer publishes its embedding.
     WholeDatabase,
@@ -19,15 +23,7 @@ pub enum CachePolicy {
 
 impl CachePolicy {
     /// The paper's defaults.
-    pub const PAPER: CachePolicy = CachePolicy::PaperWindow { window: 1000, lookahead: 250, refresh_batches: 125 };
-
-    /// Index of the refresh that serves batch `batch`.
-    pub fn refresh_of(&self, batch: usize) -> usize {
-        match self {
-            CachePolicy::PaperWindow { refresh_batches, .. } => batch / (*refresh_batches).max(1),
-            CachePolicy::WholeDatabase => 0,
-        }
-    }
+    pub const PAPER: CachePolicy = CachePolicy::PaperWindow { window: 1000, lookahead: 250 };
 
     /// Rows cached during refresh `r`: for the paper's policy, window `r` of `train_order`
     /// (wrapping around) plus the anchors that refresh will mine (`anchors[r·L .. r·L + lookahead]`
@@ -66,8 +62,6 @@ mod tests {
         assert!(m0.contains(&2999) && m0.contains(&5000) && m0.contains(&5249) && !m0.contains(&5250));
         let m1 = p.members(1, &order, &anchors);
         assert!(m1.contains(&1999) && !m1.contains(&2999) && m1.contains(&5250));
-        assert_eq!(p.refresh_of(124), 0);
-        assert_eq!(p.refresh_of(125), 1);
         assert_eq!(CachePolicy::WholeDatabase.members(3, &order, &anchors).len(), 3000);
     }
 }

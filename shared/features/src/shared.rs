@@ -3,9 +3,12 @@
 //! the N × d matrix whatever the number of readers, no snapshots, no re-mapping.
 //!
 //! # Layout (little-endian, one file on tmpfs in the run's private directory)
-//! A 64-byte header (magic, format, n, d, then four atomic counters: the newest training step
+//! A 128-byte header (magic, format, n, d, then four atomic counters: the newest training step
 //! seen, the number of paper windows refreshed in order, rows written, and the largest squared
-//! row norm written, as f32 bits), then per row: a sequence counter (u64), the training step the row was
+//! row norm written, as f32 bits; then the trainer's clock under a seqlock of its own: its next
+//! step, the mining batch of its last step and that batch's first step, and the decoders' need,
+//! see [`Clock`]), then
+//! per row: a sequence counter (u64), the training step the row was
 //! computed at (i64, [`NEVER`] when absent) and its squared norm (f32 bits), then the rows,
 //! each `d` f16 values padded to whole 8-byte words. Every section is 64-byte aligned.
 //!
@@ -26,8 +29,10 @@ use crate::search::RowSource;
 use crate::store::{FeatureCache, FeatureError, NEVER};
 
 const MAGIC: [u8; 8] = *b"QRYSHM1\0";
-const FORMAT: u32 = 1;
-const HEADER: usize = 64;
+const FORMAT: u32 = 2;
+const HEADER: usize = 128;
+/// Byte offset of the clock's seqlock word; its five words follow.
+const CLOCK: usize = 64;
 /// Attempts to read a row that keeps changing before it counts as absent for this batch.
 const RETRIES: usize = 8;
 
@@ -44,6 +49,22 @@ fn layout(n: usize, d: usize) -> Option<(usize, usize, usize, usize, usize, usiz
     let rows = align(norm.checked_add(n.checked_mul(4)?)?);
     let end = rows.checked_add(n.checked_mul(words)?.checked_mul(8)?)?;
     Some((seq, step, norm, rows, end, words))
+}
+
+/// The trainer's position as the feature cache last heard it (from the trainer's heartbeats):
+/// the run's own clock, against which miners bound the step that will train what they mine and
+/// the cache refuses rows stamped in the future; and the furthest plan the decoders wait for.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Clock {
+    /// The trainer's next step (steps done).
+    pub step: u64,
+    /// Mining batch of its last step.
+    pub batch: u64,
+    /// First step of that mining batch.
+    pub batch_first_step: u64,
+    /// The decoders' need: (mining batch, plans of it received), the furthest over decoders.
+    /// Miners mine what a decoder waits for whatever their lead, so the run cannot stall.
+    pub wanted: (u64, u64),
 }
 
 /// What a reader got for a row: its step and squared norm (the f16 values are in the caller's
@@ -190,9 +211,15 @@ impl SharedCache {
     /// Header counter k (0: newest step, 1: paper windows refreshed, 2: rows written, 3: the
     /// largest squared norm written, f32 bits: positive floats order like their bits).
     fn header(&self, k: usize) -> &AtomicU64 {
-        // SAFETY: bytes 32..64 of the mapped header hold four 8-byte aligned words (the map is
-        // page aligned); they are only ever accessed as atomics.
-        unsafe { &*(self.base().add(32 + 8 * k) as *const AtomicU64) }
+        self.word(32 + 8 * k)
+    }
+
+    /// The 8-byte header word at byte `offset` (below [`HEADER`]).
+    fn word(&self, offset: usize) -> &AtomicU64 {
+        assert!(offset + 8 <= HEADER && offset.is_multiple_of(8));
+        // SAFETY: in bounds of the mapped header, 8-byte aligned (the map is page aligned), and
+        // only ever accessed as an atomic.
+        unsafe { &*(self.base().add(offset) as *const AtomicU64) }
     }
 
     fn seq_word(&self, i: usize) -> &AtomicU64 {
@@ -253,6 +280,63 @@ impl SharedCache {
     /// sees it); rows are aged against it.
     pub fn newest_step(&self) -> i64 {
         self.header(0).load(Ordering::Acquire) as i64
+    }
+
+    /// The trainer's clock ([`Clock`]), None before the cache set one; a consistent copy of its
+    /// three words (read under their seqlock).
+    pub fn clock(&self) -> Option<Clock> {
+        let seq = self.word(CLOCK);
+        for _ in 0..64 {
+            let s1 = seq.load(Ordering::Acquire);
+            if s1 % 2 == 1 {
+                std::hint::spin_loop();
+                continue;
+            }
+            let c = Clock {
+                step: self.word(CLOCK + 8).load(Ordering::Relaxed),
+                batch: self.word(CLOCK + 16).load(Ordering::Relaxed),
+                batch_first_step: self.word(CLOCK + 24).load(Ordering::Relaxed),
+                wanted: (self.word(CLOCK + 32).load(Ordering::Relaxed), self.word(CLOCK + 40).load(Ordering::Relaxed)),
+            };
+            fence(Ordering::Acquire);
+            if seq.load(Ordering::Relaxed) == s1 {
+                return (s1 > 0).then_some(c);
+            }
+        }
+        None
+    }
+
+    /// Sets the trainer's clock. Only the one writer may call this.
+    pub fn set_clock(&self, c: Clock) {
+        let seq = self.word(CLOCK);
+        let s = seq.load(Ordering::Relaxed);
+        seq.store(s | 1, Ordering::Relaxed);
+        fence(Ordering::Release);
+        self.word(CLOCK + 8).store(c.step, Ordering::Relaxed);
+        self.word(CLOCK + 16).store(c.batch, Ordering::Relaxed);
+        self.word(CLOCK + 24).store(c.batch_first_step, Ordering::Relaxed);
+        self.word(CLOCK + 32).store(c.wanted.0, Ordering::Relaxed);
+        self.word(CLOCK + 40).store(c.wanted.1, Ordering::Relaxed);
+        seq.store((s | 1) + 1, Ordering::Release);
+    }
+
+    /// Drops every row stamped after `step` (a resumed run's discarded trajectory); returns how
+    /// many. Only the one writer may call this.
+    pub fn drop_after(&self, step: i64) -> usize {
+        let mut dropped = 0;
+        for i in 0..self.n {
+            let s = self.step(i);
+            if s != NEVER && s > step {
+                let seq = self.seq_word(i);
+                let q = seq.load(Ordering::Relaxed);
+                seq.store(q | 1, Ordering::Relaxed);
+                fence(Ordering::Release);
+                self.step_word(i).store(NEVER, Ordering::Relaxed);
+                seq.store((q | 1) + 1, Ordering::Release);
+                dropped += 1;
+            }
+        }
+        dropped
     }
 
     /// Paper windows whose refresh is complete, counted in order.
@@ -343,11 +427,12 @@ impl SharedCache {
         f32::from_bits(self.header(3).load(Ordering::Acquire) as u32)
     }
 
-    /// This cache as a search sees it under a staleness bound: rows more than `max_age` steps
-    /// older than the newest step count as absent (None: every computed row counts).
-    pub fn fresh(&self, max_age: Option<u64>) -> Fresh<'_> {
+    /// This cache as a search sees it for tuples trained no later than step `trained`: rows
+    /// more than `max_age` steps older than that count as absent (None: every computed row
+    /// counts).
+    pub fn fresh(&self, max_age: Option<u64>, trained: u64) -> Fresh<'_> {
         let min_step = match max_age {
-            Some(a) => self.newest_step().saturating_sub(a as i64),
+            Some(a) => (trained.min(i64::MAX as u64) as i64).saturating_sub(a.min(i64::MAX as u64) as i64),
             None => i64::MIN,
         };
         Fresh { cache: self, min_step }
@@ -474,6 +559,30 @@ mod tests {
         std::fs::write(tmp.path().join("t.bin"), &bytes[..bytes.len() - 8]).unwrap();
         // SAFETY: private test file.
         assert!(unsafe { SharedCache::open(&tmp.path().join("t.bin"), false) }.is_err());
+    }
+
+    #[test]
+    fn the_clock_and_the_bound_on_the_trained_step() {
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("clock.bin");
+        let w = SharedCache::create(&p, 4, 2).unwrap();
+        // SAFETY: private test file.
+        let r = unsafe { SharedCache::open(&p, false) }.unwrap();
+        assert_eq!(r.clock(), None, "no clock before the cache sets one");
+        let c = Clock { step: 700, batch: 2, batch_first_step: 512, wanted: (3, 17) };
+        w.set_clock(c);
+        assert_eq!(r.clock(), Some(c));
+        for (i, s) in [(0, 100), (1, 299), (2, 300), (3, 900)] {
+            w.write_row(i, &[1.0, 0.0], s).unwrap();
+        }
+        // Rows are aged against the step that will train the tuples, not the newest row (a
+        // far-future stamp makes no other row stale).
+        let f = r.fresh(Some(200), 500);
+        assert_eq!((0..4).map(|i| f.step(i) != NEVER).collect::<Vec<_>>(), [false, false, true, true]);
+        assert_eq!(r.fresh(None, 500).min_step, i64::MIN);
+        assert_eq!(r.fresh(Some(u64::MAX), u64::MAX).min_step, 0);
+        assert_eq!(w.drop_after(300), 1);
+        assert_eq!((r.step(2), r.step(3)), (300, NEVER), "rows after the checkpoint are gone");
     }
 
     #[test]

@@ -774,19 +774,26 @@ pub const SHM_DIR_VAR: &str = "QUARRY_SHM_DIR";
 /// settings): the launcher ends the run with its error instead of restarting it.
 pub const EXIT_FATAL: u8 = 3;
 
-/// Creates [`run_dir`] (owner-only) if needed and returns it.
+/// Creates [`run_dir`] (owner-only) if needed and returns it, after checking it as the
+/// iceoryx2 root is checked: a real directory (not a symlink), owned by this user, mode 0700.
+/// The launcher deletes what is inside it, so a directory planted by someone else (or a
+/// symlink to another directory) must never be taken for the run's.
 pub fn create_run_dir(run_id: &str) -> std::io::Result<PathBuf> {
-    use std::os::unix::fs::{DirBuilderExt, PermissionsExt};
     let dir = run_dir(run_id);
-    std::fs::DirBuilder::new().recursive(true).mode(0o700).create(&dir)?;
-    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700))?;
+    if let Some(base) = dir.parent() {
+        std::fs::create_dir_all(base)?;
+    }
+    // SAFETY: getuid cannot fail and has no preconditions.
+    let uid = unsafe { libc::getuid() };
+    check_private_dir(&dir, uid)
+        .map_err(|detail| std::io::Error::other(format!("the run directory {}: {detail}", dir.display())))?;
     Ok(dir)
 }
 
 mod features;
 mod steps;
 pub use features::publish_rows;
-pub use steps::{HeldBatch, Routing, StepError, StepInput, StepReader};
+pub use steps::{HeldBatch, Routing, StepError, StepInput, StepReader, TrainedRows};
 
 #[cfg(test)]
 mod tests;

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use quarry_proto::{batch_service, check_version, BatchHeader, VersionMismatch};
+use quarry_proto::{batch_service, check_version, BatchHeader, Control, VersionMismatch, NO_STEP, TRAINED_AGE_WINDOW};
 
 use crate::{batches_qos, HeldSample, Ipc, IpcError, SliceReceiver};
 
@@ -161,6 +161,84 @@ impl Routing {
     }
 }
 
+/// The hard examples of the steps a trainer read, at the step that trained them: per step the
+/// age of its oldest hard row (the trained step minus that row's stamp) and the hard slots
+/// filled, over the last [`TRAINED_AGE_WINDOW`] steps; and over the whole run, the largest age
+/// and the steps trained after the bound their miners promised (a bug if ever non-zero).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TrainedRows {
+    ages: std::collections::VecDeque<i64>,
+    hard: std::collections::VecDeque<(u32, u32)>,
+    wanted: u64,
+    found: u64,
+    /// Largest age of any step's oldest hard row, over the run (None: no hard row yet).
+    pub max_age: Option<i64>,
+    /// Steps trained later than their [`BatchHeader::train_step_bound`].
+    pub late: u64,
+}
+
+impl TrainedRows {
+    /// Records the batch of `step`.
+    pub fn record(&mut self, step: u64, h: &BatchHeader) {
+        if h.oldest_row_step != NO_STEP {
+            let age = step as i64 - h.oldest_row_step.min(i64::MAX as u64) as i64;
+            self.ages.push_back(age);
+            self.max_age = Some(self.max_age.map_or(age, |m| m.max(age)));
+            if self.ages.len() > TRAINED_AGE_WINDOW {
+                self.ages.pop_front();
+            }
+        }
+        if h.train_step_bound != NO_STEP && step > h.train_step_bound {
+            self.late += 1;
+            if self.late == 1 || self.late.is_multiple_of(1000) {
+                tracing::warn!(
+                    step,
+                    bound = h.train_step_bound,
+                    late = self.late,
+                    "step trained after its miners' bound"
+                );
+            }
+        }
+        let slots = (h.hard_wanted, h.hard_found.min(h.hard_wanted));
+        self.hard.push_back(slots);
+        (self.wanted, self.found) = (self.wanted + slots.0 as u64, self.found + slots.1 as u64);
+        if self.hard.len() > TRAINED_AGE_WINDOW {
+            let (w, f) = self.hard.pop_front().expect("non-empty");
+            (self.wanted, self.found) = (self.wanted - w as u64, self.found - f as u64);
+        }
+    }
+
+    /// Median, 99th percentile and largest age over the window (None: no hard row in it).
+    pub fn percentiles(&self) -> Option<(i64, i64, i64)> {
+        if self.ages.is_empty() {
+            return None;
+        }
+        let mut a: Vec<i64> = self.ages.iter().copied().collect();
+        a.sort_unstable();
+        let at = |q: f64| a[((a.len() - 1) as f64 * q).round() as usize];
+        Some((at(0.5), at(0.99), at(1.0)))
+    }
+
+    /// Share of the window's hard slots that fell back to random examples.
+    pub fn fallback(&self) -> f32 {
+        if self.wanted > 0 {
+            1.0 - self.found as f32 / self.wanted as f32
+        } else {
+            0.0
+        }
+    }
+
+    /// Writes the trainer's heartbeat figures of these rows: [3] largest, [6] median, [7] 99th
+    /// percentile age over the window (−1: none), [5] the fallback share.
+    pub fn fill(&self, c: &mut Control) {
+        let (p50, p99, max) = self.percentiles().unwrap_or((-1, -1, -1));
+        c.figures[3] = max as f32;
+        c.figures[5] = self.fallback();
+        c.figures[6] = p50 as f32;
+        c.figures[7] = p99 as f32;
+    }
+}
+
 /// A decoded batch still in shared memory: its header (copied out and checked) and its pixels,
 /// borrowed until this is dropped.
 pub struct HeldBatch {
@@ -199,6 +277,8 @@ pub struct StepReader {
     pub rejected: u64,
     /// Steps found missing (a later one came first: lost in transit), each asked for again.
     pub gaps: u64,
+    /// The hard rows of the steps read, at the step that trains them.
+    pub trained: TrainedRows,
     /// The step asked for again, until it comes.
     resyncing: Option<u64>,
     /// Images in the store (ids at or above it are refused).
@@ -243,6 +323,7 @@ impl StepReader {
             duplicates: 0,
             rejected: 0,
             gaps: 0,
+            trained: TrainedRows::default(),
             resyncing: None,
             n_store,
         })
@@ -313,6 +394,7 @@ impl StepReader {
                 }
                 Some(_) => self.stall_s += waited,
             }
+            self.trained.record(step, &header);
             return Ok(HeldBatch { header, sample });
         }
     }
@@ -330,7 +412,33 @@ impl StepReader {
 
 #[cfg(test)]
 mod tests {
-    use super::Routing;
+    use super::{Routing, TrainedRows};
+    use quarry_proto::{BatchHeader, NO_STEP};
+
+    #[test]
+    fn trained_row_ages_are_taken_at_the_trained_step_over_a_window() {
+        let mut t = TrainedRows::default();
+        assert_eq!((t.percentiles(), t.fallback()), (None, 0.0));
+        for s in 0..300u64 {
+            let h = BatchHeader {
+                oldest_row_step: if s % 10 == 0 { NO_STEP } else { s.saturating_sub(s % 7) },
+                train_step_bound: if s == 250 { 249 } else { s + 5 },
+                hard_wanted: 12,
+                hard_found: if s < 100 { 0 } else { 6 },
+                ..Default::default()
+            };
+            t.record(s, &h);
+        }
+        let (p50, p99, max) = t.percentiles().unwrap();
+        assert_eq!((max, t.max_age), (6, Some(6)));
+        assert!(p50 <= p99 && p99 <= max && p50 >= 2, "{p50} {p99} {max}");
+        assert_eq!(t.late, 1, "step 250 came after its bound of 249");
+        // The last 200 steps: 100..300, each with half its hard slots filled.
+        assert!((t.fallback() - 0.5).abs() < 1e-6, "{}", t.fallback());
+        let mut c = quarry_proto::Control::default();
+        t.fill(&mut c);
+        assert_eq!((c.figures[3], c.figures[7]), (6.0, p99 as f32));
+    }
 
     #[test]
     fn every_step_goes_from_one_open_decoder_of_its_host_to_one_rank() {

@@ -27,6 +27,7 @@ fn plan(i: u64) -> TuplePlan {
         index: i,
         batch: i / 8,
         oldest_row_step: 3,
+        train_step_bound: 9,
         cache_version: 7,
         anchor: i * 3,
         positives: [i; MAX_POSITIVES],

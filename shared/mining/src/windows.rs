@@ -84,7 +84,7 @@ impl<'a> PaperWindows<'a> {
     /// train order, sliding by `window` per window, plus the anchors it serves.
     pub fn members(&self, w: u64) -> Vec<u32> {
         let (e, r) = (w / self.per_epoch(), (w % self.per_epoch()) as usize);
-        let policy = CachePolicy::PaperWindow { window: self.window, lookahead: self.lookahead, refresh_batches: 0 };
+        let policy = CachePolicy::PaperWindow { window: self.window, lookahead: self.lookahead };
         policy.members(r, &self.order(e), &self.anchors(e))
     }
 }

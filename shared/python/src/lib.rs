@@ -23,7 +23,7 @@ use pyo3::types::{PyBytes, PyDict};
 
 use quarry_ipc::{features_qos, Heartbeat, HeldBatch, Routing, SliceSender, StepInput, StepReader};
 use quarry_proto::{
-    control, features_service, process, role, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_REQUEST, NO_STEP, NO_WINDOW,
+    control, features_service, process, role, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_REQUEST, NO_WINDOW,
 };
 use quarry_store::Store;
 
@@ -56,16 +56,13 @@ pub struct Client {
     /// Where the launcher started the data plane: (mining batch, its first step, next step).
     start: (u64, u64, u64),
     /// Batch and first step of each step read and not finished yet.
-    open: HashMap<u64, (u64, u64, u64)>,
+    open: HashMap<u64, (u64, u64)>,
     features: SliceSender<FeatureUpdateHeader>,
     cache_dim: usize,
     seed: u64,
     beat: Heartbeat,
     loss: f32,
     images: u64,
-    /// Per step read: the steps' (hard wanted, hard found) and the oldest feature row's step.
-    hard: (u64, u64),
-    oldest_row_step: u64,
     // Declared last: the node outlives every port above.
     _node: quarry_ipc::IpcNode,
 }
@@ -148,8 +145,6 @@ impl Client {
             // 0 reads as "no loss reported" in the progress line, as for the null trainer.
             loss: 0.0,
             images: 0,
-            hard: (0, 0),
-            oldest_row_step: NO_STEP,
             _node: node,
         })
     }
@@ -170,6 +165,13 @@ impl Client {
     #[getter]
     fn steps(&self) -> u64 {
         self.steps
+    }
+
+    /// The step this rank read last (its weights stamp the rows it publishes), or before any,
+    /// the step the run starts at.
+    #[getter]
+    fn current_step(&self) -> u64 {
+        self.clock().0
     }
 
     /// The step this rank reads next.
@@ -243,10 +245,8 @@ impl Client {
             .map(|&id| self.store.entry(id).map(|e| ((e.easting, e.northing, e.yaw), e.condition)))
             .collect::<Result<_, _>>()
             .map_err(run_error)?;
-        self.open.insert(step, (h.batch, h.batch_first_step, h.oldest_row_step));
+        self.open.insert(step, (h.batch, h.batch_first_step));
         self.images += n as u64;
-        self.hard.0 += h.hard_wanted as u64;
-        self.hard.1 += h.hard_found as u64;
         self.next = step + self.routing.ranks as u64;
         self.send_beat(false);
         Ok(Some(Step {
@@ -279,9 +279,21 @@ impl Client {
     }
 
     /// Publishes embeddings (`rows`: little-endian f32 bytes, len(ids) × cache_dim, already
-    /// projected and L2-normalised) of `ids`, computed with the weights of `step`, to the
-    /// feature cache.
-    fn publish_rows(&self, py: Python<'_>, ids: Vec<u64>, rows: &[u8], step: u64) -> PyResult<u64> {
+    /// projected and L2-normalised) of `ids`, computed with the weights of `step` (default: the
+    /// step this rank read last), to the feature cache. The stamp is the run's clock: a step
+    /// this round of ranks has not reached yet is refused, since a row stamped in the future
+    /// would pass for fresher than it is.
+    #[pyo3(signature = (ids, rows, step = None))]
+    fn publish_rows(&self, py: Python<'_>, ids: Vec<u64>, rows: &[u8], step: Option<u64>) -> PyResult<u64> {
+        let ranks = self.routing.ranks as u64;
+        let (current, newest) = self.clock();
+        let step = step.unwrap_or(current);
+        if step > newest {
+            return Err(PyValueError::new_err(format!(
+                "step {step}: rows are stamped with the step whose weights computed them, and this run is at step {current} (rank {} of {ranks}): pass step.number, or leave the step out",
+                self.rank
+            )));
+        }
         let d = self.cache_dim;
         if rows.len() != ids.len() * d * 4 {
             return Err(PyValueError::new_err(format!(
@@ -364,13 +376,23 @@ impl Client {
 }
 
 impl Client {
+    /// (This rank's current step, the newest step of its round of ranks): the last step read
+    /// and the last step of the ranks' lockstep round it belongs to (DDP keeps them in
+    /// lockstep), or before any step, the step the run starts at.
+    fn clock(&self) -> (u64, u64) {
+        let ranks = self.routing.ranks as u64;
+        match self.next.checked_sub(ranks).filter(|&s| s >= self.start.2) {
+            Some(last) => (last, last - last % ranks + ranks - 1),
+            None => (self.start.2, self.start.2),
+        }
+    }
+
     /// Marks `step` (read earlier) finished.
     fn finish(&mut self, step: u64) {
-        if let Some((batch, first, oldest)) = self.open.remove(&step) {
+        if let Some((batch, first)) = self.open.remove(&step) {
             if self.done.is_none_or(|(s, _, _)| step > s) {
                 self.done = Some((step, batch, first));
             }
-            self.oldest_row_step = oldest;
         }
     }
 
@@ -381,8 +403,8 @@ impl Client {
         // Steps/s on the trainer's clock, from the first batch on (as the Rust trainers count).
         let elapsed = self.reader.elapsed_s().max(1e-9);
         let trained = self.done.map_or(0, |(s, _, _)| (s.saturating_sub(self.start.2)) / self.routing.ranks as u64 + 1);
-        let (stall, loss, images, oldest, hard) =
-            (self.reader.stall_fraction() as f32, self.loss, self.images, self.oldest_row_step, self.hard);
+        let (stall, loss, images) = (self.reader.stall_fraction() as f32, self.loss, self.images);
+        let rows = &self.reader.trained;
         let fill = |c: &mut quarry_proto::Control| {
             c.step = next;
             c.count = images;
@@ -390,9 +412,9 @@ impl Client {
             c.batch_first_step = first;
             c.figures[0] = stall;
             c.figures[1] = loss;
-            c.figures[3] = if oldest == NO_STEP { -1.0 } else { next.saturating_sub(oldest) as f32 };
             c.figures[4] = (trained as f64 / elapsed) as f32;
-            c.figures[5] = if hard.0 > 0 { 1.0 - hard.1 as f32 / hard.0 as f32 } else { 0.0 };
+            // The age of the rows trained on and the hard fallback, over the last steps.
+            rows.fill(c);
         };
         if finished {
             self.beat.now(control::DONE, fill);

@@ -165,9 +165,11 @@ class Client:
             self._projection[key] = m.to(device)
         return self._projection[key]
 
-    def publish(self, ids, desc, step, gather=None):
+    def publish(self, ids, desc, step=None, gather=None):
         """Sends embeddings of `ids` computed at `step` to this host's feature cache: `desc`
         (B, D) is projected to the cache's d and L2-normalised first, as the tch trainer does.
+        The rows are stamped with the run's clock: `step` defaults to the step this rank read
+        last, and a step the run has not reached yet is refused (ValueError).
 
         With several hosts every host's cache should see every rank's rows, so by default
         (`gather=None`: when torch.distributed is initialised and the run spans hosts) the rows
@@ -179,6 +181,8 @@ class Client:
             e = torch.nn.functional.normalize(e, dim=1)
             rows = e.cpu().contiguous().numpy().tobytes()
         ids = ids.tolist() if hasattr(ids, "tolist") else list(ids)
+        if step is None:
+            step = self._native.current_step
         sent = self._native.publish_rows(ids, rows, step)
         nodes = int(self._env.get("QUARRY_NODES", "1"))
         if gather is None:
