@@ -9,8 +9,8 @@ use std::time::Duration;
 
 use quarry_ipc::{batches_qos, features_qos, plans_qos, Sender, SliceReceiver, SliceSender};
 use quarry_proto::{
-    batch_service, features_service, plan_service, role, BatchHeader, FeatureUpdateHeader, TuplePlan, MAX_NEGATIVES,
-    MAX_POSITIVES, MAX_UPDATE_ROWS, NO_IMAGE, PLAN_LAST_IN_BATCH,
+    batch_service, features_service, plan_service, role, BatchHeader, FeatureUpdateHeader, TuplePlan, LAYOUT_VERSION,
+    MAX_NEGATIVES, MAX_POSITIVES, MAX_UPDATE_ROWS, NO_IMAGE, PLAN_LAST_IN_BATCH,
 };
 use quarry_store::{BuildOptions, Codec, EncodeOptions, Store};
 use quarry_world::{World, WorldConfig};
@@ -73,6 +73,10 @@ fn bad_plans(rng: &mut rand_chacha::ChaCha8Rng) -> Vec<TuplePlan> {
         p.positives = [rng.random(); MAX_POSITIVES];
         v.push(p);
     }
+    // A plan of another message layout (a miner of another build): refused, not fatal.
+    let mut p = plan(0, 0, false);
+    p.layout_version = LAYOUT_VERSION + 1;
+    v.push(p);
     v.retain(|p| p.check(300).is_err());
     v
 }
@@ -320,6 +324,8 @@ fn a_trainer_refuses_malformed_batches_and_trains_on_the_valid_ones() {
                 2 * one,
             ),
             (header(0, 2, 2, (u32::MAX, u32::MAX)), 2 * one),
+            // A decoder of another build: refused, the trainer waits on.
+            (BatchHeader { layout_version: LAYOUT_VERSION + 1, ..header(0, 2, 2, (w, h)) }, 2 * one),
             (
                 {
                     let mut x = header(0, 2, 2, (w, h));
@@ -463,6 +469,8 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
             (FeatureUpdateHeader { step: u64::MAX, ..good(1) }, 2 * d * 2),
             // A far-future stamp (the trainer is at step 0, the allowed lead 512 steps).
             (FeatureUpdateHeader { step: 1_000_000, ..good(1) }, 2 * d * 2),
+            // Another message layout (a peer of another build): refused, the cache goes on.
+            (FeatureUpdateHeader { layout_version: LAYOUT_VERSION + 1, ..good(1) }, 2 * d * 2),
         ];
         for (h, len) in bad {
             send(h, len, 0.5);
@@ -482,7 +490,7 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
         assert!(row.iter().all(|v| v.to_f32() == 0.25), "only the valid update landed");
         stop.store(true, Ordering::SeqCst);
         let r = cache.join().unwrap().unwrap();
-        assert_eq!((r.refused, r.future, r.updates), (7, 1, 1), "{r:?}");
+        assert_eq!((r.refused, r.future, r.updates), (8, 1, 1), "{r:?}");
         assert_eq!(m.newest_step(), 7, "the refused stamp left no trace");
     });
 }

@@ -371,6 +371,37 @@ fn a_miners_configuration_error_ends_the_run_at_once_with_its_own_message() {
 }
 
 #[test]
+fn a_heartbeat_of_another_layout_is_refused_and_the_run_goes_on() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("foreignbeat");
+    let spec = fx.spec("foreignbeat", 300, 5, "");
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 20);
+    // A process of another build on the run's control service (it once ended the launch).
+    let node = quarry_ipc::node("foreign-build").unwrap();
+    let tx = quarry_ipc::Sender::<quarry_proto::Control>::open(
+        &node,
+        &quarry_proto::control_service(&run),
+        quarry_ipc::control_qos(),
+    )
+    .unwrap();
+    let mut c = quarry_proto::Control::heartbeat(quarry_proto::process::TRAINER, 0);
+    c.layout_version = quarry_proto::LAYOUT_VERSION + 1;
+    c.step = 1 << 40;
+    for _ in 0..5 {
+        tx.publish(c).unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("heartbeat refused") && t.contains(&format!("pid {}", std::process::id())), "{t}");
+    assert_eq!(metrics_step(&logs), 300, "the run's position is its trainer's, not the foreign heartbeat's: {t}");
+}
+
+#[test]
 fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
     let _g = exclusive();
     let fx = Fixture::new();
@@ -441,6 +472,11 @@ fn a_second_launcher_is_refused_while_the_runs_processes_live() {
     unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
     child.wait().unwrap();
     assert!(wait_until_gone(&run, Duration::from_secs(2)).is_empty());
+    // A killed launcher leaves its directory for the next start with the id to clean: this
+    // test's own next start does, so a test run leaves nothing in /dev/shm.
+    let o = output(fx.launch(&fx.spec("locked3", 2, 0, ""), &run));
+    assert!(o.status.success(), "{}", text(&o));
+    assert!(!quarry_ipc::run_dir(&run).exists(), "the run's directory is gone after its clean start and end");
 }
 
 #[test]
@@ -471,6 +507,50 @@ fn supervise(spec: &Path, line: &str) {
 fn stop_signal(pid: i32) {
     // SAFETY: kill(2) of a process of a run this test started.
     unsafe { libc::kill(pid, libc::SIGSTOP) };
+}
+
+#[test]
+fn a_stopped_trainer_is_found_hung_and_the_run_ends_saying_so() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("trainerhang");
+    // 2.5 s steps: the null trainer beats through each (a step longer than hang_s is work,
+    // not a hang), and is only found hung once it is stopped.
+    let spec = fx.spec_with("trainerhang", 100_000, "use_cache = false\n", "kind = \"null\"\nstep_ms = 2500\n");
+    supervise(&spec, "hang_s = 2");
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 3);
+    let trainer = pids_of(&run, "null-trainer", 0);
+    assert_eq!(trainer.len(), 1);
+    stop_signal(trainer[0]);
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(!o.status.success(), "{t}");
+    assert!(t.contains(&format!("trainer (pid {}) sent no heartbeat", trainer[0])) && t.contains("hung"), "{t}");
+    assert!(!t.contains("miner-0 (pid") && !t.contains("decoder-0 (pid"), "the data plane waits, not hung: {t}");
+    assert!(wait_until_gone(&run, Duration::from_secs(2)).is_empty());
+}
+
+#[test]
+fn a_hung_decoder_is_outwaited_by_the_trainer_with_the_default_timeouts() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("defaulthang");
+    // Default [supervise] hang_s (60 s) and [trainer] timeout_s: the trainer once gave up at
+    // the very moment the launcher restarted the decoder, and the run ended.
+    let spec = fx.spec("defaulthang", 200, 5, "use_cache = false\n");
+    let logs = fx.logs(&run);
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&logs, &mut child, 20);
+    let decoder = pids_of(&run, "decoder", 0);
+    assert_eq!(decoder.len(), 1);
+    stop_signal(decoder[0]);
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("decoder-0 (pid") && t.contains("hung") && t.contains("restarts: data plane 1"), "{t}");
+    assert_eq!(metrics_step(&logs), 200);
 }
 
 #[test]

@@ -189,6 +189,25 @@ fn a_ranks_images_are_the_shared_memory_sample_and_the_borrowing_rule_holds() {
             "{v}"
         );
         assert_eq!(v["release_without_view"], true, "{v}");
+        assert_eq!(
+            v["in_place_refused"],
+            serde_json::json!(["div_", "view zero_", "setitem", "out=", "permuted fill_", "+="]),
+            "every in-place write into the pixels is a clear error: {v}"
+        );
+        assert_eq!(
+            (&v["numpy_writeable"], &v["pixels_unchanged"], &v["copy_writes"], &v["warning_filter_global"]),
+            (&serde_json::json!(false), &serde_json::json!(true), &serde_json::json!(true), &serde_json::json!(false)),
+            "{v}"
+        );
+        assert!(
+            v["native_release_with_view"].as_str().unwrap().contains("view(s) of its pixels are alive"),
+            "the native release refuses while a tensor views the pixels: {v}"
+        );
+        assert_eq!(
+            (&v["release_with_only_a_view_of_a_view"], &v["view_of_view_reads"]),
+            (&serde_json::json!(false), &serde_json::json!(true)),
+            "{v}"
+        );
         assert!(v["after_release"].as_str().unwrap().contains("released"), "{v}");
         // 2 tuples of anchor + 12 positives + 4 negatives.
         assert_eq!(v["split"], serde_json::json!([[2, 64], [2, 12, 64], [2, 4, 64], true, [2, 12]]), "{v}");
@@ -372,4 +391,61 @@ fn two_ranks_resume_from_rank_zeros_checkpoint_where_both_stopped() {
             assert_eq!((&a.ids, &a.params), (&b.ids, &b.params), "rank {rank} step {}: tuples and parameters", a.step);
         }
     }
+}
+
+#[test]
+fn a_killed_host_ends_the_other_hosts_run_with_one_message_and_a_resumable_checkpoint() {
+    let fx = Fixture::new();
+    // Both hosts read and write one checkpoint directory (a shared filesystem on a cluster).
+    let ckpt = fx.tmp.path().join("shared-checkpoints");
+    let with_hosts = |name: &str, steps: u64| {
+        let spec = fx.spec(name, steps, 1, &example(), TRAIN);
+        let text = std::fs::read_to_string(&spec).unwrap().replace(
+            "checkpoint_every = 10\n",
+            &format!("checkpoint_every = 10\nhost_timeout_s = 4\ncheckpoint_dir = \"{}\"\n", ckpt.display()),
+        );
+        std::fs::write(&spec, text).unwrap();
+        spec
+    };
+    let (long, short) = (with_hosts("lost", 400), with_hosts("back", 50));
+    let port = || std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port();
+    let host = |spec: &Path, h: usize, master: &str, extra: &[&str]| {
+        let mut args = vec!["--nodes", "2", "--node-rank", if h == 0 { "0" } else { "1" }, "--master", master];
+        args.extend(extra);
+        fx.command(spec, &format!("lost{h}"), &args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let master = format!("127.0.0.1:{}", port());
+    let (h0, mut h1) = (host(&long, 0, &master, &[]), host(&long, 1, &master, &[]));
+    common::wait_for_step(&fx.logs("lost1"), &mut h1, 24);
+    // Host 1 dies whole: its launcher is killed, and every process it started with it.
+    // SAFETY: kill(2) of the launcher this test started.
+    unsafe { libc::kill(h1.id() as i32, libc::SIGKILL) };
+    h1.wait().unwrap();
+    let started = std::time::Instant::now();
+    let o0 = h0.wait_with_output().unwrap();
+    let said = String::from_utf8_lossy(&o0.stdout).to_string() + &String::from_utf8_lossy(&o0.stderr);
+    assert!(!o0.status.success(), "host 0's run ends: {said}");
+    // Liveness, not speed: without the watch, host 0 waits for gloo's 30-minute timeout.
+    assert!(
+        started.elapsed() < std::time::Duration::from_secs(120),
+        "host 0 ended {:?} after the kill",
+        started.elapsed()
+    );
+    assert!(
+        said.contains("host 1 lost") && said.contains("--resume") && said.contains("step-000000"),
+        "one clear message naming the lost host and the checkpoint to resume from: {said}"
+    );
+    assert_eq!(said.matches("host 1 lost").count(), 1, "one message: {said}");
+    // The checkpoint is resumable: both hosts go on from it to the end.
+    let master = format!("127.0.0.1:{}", port());
+    let (h0, h1) = (host(&short, 0, &master, &["--resume"]), host(&short, 1, &master, &["--resume"]));
+    let (o0, o1) = (h0.wait_with_output().unwrap(), h1.wait_with_output().unwrap());
+    fx.succeeded(&o0, "lost0");
+    fx.succeeded(&o1, "lost1");
+    let (r0, r1) = (records(&fx.logs("lost0"), 0), records(&fx.logs("lost1"), 1));
+    assert_eq!((r0.last().map(|r| r.step), r1.last().map(|r| r.step)), (Some(48), Some(49)), "resumed to the end");
 }

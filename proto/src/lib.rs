@@ -19,7 +19,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every message layout in this crate.
-pub const LAYOUT_VERSION: u32 = 4;
+pub const LAYOUT_VERSION: u32 = 5;
 /// Most positives a plan carries.
 pub const MAX_POSITIVES: usize = 16;
 /// Most negatives a plan carries.
@@ -33,7 +33,7 @@ pub const NO_STEP: u64 = u64::MAX;
 /// the distance losses. Ids are store image ids.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::TuplePlan::v4")]
+#[type_name("quarry::TuplePlan::v5")]
 pub struct TuplePlan {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -174,7 +174,7 @@ pub mod role {
 /// u8 (HWC RGB), image k at byte `k × height × width × 3`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::BatchHeader::v4")]
+#[type_name("quarry::BatchHeader::v5")]
 pub struct BatchHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -293,7 +293,7 @@ pub const MAX_FEATURE_DIM: usize = 4096;
 /// little-endian), row k belonging to `ids[k]`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::FeatureUpdateHeader::v4")]
+#[type_name("quarry::FeatureUpdateHeader::v5")]
 pub struct FeatureUpdateHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -301,15 +301,16 @@ pub struct FeatureUpdateHeader {
     pub n_rows: u32,
     /// Descriptor dimension.
     pub dim: u32,
-    /// Padding; zero.
-    pub reserved: u32,
+    /// Images of the update that could not be embedded (their records fail to decode), listed
+    /// in `ids` after the rows: their rows are absent, never a zero image's embedding.
+    pub n_failed: u32,
     /// Training step the rows were computed at.
     pub step: u64,
     /// The [`RefreshRequest::request`] these rows answer, [`NO_REQUEST`] for the trainer's own.
     pub request: u64,
     /// The paper window the rows refresh ([`RefreshRequest::window`]), [`NO_WINDOW`] otherwise.
     pub window: u64,
-    /// Image ids of the rows, [`NO_IMAGE`] past `n_rows`.
+    /// Image ids of the rows, then of the failed images, [`NO_IMAGE`] past `n_rows + n_failed`.
     pub ids: [u64; MAX_UPDATE_ROWS],
 }
 
@@ -322,7 +323,7 @@ pub const NO_WINDOW: u64 = u64::MAX;
 /// the rows back as a feature update naming this request.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::RefreshRequest::v4")]
+#[type_name("quarry::RefreshRequest::v5")]
 pub struct RefreshRequest {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -354,7 +355,7 @@ impl Default for FeatureUpdateHeader {
             layout_version: LAYOUT_VERSION,
             n_rows: 0,
             dim: 0,
-            reserved: 0,
+            n_failed: 0,
             step: 0,
             request: NO_REQUEST,
             window: NO_WINDOW,
@@ -420,7 +421,7 @@ pub const CONTROL_FIGURES: usize = 8;
 ///   those ages.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("quarry::Control::v4")]
+#[type_name("quarry::Control::v5")]
 pub struct Control {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -557,7 +558,7 @@ mod tests {
         c[..16].rotate_left(8);
         assert_ne!(pixel_checksum(&a), pixel_checksum(&c));
         // SAFETY: type_name only returns the static string set by the derive.
-        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v4");
+        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v5");
     }
 
     #[test]

@@ -4,6 +4,7 @@ split's shapes, publish and report. Writes what it found to $QUARRY_LOG_DIR/chec
 """
 import json
 import os
+import warnings
 
 import torch
 
@@ -31,9 +32,46 @@ def main():
             out["zero_copy"] = False
         m = mapping_of(images.data_ptr())
         out["maps"].append(m)
+        # In-place writes into the read-only pixels are refused, the pixels stay as they were,
+        # and a copy is free to write.
+        before = int(images.sum())
+        refused = []
+        for name, write in [
+            ("div_", lambda: images.div_(255)),
+            ("view zero_", lambda: images[0].zero_()),
+            ("setitem", lambda: images.__setitem__((0, 0, 0, 0), 7)),
+            ("out=", lambda: torch.add(images, 1, out=images)),
+            ("permuted fill_", lambda: images.permute(0, 3, 1, 2).fill_(0)),
+        ]:
+            try:
+                write()
+            except RuntimeError as e:
+                if "read-only" in str(e):
+                    refused.append(name)
+        try:
+            images += 1
+        except RuntimeError:
+            refused.append("+=")
+        out["in_place_refused"] = refused
+        out["numpy_writeable"] = bool(images.numpy().flags.writeable)
+        out["pixels_unchanged"] = int(images.sum()) == before
+        out["copy_writes"] = bool((images.float().div_(255) <= 1).all())
+        out["warning_filter_global"] = any("not writable" in str(f[1]) for f in warnings.filters)
+        # The native release cannot free pixels a tensor views, even a view of a view.
+        part = images[1:].flatten()
+        try:
+            step._native.release()
+            out["native_release_with_view"] = "freed"
+        except BufferError as e:
+            out["native_release_with_view"] = str(e)
         # The borrowing rule: no release while a view lives (the view stays valid), and at once
         # without one.
         out["release_with_view"] = step.release()
+        del images
+        out["release_with_only_a_view_of_a_view"] = step.release()
+        out["view_of_view_reads"] = int(part[0]) == int(step.images[1, 0, 0, 0])
+        del part
+        images = step.images
         out["view_still_reads"] = int(images[0, 0, 0, 0]) == int(step.images[0, 0, 0, 0])
         desc = torch.nn.functional.normalize(images.float().flatten(1)[:, :64], dim=1)
         a, p, n, o, dist = step.split(desc)

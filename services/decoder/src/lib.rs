@@ -20,8 +20,8 @@ use std::time::{Duration, Instant};
 
 use quarry_ipc::{batches_qos, plans_qos, Heartbeat, Receiver, SliceSender};
 use quarry_proto::{
-    batch_service, check_version, control, pixel_checksum, plan_service, process, role, BatchHeader, TuplePlan,
-    MAX_BATCH_IMAGES, NO_STEP, PLANS_PER_BATCH, PLAN_LAST_IN_BATCH, PLAN_SKIP,
+    batch_service, control, pixel_checksum, plan_service, process, role, BatchHeader, TuplePlan, MAX_BATCH_IMAGES,
+    NO_STEP, PLANS_PER_BATCH, PLAN_LAST_IN_BATCH, PLAN_SKIP,
 };
 use quarry_store::{codec, RgbImage, Store};
 
@@ -207,7 +207,8 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
             continue;
         };
         waited = Instant::now();
-        check_version(&format!("miner {k}"), plan.layout_version)?;
+        // A plan of another layout is refused with the malformed ones below (plan.check), not
+        // fatal: every decoder refuses the same plans, so all still agree on the steps.
         if plan.batch < batch {
             continue; // left over from before a restart
         }

@@ -147,6 +147,16 @@ pub struct CacheReport {
     pub future: u64,
     /// Rows of a reloaded snapshot stamped after the start step, dropped.
     pub dropped: u64,
+    /// Whether a shared matrix that was there could not be re-opened (its rows lost).
+    pub lost_matrix: bool,
+    /// Whether an unusable snapshot was moved aside.
+    pub snapshot_set_aside: bool,
+    /// Rows that held NaN or infinity, not stored.
+    pub non_finite: u64,
+    /// Of those, paper-window rows left absent after their re-embeddings.
+    pub given_up: u64,
+    /// Images their senders could not decode: rows made absent.
+    pub undecodable: u64,
     /// Rows written (an image can be written many times).
     pub rows: u64,
     /// Of which from refreshers.
@@ -159,6 +169,33 @@ pub struct CacheReport {
     pub snapshots: u64,
     /// Newest step seen.
     pub version: u64,
+}
+
+/// What [`Cache::open`] started with, and what it could not keep.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct Opened {
+    /// Rows present (re-opened or reloaded).
+    pub present: usize,
+    /// Rows of a reloaded snapshot stamped after the start step, dropped.
+    pub dropped: usize,
+    /// Why a shared matrix that was there could not be re-opened (its rows are lost).
+    pub lost: Option<String>,
+    /// A snapshot that could not be used: where it was moved, and why.
+    pub set_aside: Option<(PathBuf, String)>,
+}
+
+/// Moves an unusable snapshot to `<name>.unreadable[.N]` beside it (never over an earlier one).
+fn set_aside(p: &std::path::Path) -> std::io::Result<PathBuf> {
+    let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    for n in 0..1000 {
+        let suffix = if n == 0 { String::new() } else { format!(".{n}") };
+        let to = p.with_file_name(format!("{name}.unreadable{suffix}"));
+        if !to.exists() {
+            std::fs::rename(p, &to)?;
+            return Ok(to);
+        }
+    }
+    Err(std::io::Error::other("1000 snapshots are set aside already"))
 }
 
 /// The shared matrix and the map from store image id to row.
@@ -185,47 +222,84 @@ const STAMP_LAG: Duration = Duration::from_secs(2);
 impl Cache {
     /// The train split's rows in `shared`: re-opened when it is there and matches (a restart),
     /// else created, and then filled from `snapshot` when that matches, without its rows
-    /// stamped after `start_step` (a resumed run's discarded trajectory); returns the cache, the
-    /// rows it starts with and the snapshot rows dropped.
+    /// stamped after `start_step` (a resumed run's discarded trajectory). Every loss is said: a
+    /// shared matrix that cannot be re-opened (its rows are lost) and a snapshot that cannot be
+    /// used (moved aside for inspection, so the next snapshot does not overwrite it).
     pub fn open(
         store: &Store,
         dim: usize,
         shared: &std::path::Path,
         snapshot: Option<&std::path::Path>,
         start_step: u64,
-    ) -> Result<(Self, usize, usize), CacheError> {
+    ) -> Result<(Self, Opened), CacheError> {
         let geo = GeoIndex::from_store(store, Split::Train)?;
         let ids: Vec<u64> = (0..geo.len()).map(|i| geo.image_id(i as u32)).collect();
         let row_of = ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let mut opened = Opened::default();
         // SAFETY: the shared file belongs to this run's private directory and is only replaced
         // by rename, never truncated.
-        let reopened =
-            unsafe { SharedCache::open(shared, true) }.ok().filter(|m| (m.len(), m.dim()) == (ids.len(), dim));
-        let mut dropped = 0;
+        let reopened = match unsafe { SharedCache::open(shared, true) } {
+            Ok(m) if (m.len(), m.dim()) == (ids.len(), dim) => Some(m),
+            Ok(m) => {
+                opened.lost = Some(format!(
+                    "{} holds {} rows of {} values, the run wants {} of {dim}",
+                    shared.display(),
+                    m.len(),
+                    m.dim(),
+                    ids.len()
+                ));
+                None
+            }
+            Err(_) if !shared.exists() => None, // the run's first start
+            Err(e) => {
+                opened.lost = Some(e.to_string());
+                None
+            }
+        };
+        if let Some(why) = &opened.lost {
+            tracing::warn!(
+                path = %shared.display(),
+                "the shared feature matrix could not be re-opened ({why}): its rows are lost, a new one is \
+                 made{}",
+                if snapshot.is_some() { " and filled from the snapshot" } else { "" }
+            );
+        }
         let matrix = match reopened {
             Some(m) => m,
             None => {
                 let m = SharedCache::create(shared, ids.len(), dim)?;
-                // SAFETY: snapshots are written by rename and never modified in place.
-                if let Some(snap) = snapshot.and_then(|p| unsafe { FeatureCache::open(p) }.ok()) {
-                    match m.load(&snap) {
+                if let Some(p) = snapshot.filter(|p| p.exists()) {
+                    // SAFETY: snapshots are written by rename and never modified in place.
+                    let loaded = unsafe { FeatureCache::open(p) }.and_then(|snap| m.load(&snap));
+                    match loaded {
                         Ok(n) => {
-                            dropped = m.drop_after(start_step.min(i64::MAX as u64) as i64);
+                            opened.dropped = m.drop_after(start_step.min(i64::MAX as u64) as i64);
                             tracing::info!(
-                                rows = n - dropped,
-                                dropped,
+                                rows = n - opened.dropped,
+                                dropped = opened.dropped,
                                 start_step,
                                 "reloaded the last snapshot, without its rows stamped after the start step"
                             )
                         }
-                        Err(e) => tracing::warn!(%e, "snapshot ignored"),
+                        Err(e) => {
+                            let aside = set_aside(p);
+                            tracing::warn!(
+                                path = %p.display(),
+                                "the snapshot cannot be used ({e}): the cache starts without its rows; {}",
+                                match &aside {
+                                    Ok(a) => format!("it is kept for inspection as {}", a.display()),
+                                    Err(e) => format!("moving it aside failed ({e}), the next snapshot replaces it"),
+                                }
+                            );
+                            opened.set_aside = Some((aside.unwrap_or_else(|_| p.to_path_buf()), e.to_string()));
+                        }
                     }
                 }
                 m
             }
         };
-        let present = (0..matrix.len()).filter(|&i| matrix.step(i) != NEVER).count();
-        Ok((Self { matrix, row_of, ids, stamp_limit: None, clock_origin: None, own_rows: true }, present, dropped))
+        opened.present = (0..matrix.len()).filter(|&i| matrix.step(i) != NEVER).count();
+        Ok((Self { matrix, row_of, ids, stamp_limit: None, clock_origin: None, own_rows: true }, opened))
     }
 
     /// The matrix.
@@ -255,13 +329,17 @@ impl Cache {
         now
     }
 
-    /// Applies one update (header + little-endian f16 rows); returns (rows written, ignored).
-    /// Every count and length is checked against the header's bounds before anything is read.
-    pub fn apply(&mut self, h: &FeatureUpdateHeader, payload: &[u8]) -> Result<(u64, u64), BadUpdate> {
+    /// Applies one update (header + little-endian f16 rows, then the images that failed to
+    /// embed, whose rows become absent). Every count and length is checked against the
+    /// header's bounds before anything is read.
+    pub fn apply(&mut self, h: &FeatureUpdateHeader, payload: &[u8]) -> Result<Applied, BadUpdate> {
         let bad = |detail: String| BadUpdate { step: h.step, detail, ahead: false };
         let (n, d) = (h.n_rows as usize, h.dim as usize);
         if d != self.matrix.dim() {
             return Err(bad(format!("rows of dimension {d}, the cache holds {}", self.matrix.dim())));
+        }
+        if (n as u64 + h.n_failed as u64) > MAX_UPDATE_ROWS as u64 {
+            return Err(bad(format!("{n} rows and {} failed images in one update", h.n_failed)));
         }
         if n > MAX_UPDATE_ROWS || Some(payload.len()) != n.checked_mul(d).and_then(|x| x.checked_mul(2)) {
             return Err(bad(format!("{} payload bytes for {n} rows of {d} f16", payload.len())));
@@ -280,27 +358,47 @@ impl Cache {
             }
         }
         if h.request == NO_REQUEST && !self.own_rows {
-            return Ok((0, n as u64));
+            return Ok(Applied { ignored: n as u64, ..Applied::default() });
         }
-        let (mut written, mut ignored) = (0, 0);
+        let mut a = Applied::default();
         let mut row = vec![0f32; d];
         for (k, &id) in h.ids[..n].iter().enumerate() {
             let Some(&r) = self.row_of.get(&id) else {
-                ignored += 1;
+                a.ignored += 1;
                 continue;
             };
             for (x, b) in row.iter_mut().zip(payload[k * d * 2..(k + 1) * d * 2].chunks_exact(2)) {
                 *x = half::f16::from_le_bytes([b[0], b[1]]).to_f32();
             }
             if row.iter().any(|x| !x.is_finite()) {
-                ignored += 1;
+                a.non_finite.push(id);
                 continue;
             }
             self.matrix.write_row(r, &row, h.step as i64).map_err(|e| bad(e.to_string()))?;
-            written += 1;
+            a.written += 1;
         }
-        Ok((written, ignored))
+        // An image that failed to embed has no row: an older one would be trusted as its own.
+        for id in &h.ids[n..n + h.n_failed as usize] {
+            if let Some(&r) = self.row_of.get(id) {
+                a.failed.push(*id);
+                self.matrix.clear_row(r);
+            }
+        }
+        Ok(a)
     }
+}
+
+/// What one update did to the matrix.
+#[derive(Debug, Default, Clone, PartialEq, Eq)]
+pub struct Applied {
+    /// Rows written.
+    pub written: u64,
+    /// Rows of images outside the train split (or the trainer's rows under the paper policy).
+    pub ignored: u64,
+    /// Images whose rows hold NaN or infinity: not stored.
+    pub non_finite: Vec<u64>,
+    /// Train images their sender could not embed (corrupt records): their rows made absent.
+    pub failed: Vec<u64>,
 }
 
 /// One refresh request in flight.
@@ -325,6 +423,8 @@ struct Refresh<'a> {
     open_windows: BTreeMap<u64, HashSet<u64>>,
     /// Work queued to send: (window, ids).
     queue: std::collections::VecDeque<(u64, Vec<u64>)>,
+    /// Paper policy: how often each id's row came back with NaN.
+    retries: HashMap<u64, u32>,
     /// Whole policy: the pace of requests.
     pace: Pace,
 }
@@ -448,18 +548,37 @@ impl Refresh<'_> {
         Ok(())
     }
 
-    /// Records rows that answered `request`; returns the number of paper windows now complete.
-    fn answered(&mut self, request: u64, window: u64, ids: &[u64]) -> Option<u64> {
+    /// Records what answered `request`: rows and failed images settle their ids, `retry` (rows
+    /// that held NaN) go back to the queue up to [`NON_FINITE_RETRIES`] times and then settle
+    /// as absent. Returns the number of paper windows now complete (None: no change) and how
+    /// many ids were given up.
+    fn answered(&mut self, request: u64, window: u64, ids: &[u64], retry: &[u64]) -> (Option<u64>, u64) {
         if self.pending.get(&request).is_some_and(|p| p.ids.iter().all(|i| ids.contains(i))) {
             self.pending.remove(&request);
         }
         if window == NO_WINDOW {
-            return None;
+            return (None, 0); // the round-robin comes back to them
+        }
+        let mut again = Vec::new();
+        let mut given_up = 0;
+        for &id in retry {
+            let n = self.retries.entry(id).or_insert(0);
+            *n += 1;
+            if *n <= NON_FINITE_RETRIES {
+                again.push(id);
+            } else {
+                self.retries.remove(&id);
+                given_up += 1;
+            }
         }
         if let Some(left) = self.open_windows.get_mut(&window) {
-            ids.iter().for_each(|i| {
+            ids.iter().filter(|i| !again.contains(i)).for_each(|i| {
                 left.remove(i);
             });
+        }
+        if !again.is_empty() {
+            // Re-embedded with the newest weights: a window is complete only with every row.
+            self.queue.push_back((window, again));
         }
         // Windows complete in order.
         let mut done = None;
@@ -470,9 +589,13 @@ impl Refresh<'_> {
             self.open_windows.remove(&w);
             done = Some(w + 1);
         }
-        done
+        (done, given_up)
     }
 }
+
+/// How often a paper window's row that came back with NaN is asked for again before it is
+/// left absent (a diverged network stops the trainer itself).
+const NON_FINITE_RETRIES: u32 = 3;
 
 /// Age statistics of the rows at `now` under the bound `max_age`.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -515,8 +638,8 @@ pub fn age_stats(m: &SharedCache, max_age: Option<u64>, ages: &mut Vec<i64>) -> 
 pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheError> {
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
-    let (mut cache, present, dropped) =
-        Cache::open(&store, cfg.dim, &cfg.shared, cfg.snapshot.as_deref(), cfg.start.step)?;
+    let (mut cache, opened) = Cache::open(&store, cfg.dim, &cfg.shared, cfg.snapshot.as_deref(), cfg.start.step)?;
+    let present = opened.present;
     // The run's clock from the start: miners bound the trained step with it, and rows stamped
     // ahead of it are refused.
     cache.advance_clock(cfg.start, cfg.max_lead_steps);
@@ -538,6 +661,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
             .map(|k| Sender::open(&node, &refresh_service(&cfg.run_id, k), refresh_qos()))
             .collect::<Result<_, _>>()?,
         pending: HashMap::new(),
+        retries: HashMap::new(),
         next_request: 0,
         cursor: 0,
         windows: None,
@@ -558,7 +682,9 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
     }
     let mut report = CacheReport {
         reloaded: present as u64,
-        dropped: dropped as u64,
+        dropped: opened.dropped as u64,
+        lost_matrix: opened.lost.is_some(),
+        snapshot_set_aside: opened.set_aside.is_some(),
         version: cache.matrix.newest_step().max(0) as u64,
         ..Default::default()
     };
@@ -585,22 +711,55 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
         let got = rx.recv_with(Duration::from_millis(20), |h, px| {
             // The header is copied out of shared memory before any field is trusted.
             let h = *h;
-            check_version("trainer or refresher", h.layout_version)?;
-            let applied = cache.apply(&h, px);
-            Ok::<_, CacheError>((h, applied))
+            // Another layout is refused and counted like any malformed update: a peer of
+            // another build must not take the cache down (its restarts would repeat it).
+            let applied = match check_version("a trainer or refresher (feature update)", h.layout_version) {
+                Ok(()) => cache.apply(&h, px),
+                Err(e) => Err(BadUpdate { step: h.step, detail: e.to_string(), ahead: false }),
+            };
+            (h, applied)
         })?;
-        if let Some(r) = got {
-            let (h, applied) = r?;
+        if let Some((h, applied)) = got {
             match applied {
-                Ok((w, i)) => {
+                Ok(a) => {
                     report.updates += 1;
-                    report.rows += w;
-                    report.ignored += i;
+                    report.rows += a.written;
+                    report.ignored += a.ignored;
+                    report.non_finite += a.non_finite.len() as u64;
+                    report.undecodable += a.failed.len() as u64;
                     report.version = report.version.max(h.step);
+                    if !a.non_finite.is_empty() {
+                        tracing::warn!(
+                            step = h.step,
+                            rows = a.non_finite.len(),
+                            total = report.non_finite,
+                            first = a.non_finite[0],
+                            "rows holding NaN or infinity were not stored{}",
+                            if h.window == NO_WINDOW { "" } else { "; their window waits for them again" }
+                        );
+                    }
+                    if !a.failed.is_empty() {
+                        tracing::warn!(
+                            step = h.step,
+                            images = a.failed.len(),
+                            total = report.undecodable,
+                            first = a.failed[0],
+                            "images that failed to decode have no row (run `quarry store verify` on the store)"
+                        );
+                    }
                     if h.request != NO_REQUEST {
-                        report.refreshed += w;
-                        let n = (h.n_rows as usize).min(MAX_UPDATE_ROWS);
-                        if let Some(done) = refresh.answered(h.request, h.window, &h.ids[..n]) {
+                        report.refreshed += a.written;
+                        let n = (h.n_rows as usize + h.n_failed as usize).min(MAX_UPDATE_ROWS);
+                        let (done, given_up) = refresh.answered(h.request, h.window, &h.ids[..n], &a.non_finite);
+                        report.given_up += given_up;
+                        if given_up > 0 {
+                            tracing::warn!(
+                                window = h.window,
+                                given_up,
+                                "rows still NaN after {NON_FINITE_RETRIES} re-embeddings are left absent"
+                            );
+                        }
+                        if let Some(done) = done {
                             cache.matrix.set_windows_done(done);
                         }
                     }
@@ -617,14 +776,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
         if let Some(p) = cfg.snapshot.as_ref().filter(|_| snapped.elapsed() >= cfg.snapshot_every) {
             // Written beside the loop, which keeps the heartbeat going: an fsync on a busy disk
             // can take seconds, and a silent cache would be taken for a hung one and killed.
-            let saved = std::thread::scope(|s| {
-                let writer = s.spawn(|| cache.matrix.save_snapshot(p));
-                while !writer.is_finished() {
-                    quarry_ipc::keepalive();
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-                writer.join().unwrap_or_else(|e| std::panic::resume_unwind(e))
-            });
+            let saved = quarry_ipc::while_beating(|| cache.matrix.save_snapshot(p));
             match saved {
                 Ok(_) => report.snapshots += 1,
                 Err(e) => tracing::warn!(%e, "snapshot failed; the previous one is kept"),
@@ -671,6 +823,11 @@ mod tests {
     use quarry_store::BuildOptions;
     use quarry_world::{World, WorldConfig};
 
+    /// (rows written, ignored) of an update.
+    fn wi(a: Applied) -> (u64, u64) {
+        (a.written, a.ignored)
+    }
+
     fn update(step: u64, ids: &[u64], d: usize, value: f32) -> (FeatureUpdateHeader, Vec<u8>) {
         let mut h = FeatureUpdateHeader { n_rows: ids.len() as u32, dim: d as u32, step, ..Default::default() };
         h.ids[..ids.len()].copy_from_slice(ids);
@@ -694,13 +851,13 @@ mod tests {
         // SAFETY: private test store.
         let store = unsafe { Store::open(&dir) }.unwrap();
         let shared = tmp.path().join(SHARED);
-        let (mut cache, present, _) = Cache::open(&store, 4, &shared, None, 0).unwrap();
+        let (mut cache, Opened { present, .. }) = Cache::open(&store, 4, &shared, None, 0).unwrap();
         assert_eq!(present, 0);
         let geo = GeoIndex::from_store(&store, Split::Train).unwrap();
         let (a, b) = (geo.image_id(3), geo.image_id(10));
         let not_train = (0..store.len() as u64).find(|id| !cache.row_of.contains_key(id)).unwrap();
         let (h, px) = update(7, &[a, b, not_train], 4, 0.5);
-        assert_eq!(cache.apply(&h, &px).unwrap(), (2, 1));
+        assert_eq!(wi(cache.apply(&h, &px).unwrap()), (2, 1));
         let mut row = vec![half::f16::ZERO; 4];
         assert_eq!(cache.matrix().read_row(3, &mut row).unwrap().step, 7);
         assert_eq!(row, vec![half::f16::from_f32(0.5); 4]);
@@ -713,7 +870,16 @@ mod tests {
         h.n_rows = u32::MAX;
         assert!(cache.apply(&h, &px).is_err(), "a huge row count is refused, not read");
         let (h, px) = update(9, &[a], 4, f32::NAN);
-        assert_eq!(cache.apply(&h, &px).unwrap(), (0, 1), "non-finite rows are not stored");
+        assert_eq!(cache.apply(&h, &px).unwrap().non_finite, vec![a], "non-finite rows are not stored");
+        // An image its sender failed to decode: its row becomes absent (not a zero image's).
+        let mut h = FeatureUpdateHeader { n_rows: 0, n_failed: 1, dim: 4, step: 9, ..Default::default() };
+        h.ids[0] = a;
+        assert_eq!(cache.matrix().step(3), 7);
+        assert_eq!(cache.apply(&h, &[]).unwrap().failed, vec![a]);
+        assert_eq!(cache.matrix().step(3), NEVER, "the failed image's old row is gone");
+        h.n_failed = MAX_UPDATE_ROWS as u32;
+        h.n_rows = 1;
+        assert!(cache.apply(&h, &[0; 8]).is_err(), "rows and failed ids beyond one update are refused");
         // Once the trainer's clock is known, a stamp beyond it and the allowed lead is refused
         // (one far-future stamp would otherwise pass for the freshest row of the run), and the
         // clock never goes back.
@@ -729,14 +895,14 @@ mod tests {
         let (h, px) = update(31 + STAMP_SLACK, &[b], 4, 0.25);
         assert!(cache.apply(&h, &px).unwrap_err().ahead);
         let (h, px) = update(30, &[b], 4, 0.25);
-        assert_eq!(cache.apply(&h, &px).unwrap(), (1, 0), "within the lead");
+        assert_eq!(wi(cache.apply(&h, &px).unwrap()), (1, 0), "within the lead");
         assert_eq!(cache.matrix().step(10), 30);
         // Under the paper policy only refreshers' rows land (a window is one network's).
         cache.own_rows = false;
         let (h, px) = update(31, &[a], 4, 0.75);
-        assert_eq!(cache.apply(&h, &px).unwrap(), (0, 1));
+        assert_eq!(wi(cache.apply(&h, &px).unwrap()), (0, 1));
         let (h, px) = update(31, &[a], 4, 0.75);
-        assert_eq!(cache.apply(&FeatureUpdateHeader { request: 5, window: 0, ..h }, &px).unwrap(), (1, 0));
+        assert_eq!(wi(cache.apply(&FeatureUpdateHeader { request: 5, window: 0, ..h }, &px).unwrap()), (1, 0));
         assert_eq!(cache.matrix().step(3), 31);
         let (h, px) = update(7, &[a], 4, 0.5);
         cache.apply(&FeatureUpdateHeader { request: 6, window: 0, ..h }, &px).unwrap();
@@ -746,17 +912,69 @@ mod tests {
         let snap = tmp.path().join("snap.bin");
         cache.matrix().save_snapshot(&snap).unwrap();
         drop(cache);
-        let (_, present, dropped) = Cache::open(&store, 4, &shared, Some(&snap), 10).unwrap();
-        assert_eq!((present, dropped), (2, 0), "a live matrix is the same trajectory: kept whole");
+        let o = Cache::open(&store, 4, &shared, Some(&snap), 10).unwrap().1;
+        assert_eq!((o.present, o.dropped), (2, 0), "a live matrix is the same trajectory: kept whole");
         std::fs::remove_file(&shared).unwrap();
-        let (_, present, dropped) = Cache::open(&store, 4, &shared, Some(&snap), 40).unwrap();
-        assert_eq!((present, dropped), (2, 0), "reloaded from the snapshot");
+        let o = Cache::open(&store, 4, &shared, Some(&snap), 40).unwrap().1;
+        assert_eq!((o.present, o.dropped, o.lost.as_deref()), (2, 0, None), "reloaded from the snapshot");
         std::fs::remove_file(&shared).unwrap();
-        let (reloaded, present, dropped) = Cache::open(&store, 4, &shared, Some(&snap), 10).unwrap();
-        assert_eq!((present, dropped), (1, 1), "a resume at step 10 drops the row of step 30");
+        let (reloaded, o) = Cache::open(&store, 4, &shared, Some(&snap), 10).unwrap();
+        assert_eq!((o.present, o.dropped), (1, 1), "a resume at step 10 drops the row of step 30");
         assert_eq!((reloaded.matrix().step(3), reloaded.matrix().step(10)), (7, NEVER));
-        let (_, present, _) = Cache::open(&store, 8, &tmp.path().join("other.shm"), Some(&snap), 40).unwrap();
-        assert_eq!(present, 0, "a snapshot of another dimension is ignored");
+        drop(reloaded);
+        // A snapshot of another dimension cannot be used: said, and kept aside (the next
+        // snapshot would overwrite it) with its bytes.
+        let bytes = std::fs::read(&snap).unwrap();
+        let o = Cache::open(&store, 8, &tmp.path().join("other.shm"), Some(&snap), 40).unwrap().1;
+        assert_eq!(o.present, 0);
+        let (aside, why) = o.set_aside.expect("the snapshot was set aside");
+        assert!(why.contains("snapshot of"), "{why}");
+        assert_eq!(aside, tmp.path().join("snap.bin.unreadable"));
+        assert_eq!(std::fs::read(&aside).unwrap(), bytes);
+        assert!(!snap.exists());
+        // A truncated snapshot: the same, beside the first one set aside.
+        std::fs::write(&snap, &bytes[..bytes.len() / 3]).unwrap();
+        std::fs::remove_file(&shared).unwrap();
+        let o = Cache::open(&store, 4, &shared, Some(&snap), 40).unwrap().1;
+        assert_eq!(o.present, 0);
+        assert_eq!(o.set_aside.unwrap().0, tmp.path().join("snap.bin.unreadable.1"));
+        // A shared matrix that is there but unreadable (or of another shape): its loss is said.
+        std::fs::write(&shared, b"not a feature matrix").unwrap();
+        let o = Cache::open(&store, 4, &shared, None, 0).unwrap().1;
+        assert!(o.lost.is_some(), "{o:?}");
+        let o = Cache::open(&store, 8, &shared, None, 0).unwrap().1;
+        assert!(o.lost.as_deref().is_some_and(|w| w.contains("of 4 values, the run wants")), "{o:?}");
+        let o = Cache::open(&store, 8, &shared, None, 0).unwrap().1;
+        assert_eq!(o.lost, None, "re-opened the one it made");
+    }
+
+    #[test]
+    fn a_paper_window_with_nan_rows_waits_for_them_and_a_failed_image_settles_its_row() {
+        let mut r = Refresh {
+            policy: Policy::Paper,
+            txs: Vec::new(),
+            pending: HashMap::new(),
+            retries: HashMap::new(),
+            next_request: 0,
+            cursor: 0,
+            windows: None,
+            next_window: 2,
+            open_windows: BTreeMap::from([(0, HashSet::from([1, 2, 3])), (1, HashSet::from([5]))]),
+            queue: Default::default(),
+            pace: Pace { origin: None, allowance: 0.0, at: Instant::now() },
+        };
+        // Row 2 came back NaN: window 0 stays open and asks for it again.
+        assert_eq!(r.answered(0, 0, &[1, 2, 3], &[2]), (None, 0));
+        assert_eq!(r.queue.pop_front(), Some((0, vec![2])));
+        // Image 2 fails to decode this time: settled (absent), and window 0 is complete.
+        assert_eq!(r.answered(1, 0, &[2], &[]), (Some(1), 0));
+        // A row NaN every time is left absent after its retries; then its window completes.
+        for _ in 0..NON_FINITE_RETRIES {
+            assert_eq!(r.answered(2, 1, &[5], &[5]), (None, 0));
+            assert_eq!(r.queue.pop_front(), Some((1, vec![5])));
+        }
+        assert_eq!(r.answered(3, 1, &[5], &[5]), (Some(2), 1));
+        assert!(r.queue.is_empty() && r.open_windows.is_empty());
     }
 
     #[test]

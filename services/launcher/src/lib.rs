@@ -87,6 +87,36 @@ pub enum LaunchError {
         /// Its log file.
         log: PathBuf,
     },
+    /// A trainer sent no heartbeat for `hang_s` (stopped, or frozen): the run is over, since
+    /// its peers and the data plane can only wait for it.
+    #[error(
+        "{role} (pid {pid}) sent no heartbeat for {secs:.0} s: hung (stopped or frozen); the run is ended. Resume \
+         from its last checkpoint with --resume; its log: {log}"
+    )]
+    TrainerHung {
+        /// Which rank.
+        role: String,
+        /// Its pid.
+        pid: u32,
+        /// The silence, seconds.
+        secs: f64,
+        /// Its log file.
+        log: PathBuf,
+    },
+    /// A rank found another host of the run lost (it exited with
+    /// [`quarry_ipc::EXIT_HOST_LOST`]): this host's run is over too.
+    #[error(
+        "{last}. This host's run is ended; once every host is back, launch every host again with --resume (the \
+         latest checkpoint: {checkpoint}). The rank's log: {log}"
+    )]
+    HostLost {
+        /// The rank's own message (which host, how long silent).
+        last: String,
+        /// The checkpoint `--resume` starts from.
+        checkpoint: String,
+        /// Its log file.
+        log: PathBuf,
+    },
     /// Too many restarts.
     #[error("{role} failed {restarts} times within {window_s} s ({status}); giving up. Its log: {log}")]
     TooManyRestarts {
@@ -214,9 +244,27 @@ struct State {
     resync: Option<(u32, u64)>,
     /// The last step each rank's request was acted on (a request repeats until the step comes).
     resynced: HashMap<u32, u64>,
+    /// Heartbeats of another message layout refused, by sender pid.
+    foreign: HashMap<u32, u64>,
 }
 
 impl State {
+    /// Takes a heartbeat of this build's layout; refuses (counts, and names once) one of another
+    /// layout: a process of another quarry build must not end the run, nor steer it.
+    fn receive(&mut self, c: Control, bar: &progress::Bar) {
+        if let Err(e) =
+            check_version(&format!("pid {} (process kind {}, worker {})", c.pid, c.process, c.worker), c.layout_version)
+        {
+            let n = self.foreign.entry(c.pid).or_insert(0);
+            *n += 1;
+            if *n == 1 {
+                bar.println(&format!("heartbeat refused: {e}"));
+            }
+            return;
+        }
+        self.absorb(c);
+    }
+
     fn absorb(&mut self, c: Control) {
         self.last_seen.insert(c.pid, Instant::now());
         match c.process {
@@ -642,8 +690,7 @@ fn supervise(
     let mut last_steps = (Instant::now(), 0u64);
     loop {
         while let Some(c) = heartbeats.recv_timeout(Duration::from_millis(50))? {
-            check_version("a process of the run", c.layout_version)?;
-            state.absorb(c);
+            state.receive(c, &bar);
         }
         if stop.load(Ordering::Relaxed) {
             bar.finish("interrupted");
@@ -654,13 +701,18 @@ fn supervise(
         let failed =
             fleet.trainers.iter_mut().find_map(|c| c.exited().filter(|s| !s.success()).map(|s| (s, c.log.clone())));
         if let Some((status, log)) = failed {
+            if status.code() == Some(quarry_ipc::EXIT_HOST_LOST as i32) {
+                bar.finish("host lost");
+                let checkpoint = latest_checkpoint_name(&proc::checkpoint_dir(fleet.launch, &fleet.opts.log_dir));
+                return Err(LaunchError::HostLost { last: last_line(&log, &status), checkpoint, log });
+            }
             bar.finish("trainer failed");
             return Err(LaunchError::TrainerFailed { status: status.to_string(), log });
         }
         if fleet.trainers.iter_mut().all(|c| c.exited().is_some()) {
             // Read what the trainer said last before judging.
             while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
-                state.absorb(c);
+                state.receive(c, &bar);
             }
             let line = progress::Line::new(&state, 0.0, restarts, &fleet.cpu_percent());
             metrics.record(&line.json(t0.elapsed().as_secs_f64(), state.steps()))?;
@@ -717,6 +769,24 @@ fn supervise(
                     ));
                     state.last_seen.remove(&pid);
                     c.kill();
+                }
+            }
+        }
+        if spec.supervise.hang_s > 0.0 {
+            // A trainer beats while it waits and while it computes: silence is a stopped or
+            // frozen process, which no restart of the data plane can help.
+            let limit = Duration::from_secs_f64(spec.supervise.hang_s);
+            for c in fleet.trainers.iter_mut() {
+                let Some(pid) = c.pid() else { continue };
+                if state.last_seen.get(&pid).is_some_and(|t| t.elapsed() > limit) {
+                    let (role, log) = (c.role.name(), c.log.clone());
+                    bar.println(&format!(
+                        "{role} (pid {pid}) sent no heartbeat for {:.0} s: hung",
+                        limit.as_secs_f64()
+                    ));
+                    bar.finish("trainer hung");
+                    c.kill();
+                    return Err(LaunchError::TrainerHung { role, pid, secs: limit.as_secs_f64(), log });
                 }
             }
         }
@@ -786,7 +856,7 @@ fn restart_data_plane(
     // A dead process's ports hold slots in the services until cleaned.
     quarry_ipc::cleanup_dead_nodes();
     while let Some(c) = heartbeats.recv_timeout(Duration::ZERO)? {
-        state.absorb(c);
+        state.receive(c, bar);
     }
     let resume = state.resume_point();
     bar.println(&format!(
@@ -801,13 +871,26 @@ fn restart_data_plane(
 
 /// The run's end when `c` exited with [`quarry_ipc::EXIT_FATAL`]: its error, not a restart.
 fn fatal(c: &Child, status: &std::process::ExitStatus) -> Option<LaunchError> {
-    (status.code() == Some(quarry_ipc::EXIT_FATAL as i32)).then(|| {
-        let last = std::fs::read_to_string(&c.log)
-            .ok()
-            .and_then(|t| t.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string))
-            .unwrap_or_else(|| status.to_string());
-        LaunchError::Fatal { role: c.role.name(), last, log: c.log.clone() }
+    (status.code() == Some(quarry_ipc::EXIT_FATAL as i32)).then(|| LaunchError::Fatal {
+        role: c.role.name(),
+        last: last_line(&c.log, status),
+        log: c.log.clone(),
     })
+}
+
+/// The last non-empty line of a process's log (its error), else its exit status.
+fn last_line(log: &Path, status: &std::process::ExitStatus) -> String {
+    std::fs::read_to_string(log)
+        .ok()
+        .and_then(|t| t.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string))
+        .unwrap_or_else(|| status.to_string())
+}
+
+/// The name `latest` gives in a checkpoint directory, or a word saying there is none yet.
+fn latest_checkpoint_name(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("latest"))
+        .map(|s| dir.join(s.trim()).display().to_string())
+        .unwrap_or_else(|_| format!("none yet in {}", dir.display()))
 }
 
 /// Restarts allowed per time window: a week-long run survives occasional faults, a process

@@ -527,6 +527,7 @@ pub fn python_rank(launch: &Launch, rank: usize, log_dir: &Path, env: &RankEnv) 
         ("QUARRY_STEPS", s.run.steps.to_string()),
         ("QUARRY_PREFETCH", s.decoders.prefetch.to_string()),
         ("QUARRY_TIMEOUT_S", t.timeout_s.to_string()),
+        ("QUARRY_HOST_TIMEOUT_S", t.host_timeout_s.to_string()),
         ("QUARRY_TUPLES_PER_STEP", s.run.tuples_per_step.to_string()),
         ("QUARRY_CACHE_DIM", s.cache.dim.to_string()),
         ("QUARRY_SEED", s.run.seed.to_string()),

@@ -278,9 +278,14 @@ pub struct TrainerSpec {
     pub ranks: usize,
     /// Python: the `torch.distributed` rendezvous port on this host (0: a free one).
     pub master_port: u16,
+    /// Python, several hosts: a rank ends its host's run when another host's ranks show no
+    /// sign of life (through the rendezvous store) for this many seconds, instead of waiting
+    /// in a collective until the backend's own timeout (gloo 30 min, NCCL 10 min).
+    pub host_timeout_s: f64,
     /// Null trainer: simulated compute time per step, ms.
     pub step_ms: u64,
-    /// Give up when a step's batch does not arrive within this many seconds.
+    /// Give up when a step's batch does not arrive within this many seconds; at least
+    /// `[supervise] hang_s` + [`RESTART_ALLOWANCE_S`], to outwait a hung decoder's restart.
     pub timeout_s: u64,
     /// Torch: network (small, small-relu, vgg16-netvlad, vgg16-flat).
     pub arch: String,
@@ -337,8 +342,9 @@ impl Default for TrainerSpec {
             command: Vec::new(),
             ranks: 1,
             master_port: 0,
+            host_timeout_s: 60.0,
             step_ms: 0,
-            timeout_s: 60,
+            timeout_s: 120,
             arch: "small".into(),
             loss: "triplet".into(),
             volume_form: "plain".into(),
@@ -391,6 +397,10 @@ pub struct SuperviseSpec {
     /// killed and restarted like a dead one. Seconds; 0 turns the check off.
     pub hang_s: f64,
 }
+
+/// The time a data-plane restart may take after a hang is found (kill, backoff, new processes,
+/// the first batch mined again), which a trainer's `timeout_s` must leave on top of `hang_s`.
+pub const RESTART_ALLOWANCE_S: f64 = 30.0;
 
 impl Default for SuperviseSpec {
     fn default() -> Self {
@@ -618,6 +628,12 @@ impl Launch {
         if spec.trainer.timeout_s == 0 {
             return Err(invalid("[trainer] timeout_s must be at least 1".into()));
         }
+        if !(t.host_timeout_s.is_finite() && t.host_timeout_s >= 2.0) {
+            return Err(invalid(format!(
+                "[trainer] host_timeout_s = {}: use at least 2 seconds (ranks beat every second)",
+                t.host_timeout_s
+            )));
+        }
         if let Some(m) = t.max_minutes {
             if !(m.is_finite() && m > 0.0 && m <= 1e6) {
                 return Err(invalid(format!("[trainer] max_minutes = {m}: use a finite number of minutes above 0")));
@@ -694,6 +710,17 @@ impl Launch {
         let sv = &spec.supervise;
         if !(sv.hang_s.is_finite() && (sv.hang_s == 0.0 || sv.hang_s >= 1.0)) {
             return Err(invalid(format!("[supervise] hang_s = {}: use 0 (off) or at least 1 second", sv.hang_s)));
+        }
+        // A hung decoder is found after hang_s and its data plane restarted: the trainer waiting
+        // for its batch must outwait both, or the restart saves nothing.
+        let outwait = sv.hang_s + RESTART_ALLOWANCE_S;
+        if sv.hang_s > 0.0 && (spec.trainer.timeout_s as f64) < outwait {
+            return Err(invalid(format!(
+                "[trainer] timeout_s = {} cannot outwait a hung decoder's restart: the launcher finds it hung after \
+                 [supervise] hang_s = {} s and restarts the data plane within about {RESTART_ALLOWANCE_S} s more; use \
+                 timeout_s >= {outwait:.0}, or a shorter hang_s",
+                spec.trainer.timeout_s, sv.hang_s
+            )));
         }
         if sv.restart_window_s == 0 || sv.backoff_ms > 600_000 {
             return Err(invalid(format!(
@@ -778,6 +805,8 @@ mod tests {
         assert!(l.spec.mining.hp && l.spec.mining.pn);
         assert_eq!(l.spec.run.tuples_per_step, 2);
         assert_eq!(l.trainer, TrainerKind::Null);
+        assert!(l.spec.trainer.timeout_s as f64 >= l.spec.supervise.hang_s + RESTART_ALLOWANCE_S);
+        assert!(parse(&format!("{GOOD}[trainer]\ntimeout_s = 5\n[supervise]\nhang_s = 0\n")).is_ok(), "no hang check");
         assert_eq!(Launch::from_str(Path::new("a.toml"), GOOD, Some("other")).unwrap().run_id, "other");
     }
 
@@ -835,6 +864,9 @@ mod tests {
             (format!("{GOOD}[trainer]\nlr_schedule = \"step\"\nlr_decay_steps = 10\nlr_decay = 2.0\n"), "decay 2"),
             (format!("{GOOD}[trainer]\nlr_min = -1.0\n"), "lr min -1"),
             (format!("{GOOD}[miners]\nmax_lead_steps = 0\n"), "max_lead_steps = 0"),
+            // The old default: the trainer gave up as the launcher restarted a hung decoder.
+            (format!("{GOOD}[trainer]\ntimeout_s = 60\n"), "timeout_s = 60 cannot outwait"),
+            (format!("{GOOD}[trainer]\ntimeout_s = 40\n[supervise]\nhang_s = 15\n"), "timeout_s >= 45"),
         ];
         for (text, needle) in cases {
             let e = parse(&text).unwrap_err().to_string();

@@ -354,7 +354,8 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                         // Each tuple depends on its (seed, epoch, index) and the exact search
                         // only, so chunks give the tuples a whole batch would.
                         let items: Vec<(u64, u32)> = (c0..c1).map(|i| (i as u64, anchors[i])).collect();
-                        miner.mine_batch(&view, cfg.seed, epoch, &items)
+                        // Beating meanwhile: at a large cache a chunk can outlast hang_s.
+                        quarry_ipc::while_beating(|| miner.mine_batch(&view, cfg.seed, epoch, &items))
                     }
                 };
                 // Published chunk by chunk: the decoders' need for the next chunk is what

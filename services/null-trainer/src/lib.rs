@@ -135,6 +135,8 @@ struct Received {
     ids: Vec<u64>,
     anchors: Vec<u64>,
     missing: u64,
+    /// Images its decoder zero-filled (corrupt records).
+    zero_filled: Vec<u64>,
     batch: u64,
     batch_first_step: u64,
     oldest_row_step: u64,
@@ -177,6 +179,12 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
                 ids: h.ids[..n].to_vec(),
                 anchors: h.ids[..n].iter().step_by((h.images_per_tuple as usize).max(1)).copied().collect(),
                 missing: h.roles[..n].iter().filter(|&&r| r & role::MISSING != 0).count() as u64,
+                zero_filled: h.ids[..n]
+                    .iter()
+                    .zip(&h.roles[..n])
+                    .filter(|(_, &r)| r & role::MISSING != 0)
+                    .map(|(&id, _)| id)
+                    .collect(),
                 batch: h.batch,
                 batch_first_step: h.batch_first_step,
                 oldest_row_step: h.oldest_row_step,
@@ -191,10 +199,11 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         report.missing += r.missing;
         report.steps += 1;
         if !cfg.step_time.is_zero() {
-            std::thread::sleep(cfg.step_time);
+            // A long simulated step beats like a real one (the launcher watches trainers too).
+            quarry_ipc::while_beating(|| std::thread::sleep(cfg.step_time));
         }
         if let Some((d, tx)) = &updates {
-            report.feature_rows += publish_random_features(tx, *d, step, &r.ids)?;
+            report.feature_rows += publish_random_features(tx, *d, step, &r.ids, &r.zero_filled)?;
         }
         step += routing.ranks as u64;
         let (batch, first) = (r.batch, r.batch_first_step);
@@ -224,20 +233,23 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
 }
 
 /// Publishes a random unit-norm f16 embedding (seeded by step and id) for every image of a
-/// step, as the real trainer publishes the embeddings it has just computed.
+/// step but the zero-filled ones (sent as failed), as the real trainer publishes the
+/// embeddings it has just computed.
 fn publish_random_features(
     tx: &SliceSender<FeatureUpdateHeader>,
     d: usize,
     step: u64,
     ids: &[u64],
+    zero_filled: &[u64],
 ) -> Result<u64, TrainerError> {
     use rand::{Rng, SeedableRng};
+    let ids: Vec<u64> = ids.iter().filter(|id| !zero_filled.contains(id)).copied().collect();
     let mut rows = Vec::with_capacity(ids.len() * d);
-    for &id in ids {
+    for &id in &ids {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(step.wrapping_mul(0x9E37_79B9) ^ id);
         let v: Vec<f32> = (0..d).map(|_| rng.random::<f32>() - 0.5).collect();
         let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
         rows.extend(v.iter().map(|x| x / norm));
     }
-    Ok(quarry_ipc::publish_rows(tx, step, ids, d, &rows, NO_REQUEST, NO_WINDOW)?)
+    Ok(quarry_ipc::publish_rows(tx, step, &ids, d, &rows, zero_filled, NO_REQUEST, NO_WINDOW)?)
 }

@@ -72,6 +72,8 @@ pub struct RefresherReport {
     pub refused: u64,
     /// Weights loaded.
     pub loads: u64,
+    /// Images whose records failed to decode: sent as failed, without a row.
+    pub undecodable: u64,
 }
 
 /// Checks a request copied out of shared memory; returns its ids.
@@ -122,10 +124,18 @@ pub fn run(cfg: &RefresherConfig, stop: &AtomicBool) -> Result<RefresherReport, 
         if let Some(req) = rx.recv_timeout(Duration::from_millis(100))? {
             match ids_of(&req, store.len()) {
                 Ok(ids) => {
-                    let emb = embedder.embed(&store, &ids, &mut img)?;
-                    publish_rows(&tx, step, &ids, &emb, req.request, req.window)?;
+                    let e = embedder.embed(&store, &ids, &mut img)?;
+                    // A record that fails to decode is named to the cache as failed: its row is
+                    // absent, never a zero image's embedding that mining would trust.
+                    for (id, why) in &e.failed {
+                        report.undecodable += 1;
+                        if report.undecodable <= 10 || report.undecodable.is_multiple_of(1000) {
+                            tracing::warn!(id, total = report.undecodable, "image not embedded: {why}");
+                        }
+                    }
+                    publish_rows(&tx, step, &e.ids, &e.emb, &e.failed_ids(), req.request, req.window)?;
                     report.requests += 1;
-                    report.rows += ids.len() as u64;
+                    report.rows += e.ids.len() as u64;
                 }
                 Err(e) => {
                     report.refused += 1;

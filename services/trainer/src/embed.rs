@@ -29,45 +29,80 @@ pub fn project(desc: &Tensor, projection: &Tensor) -> Tensor {
     (&e / e.norm_scalaropt_dim(2, [1i64], true).clamp_min(1e-12)).to_device(Device::Cpu).to_kind(Kind::Float)
 }
 
-/// Embeddings of `ids` decoded from the store at its own size (a record that fails to decode
-/// gives a zero image), forwarded without gradients.
+/// Embeddings of store images, and the images that could not be embedded.
+pub struct Embedded {
+    /// Images embedded, in order.
+    pub ids: Vec<u64>,
+    /// Their embeddings (ids.len() × d, CPU f32).
+    pub emb: Tensor,
+    /// Images whose records failed to decode (or differ in size), with why: no row, never a
+    /// zero image's embedding that mining would trust.
+    pub failed: Vec<(u64, String)>,
+}
+
+impl Embedded {
+    /// The failed images' ids.
+    pub fn failed_ids(&self) -> Vec<u64> {
+        self.failed.iter().map(|f| f.0).collect()
+    }
+}
+
+/// Embeddings of `ids` decoded from the store at its own size, forwarded without gradients;
+/// a record that fails to decode is left out and listed.
 pub fn embed_store_images(
     net: &Network,
     projection: &Tensor,
     store: &Store,
     ids: &[u64],
     img: &mut RgbImage,
-) -> Result<Tensor, TrainerError> {
+) -> Result<Embedded, TrainerError> {
     let first = ids.first().ok_or_else(|| TrainerError::Config("no images to embed".into()))?;
     let e = store.entry(*first).map_err(|e| TrainerError::Config(e.to_string()))?;
     if (img.width, img.height) != (e.width as u32, e.height as u32) {
         *img = RgbImage::new(e.width as u32, e.height as u32);
     }
     let mut px = Vec::with_capacity(ids.len() * img.pixels.len());
+    let (mut ok, mut failed) = (Vec::with_capacity(ids.len()), Vec::new());
     for &id in ids {
-        let same_size = store.entry(id).is_ok_and(|e| (e.width as u32, e.height as u32) == (img.width, img.height));
-        match store.decode_into(id, img) {
-            Ok(()) if same_size => px.extend_from_slice(&img.pixels),
-            _ => px.resize(px.len() + img.pixels.len(), 0),
+        let size = store.entry(id).map(|e| (e.width as u32, e.height as u32));
+        match (size, store.decode_into(id, img)) {
+            (Ok(s), Ok(())) if s == (img.width, img.height) => {
+                px.extend_from_slice(&img.pixels);
+                ok.push(id);
+            }
+            (Ok(s), Ok(())) => failed.push((id, format!("{}x{} among {}x{} images", s.0, s.1, img.width, img.height))),
+            (Err(e), _) => failed.push((id, e.to_string())),
+            (_, Err(e)) => failed.push((id, e.to_string())),
         }
     }
-    let t = Tensor::from_slice(&px).view([ids.len() as i64, img.height as i64, img.width as i64, 3]);
-    Ok(tch::no_grad(|| project(&net.forward(&t), projection)))
+    let emb = if ok.is_empty() {
+        Tensor::zeros([0, projection.size()[1]], (Kind::Float, Device::Cpu))
+    } else {
+        let t = Tensor::from_slice(&px).view([ok.len() as i64, img.height as i64, img.width as i64, 3]);
+        tch::no_grad(|| project(&net.forward(&t), projection))
+    };
+    Ok(Embedded { ids: ok, emb, failed })
 }
 
 /// Publishes embeddings (n × d, CPU f32) of `ids` computed with the weights of `step` to the
-/// feature cache, answering refresh `request` of paper `window` (or none of either).
+/// feature cache, with the images that `failed` to embed (their rows become absent),
+/// answering refresh `request` of paper `window` (or none of either).
 pub fn publish_rows(
     tx: &SliceSender<FeatureUpdateHeader>,
     step: u64,
     ids: &[u64],
     emb: &Tensor,
+    failed: &[u64],
     request: u64,
     window: u64,
 ) -> Result<(), TrainerError> {
     let d = emb.size()[1] as usize;
-    let rows: Vec<f32> = Vec::<f32>::try_from(emb.flatten(0, 1)).map_err(TrainerError::Torch)?;
-    quarry_ipc::publish_rows(tx, step, ids, d, &rows, request, window)?;
+    let rows: Vec<f32> = if ids.is_empty() {
+        Vec::new()
+    } else {
+        Vec::<f32>::try_from(emb.flatten(0, 1)).map_err(TrainerError::Torch)?
+    };
+    quarry_ipc::publish_rows(tx, step, ids, d, &rows, failed, request, window)?;
     Ok(())
 }
 
@@ -150,7 +185,7 @@ impl Embedder {
 
     /// Embeddings of `ids` from the store, a few images per forward pass with a heartbeat in
     /// between (a large network on a CPU must not look hung to the launcher).
-    pub fn embed(&self, store: &Store, ids: &[u64], img: &mut RgbImage) -> Result<Tensor, TrainerError> {
+    pub fn embed(&self, store: &Store, ids: &[u64], img: &mut RgbImage) -> Result<Embedded, TrainerError> {
         let parts = ids
             .chunks(EMBED_CHUNK)
             .map(|c| {
@@ -158,6 +193,44 @@ impl Embedder {
                 embed_store_images(&self.net, &self.projection, store, c, img)
             })
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(Tensor::cat(&parts, 0))
+        let emb = Tensor::cat(&parts.iter().map(|p| &p.emb).collect::<Vec<_>>(), 0);
+        let mut all = Embedded { ids: Vec::new(), emb, failed: Vec::new() };
+        for p in parts {
+            all.ids.extend(p.ids);
+            all.failed.extend(p.failed);
+        }
+        Ok(all)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use quarry_store::{BuildOptions, EncodeOptions};
+
+    #[test]
+    fn a_record_that_fails_to_decode_is_listed_as_failed_and_gets_no_embedding() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("s");
+        let world = quarry_world::World::generate(quarry_world::WorldConfig::new(5, 60));
+        let opts = BuildOptions { encode: EncodeOptions::default(), metadata_only: false, source: "embed test".into() };
+        world.write_store(&dir, opts, false, &|_, _| {}).unwrap();
+        // Damage record 1's payload.
+        // SAFETY: the store is private to this test and closed again before it is modified.
+        let offset = unsafe { Store::open(&dir) }.unwrap().entries()[1].offset;
+        let path = dir.join("images.bin");
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes[offset as usize + 40] ^= 0xA5;
+        std::fs::write(&path, bytes).unwrap();
+        // SAFETY: as above; not modified from here on.
+        let store = unsafe { Store::open(&dir) }.unwrap();
+        assert!(store.decode_into(1, &mut RgbImage::new(1, 1)).is_err(), "the damage is seen");
+        let e = Embedder::new(Arch::Small, 8, 1, Device::Cpu).unwrap();
+        let got = e.embed(&store, &[0, 1, 2], &mut RgbImage::new(1, 1)).unwrap();
+        assert_eq!(got.ids, vec![0, 2], "only the images that decoded have rows");
+        assert_eq!(got.failed_ids(), vec![1]);
+        assert_eq!(got.emb.size(), vec![2, 8]);
+        let all_bad = e.embed(&store, &[1], &mut RgbImage::new(1, 1)).unwrap();
+        assert_eq!((all_bad.ids.len(), all_bad.emb.size()), (0, vec![0, 8]));
     }
 }

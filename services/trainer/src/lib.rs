@@ -265,6 +265,8 @@ pub struct TrainerReport {
     pub duplicates: u64,
     /// Checkpoints written.
     pub checkpoints: u64,
+    /// Images of its `refresh_per_step` extras that failed to decode (not published as rows).
+    pub undecodable: u64,
 }
 
 /// A received batch, converted on the device.
@@ -273,6 +275,8 @@ struct Received {
     layout: Layout,
     dist: Tensor,
     ids: Vec<u64>,
+    /// Whether each image was zero-filled by its decoder (its record failed to decode).
+    missing: Vec<bool>,
     epoch: u64,
     batch: u64,
     batch_first_step: u64,
@@ -291,6 +295,7 @@ fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize)
         return Err(bad(format!("payload of {} bytes for {n} images of {ww}x{hh}", px.len())));
     }
     let ids = h.ids[..n as usize].to_vec();
+    let missing = h.roles[..n as usize].iter().map(|r| r & role::MISSING != 0).collect();
     if ids.iter().any(|&id| id as usize >= n_store) {
         return Err(bad("image ids out of range".into()));
     }
@@ -310,6 +315,7 @@ fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize)
         layout,
         dist,
         ids,
+        missing,
         epoch: h.epoch,
         batch: h.batch,
         batch_first_step: h.batch_first_step,
@@ -347,7 +353,8 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     } else {
         None
     };
-    let mut beat = Heartbeat::open(&node, &cfg.input.run_id, process::TRAINER, 0)?;
+    // Pulsed: a large network's step on a CPU, or a checkpoint's fsync, can outlast hang_s.
+    let mut beat = Heartbeat::open_pulsed(&node, &cfg.input.run_id, process::TRAINER, 0)?;
     let save = |trainer: &Trainer, step: u64, loss: f64, pos: (u64, u64, u64)| {
         let state = TrainState {
             format: 1,
@@ -397,13 +404,22 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             });
         }
         if let Some(tx) = &updates {
-            embed::publish_rows(tx, step, &r.ids, &out.embeddings, NO_REQUEST, NO_WINDOW)?;
+            // A zero-filled image (its record failed to decode) has no row: listed as failed.
+            let keep: Vec<i64> = (0..r.ids.len() as i64).filter(|&i| !r.missing[i as usize]).collect();
+            let failed: Vec<u64> = r.ids.iter().zip(&r.missing).filter(|m| *m.1).map(|m| *m.0).collect();
+            let ids: Vec<u64> = keep.iter().map(|&i| r.ids[i as usize]).collect();
+            let emb = out.embeddings.index_select(0, &Tensor::from_slice(&keep));
+            embed::publish_rows(tx, step, &ids, &emb, &failed, NO_REQUEST, NO_WINDOW)?;
             if cfg.refresh_per_step > 0 && !train_ids.is_empty() {
                 let ids: Vec<u64> = (0..cfg.refresh_per_step)
                     .map(|k| train_ids[(step as usize * cfg.refresh_per_step + k) % train_ids.len()])
                     .collect();
-                let emb = embed::embed_store_images(&trainer.net, &trainer.projection, &store, &ids, &mut refresh_img)?;
-                embed::publish_rows(tx, step, &ids, &emb, NO_REQUEST, NO_WINDOW)?;
+                let e = embed::embed_store_images(&trainer.net, &trainer.projection, &store, &ids, &mut refresh_img)?;
+                report.undecodable += e.failed.len() as u64;
+                if let Some((id, why)) = e.failed.first() {
+                    tracing::warn!(id, total = report.undecodable, "image not embedded: {why}");
+                }
+                embed::publish_rows(tx, step, &e.ids, &e.emb, &e.failed_ids(), NO_REQUEST, NO_WINDOW)?;
             }
         }
         step += 1;

@@ -323,20 +323,22 @@ impl SharedCache {
     /// Drops every row stamped after `step` (a resumed run's discarded trajectory); returns how
     /// many. Only the one writer may call this.
     pub fn drop_after(&self, step: i64) -> usize {
-        let mut dropped = 0;
-        for i in 0..self.n {
-            let s = self.step(i);
-            if s != NEVER && s > step {
-                let seq = self.seq_word(i);
-                let q = seq.load(Ordering::Relaxed);
-                seq.store(q | 1, Ordering::Relaxed);
-                fence(Ordering::Release);
-                self.step_word(i).store(NEVER, Ordering::Relaxed);
-                seq.store((q | 1) + 1, Ordering::Release);
-                dropped += 1;
-            }
+        (0..self.n).filter(|&i| self.step(i) > step && self.clear_row(i)).count()
+    }
+
+    /// Makes row `i` absent (an image that can no longer be embedded); returns whether it was
+    /// present. Only the one writer may call this.
+    pub fn clear_row(&self, i: usize) -> bool {
+        if self.step(i) == NEVER {
+            return false;
         }
-        dropped
+        let seq = self.seq_word(i);
+        let q = seq.load(Ordering::Relaxed);
+        seq.store(q | 1, Ordering::Relaxed);
+        fence(Ordering::Release);
+        self.step_word(i).store(NEVER, Ordering::Relaxed);
+        seq.store((q | 1) + 1, Ordering::Release);
+        true
     }
 
     /// Paper windows whose refresh is complete, counted in order.
@@ -594,35 +596,101 @@ mod tests {
         let stop = std::sync::atomic::AtomicBool::new(false);
         std::thread::scope(|s| {
             // The writer fills each row with one constant per version: a row mixing two
-            // versions has two different values.
+            // versions has two different values. It writes until the readers are done (rounds
+            // of reads, not seconds).
             s.spawn(|| {
-                for v in 0..40_000i64 {
+                let mut v = 0i64;
+                while !stop.load(Ordering::Acquire) {
                     let i = (v as usize * 7) % n;
                     w.write_row(i, &vec![(v % 1000) as f32; d], v).unwrap();
+                    v += 1;
                 }
-                stop.store(true, Ordering::Release);
             });
-            for _ in 0..2 {
-                s.spawn(|| {
-                    // SAFETY: private test file.
-                    let r = unsafe { SharedCache::open(&p, false) }.unwrap();
-                    let mut out = vec![f16::ZERO; d];
-                    let (mut accepted, mut absent) = (0u64, 0u64);
-                    while !stop.load(Ordering::Acquire) {
-                        for i in 0..n {
-                            match r.read_row(i, &mut out) {
-                                Some(meta) => {
+            let readers: Vec<_> = (0..2)
+                .map(|_| {
+                    s.spawn(|| {
+                        // SAFETY: private test file.
+                        let r = unsafe { SharedCache::open(&p, false) }.unwrap();
+                        let mut out = vec![f16::ZERO; d];
+                        for _ in 0..500 {
+                            for i in 0..n {
+                                if let Some(meta) = r.read_row(i, &mut out) {
                                     assert!(out.iter().all(|&x| x == out[0]), "torn row {i}: {out:?}");
                                     assert_eq!(out[0].to_f32(), (meta.step % 1000) as f32, "row and step disagree");
-                                    accepted += 1;
                                 }
-                                None => absent += 1,
                             }
                         }
-                    }
-                    assert!(accepted > 1000, "readers got rows ({accepted} accepted, {absent} absent)");
-                });
-            }
+                    })
+                })
+                .collect();
+            join_then_stop(readers, &stop);
         });
+    }
+
+    /// Joins the reader threads, then stops the writer; a reader's panic fails the test.
+    fn join_then_stop(readers: Vec<std::thread::ScopedJoinHandle<'_, ()>>, stop: &std::sync::atomic::AtomicBool) {
+        let done: Vec<_> = readers.into_iter().map(|h| h.join()).collect();
+        stop.store(true, Ordering::Release);
+        for r in done {
+            if let Err(e) = r {
+                std::panic::resume_unwind(e);
+            }
+        }
+    }
+
+    /// Searches racing a writer use only whole rows: each row alternates between all 1.0 and
+    /// all 2.0, so its exact distance to the origin is `d` or `4d`, and a search that kept a
+    /// row mixing two versions would return a distance strictly between. Without the re-check
+    /// after the copy (`read_row`) this fails within a few rounds.
+    #[test]
+    fn searches_racing_a_writer_use_only_whole_rows() {
+        use crate::search::{search, Rows, SearchOrder};
+        let tmp = tempfile::tempdir().unwrap();
+        let p = tmp.path().join("search-race.bin");
+        let (n, d) = (32, 1024);
+        let w = SharedCache::create(&p, n, d).unwrap();
+        for i in 0..n {
+            w.write_row(i, &vec![1.0; d], 0).unwrap();
+        }
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        let searched = AtomicU64::new(0);
+        std::thread::scope(|s| {
+            s.spawn(|| {
+                let mut v = 1i64;
+                // Rounds of searches, not seconds: the writer stops when the readers are done.
+                while !stop.load(Ordering::Acquire) {
+                    // Each round of n writes rewrites every row once (7 is prime to n), so a
+                    // row's value flips at each of its writes.
+                    let i = (v as usize * 7) % n;
+                    let round = v as usize / n;
+                    w.write_row(i, &vec![if round % 2 == 0 { 2.0 } else { 1.0 }; d], v).unwrap();
+                    v += 1;
+                }
+            });
+            let readers: Vec<_> = (0..2)
+                .map(|_| {
+                    s.spawn(|| {
+                        // SAFETY: private test file.
+                        let r = unsafe { SharedCache::open(&p, false) }.unwrap();
+                        let f = r.fresh(None, 0);
+                        let origin = vec![0f32; d];
+                        for _ in 0..2000 {
+                            let found = search(&f, &origin, n, SearchOrder::Nearest, Rows::All, &|_, _| true);
+                            for nb in &found[0] {
+                                assert!(
+                                    nb.dist == d as f32 || nb.dist == 4.0 * d as f32,
+                                    "row {} was used as a mix of two versions (distance {})",
+                                    nb.row,
+                                    nb.dist
+                                );
+                            }
+                            searched.fetch_add(found[0].len() as u64, Ordering::Relaxed);
+                        }
+                    })
+                })
+                .collect();
+            join_then_stop(readers, &stop);
+        });
+        assert!(searched.load(Ordering::Relaxed) > 0, "the searches found rows");
     }
 }

@@ -632,6 +632,8 @@ pub const HEARTBEAT_PERIOD: Duration = Duration::from_millis(200);
 pub struct Heartbeat {
     process: u32,
     worker: usize,
+    /// Resends the last heartbeat from its own thread ([`Heartbeat::open_pulsed`]).
+    pulse: Option<Pulse>,
 }
 
 /// The heartbeat sender of the service loop on this thread and the last message it sent.
@@ -672,6 +674,93 @@ pub fn keepalive() {
     });
 }
 
+/// Runs `work` on a helper thread while this thread keeps its heartbeat going: long work (a
+/// mining chunk at a large cache, a training step of a large network on a CPU, an fsync on a
+/// busy disk) must not look hung to the launcher, which kills what sends nothing for `hang_s`.
+pub fn while_beating<T: Send>(work: impl FnOnce() -> T + Send) -> T {
+    std::thread::scope(|s| {
+        let h = s.spawn(work);
+        while !h.is_finished() {
+            keepalive();
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
+    })
+}
+
+/// A thread that resends a process's last heartbeat every [`HEARTBEAT_PERIOD`], for a process
+/// whose work runs outside quarry's code (a Python rank in its own training step): the
+/// launcher then tells a stopped or dead process from a busy one. Stops when dropped.
+struct Pulse {
+    last: std::sync::Arc<std::sync::Mutex<Option<Control>>>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Pulse {
+    /// Starts the thread on run `run_id`'s control service; it sends once [`Pulse::set`] has
+    /// given it a heartbeat.
+    fn start(run_id: &str) -> Result<Self, IpcError> {
+        let last = std::sync::Arc::new(std::sync::Mutex::new(None::<Control>));
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let (l, st, run) = (last.clone(), stop.clone(), run_id.to_string());
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let thread = std::thread::Builder::new()
+            .name("quarry-pulse".into())
+            .spawn(move || {
+                // Its own node and port: iceoryx2 ports stay on the thread that opened them.
+                let opened = node("pulse").and_then(|n| {
+                    let tx = Sender::<Control>::open(&n, &control_service(&run), control_qos())?;
+                    Ok((n, tx))
+                });
+                let (_node, tx) = match opened {
+                    Ok(x) => {
+                        let _ = ready_tx.send(Ok(()));
+                        x
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                while !st.load(std::sync::atomic::Ordering::Relaxed) {
+                    let c = *l.lock().unwrap_or_else(|p| p.into_inner());
+                    if let Some(mut c) = c {
+                        c.time_us = Control::heartbeat(c.process, c.worker as usize).time_us;
+                        let _ = tx.publish(c);
+                    }
+                    std::thread::sleep(HEARTBEAT_PERIOD);
+                }
+            })
+            .map_err(|e| IpcError {
+                op: "start the heartbeat thread",
+                service: run_id.into(),
+                detail: e.to_string(),
+            })?;
+        ready_rx.recv().map_err(|e| IpcError {
+            op: "start the heartbeat thread",
+            service: run_id.into(),
+            detail: e.to_string(),
+        })??;
+        Ok(Self { last, stop, thread: Some(thread) })
+    }
+
+    /// The heartbeat to resend from now on (a [`control::HEARTBEAT`]).
+    fn set(&self, mut c: Control) {
+        c.kind = control::HEARTBEAT;
+        *self.last.lock().unwrap_or_else(|p| p.into_inner()) = Some(c);
+    }
+}
+
+impl Drop for Pulse {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
 /// Asks the launcher, from this thread's heartbeat (its process, worker and last position),
 /// to restart the data plane so that `step` is sent again ([`control::RESYNC`]); a thread
 /// without a [`Heartbeat`] cannot ask, and says so in its log.
@@ -700,7 +789,18 @@ impl Heartbeat {
         let last = Control::heartbeat(process, worker);
         let sent = Instant::now() - HEARTBEAT_PERIOD;
         BEATING.with(|b| *b.borrow_mut() = Some(Beating { tx, last, sent, filled: sent }));
-        Ok(Self { process, worker })
+        Ok(Self { process, worker, pulse: None })
+    }
+
+    /// The same, with a [`Pulse`] resending its last heartbeat: for a process whose long work
+    /// runs where quarry cannot beat (a training step inside libtorch or Python, a checkpoint's
+    /// fsync). A stopped or dead process still goes silent.
+    pub fn open_pulsed(node: &Node<Ipc>, run_id: &str, process: u32, worker: usize) -> Result<Self, IpcError> {
+        let mut hb = Self::open(node, run_id, process, worker)?;
+        let pulse = Pulse::start(run_id)?;
+        pulse.set(Control::heartbeat(process, worker));
+        hb.pulse = Some(pulse);
+        Ok(hb)
     }
 
     /// Sends a heartbeat filled by `fill` when the period has passed since the last one.
@@ -722,6 +822,9 @@ impl Heartbeat {
                 b.filled = Instant::now();
             }
         });
+        if let Some(p) = &self.pulse {
+            p.set(c);
+        }
     }
 }
 
@@ -773,6 +876,10 @@ pub const SHM_DIR_VAR: &str = "QUARRY_SHM_DIR";
 /// Exit status of a process whose failure a restart would only repeat (a full disk, unusable
 /// settings): the launcher ends the run with its error instead of restarting it.
 pub const EXIT_FATAL: u8 = 3;
+
+/// Exit status of a python rank that found another host of its run lost (no sign of life
+/// through the rendezvous store): the launcher ends this host's run saying so.
+pub const EXIT_HOST_LOST: u8 = 4;
 
 /// Creates [`run_dir`] (owner-only) if needed and returns it, after checking it as the
 /// iceoryx2 root is checked: a real directory (not a symlink), owned by this user, mode 0700.

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
-use quarry_proto::{batch_service, check_version, BatchHeader, Control, VersionMismatch, NO_STEP, TRAINED_AGE_WINDOW};
+use quarry_proto::{batch_service, BatchHeader, Control, VersionMismatch, NO_STEP, TRAINED_AGE_WINDOW};
 
 use crate::{batches_qos, HeldSample, Ipc, IpcError, SliceReceiver};
 
@@ -359,7 +359,7 @@ impl StepReader {
             // Stall is the wait for the batch, not the time spent using it.
             let arrived = Instant::now();
             let header = *sample.user_header();
-            check_version(&format!("decoder {j}"), header.layout_version)?;
+            // Another layout is refused by header.check (counted), and the wait goes on.
             if let Err(e) = header.check(sample.payload().len(), self.n_store) {
                 self.rejected += 1;
                 if self.rejected == 1 || self.rejected.is_multiple_of(1000) {

@@ -137,3 +137,42 @@ fn a_missing_peer_is_a_clear_error() {
     let e = tx.wait_for_subscribers(1, Duration::from_millis(100)).unwrap_err().to_string();
     assert!(e.contains(&name) && e.contains("is the peer process running"), "{e}");
 }
+
+/// Heartbeats of `pid` on run `run`'s control service received during `f`.
+fn beats_during(run: &str, f: impl FnOnce()) -> usize {
+    let node = node("launcher").unwrap();
+    let rx: Receiver<Control> = Receiver::open(&node, &control_service(run), control_qos()).unwrap();
+    f();
+    std::iter::from_fn(|| rx.recv_timeout(Duration::ZERO).unwrap())
+        .filter(|c| c.pid == std::process::id() && c.kind == control::HEARTBEAT)
+        .count()
+}
+
+#[test]
+fn long_work_beats_while_it_runs_and_a_pulse_beats_for_code_that_cannot() {
+    quiet_logs();
+    let run = unique("beats");
+    let t = std::thread::spawn(move || {
+        let node = node("worker").unwrap();
+        let mut hb = Heartbeat::open(&node, &run, quarry_proto::process::MINER, 0).unwrap();
+        hb.now(control::HEARTBEAT, |c| c.step = 7);
+        // Without the helper a 1.2 s piece of work sends nothing: a launcher with hang_s = 1
+        // would kill a busy miner.
+        let silent = beats_during(&run, || std::thread::sleep(Duration::from_millis(1200)));
+        let beating = beats_during(&run, || while_beating(|| std::thread::sleep(Duration::from_millis(1200))));
+        assert_eq!(while_beating(|| 6 * 7), 42, "the work's result comes back");
+        drop(hb);
+        // A pulsed heartbeat resends the last one from its own thread, and stops when dropped.
+        let mut hb = Heartbeat::open_pulsed(&node, &run, quarry_proto::process::TRAINER, 0).unwrap();
+        hb.now(control::HEARTBEAT, |c| c.step = 9);
+        let pulsed = beats_during(&run, || std::thread::sleep(Duration::from_millis(1200)));
+        drop(hb);
+        let after = beats_during(&run, || std::thread::sleep(Duration::from_millis(500)));
+        (silent, beating, pulsed, after)
+    });
+    let (silent, beating, pulsed, after) = t.join().unwrap();
+    assert_eq!(silent, 0);
+    assert!(beating >= 3, "{beating} heartbeats in 1.2 s of work");
+    assert!(pulsed >= 3, "{pulsed} heartbeats from the pulse");
+    assert_eq!(after, 0, "a dropped pulse sends no more");
+}

@@ -15,6 +15,7 @@ use std::cell::Cell;
 use std::collections::HashMap;
 use std::ffi::{c_int, c_void};
 use std::path::PathBuf;
+use std::rc::Rc;
 
 use pyo3::exceptions::{PyBufferError, PyRuntimeError, PyValueError};
 use pyo3::ffi;
@@ -63,6 +64,8 @@ pub struct Client {
     beat: Heartbeat,
     loss: f32,
     images: u64,
+    /// Images its decoders zero-filled (corrupt records): published as failed, never as rows.
+    corrupt: std::collections::HashSet<u64>,
     // Declared last: the node outlives every port above.
     _node: quarry_ipc::IpcNode,
 }
@@ -126,7 +129,9 @@ impl Client {
             MAX_UPDATE_ROWS * cache_dim * 2,
         )
         .map_err(run_error)?;
-        let beat = Heartbeat::open(&node, &input.run_id, process::TRAINER, rank).map_err(run_error)?;
+        // The rank's training step runs in Python, where nothing beats: the pulse does, so the
+        // launcher tells a busy rank from a stopped one.
+        let beat = Heartbeat::open_pulsed(&node, &input.run_id, process::TRAINER, rank).map_err(run_error)?;
         let routing = input.routing();
         Ok(Self {
             store,
@@ -145,6 +150,7 @@ impl Client {
             // 0 reads as "no loss reported" in the progress line, as for the null trainer.
             loss: 0.0,
             images: 0,
+            corrupt: Default::default(),
             _node: node,
         })
     }
@@ -247,6 +253,9 @@ impl Client {
             .map_err(run_error)?;
         self.open.insert(step, (h.batch, h.batch_first_step));
         self.images += n as u64;
+        for (&id, _) in h.ids[..n].iter().zip(&h.roles[..n]).filter(|(_, &r)| r & role::MISSING != 0) {
+            self.corrupt.insert(id);
+        }
         self.next = step + self.routing.ranks as u64;
         self.send_beat(false);
         Ok(Some(Step {
@@ -265,7 +274,7 @@ impl Client {
             positions: entries.iter().map(|e| e.0).collect(),
             conditions: entries.iter().map(|e| e.1).collect(),
             held: Some(batch),
-            exports: Cell::new(0),
+            leases: Rc::new(Cell::new(0)),
         }))
     }
 
@@ -313,10 +322,20 @@ impl Client {
         if values.iter().any(|v| !v.is_finite()) {
             return Err(PyValueError::new_err(format!("step {step}: embeddings hold NaN or infinity; not sent")));
         }
+        // A zero-filled image's embedding is no row of it: sent as failed (its row absent).
+        let (mut kept, mut kept_values, mut failed) = (Vec::new(), Vec::new(), Vec::new());
+        for (k, &id) in ids.iter().enumerate() {
+            if self.corrupt.contains(&id) {
+                failed.push(id);
+            } else {
+                kept.push(id);
+                kept_values.extend_from_slice(&values[k * d..(k + 1) * d]);
+            }
+        }
         let tx = SameThread(&self.features);
         let sent = py.detach(move || {
             let tx = tx;
-            SameThread(quarry_ipc::publish_rows(tx.0, step, &ids, d, &values, NO_REQUEST, NO_WINDOW))
+            SameThread(quarry_ipc::publish_rows(tx.0, step, &kept, d, &kept_values, &failed, NO_REQUEST, NO_WINDOW))
         });
         sent.0.map_err(run_error)
     }
@@ -424,9 +443,9 @@ impl Client {
     }
 }
 
-/// One training step: its images (a read-only view of the shared-memory sample through the
-/// buffer protocol), ids, roles and positions. The sample stays borrowed (its decoder cannot
-/// reuse it) until `release()` or until the step and every view of its pixels are gone.
+/// One training step: its images (read-only views of the shared-memory sample, see
+/// [`Pixels`]), ids, roles and positions. The sample stays borrowed (its decoder cannot reuse
+/// it) until `release()` or until the step and every view of its pixels are gone.
 #[pyclass(unsendable, module = "quarry._native")]
 pub struct Step {
     /// The step's number in the run.
@@ -472,7 +491,8 @@ pub struct Step {
     #[pyo3(get)]
     conditions: Vec<u8>,
     held: Option<HeldBatch>,
-    exports: Cell<usize>,
+    /// Live [`Pixels`] leases of this step's sample (each one alive while a tensor views it).
+    leases: Rc<Cell<usize>>,
 }
 
 #[pymethods]
@@ -496,20 +516,60 @@ impl Step {
     }
 
     /// Gives the sample back to its decoder now. Refused while a view of the pixels (a tensor
-    /// made from them) is alive: it would point at memory the decoder refills.
+    /// made from a [`Pixels`] lease, or anything viewing one) is alive: it would point at
+    /// memory the decoder refills.
     fn release(&mut self) -> PyResult<()> {
-        if self.exports.get() > 0 {
+        let live = self.leases.get();
+        if live > 0 {
             return Err(PyBufferError::new_err(format!(
-                "step {}: {} view(s) of its pixels are alive; copy what you need (`.float()`, `.to(device)`) and drop the views before release()",
-                self.step,
-                self.exports.get()
+                "step {}: {live} view(s) of its pixels are alive; copy what you need (`.float()`, `.to(device)`) and drop the views before release()",
+                self.step
             )));
         }
         self.held = None;
         Ok(())
     }
 
-    /// The pixels as a read-only, one-dimensional u8 buffer over the shared-memory sample.
+    /// A lease on the pixels: a read-only one-dimensional u8 buffer over the shared-memory
+    /// sample, alive as long as whatever views it (`torch.frombuffer` keeps the object it
+    /// was given until the tensor's storage dies, but lets go of the buffer view at once, so
+    /// counting views of the step itself would miss every tensor).
+    fn lease(slf: Bound<'_, Self>) -> PyResult<Pixels> {
+        let me = slf.borrow();
+        let px = me.pixels()?;
+        let (ptr, len) = (px.as_ptr() as usize, px.len());
+        me.leases.set(me.leases.get() + 1);
+        let leases = Rc::clone(&me.leases);
+        drop(me);
+        Ok(Pixels { _step: slf.unbind(), leases, ptr, len })
+    }
+}
+
+/// One lease on a step's pixels ([`Step::lease`]): holds the step (so its sample stays mapped
+/// and borrowed) and counts as a live view until it is gone; exports the pixels read-only
+/// through the buffer protocol.
+#[pyclass(unsendable, module = "quarry._native")]
+pub struct Pixels {
+    _step: Py<Step>,
+    leases: Rc<Cell<usize>>,
+    ptr: usize,
+    len: usize,
+}
+
+impl Drop for Pixels {
+    fn drop(&mut self) {
+        self.leases.set(self.leases.get().saturating_sub(1));
+    }
+}
+
+#[pymethods]
+impl Pixels {
+    /// Bytes of pixels.
+    fn __len__(&self) -> usize {
+        self.len
+    }
+
+    /// The pixels as a read-only, one-dimensional u8 buffer.
     ///
     /// # Safety
     /// Called by the interpreter with a valid `view`.
@@ -522,13 +582,12 @@ impl Step {
         }
         let (ptr, len) = {
             let me = slf.borrow();
-            let px = me.pixels()?;
-            me.exports.set(me.exports.get() + 1);
-            (px.as_ptr(), px.len())
+            (me.ptr, me.len)
         };
-        // SAFETY: `view` is valid (checked non-null, owned by the caller); the pixels stay
-        // mapped and borrowed while `obj` (this step) is referenced by the view, and release()
-        // refuses while a view is alive. Shape and strides point into the view itself.
+        // SAFETY: `view` is valid (checked non-null, owned by the caller). The pixels stay
+        // mapped while this lease lives (it holds the step, whose release() refuses while a
+        // lease is alive), and the view holds the lease through `obj`. Shape and strides point
+        // into the view itself.
         unsafe {
             (*view).obj = slf.into_any().into_ptr();
             (*view).buf = ptr as *mut c_void;
@@ -554,13 +613,11 @@ impl Step {
         Ok(())
     }
 
-    /// A view of the pixels is gone.
+    /// A view of the pixels is gone (the lease itself counts until it is dropped).
     ///
     /// # Safety
-    /// Called by the interpreter for a view this step filled.
-    unsafe fn __releasebuffer__(&self, _view: *mut ffi::Py_buffer) {
-        self.exports.set(self.exports.get().saturating_sub(1));
-    }
+    /// Called by the interpreter for a view this lease filled.
+    unsafe fn __releasebuffer__(&self, _view: *mut ffi::Py_buffer) {}
 }
 
 impl Step {
@@ -576,9 +633,13 @@ impl Step {
 #[pymodule(name = "_native")]
 mod native {
     #[pymodule_export]
-    use super::{Client, Step};
+    use super::{Client, Pixels, Step};
 
     /// The wire layout version this build speaks (the run's processes must speak the same).
     #[pymodule_export]
     const LAYOUT_VERSION: u32 = quarry_proto::LAYOUT_VERSION;
+
+    /// Exit status of a rank that found another host lost (the launcher reads it).
+    #[pymodule_export]
+    const EXIT_HOST_LOST: u8 = quarry_ipc::EXIT_HOST_LOST;
 }

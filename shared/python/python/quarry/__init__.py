@@ -21,24 +21,81 @@ The borrowing rule: a step's pixels are the decoder's shared-memory sample, lent
 back to the decoder when the step object and every tensor viewing its pixels are gone, or at
 `step.release()` once no tensor views them. At most four steps may be held at once, so copy
 what you keep (`.float()`, `.to(device)` make copies) and let steps go. The pixels are
-read-only: writing into `step.images` in place is an error (copy first).
+read-only: writing into `step.images` or a view of it in place (`images.div_(255)`,
+`images[0] = 0`) raises a RuntimeError (copy first: `images.float().div_(255)`).
 """
+import datetime
 import json
 import os
 import shutil
 import sys
+import threading
+import time
 import warnings
 
 import torch
 import torch.distributed as dist
 
 from . import losses
-from ._native import LAYOUT_VERSION, Client as _NativeClient
+from ._native import EXIT_HOST_LOST, LAYOUT_VERSION, Client as _NativeClient
 
-__all__ = ["attach", "Client", "Step", "losses", "save_checkpoint", "load_checkpoint", "LAYOUT_VERSION"]
+__all__ = ["attach", "Client", "Step", "ReadOnlyPixels", "losses", "save_checkpoint", "load_checkpoint", "LAYOUT_VERSION"]
 
-# torch.frombuffer warns about every read-only buffer; these pixels are read-only by design.
-warnings.filterwarnings("ignore", message="The given buffer is not writable", category=UserWarning)
+# In-place dunders: `images += 1` and the like write into their left operand.
+_IN_PLACE_DUNDERS = frozenset(
+    f"__i{op}__" for op in ("add", "sub", "mul", "truediv", "floordiv", "mod", "pow", "matmul", "and", "or", "xor", "lshift", "rshift")
+) | {"__setitem__"}
+
+
+def _storage(t):
+    """The address of a tensor's storage (None where it has none: sparse, meta)."""
+    try:
+        return t.untyped_storage().data_ptr()
+    except (RuntimeError, NotImplementedError):
+        return None
+
+
+class ReadOnlyPixels(torch.Tensor):
+    """A step's pixels and every view of them (`images[0]`, `.permute(...)`, `.flatten()`): the
+    decoder's read-only shared memory, so an in-place operation on one (`div_`, `+=`,
+    `x[...] = v`, `out=`) raises a RuntimeError instead of faulting or corrupting the sample,
+    and `.numpy()` gives a read-only array. Operations that make new tensors (`.float()`,
+    `.to(device)`, `.clone()`) give ordinary tensors, free to write."""
+
+    @classmethod
+    def __torch_function__(cls, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        ours = {p for a in args if isinstance(a, ReadOnlyPixels) and (p := _storage(a)) is not None}
+        name = getattr(func, "__name__", "")
+        first = args[0] if args else None
+        writes = isinstance(first, ReadOnlyPixels) and (
+            name in _IN_PLACE_DUNDERS or (name.endswith("_") and not name.startswith("__") and name != "requires_grad_")
+        )
+        out = kwargs.get("out")
+        outs = out if isinstance(out, (tuple, list)) else (out,)
+        if writes or any(isinstance(o, ReadOnlyPixels) for o in outs):
+            raise RuntimeError(
+                f"step.images is the decoder's read-only shared memory: `{name or func}` would write into it; "
+                "copy first (`images.float()`, `images.clone()`, `images.to(device)`)"
+            )
+        with torch._C.DisableTorchFunctionSubclass():
+            result = func(*args, **kwargs)
+        return _protect(result, ours)
+
+
+def _protect(result, ours):
+    """`result` with every tensor that views the pixels (same storage) kept read-only, and
+    every numpy array made from them marked read-only."""
+    if isinstance(result, torch.Tensor):
+        if not isinstance(result, ReadOnlyPixels) and _storage(result) in ours:
+            return result.as_subclass(ReadOnlyPixels)
+        return result
+    if isinstance(result, (tuple, list)):
+        return type(result)(_protect(r, ours) for r in result)
+    if type(result).__module__ == "numpy" and hasattr(result, "flags"):
+        result.flags.writeable = False
+    return result
+
 
 #: Roles of a step's images (Step.roles).
 ANCHOR, POSITIVE, NEGATIVE, OTHER = 0, 1, 2, 3
@@ -63,13 +120,19 @@ class Step:
 
     @property
     def images(self):
-        """torch.uint8 tensor (B, H, W, 3), HWC RGB: a view of the shared-memory sample, no copy."""
+        """torch.uint8 tensor (B, H, W, 3), HWC RGB: a view of the shared-memory sample, no copy,
+        read-only (a `ReadOnlyPixels`: an in-place operation on it is an error)."""
         if self._images is None:
             n = self._native
             if not n.held:
                 raise BufferError(f"step {n.step} was released: its pixels went back to the decoder")
-            flat = torch.frombuffer(n, dtype=torch.uint8)
-            self._images = flat.view(len(n.ids), n.height, n.width, 3)
+            # Each tensor holds a lease of its own on the sample, counted by the native step
+            # until the tensor's storage is gone (so release() cannot free what it views).
+            # torch.frombuffer warns that the buffer is read-only: ReadOnlyPixels is the answer.
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="The given buffer is not writable", category=UserWarning)
+                flat = torch.frombuffer(n.lease(), dtype=torch.uint8)
+            self._images = flat.as_subclass(ReadOnlyPixels).view(len(n.ids), n.height, n.width, 3)
         return self._images
 
     def _tensor(name, dtype, doc):
@@ -103,16 +166,119 @@ class Step:
         (True); while one does, nothing changes (False) and the sample goes back when the step
         and those tensors are gone. Afterwards `images` is an error; ids, roles and the rest stay."""
         self._images = None
-        # Every tensor made from the pixels holds a reference to the native step (torch keeps
-        # the buffer's owner alive): beyond ours and getrefcount's own, a view is alive.
-        if sys.getrefcount(self._native) > 2:
+        # The native step counts the pixels' live leases (one per tensor storage) and refuses.
+        try:
+            self._native.release()
+        except BufferError:
             return False
-        self._native.release()
         return True
 
     def __repr__(self):
         n = self._native
         return f"<quarry.Step {n.step}: {n.n_tuples} tuples of {n.images_per_tuple} images, {n.width}x{n.height}>"
+
+
+class _HostWatch(threading.Thread):
+    """Watches the run's other hosts through the ranks' rendezvous store (a TCPStore client of
+    its own at MASTER_ADDR:MASTER_PORT): each rank sets a beat counter every second and reads
+    the other hosts' ranks'. A host whose ranks stop beating for `timeout_s` (killed, frozen, cut
+    off), or a rendezvous that cannot be reached for as long, ends this rank with one clear
+    message and EXIT_HOST_LOST, instead of a wait in the next collective until the backend's
+    own timeout. A rank that finished says so (`done`) and is not watched any more."""
+
+    def __init__(self, client, timeout_s):
+        super().__init__(name="quarry-host-watch", daemon=True)
+        env = client._env
+        self.rank, self.timeout = client.rank, timeout_s
+        self.interval = min(1.0, timeout_s / 4)
+        per_node = client.world_size // int(env.get("QUARRY_NODES", "1"))
+        self.host_of = lambda r: r // per_node
+        self.others = [r for r in range(client.world_size) if self.host_of(r) != self.host_of(self.rank)]
+        self.master = (env.get("MASTER_ADDR", "127.0.0.1"), int(env.get("MASTER_PORT", "0")))
+        self.checkpoint_dir = client.checkpoint_dir
+        self.finished = threading.Event()
+        self.store = None
+
+    def _connect(self):
+        addr, port = self.master
+        return dist.TCPStore(
+            addr, port, is_master=False, wait_for_workers=False, timeout=datetime.timedelta(seconds=max(1.0, self.interval))
+        )
+
+    def run(self):
+        now = time.monotonic()
+        seen = {r: (None, now) for r in self.others}
+        beats, reached = 0, now
+        while not self.finished.wait(self.interval):
+            now = time.monotonic()
+            try:
+                if self.store is None:
+                    self.store = self._connect()
+                beats += 1
+                self.store.set(f"quarry/alive/{self.rank}", str(beats))
+                for r in list(seen):
+                    if self.store.check([f"quarry/done/{r}"]):
+                        del seen[r]
+                    elif self.store.check([f"quarry/alive/{r}"]):
+                        v = self.store.get(f"quarry/alive/{r}")
+                        if v != seen[r][0]:
+                            seen[r] = (v, now)
+                reached = now
+            except Exception as e:  # the store's errors are RuntimeError subclasses, or OSError
+                self.store = None
+                if 0 not in seen:
+                    return  # rank 0 (the rendezvous) finished: nothing left to watch by
+                if now - reached > self.timeout:
+                    addr, port = self.master
+                    self._lost(
+                        f"host {self.host_of(0)} lost: the ranks' rendezvous at {addr}:{port} could not be reached "
+                        f"for {now - reached:.0f} s ({type(e).__name__}: {e})"
+                    )
+                continue
+            for r, (_, t) in seen.items():
+                if now - t > self.timeout:
+                    self._lost(f"host {self.host_of(r)} lost: rank {r} showed no sign of life for {now - t:.0f} s")
+
+    def _lost(self, why):
+        latest = None
+        if self.checkpoint_dir:
+            try:
+                with open(os.path.join(self.checkpoint_dir, "latest")) as f:
+                    latest = f.read().strip()
+            except OSError:
+                pass
+        print(
+            f"quarry: rank {self.rank}: {why}; ending this host's run (resumable from checkpoint {latest or 'none yet'})",
+            file=sys.stderr,
+            flush=True,
+        )
+        sys.stdout.flush()
+        # The main thread may be blocked in a collective that would wait for the lost host.
+        os._exit(EXIT_HOST_LOST)
+
+    def diagnose(self):
+        """Why a collective failed, when it is a lost host: another host's rank whose beat does
+        not move for a few beats, or a rendezvous that cannot be reached. None otherwise."""
+        try:
+            store = self._connect()
+            keys = {r: f"quarry/alive/{r}" for r in self.others if not store.check([f"quarry/done/{r}"])}
+            before = {r: store.get(k) if store.check([k]) else None for r, k in keys.items()}
+            time.sleep(3 * self.interval)
+            for r, k in keys.items():
+                if (store.get(k) if store.check([k]) else None) == before[r]:
+                    return f"host {self.host_of(r)} lost: rank {r} showed no sign of life for {3 * self.interval:.0f} s"
+        except Exception as e:
+            addr, port = self.master
+            return f"host {self.host_of(0)} lost: the ranks' rendezvous at {addr}:{port} cannot be reached ({type(e).__name__})"
+        return None
+
+    def finish(self):
+        """This rank trained its last step: tell the others, stop watching."""
+        self.finished.set()
+        try:
+            (self.store or self._connect()).set(f"quarry/done/{self.rank}", "1")
+        except Exception:
+            pass  # the rendezvous is gone with rank 0, which has finished too
 
 
 class Client:
@@ -148,13 +314,36 @@ class Client:
             return tomllib.load(f)
 
     def __iter__(self):
+        watch = self._watch_hosts()
         while True:
             step = self._native.next_step()
             if step is None:
+                if watch is not None:
+                    watch.finish()
                 return
             # Only the wrapper refers to the native step (see Step.release).
             wrapped, step = Step(step), None
             yield wrapped
+
+    def _watch_hosts(self):
+        """With several hosts and torch.distributed initialised (the rendezvous store exists),
+        the thread that ends this rank when another host is lost (`[trainer] host_timeout_s`)."""
+        if int(self._env.get("QUARRY_NODES", "1")) < 2 or not (dist.is_available() and dist.is_initialized()):
+            return None
+        watch = _HostWatch(self, float(self._env.get("QUARRY_HOST_TIMEOUT_S", "60")))
+        watch.start()
+        # A collective usually fails at once when a peer's connection drops (gloo): say which
+        # host was lost rather than leave a backend's traceback as the run's last word.
+        previous = sys.excepthook
+
+        def hook(kind, value, tb):
+            why = None if watch.finished.is_set() else watch.diagnose()
+            if why is not None:
+                watch._lost(f"{why} (this rank's error: {kind.__name__}: {str(value).splitlines()[0] if str(value) else ''})")
+            previous(kind, value, tb)
+
+        sys.excepthook = hook
+        return watch
 
     def projection(self, dim, device="cpu"):
         """The run's (dim, cache_dim) random orthogonal projection (the tch trainer's)."""
