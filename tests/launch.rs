@@ -485,11 +485,11 @@ fn a_slow_trainer_holds_the_producers_back_without_killing_them() {
     let fx = Fixture::new();
     let run = unique("slow");
     // Two 40 s steps: miners and decoders wait on full queues far longer than the hang limit,
-    // and must keep beating (and be left alone) all the while. The limit is 15 s, still far
-    // below a step: at 5 s, a full suite on 2 cores, with the chaos tests running beside this
-    // one, once saw the cache's heartbeats pause that long and the cache killed; alone it passed.
+    // and must keep beating (and be left alone) all the while. The limit is 25 s, still well
+    // below a step: a full suite on 2 cores, with both chaos tests running beside this one,
+    // twice saw the cache's heartbeats pause (5 s, then 15 s: the cache killed); alone it passes.
     let spec = fx.spec_with("slow", 2, "use_cache = false\n", "kind = \"null\"\nstep_ms = 40000\ntimeout_s = 120\n");
-    supervise(&spec, "hang_s = 15");
+    supervise(&spec, "hang_s = 25");
     let o = output(fx.launch(&spec, &run));
     let t = text(&o);
     assert!(o.status.success(), "{t}");

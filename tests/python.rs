@@ -393,8 +393,23 @@ fn two_ranks_resume_from_rank_zeros_checkpoint_where_both_stopped() {
     }
 }
 
+/// The python rank a launcher started (`python .../train_netvlad.py`, its parent `launcher`).
+fn rank_of(launcher: u32) -> i32 {
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else { continue };
+        let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { continue };
+        // pid (comm) state ppid ...: the fields after the last ')'.
+        let ppid = stat.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok());
+        let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).unwrap_or_default();
+        if ppid == Some(launcher) && String::from_utf8_lossy(&cmd).contains("train_netvlad.py") {
+            return pid;
+        }
+    }
+    panic!("no python rank under launcher {launcher}");
+}
+
 #[test]
-fn a_killed_host_ends_the_other_hosts_run_with_one_message_and_a_resumable_checkpoint() {
+fn a_lost_host_ends_the_other_hosts_run_with_one_message_and_a_resumable_checkpoint() {
     let fx = Fixture::new();
     // Both hosts read and write one checkpoint directory (a shared filesystem on a cluster).
     let ckpt = fx.tmp.path().join("shared-checkpoints");
@@ -407,8 +422,7 @@ fn a_killed_host_ends_the_other_hosts_run_with_one_message_and_a_resumable_check
         std::fs::write(&spec, text).unwrap();
         spec
     };
-    let (long, short) = (with_hosts("lost", 400), with_hosts("back", 50));
-    let port = || std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port();
+    let (long, short) = (with_hosts("lost", 400), with_hosts("back", 70));
     let host = |spec: &Path, h: usize, master: &str, extra: &[&str]| {
         let mut args = vec!["--nodes", "2", "--node-rank", if h == 0 { "0" } else { "1" }, "--master", master];
         args.extend(extra);
@@ -418,34 +432,57 @@ fn a_killed_host_ends_the_other_hosts_run_with_one_message_and_a_resumable_check
             .spawn()
             .unwrap()
     };
-    let master = format!("127.0.0.1:{}", port());
-    let (h0, mut h1) = (host(&long, 0, &master, &[]), host(&long, 1, &master, &[]));
+    let master =
+        || format!("127.0.0.1:{}", std::net::TcpListener::bind(("127.0.0.1", 0)).unwrap().local_addr().unwrap().port());
+    // Host 0's end: one message naming the lost host and the checkpoint to resume from.
+    let ended = |h0: std::process::Child, how: &str| {
+        let started = std::time::Instant::now();
+        let o = h0.wait_with_output().unwrap();
+        let said = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{how}: host 0's run ends: {said}");
+        // Liveness, not speed: without the watch, host 0 waits for gloo's 30-minute timeout.
+        assert!(
+            started.elapsed() < std::time::Duration::from_secs(120),
+            "{how}: host 0 ended {:?} after",
+            started.elapsed()
+        );
+        assert!(
+            said.contains("host 1 lost")
+                && said.contains("--resume")
+                && said.contains("shared-checkpoints/step-000000"),
+            "{how}: one clear message naming the lost host and the checkpoint to resume from: {said}"
+        );
+        assert_eq!(said.matches("host 1 lost").count(), 1, "{how}: one message: {said}");
+        eprintln!("{how}: host 0 said, {:?} after:\n{said}", started.elapsed());
+        said
+    };
+    // A killed host: its launcher is killed, and every process it started with it (gloo's
+    // connection to it fails at once; the watch says which host it was).
+    let m = master();
+    let (h0, mut h1) = (host(&long, 0, &m, &[]), host(&long, 1, &m, &[]));
     common::wait_for_step(&fx.logs("lost1"), &mut h1, 24);
-    // Host 1 dies whole: its launcher is killed, and every process it started with it.
     // SAFETY: kill(2) of the launcher this test started.
     unsafe { libc::kill(h1.id() as i32, libc::SIGKILL) };
     h1.wait().unwrap();
-    let started = std::time::Instant::now();
-    let o0 = h0.wait_with_output().unwrap();
-    let said = String::from_utf8_lossy(&o0.stdout).to_string() + &String::from_utf8_lossy(&o0.stderr);
-    assert!(!o0.status.success(), "host 0's run ends: {said}");
-    // Liveness, not speed: without the watch, host 0 waits for gloo's 30-minute timeout.
-    assert!(
-        started.elapsed() < std::time::Duration::from_secs(120),
-        "host 0 ended {:?} after the kill",
-        started.elapsed()
-    );
-    assert!(
-        said.contains("host 1 lost") && said.contains("--resume") && said.contains("step-000000"),
-        "one clear message naming the lost host and the checkpoint to resume from: {said}"
-    );
-    assert_eq!(said.matches("host 1 lost").count(), 1, "one message: {said}");
+    ended(h0, "killed");
+    // A frozen host (its rank stopped): the collective would wait; the watch ends it.
+    let m = master();
+    let (h0, mut h1) = (host(&long, 0, &m, &["--resume"]), host(&long, 1, &m, &["--resume"]));
+    common::wait_for_step(&fx.logs("lost1"), &mut h1, 44);
+    let rank1 = rank_of(h1.id());
+    // SAFETY: kill(2) of a process of a launch this test started.
+    unsafe { libc::kill(rank1, libc::SIGSTOP) };
+    let said = ended(h0, "frozen");
+    assert!(said.contains("rank 1 showed no sign of life for"), "{said}");
+    // SAFETY: as above; the stopped rank dies with its launcher.
+    unsafe { libc::kill(h1.id() as i32, libc::SIGKILL) };
+    h1.wait().unwrap();
     // The checkpoint is resumable: both hosts go on from it to the end.
-    let master = format!("127.0.0.1:{}", port());
-    let (h0, h1) = (host(&short, 0, &master, &["--resume"]), host(&short, 1, &master, &["--resume"]));
+    let m = master();
+    let (h0, h1) = (host(&short, 0, &m, &["--resume"]), host(&short, 1, &m, &["--resume"]));
     let (o0, o1) = (h0.wait_with_output().unwrap(), h1.wait_with_output().unwrap());
     fx.succeeded(&o0, "lost0");
     fx.succeeded(&o1, "lost1");
     let (r0, r1) = (records(&fx.logs("lost0"), 0), records(&fx.logs("lost1"), 1));
-    assert_eq!((r0.last().map(|r| r.step), r1.last().map(|r| r.step)), (Some(48), Some(49)), "resumed to the end");
+    assert_eq!((r0.last().map(|r| r.step), r1.last().map(|r| r.step)), (Some(68), Some(69)), "resumed to the end");
 }

@@ -663,7 +663,7 @@ mod tests {
                     // row's value flips at each of its writes.
                     let i = (v as usize * 7) % n;
                     let round = v as usize / n;
-                    w.write_row(i, &vec![if round % 2 == 0 { 2.0 } else { 1.0 }; d], v).unwrap();
+                    w.write_row(i, &vec![if round.is_multiple_of(2) { 2.0 } else { 1.0 }; d], v).unwrap();
                     v += 1;
                 }
             });

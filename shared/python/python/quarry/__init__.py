@@ -195,7 +195,6 @@ class _HostWatch(threading.Thread):
         self.host_of = lambda r: r // per_node
         self.others = [r for r in range(client.world_size) if self.host_of(r) != self.host_of(self.rank)]
         self.master = (env.get("MASTER_ADDR", "127.0.0.1"), int(env.get("MASTER_PORT", "0")))
-        self.checkpoint_dir = client.checkpoint_dir
         self.finished = threading.Event()
         self.store = None
 
@@ -240,18 +239,8 @@ class _HostWatch(threading.Thread):
                     self._lost(f"host {self.host_of(r)} lost: rank {r} showed no sign of life for {now - t:.0f} s")
 
     def _lost(self, why):
-        latest = None
-        if self.checkpoint_dir:
-            try:
-                with open(os.path.join(self.checkpoint_dir, "latest")) as f:
-                    latest = f.read().strip()
-            except OSError:
-                pass
-        print(
-            f"quarry: rank {self.rank}: {why}; ending this host's run (resumable from checkpoint {latest or 'none yet'})",
-            file=sys.stderr,
-            flush=True,
-        )
+        # The launcher adds what to do next and the checkpoint to resume from.
+        print(f"quarry: rank {self.rank}: {why}", file=sys.stderr, flush=True)
         sys.stdout.flush()
         # The main thread may be blocked in a collective that would wait for the lost host.
         os._exit(EXIT_HOST_LOST)
