@@ -60,7 +60,7 @@ struct Args {
     /// Do not publish embeddings to the feature cache.
     #[arg(long)]
     no_publish: bool,
-    /// ImageNet weights in torchvision naming (safetensors; see the README).
+    /// ImageNet weights in torchvision naming (safetensors; see the README, "ImageNet weights").
     #[arg(long)]
     weights: Option<PathBuf>,
     /// cpu, cuda or auto.

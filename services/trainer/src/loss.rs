@@ -34,7 +34,7 @@ pub enum LossKind {
     /// The volume loss plus `triplet_weight` × hinges on log distances, Σ max(0, m1 + log d⁺ −
     /// log dₙ): each negative must sit a factor e^m1 beyond the closest positive. Scale-free like
     /// the log volume loss, which lets the features shrink below volume-triplet's fixed margin;
-    /// tried on a validation world and not kept (README, "Where the rain collapse comes from").
+    /// tried on a validation world and not kept (docs/experiments.md, "Where the rain collapse comes from").
     VolumeRatio,
 }
 
