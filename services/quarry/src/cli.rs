@@ -47,6 +47,11 @@ pub enum Command {
     /// image effects added to overcast views, and (--counterfactual) with one part of a
     /// condition's look re-rendered at a time; and a sheet of the input stages.
     Look(LookArgs),
+    /// Where were these images taken? A trained network matches query images (a store, or a
+    /// folder of plain images) against a database store: the top-k database images with their
+    /// positions and descriptor distances, and the top-1's position as the estimate (CSV or
+    /// JSON). The database's descriptors are computed once and cached beside the checkpoint.
+    Localize(LocalizeArgs),
     /// Run one process of a run (what `quarry launch` starts): miner, decoder, feature-cache,
     /// null-trainer. `quarry serve <role> --help` lists its flags.
     #[command(hide = true)]
@@ -116,6 +121,75 @@ pub struct EvalArgs {
     /// Where eval.json, the charts (eval-<k>-<row>.png per row; eval.png is the last row) and
     /// the TensorBoard scalars (events.out.tfevents.*) go.
     #[arg(long, default_value = "runs/eval")]
+    pub out: PathBuf,
+}
+
+/// Which database images `quarry localize` matches against.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DatabaseImages {
+    /// The reference traversal when the store has one, else every image.
+    Auto,
+    /// The reference traversal (the test region's map).
+    Reference,
+    /// Every image of the store.
+    All,
+}
+
+/// Which images of a query store `quarry localize` localizes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum QueryImages {
+    /// The set-aside query traversals (one per condition).
+    Query,
+    /// The test region's images of the training traversals.
+    Test,
+    /// Every image of the store.
+    All,
+}
+
+/// `quarry localize`.
+#[derive(Debug, Args)]
+pub struct LocalizeArgs {
+    /// The store whose images (with positions) the queries are matched against.
+    #[arg(long)]
+    pub database: PathBuf,
+    /// Which of its images form the database.
+    #[arg(long, value_enum, default_value_t = DatabaseImages::Auto)]
+    pub database_images: DatabaseImages,
+    /// A trained checkpoint (a checkpoint directory, or a directory with `latest`); the
+    /// database's descriptors are cached in its `localize/` folder.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Query images from a store: their positions are known, so each answer gets its error.
+    #[arg(long, conflicts_with = "images", required_unless_present = "images")]
+    pub queries: Option<PathBuf>,
+    /// Which images of the query store.
+    #[arg(long, value_enum, default_value_t = QueryImages::Query)]
+    pub query_images: QueryImages,
+    /// Query images from a folder of plain images (.jpg, .jpeg, .png; resized to the
+    /// database's size; no positions).
+    #[arg(long)]
+    pub images: Option<PathBuf>,
+    /// Database images per query, nearest first.
+    #[arg(long, default_value_t = 5)]
+    pub k: usize,
+    /// PCA-whitened dimension (as `quarry eval`).
+    #[arg(long, default_value_t = 256)]
+    pub dim: usize,
+    /// Train images of the database store the PCA is fitted on.
+    #[arg(long, default_value_t = 5000)]
+    pub pca_images: usize,
+    /// Images per forward pass.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// cpu, cuda or auto.
+    #[arg(long, default_value = "auto")]
+    pub device: String,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// The answers: a `.json` file gets JSON (one object per query), anything else CSV (one
+    /// row per query and neighbour).
+    #[arg(long, default_value = "localize.csv")]
     pub out: PathBuf,
 }
 

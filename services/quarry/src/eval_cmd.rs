@@ -52,6 +52,16 @@ impl Whitening {
         Ok(Self { mean: mean.to_kind(Kind::Float), w: w.to_kind(Kind::Float) })
     }
 
+    /// A whitening from its mean (1 × D) and projection (D × k), as [`Whitening::parts`] gave them.
+    pub fn from_parts(mean: Tensor, w: Tensor) -> Self {
+        Self { mean, w }
+    }
+
+    /// The mean and the projection (to save them).
+    pub fn parts(&self) -> (&Tensor, &Tensor) {
+        (&self.mean, &self.w)
+    }
+
     /// Whitened, L2-normalised rows.
     pub fn apply(&self, x: &Tensor) -> Tensor {
         let y = (x - &self.mean).matmul(&self.w);
@@ -105,10 +115,14 @@ fn network_row(
     Ok(())
 }
 
+/// The checkpoint `path` names: itself, or the one its `latest` points to.
+pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
+    Ok(if path.join("latest").exists() { quarry_trainer::checkpoint::latest(path)? } else { path.to_path_buf() })
+}
+
 /// Loads a checkpoint's network (its `state.json` names the architecture) and its step.
 pub fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
-    let ckpt =
-        if path.join("latest").exists() { quarry_trainer::checkpoint::latest(path)? } else { path.to_path_buf() };
+    let ckpt = resolve_checkpoint(path)?;
     let state = quarry_trainer::checkpoint::read_state(&ckpt)?;
     let mut net = Network::new(state.arch, device);
     let w = ckpt.join("weights.safetensors");

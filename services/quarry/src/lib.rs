@@ -19,6 +19,7 @@ pub mod cli;
 pub mod eval_cmd;
 pub mod import_cmd;
 pub mod launch;
+pub mod localize;
 pub mod look;
 pub mod progress;
 pub mod store_cmd;
@@ -67,6 +68,7 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::Eval(args) => eval_cmd::run(&args),
         Command::EvalWorlds(args) => eval_cmd::worlds(&args),
         Command::Look(args) => look::run(&args),
+        Command::Localize(args) => localize::run(&args),
         Command::Serve(_) => anyhow::bail!("`quarry serve` is handled before argument parsing"),
     }
 }
