@@ -70,18 +70,23 @@ fn queries_at_known_places_are_localized_and_the_database_is_described_once() {
     let s = store_dir.to_str().unwrap();
     let c = ckpt.to_str().unwrap();
     let json = tmp.path().join("out/answers.json");
-    let (_, first) = localize(&[
-        "--database",
-        s,
-        "--checkpoint",
-        c,
-        "--queries",
-        s,
-        "--query-images",
-        "test",
-        "--out",
-        json.to_str().unwrap(),
-    ]);
+    // The store's test-region images as queries, into `out`.
+    let by_store = |out: &Path| {
+        localize(&[
+            "--database",
+            s,
+            "--checkpoint",
+            c,
+            "--queries",
+            s,
+            "--query-images",
+            "test",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .1
+    };
+    let first = by_store(&json);
     assert!(first.contains("descriptors computed"), "{first}");
     let got = answers(&json);
     // The reference traversal's median spacing: how far apart its images were taken.
@@ -113,18 +118,7 @@ fn queries_at_known_places_are_localized_and_the_database_is_described_once() {
     }
     // Again: the database's descriptors come from the cache beside the checkpoint.
     let csv = tmp.path().join("answers.csv");
-    let (_, again) = localize(&[
-        "--database",
-        s,
-        "--checkpoint",
-        c,
-        "--queries",
-        s,
-        "--query-images",
-        "test",
-        "--out",
-        csv.to_str().unwrap(),
-    ]);
+    let again = by_store(&csv);
     assert!(again.contains("descriptors reused"), "{again}");
     let rows = std::fs::read_to_string(&csv).unwrap();
     assert!(rows
