@@ -3,34 +3,15 @@
 //! database's descriptors are computed once per store and weights, and a file that does not
 //! decode is named, not answered.
 
+#[path = "common/checkpoint.rs"]
+mod checkpoint;
 mod common;
 
 use std::path::Path;
 use std::process::{Command, Output};
 
 use quarry_store::{Split, Store};
-use quarry_trainer::{Adam, Arch, Network, TrainState};
-
-/// A checkpoint of a randomly initialised small CNN (seed `seed`): what is tested is the way
-/// from images to positions, which a trained network only makes more accurate.
-fn checkpoint(dir: &Path, seed: i64) {
-    tch::manual_seed(seed);
-    let net = Network::new(Arch::Small, tch::Device::Cpu);
-    let state = TrainState {
-        format: 1,
-        step: seed as u64,
-        epoch: 0,
-        batch: 0,
-        batch_first_step: 0,
-        adam_t: 0,
-        lr: 0.0,
-        seed: seed as u64,
-        arch: Arch::Small,
-        loss: "volume".into(),
-        last_loss: 0.0,
-    };
-    quarry_trainer::checkpoint::save(dir, &net, &Adam::new(&net.vs), &state).unwrap();
-}
+use quarry_trainer::Arch;
 
 fn localize(args: &[&str]) -> (Output, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_quarry"))
@@ -57,7 +38,9 @@ fn queries_at_known_places_are_localized_and_the_database_is_described_once() {
     let tmp = tempfile::tempdir().unwrap();
     let (store_dir, ckpt) = (tmp.path().join("store"), tmp.path().join("ckpt"));
     common::tiny_store(&store_dir);
-    checkpoint(&ckpt, 1);
+    // A randomly initialised small CNN: what is tested is the way from images to positions,
+    // which a trained network only makes more accurate.
+    checkpoint::random(&ckpt, Arch::Small, 1);
     // SAFETY: a store this test built and nothing modifies.
     let store = unsafe { Store::open(&store_dir) }.unwrap();
     let e = store.entries();
@@ -194,7 +177,7 @@ fn queries_at_known_places_are_localized_and_the_database_is_described_once() {
         assert!(f["truth"].is_null() && f["error_m"].is_null(), "no position known: {f}");
     }
     // Other weights: the cached descriptors no longer match and are computed again.
-    checkpoint(&ckpt, 2);
+    checkpoint::random(&ckpt, Arch::Small, 2);
     let (_, other) = localize(&["--database", s, "--checkpoint", c, "--queries", s, "--out", json.to_str().unwrap()]);
     assert!(other.contains("descriptors computed with checkpoint step 2"), "{other}");
 }

@@ -52,6 +52,9 @@ pub enum Command {
     /// positions and descriptor distances, and the top-1's position as the estimate (CSV or
     /// JSON). The database's descriptors are computed once and cached beside the checkpoint.
     Localize(LocalizeArgs),
+    /// A trained network that leaves quarry: its weights as safetensors in PyTorch naming and a
+    /// config, which `quarry.models.load(DIR)` (the Python package) rebuilds and loads.
+    Export(ExportArgs),
     /// Run one process of a run (what `quarry launch` starts): miner, decoder, feature-cache,
     /// null-trainer. `quarry serve <role> --help` lists its flags.
     #[command(hide = true)]
@@ -190,6 +193,16 @@ pub struct LocalizeArgs {
     /// The answers: a `.json` file gets JSON (one object per query), anything else CSV (one
     /// row per query and neighbour).
     #[arg(long, default_value = "localize.csv")]
+    pub out: PathBuf,
+}
+
+/// `quarry export`.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// A checkpoint directory, or a directory with `latest`.
+    pub checkpoint: PathBuf,
+    /// Where model.safetensors and config.json go.
+    #[arg(long)]
     pub out: PathBuf,
 }
 

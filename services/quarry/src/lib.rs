@@ -17,6 +17,7 @@ pub mod bench_store;
 pub mod charts;
 pub mod cli;
 pub mod eval_cmd;
+pub mod export;
 pub mod import_cmd;
 pub mod launch;
 pub mod localize;
@@ -69,6 +70,7 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::EvalWorlds(args) => eval_cmd::worlds(&args),
         Command::Look(args) => look::run(&args),
         Command::Localize(args) => localize::run(&args),
+        Command::Export(args) => export::run(&args),
         Command::Serve(_) => anyhow::bail!("`quarry serve` is handled before argument parsing"),
     }
 }

@@ -168,6 +168,32 @@ impl NetVlad {
     }
 }
 
+/// A network's make-up (`Network::layout`): enough to rebuild it in PyTorch and load its
+/// weights, which are already in torchvision's naming.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct Layout {
+    /// Architecture name (`Arch::name`).
+    pub arch: &'static str,
+    /// (torchvision index, in, out) of each 3 × 3 conv (padding 1), under `features.<index>`.
+    pub convs: Vec<(usize, i64, i64)>,
+    /// Indices of the convs a 2 × 2 max-pool follows.
+    pub pool_after: Vec<usize>,
+    /// |·| after the first conv instead of a ReLU; ReLUs follow every other conv but the last.
+    pub abs_first: bool,
+    /// NetVLAD clusters (`netvlad.centroids`, `netvlad.assign`), None: flattened and L2-normalised.
+    pub netvlad_clusters: Option<i64>,
+    /// Descriptor size.
+    pub descriptor_dim: i64,
+    /// The input's preparation from u8 NHWC RGB: `imagenet` (/255, ImageNet mean and std),
+    /// `imagenet-180x240` (then bilinear to 180 × 240 unless already), `quarter-standardised`
+    /// (then 4 × 4 average pooling and each image standardised per channel, std clamped at 1e-3).
+    pub preprocess: &'static str,
+    /// ImageNet mean, RGB.
+    pub mean: [f32; 3],
+    /// ImageNet std, RGB.
+    pub std: [f32; 3],
+}
+
 /// A network with its parameters.
 pub struct Network {
     /// The parameters (names in torchvision's scheme; NetVLAD under `netvlad.`).
@@ -268,6 +294,25 @@ impl Network {
             Arch::Vgg16Netvlad => CLUSTERS * 512,
             Arch::Small | Arch::SmallRelu => CLUSTERS * 64,
             Arch::Vgg16Flat => 11 * 15 * 512,
+        }
+    }
+
+    /// What this network is made of, for rebuilding it outside quarry (`quarry export`).
+    pub fn layout(&self) -> Layout {
+        Layout {
+            arch: self.arch.name(),
+            convs: self.body.convs.iter().map(|(i, c)| (*i, c.ws.size()[1], c.ws.size()[0])).collect(),
+            pool_after: self.body.pool_after.clone(),
+            abs_first: self.body.abs_first,
+            netvlad_clusters: self.vlad.as_ref().map(|v| v.centroids.size()[0]),
+            descriptor_dim: self.dim(),
+            preprocess: match self.arch {
+                Arch::Small | Arch::SmallRelu => "quarter-standardised",
+                Arch::Vgg16Flat => "imagenet-180x240",
+                Arch::Vgg16Netvlad => "imagenet",
+            },
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
         }
     }
 
