@@ -521,6 +521,7 @@ pub fn python_rank(launch: &Launch, rank: usize, log_dir: &Path, env: &RankEnv) 
     let (batch, first, next) = env.resume;
     let vars: Vec<(&str, String)> = vec![
         ("QUARRY_RUN_ID", launch.run_id.clone()),
+        ("QUARRY_LAYOUT_VERSION", quarry_proto::LAYOUT_VERSION.to_string()),
         ("QUARRY_SPEC", launch.spec_path.display().to_string()),
         ("QUARRY_STORE", s.run.store.display().to_string()),
         ("QUARRY_DECODERS", s.decoders.count.to_string()),

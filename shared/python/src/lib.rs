@@ -90,6 +90,19 @@ impl Client {
     #[new]
     fn new(env: HashMap<String, String>) -> PyResult<Self> {
         quarry_ipc::quiet_logs();
+        // The package and the launcher's binary must speak one message layout: a package built
+        // from another checkout would misread every batch.
+        if let Some(theirs) = env.get("QUARRY_LAYOUT_VERSION") {
+            if theirs.parse::<u32>().ok() != Some(quarry_proto::LAYOUT_VERSION) {
+                return Err(PyRuntimeError::new_err(format!(
+                    "this quarry Python package (version {}) speaks message layout {}, the run's quarry binary \
+                     layout {theirs}: install the package from the same checkout as the binary (`pip install \
+                     ./shared/python`, or `bash .ci/setup` for the project's venv)",
+                    env!("CARGO_PKG_VERSION"),
+                    quarry_proto::LAYOUT_VERSION
+                )));
+            }
+        }
         let rank: usize = number(&env, "RANK")?;
         let ranks: usize = number(&env, "WORLD_SIZE")?;
         let input = StepInput {

@@ -39,7 +39,17 @@ import torch.distributed as dist
 from . import losses
 from ._native import EXIT_HOST_LOST, LAYOUT_VERSION, Client as _NativeClient
 
-__all__ = ["attach", "Client", "Step", "ReadOnlyPixels", "losses", "save_checkpoint", "load_checkpoint", "LAYOUT_VERSION"]
+__all__ = [
+    "attach",
+    "Client",
+    "Step",
+    "ReadOnlyPixels",
+    "losses",
+    "save_checkpoint",
+    "load_checkpoint",
+    "LAYOUT_VERSION",
+    "EXIT_HOST_LOST",
+]
 
 # In-place dunders: `images += 1` and the like write into their left operand.
 _IN_PLACE_DUNDERS = frozenset(
