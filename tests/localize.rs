@@ -176,6 +176,53 @@ fn queries_at_known_places_are_localized_and_the_database_is_described_once() {
         assert_eq!(f["top"][0]["id"], from_store["top"][0]["id"], "the same pixels, the same answer");
         assert!(f["truth"].is_null() && f["error_m"].is_null(), "no position known: {f}");
     }
+    // A folder of images with positions as the database (the reference traversal's images as
+    // files, listed in a CSV): imported once into a store beside the checkpoint, then the same
+    // rendered views are localized against it.
+    let map = tmp.path().join("map");
+    std::fs::create_dir(&map).unwrap();
+    let mut csv = String::from("name,easting,northing,yaw,timestamp,sequence,condition\n");
+    for r in &refs {
+        let img = store.decode(r.image_id).unwrap();
+        let name = format!("ref{:05}.png", r.image_id);
+        image::RgbImage::from_raw(img.width, img.height, img.pixels).unwrap().save(map.join(&name)).unwrap();
+        csv += &format!("{name},{},{},{},{},reference,overcast\n", r.easting, r.northing, r.yaw, r.timestamp_us);
+    }
+    std::fs::write(tmp.path().join("map.csv"), csv).unwrap();
+    let from_map = tmp.path().join("map.json");
+    let by_map = || {
+        localize(&[
+            "--database-csv",
+            tmp.path().join("map.csv").to_str().unwrap(),
+            "--database-root",
+            map.to_str().unwrap(),
+            "--checkpoint",
+            c,
+            "--images",
+            folder.to_str().unwrap(),
+            "--out",
+            from_map.to_str().unwrap(),
+        ])
+        .1
+    };
+    let imported = by_map();
+    assert!(imported.contains("imported into") && imported.contains("descriptors computed"), "{imported}");
+    let mapped = answers(&from_map);
+    let misses = rendered
+        .iter()
+        .filter(|(name, truth)| {
+            let f = mapped.iter().find(|f| f["query"] == name.as_str()).unwrap();
+            (f["estimate"][0].as_f64().unwrap() - truth[0]).hypot(f["estimate"][1].as_f64().unwrap() - truth[1])
+                > spacing
+        })
+        .count();
+    assert!(
+        misses <= 2,
+        "{misses} of {} rendered views farther than the spacing against the imported map",
+        rendered.len()
+    );
+    let again = by_map();
+    assert!(again.contains("imported before") && again.contains("descriptors reused"), "{again}");
     // Other weights: the cached descriptors no longer match and are computed again.
     checkpoint::random(&ckpt, Arch::Small, 2);
     let (_, other) = localize(&["--database", s, "--checkpoint", c, "--queries", s, "--out", json.to_str().unwrap()]);

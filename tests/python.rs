@@ -314,8 +314,11 @@ fn the_python_example_finds_hard_examples_at_the_tch_trainers_rate() {
     fx.launch(&tch, "tchhard", &[]);
     let (p, t) = (last_fallback(&fx.logs("pyhard")), last_fallback(&fx.logs("tchhard")));
     assert!(p < 0.9, "the Python ranks' tuples got hard examples: {:.0} % fell back", 100.0 * p);
+    // The share depends on how fresh the rows are when mined, so on timing: alone the two runs
+    // were within 15 points; in the full suite, with another Python test on the other core,
+    // 46 % against 30 %. The bug this guards against was 100 %.
     assert!(
-        p <= t + 0.15,
+        p <= t + 0.25,
         "Python {:.0} % against the tch trainer's {:.0} % of hard slots fallen back",
         100.0 * p,
         100.0 * t

@@ -153,8 +153,16 @@ pub enum QueryImages {
 #[derive(Debug, Args)]
 pub struct LocalizeArgs {
     /// The store whose images (with positions) the queries are matched against.
+    #[arg(long, required_unless_present = "database_csv", conflicts_with = "database_csv")]
+    pub database: Option<PathBuf>,
+    /// Or a folder of images with positions: a CSV in `quarry store import csv`'s format
+    /// (`name,easting,northing,yaw,timestamp,sequence,condition`), imported once into a store
+    /// kept in the checkpoint's `localize/` folder.
+    #[arg(long, requires = "database_root")]
+    pub database_csv: Option<PathBuf>,
+    /// The folder the CSV's names are relative to.
     #[arg(long)]
-    pub database: PathBuf,
+    pub database_root: Option<PathBuf>,
     /// Which of its images form the database.
     #[arg(long, value_enum, default_value_t = DatabaseImages::Auto)]
     pub database_images: DatabaseImages,

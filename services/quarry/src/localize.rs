@@ -246,18 +246,66 @@ fn folder_images(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
+/// The store a folder of images with positions (`csv` over `root`) becomes: imported once into
+/// `dir/store-<key>`, keyed by the CSV's bytes and each listed image's size and time.
+fn csv_database(csv: &Path, root: &Path, dir: &Path) -> Result<PathBuf> {
+    let (items, parts, report) = quarry_import::csv_import::read(csv, root, Split::Train)
+        .with_context(|| format!("reading the database list {}", csv.display()))?;
+    if items.is_empty() {
+        bail!("{}: no images to build the database from ({})", csv.display(), report);
+    }
+    let mut key = file_crc(csv)?;
+    for it in &items {
+        let m = std::fs::metadata(&it.path).ok();
+        let stamp = m.map(|m| (m.len(), m.modified().ok().and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())));
+        key = crc32c::crc32c_append(key, format!("{}:{stamp:?}", it.path.display()).as_bytes());
+    }
+    let out = dir.join(format!("store-{key:08x}"));
+    // SAFETY: a store this command built and nothing else modifies.
+    if unsafe { Store::open(&out) }.is_ok() {
+        eprintln!("database: {} imported before, into {}", csv.display(), out.display());
+        return Ok(out);
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let opts = quarry_import::ImportOptions {
+        out: out.clone(),
+        encode: quarry_store::EncodeOptions::default(),
+        longer_side: 240,
+        resume: false,
+        source: format!("quarry localize --database-csv {}", csv.display()),
+    };
+    let pb = crate::progress::bar(items.len() as u64, "importing the database");
+    let report = quarry_import::pipeline::write_store(
+        &items,
+        parts,
+        &opts,
+        report,
+        &quarry_import::pipeline::load_rgb,
+        &|done, _| pb.set_position(done),
+    )
+    .with_context(|| format!("importing {} into {}", csv.display(), out.display()))?;
+    pb.finish_and_clear();
+    eprintln!("database: {} imported into {}: {report}", csv.display(), out.display());
+    Ok(out)
+}
+
 /// `quarry localize`.
 pub fn run(args: &LocalizeArgs) -> Result<()> {
     if args.k == 0 {
         bail!("--k 0: ask for at least one neighbour");
     }
-    let db_store = crate::open_store(&args.database)?;
     tch::set_num_threads(args.threads.max(1) as i32);
     let device = quarry_trainer::device::choose(&args.device).map_err(anyhow::Error::msg)?;
     let ckpt = crate::eval_cmd::resolve_checkpoint(&args.checkpoint)?;
+    let database = match (&args.database, &args.database_csv, &args.database_root) {
+        (Some(d), _, _) => d.clone(),
+        (None, Some(csv), Some(root)) => csv_database(csv, root, &ckpt.join("localize"))?,
+        _ => bail!("give the database as --database STORE, or --database-csv FILE --database-root DIR"),
+    };
+    let db_store = crate::open_store(&database)?;
     let (net, step) = crate::eval_cmd::load_checkpoint(&ckpt, device)?;
     let (ids, picked) = database_ids(&db_store, args.database_images)?;
-    let first = db_store.entry(ids[0]).map_err(|e| anyhow::anyhow!("{}: {e}", args.database.display()))?;
+    let first = db_store.entry(ids[0]).map_err(|e| anyhow::anyhow!("{}: {e}", database.display()))?;
     let size = (first.width as u32, first.height as u32);
     let key = cache_key(&db_store, &ckpt.join("weights.safetensors"), picked, args)?;
     let cached = ckpt.join("localize").join(format!("database-{key}.safetensors"));
@@ -284,7 +332,7 @@ pub fn run(args: &LocalizeArgs) -> Result<()> {
                 "database: {} images ({:?} of {}), descriptors computed with checkpoint step {step} and saved to {}",
                 db.ids.len(),
                 picked,
-                args.database.display(),
+                database.display(),
                 cached.display()
             );
             db
