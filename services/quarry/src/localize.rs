@@ -29,17 +29,18 @@ fn describe(
     size: (u32, u32),
     batch: usize,
     what: &str,
-    load: &(dyn Fn(usize) -> Result<(String, RgbImage), (String, String)> + Sync),
+    load: &(dyn Fn(usize) -> Result<RgbImage, (String, String)> + Sync),
 ) -> Result<(Tensor, Vec<usize>, Vec<Failed>)> {
     let (w, h) = size;
     let pb = crate::progress::bar(n as u64, what);
     let (mut rows, mut kept, mut failed) = (Vec::new(), Vec::new(), Vec::new());
-    for chunk in (0..n).collect::<Vec<_>>().chunks(batch.max(1)) {
+    for lo in (0..n).step_by(batch.max(1)) {
+        let chunk = lo..(lo + batch.max(1)).min(n);
         let mut px = Vec::with_capacity(chunk.len() * (w * h * 3) as usize);
         let mut idx = Vec::with_capacity(chunk.len());
-        for &i in chunk {
+        for i in chunk.clone() {
             match load(i) {
-                Ok((_, img)) => {
+                Ok(img) => {
                     let img = if (img.width, img.height) == (w, h) { img } else { codec::resize(&img, w, h) };
                     px.extend_from_slice(&img.pixels);
                     idx.push(i);
@@ -62,8 +63,8 @@ fn describe(
 }
 
 /// A store image by id, as [`describe`] loads it.
-fn store_image(store: &Store, label: &str, id: u64) -> Result<(String, RgbImage), (String, String)> {
-    store.decode(id).map(|img| (id.to_string(), img)).map_err(|e| (format!("{label} image {id}"), e.to_string()))
+fn store_image(store: &Store, label: &str, id: u64) -> Result<RgbImage, (String, String)> {
+    store.decode(id).map_err(|e| (format!("{label} image {id}"), e.to_string()))
 }
 
 /// CRC-32C of a file's bytes, streamed.
@@ -219,10 +220,7 @@ fn write_answers(answers: &[Answer], out: &Path) -> Result<()> {
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let tmp = out.with_extension("partial");
-    let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    f.write_all(&text).and_then(|()| f.sync_all()).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, out).with_context(|| format!("renaming {} to {}", tmp.display(), out.display()))?;
+    quarry_store::writer::write_atomic(out, &text).with_context(|| format!("writing {}", out.display()))?;
     Ok(())
 }
 
@@ -371,10 +369,7 @@ pub fn run(args: &LocalizeArgs) -> Result<()> {
         (None, Some(dir)) => {
             let files = folder_images(dir)?;
             let (raw, kept, failed) = describe(&net, files.len(), size, args.batch, "queries", &|i| {
-                let name = files[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                quarry_import::pipeline::load_rgb(&files[i])
-                    .map(|img| (name.clone(), img))
-                    .map_err(|e| (files[i].display().to_string(), e))
+                quarry_import::pipeline::load_rgb(&files[i]).map_err(|e| (files[i].display().to_string(), e))
             })?;
             let names: Vec<String> =
                 kept.iter().map(|&i| files[i].file_name().unwrap().to_string_lossy().into_owned()).collect();

@@ -612,14 +612,18 @@ mod tests {
                         // SAFETY: private test file.
                         let r = unsafe { SharedCache::open(&p, false) }.unwrap();
                         let mut out = vec![f16::ZERO; d];
+                        let mut accepted = 0u64;
                         for _ in 0..500 {
                             for i in 0..n {
                                 if let Some(meta) = r.read_row(i, &mut out) {
                                     assert!(out.iter().all(|&x| x == out[0]), "torn row {i}: {out:?}");
                                     assert_eq!(out[0].to_f32(), (meta.step % 1000) as f32, "row and step disagree");
+                                    accepted += 1;
                                 }
                             }
                         }
+                        // Not a rate: only that the checks above ran on rows at all.
+                        assert!(accepted > 0, "the reader accepted no row in {} reads", 500 * n);
                     })
                 })
                 .collect();
