@@ -411,6 +411,70 @@ fn a_trainer_that_misses_a_step_asks_for_it_again_instead_of_failing() {
 }
 
 #[test]
+fn ranks_ahead_of_a_data_plane_restart_drop_its_re_sent_steps_instead_of_waiting_on_each_other() {
+    // Three decoders feed both ranks. A data plane restarted at an old position (the slowest
+    // rank's heartbeat lags the steps it has trained) sends every step since then again: each
+    // rank's duplicates must not fill its queue of a decoder it is not reading, or that decoder
+    // blocks before the step the other rank waits for (rank 0 on decoder 0, held by rank 1's
+    // full queue; rank 1 on decoder 1, held by rank 0's).
+    quarry_ipc::quiet_logs();
+    let tmp = tempfile::tempdir().unwrap();
+    let st = store(&tmp.path().join("s"));
+    let e = st.entry(0).unwrap();
+    let (w, h) = (e.width as u32, e.height as u32);
+    let one = (w * h * 3) as usize;
+    let run = run_id("ranks-restart");
+    let (decoders, ranks, steps, before_restart) = (3usize, 2usize, 72u64, 48u64);
+    let stop = AtomicBool::new(false);
+    let config = |rank: usize| {
+        let mut c = null_trainer(tmp.path(), &run, steps);
+        (c.input.decoders, c.input.ranks, c.input.rank, c.input.prefetch, c.input.timeout_s) =
+            (decoders, ranks, rank, 2, 20);
+        c
+    };
+    let routing = quarry_ipc::Routing::local(decoders, ranks);
+    std::thread::scope(|s| {
+        let trainers: Vec<_> = (0..ranks)
+            .map(|r| {
+                let (c, stop) = (config(r), &stop);
+                s.spawn(move || quarry_null_trainer::run(&c, stop))
+            })
+            .collect();
+        for j in 0..decoders {
+            let run = &run;
+            s.spawn(move || {
+                let node = quarry_ipc::node(&format!("hostile-decoder-{j}")).unwrap();
+                let txs: Vec<SliceSender<BatchHeader>> = (0..ranks)
+                    .map(|r| {
+                        SliceSender::open_slice(&node, &batch_service(run, j, r), batches_qos(2), 2 * one).unwrap()
+                    })
+                    .collect();
+                for tx in &txs {
+                    tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
+                }
+                // The steps up to the restart, then all of them again from step 0.
+                for step in (0..before_restart).chain(0..steps).filter(|&s| routing.decoder(s) == j) {
+                    txs[routing.rank(step)]
+                        .send_with(2 * one, |hd, px| {
+                            *hd = header(step, 2, 2, (w, h));
+                            hd.pixel_checksum = quarry_proto::pixel_checksum(px);
+                        })
+                        .unwrap();
+                }
+            });
+        }
+        let reports: Vec<_> =
+            trainers.into_iter().map(|t| t.join().unwrap().expect("every rank gets its steps")).collect();
+        for (r, report) in reports.iter().enumerate() {
+            let want: Vec<u64> = (0..steps).filter(|s| routing.rank(*s) == r).collect();
+            assert_eq!(report.trained, want, "rank {r} trains its steps once, in order");
+        }
+        let dropped: u64 = reports.iter().map(|r| r.duplicates).sum();
+        assert_eq!(dropped, before_restart, "every re-sent step a rank had was dropped");
+    });
+}
+
+#[test]
 fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
     quarry_ipc::quiet_logs();
     let tmp = tempfile::tempdir().unwrap();

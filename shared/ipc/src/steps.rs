@@ -258,6 +258,10 @@ impl HeldBatch {
     }
 }
 
+/// How long a rank waits on one decoder before it clears its other decoders' queues of the
+/// steps it already has ([`StepReader::drain_others`]).
+const DRAIN_PERIOD: Duration = Duration::from_millis(25);
+
 /// Reads the run's batches in step order (one rank's steps: s mod ranks = rank).
 pub struct StepReader {
     /// Per decoder j: the service `batches/<j>/<rank>` (None where no step of this rank comes
@@ -281,6 +285,9 @@ pub struct StepReader {
     pub trained: TrainedRows,
     /// The step asked for again, until it comes.
     resyncing: Option<u64>,
+    /// Per decoder: a batch of a later step taken off its queue while waiting on another
+    /// decoder (see [`StepReader::drain_others`]), read first when its decoder's turn comes.
+    pending: Vec<Option<HeldSample<BatchHeader>>>,
     /// Images in the store (ids at or above it are refused).
     n_store: u64,
 }
@@ -325,6 +332,7 @@ impl StepReader {
             gaps: 0,
             trained: TrainedRows::default(),
             resyncing: None,
+            pending: (0..routing.decoders).map(|_| None).collect(),
             n_store,
         })
     }
@@ -348,13 +356,25 @@ impl StepReader {
         if self.routing.rank(step) != self.rank {
             return Err(StepError::NotMine { step, rank: self.rank, ranks: self.routing.ranks });
         }
-        let rx = self.rxs[j].as_ref().expect("every decoder of this rank's steps is open");
         let wait = Instant::now();
         let deadline = wait + self.timeout;
         loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let Some(sample) = rx.recv_held(left)? else {
-                return Err(StepError::Starved { step, decoder: j, timeout: self.timeout });
+            let sample = match self.pending[j].take() {
+                Some(s) => s,
+                None => {
+                    let rx = self.rxs[j].as_ref().expect("every decoder of this rank's steps is open");
+                    let left = deadline.saturating_duration_since(Instant::now());
+                    match rx.recv_held(left.min(DRAIN_PERIOD))? {
+                        Some(s) => s,
+                        None if Instant::now() >= deadline => {
+                            return Err(StepError::Starved { step, decoder: j, timeout: self.timeout });
+                        }
+                        None => {
+                            self.drain_others(j, step);
+                            continue;
+                        }
+                    }
+                }
             };
             // Stall is the wait for the batch, not the time spent using it.
             let arrived = Instant::now();
@@ -396,6 +416,35 @@ impl StepReader {
             }
             self.trained.record(step, &header);
             return Ok(HeldBatch { header, sample });
+        }
+    }
+
+    /// While this rank waits on decoder `j` for `step`, drops the batches of steps it already
+    /// has (below `step`) from its other decoders' queues and keeps the first later one aside.
+    /// After a data-plane restart at the slowest rank's position, every decoder re-sends the
+    /// steps since then: left queued, a rank's duplicates fill its queue of a decoder it is
+    /// not reading, that decoder blocks before the step another rank waits for, and with two
+    /// ranks the wait can close into a cycle (rank 0 on decoder 0, held by rank 1's full
+    /// queue; rank 1 on decoder 1, held by rank 0's).
+    fn drain_others(&mut self, j: usize, step: u64) {
+        for e in (0..self.rxs.len()).filter(|&e| e != j) {
+            let Some(rx) = self.rxs[e].as_ref() else { continue };
+            while self.pending[e].is_none() {
+                // An error here (say, a consumer holding every batch it may) is left for the
+                // read of this decoder's own step to report.
+                let Ok(Some(s)) = rx.recv_held(Duration::ZERO) else { break };
+                let header = *s.user_header();
+                if let Err(why) = header.check(s.payload().len(), self.n_store) {
+                    self.rejected += 1;
+                    if self.rejected == 1 || self.rejected.is_multiple_of(1000) {
+                        tracing::warn!(step, decoder = e, rejected = self.rejected, "malformed batch refused: {why}");
+                    }
+                } else if header.step < step {
+                    self.duplicates += 1;
+                } else {
+                    self.pending[e] = Some(s);
+                }
+            }
         }
     }
 
