@@ -112,6 +112,10 @@ pub struct EvalArgs {
     /// are dropped (the paper: 0, all references).
     #[arg(long, default_value_t = 0.0)]
     pub spacing: f64,
+    /// Radius of Recall@N in metres: a query counts when any of its top N references lies
+    /// this close (default 25; 2.5 for COLD stores).
+    #[arg(long)]
+    pub recall_m: Option<f64>,
     /// Images per forward pass.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,

@@ -151,6 +151,12 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
         None => vec![5.0, 10.0, 15.0],
     };
     let (mut table, ..) = set.table(&store, &thresholds);
+    // COLD's radius is tenfold smaller too, as its thresholds are.
+    table.recall_m = args.recall_m.unwrap_or(if thresholds.iter().all(|&t| t < 2.0) {
+        quarry_eval::RECALL_M / 10.0
+    } else {
+        quarry_eval::RECALL_M
+    });
     tch::set_num_threads(args.threads.max(1) as i32);
     let device = quarry_trainer::device::choose(&args.device).map_err(anyhow::Error::msg)?;
     if !args.no_raw_pixels {
@@ -182,8 +188,11 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
 pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, PathBuf)> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let json = out.join("eval.json");
-    let means: Vec<serde_json::Value> =
-        table.rows.iter().map(|r| serde_json::json!({ "name": r.name, "mean": table.mean(r) })).collect();
+    let means: Vec<serde_json::Value> = table
+        .rows
+        .iter()
+        .map(|r| serde_json::json!({ "name": r.name, "mean": table.mean(r), "recall_mean": table.recall_mean(r) }))
+        .collect();
     let v = serde_json::json!({ "table": table, "means": means });
     quarry_store::writer::write_atomic(&json, serde_json::to_string_pretty(&v)?.as_bytes())?;
     write_scalars(table, out)?;
@@ -242,7 +251,8 @@ pub fn write_outputs(table: &AccuracyTable, out: &Path) -> Result<(PathBuf, Path
 
 /// TensorBoard scalars of the table in `out` (replacing an earlier evaluation's): for every
 /// row but the upper bound, top-1 within each threshold per condition and for the mean, as
-/// `eval/<row>/<condition> within <t> m`, at the row's training step.
+/// `eval/<row>/<condition> within <t> m`, and Recall@N as `eval/<row>/<condition> recall@<N>`,
+/// at the row's training step.
 pub fn write_scalars(table: &AccuracyTable, out: &Path) -> Result<()> {
     let mut tb = quarry_tensorboard::ScalarWriter::create_fresh(out)?;
     for r in table.rows.iter().filter(|r| r.name != "upper bound") {
@@ -255,6 +265,20 @@ pub fn write_scalars(table: &AccuracyTable, out: &Path) -> Result<()> {
         }
         for (t, m) in table.thresholds.iter().zip(table.mean(r)) {
             tb.scalar(&format!("eval/{row}/mean within {t} m"), r.step, 100.0 * m)?;
+        }
+        if !r.recall.is_empty() {
+            for c in (0..table.conditions.len()).filter(|&c| table.counts[c] > 0) {
+                for (i, n) in table.recall_n.iter().enumerate() {
+                    tb.scalar(
+                        &format!("eval/{row}/{} recall@{n}", table.conditions[c]),
+                        r.step,
+                        100.0 * r.recall[c][i],
+                    )?;
+                }
+            }
+            for (n, m) in table.recall_n.iter().zip(table.recall_mean(r)) {
+                tb.scalar(&format!("eval/{row}/mean recall@{n}"), r.step, 100.0 * m)?;
+            }
         }
     }
     tb.flush()?;
@@ -352,6 +376,7 @@ mod tests {
             acc: acc.iter().map(|&a| vec![a]).collect(),
             dist_m: vec![],
             step: 0,
+            recall: vec![],
         };
         let table = AccuracyTable {
             thresholds: vec![10.0],
@@ -363,6 +388,8 @@ mod tests {
                 row("untrained small", [0.9, 0.2, 0.6]),
                 row("trained small", [0.9, 0.8, 0.5]),
             ],
+            recall_n: vec![],
+            recall_m: 25.0,
         };
         let v = verdict(&table, 10.0, 5.0);
         assert!(v.starts_with("bar at 10 m, 5 points needed: MISSED"), "{v}");
@@ -370,6 +397,95 @@ mod tests {
         assert!(v.contains("rain          trained  50.0  untrained  60.0  raw pixels  40.0  (BELOW untrained)"), "{v}");
         assert!(!v.contains("overcast"), "the same-condition control is not judged: {v}");
         assert!(verdict(&table, 5.0, 5.0).contains("no verdict"));
+    }
+
+    #[test]
+    fn eval_reports_recall_at_n_as_a_brute_force_count_in_its_table_json_and_scalars() {
+        use crate::cli::EvalSplit;
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("s");
+        let opts =
+            quarry_store::BuildOptions { encode: Default::default(), metadata_only: false, source: "test".into() };
+        quarry_world::World::generate(quarry_world::WorldConfig::new(3, 700))
+            .write_store(&dir, opts, false, &|_, _| {})
+            .unwrap();
+        let args = EvalArgs {
+            store: dir.clone(),
+            checkpoint: vec![],
+            names: vec![],
+            untrained: None,
+            seed: 1,
+            no_raw_pixels: false,
+            dim: 256,
+            pca_images: 100,
+            max_queries: 40,
+            split: EvalSplit::Test,
+            thresholds: None,
+            spacing: 0.0,
+            recall_m: Some(15.0),
+            batch: 8,
+            device: "cpu".into(),
+            threads: 1,
+            out: tmp.path().join("eval"),
+        };
+        let table = evaluate(&args).unwrap();
+        assert_eq!((table.recall_n.as_slice(), table.recall_m), (&quarry_eval::RECALL_N[..], 15.0));
+        // Brute force over the raw-pixel descriptors: every reference scored, sorted, the top N
+        // searched for one within 15 m.
+        let store = crate::open_store(&dir).unwrap();
+        let set = QuerySet::of(&store, 40).unwrap();
+        let refs = raw_pixel_descriptors(&store, &set.refs);
+        let queries = raw_pixel_descriptors(&store, &set.queries());
+        let dim = refs.len() / set.refs.len();
+        let pos = |id: u64| {
+            let e = &store.entries()[id as usize];
+            [e.easting, e.northing]
+        };
+        let raw = &table.rows[0];
+        let mut q = 0;
+        for (c, (_, ids)) in set.columns.iter().enumerate() {
+            let mut hits = [0usize; 4];
+            for &id in ids {
+                let qd = &queries[q * dim..(q + 1) * dim];
+                let mut order: Vec<(f32, usize)> = refs
+                    .chunks_exact(dim)
+                    .enumerate()
+                    .map(|(r, d)| (d.iter().zip(qd).map(|(a, b)| a * b).sum(), r))
+                    .collect();
+                order.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+                let p = pos(id);
+                let near = |&(_, r): &(f32, usize)| {
+                    let e = pos(set.refs[r]);
+                    ((e[0] - p[0]).powi(2) + (e[1] - p[1]).powi(2)).sqrt() <= 15.0
+                };
+                for (i, &n) in quarry_eval::RECALL_N.iter().enumerate() {
+                    hits[i] += usize::from(order[..n.min(order.len())].iter().any(near));
+                }
+                q += 1;
+            }
+            for (i, &h) in hits.iter().enumerate() {
+                assert_eq!(
+                    raw.recall[c][i],
+                    h as f64 / ids.len() as f64,
+                    "{}, R@{}",
+                    set.columns[c].0,
+                    table.recall_n[i]
+                );
+            }
+        }
+        assert!(raw.recall.iter().flatten().any(|&r| r > 0.0 && r < 1.0), "a table that can tell: {:?}", raw.recall);
+        let (json, _) = write_outputs(&table, &args.out).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        assert_eq!(v["table"]["rows"][0]["recall"][0][3].as_f64(), Some(raw.recall[0][3]));
+        assert_eq!(v["means"][0]["recall_mean"].as_array().map(|a| a.len()), Some(4));
+        let events = std::fs::read_dir(&args.out)
+            .unwrap()
+            .flatten()
+            .find(|e| e.file_name().to_string_lossy().starts_with("events.out.tfevents"))
+            .expect("scalars written");
+        let bytes = std::fs::read(events.path()).unwrap();
+        assert!(bytes.windows(21).any(|w| w == b"raw pixels/mean recal"), "TensorBoard has Recall@N");
+        assert!(table.to_string().contains("% Recall@N (15 m)"));
     }
 
     #[test]

@@ -120,6 +120,7 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
             split: cli::EvalSplit::Test,
             thresholds: None,
             spacing: 0.0,
+            recall_m: None,
             batch: 32,
             device: launch.spec.trainer.device.clone(),
             threads: 2,

@@ -271,7 +271,8 @@ impl QuerySet {
         self.columns.iter().flat_map(|c| c.1.iter().copied()).collect()
     }
 
-    /// The empty table (thresholds in metres) with the cross-condition mean, and the positions
+    /// The empty table (thresholds in metres) with the cross-condition mean and Recall@N at
+    /// [`quarry_eval::RECALL_M`] (set `recall_m` on it for another radius), and the positions
     /// it is computed from.
     pub fn table(&self, store: &Store, thresholds: &[f64]) -> PreparedTable {
         let ref_pos: Vec<[f64; 2]> = self.refs.iter().map(|&id| pos(store, id)).collect();
@@ -289,6 +290,7 @@ impl QuerySet {
             query_condition: &qcond,
             conditions: self.columns.iter().map(|c| c.0.clone()).collect(),
             thresholds: thresholds.to_vec(),
+            recall_m: quarry_eval::RECALL_M,
         };
         let mut table = set.table();
         // The mean is over the cross-condition columns, as in the paper; the same-condition column is a control.
@@ -309,8 +311,9 @@ impl QuerySet {
         queries: &[f32],
         dim: usize,
     ) {
-        let top = quarry_eval::top1(refs, queries, dim);
-        let row = self.with_eval_set(store, table, |set| set.retrieval_row(name, &top));
+        let n = table.recall_n.iter().copied().max().unwrap_or(1);
+        let ranked = quarry_eval::topk(refs, queries, dim, n);
+        let row = self.with_eval_set(store, table, |set| set.retrieval_row(name, &ranked));
         table.rows.push(row);
     }
 
@@ -328,6 +331,7 @@ impl QuerySet {
             query_condition: &qcond,
             conditions: table.conditions.clone(),
             thresholds: table.thresholds.clone(),
+            recall_m: table.recall_m,
         })
     }
 }

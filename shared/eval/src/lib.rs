@@ -1,11 +1,13 @@
 //! Retrieval evaluation as in the paper's Table 2: for each query, is its top-1 reference within
 //! d metres? Reported per query condition, with the mean over conditions and the ground-truth
-//! upper bound (is any reference within d at all).
+//! upper bound (is any reference within d at all). Beside it the field's Recall@N: is any of
+//! the top N references within a radius (25 m by default)?
 //!
 //! # Layout
 //! - [`raw_pixel_descriptor`]: the no-learning baseline (downsampled, normalised pixels).
-//! - [`top1`]: exact nearest-neighbour retrieval by inner product of unit descriptors.
-//! - [`AccuracyTable`]: accuracy per condition and threshold, printable as the paper's table.
+//! - [`topk`]: exact nearest-neighbour retrieval by inner product of unit descriptors.
+//! - [`AccuracyTable`]: accuracy per condition and threshold, and Recall@N, printable as the
+//!   paper's table.
 //! - [`worlds`]: one recipe's tables on several worlds, with mean, range and the demo's bar.
 
 pub mod worlds;
@@ -36,24 +38,35 @@ pub fn normalize(v: &mut [f32]) {
     }
 }
 
-/// For each query (rows of `queries`, `dim` wide), the index of the reference with the largest
-/// inner product (exact search).
-pub fn top1(refs: &[f32], queries: &[f32], dim: usize) -> Vec<usize> {
+/// The N of Recall@N reported beside top-1 accuracy (the field's usual 1, 5, 10, 20).
+pub const RECALL_N: [usize; 4] = [1, 5, 10, 20];
+
+/// The default radius of Recall@N, metres: a query counts when any of its top N references
+/// lies this close (the field's 25 m).
+pub const RECALL_M: f64 = 25.0;
+
+/// For each query (rows of `queries`, `dim` wide), the indices of the `k` references with the
+/// largest inner product, best first (exact search; ties go to the lower index).
+pub fn topk(refs: &[f32], queries: &[f32], dim: usize, k: usize) -> Vec<Vec<usize>> {
     assert!(
         dim > 0 && refs.len().is_multiple_of(dim) && queries.len().is_multiple_of(dim),
         "descriptor sizes do not match dim {dim}"
     );
+    let k = k.min(refs.len() / dim);
     queries
         .par_chunks(dim)
         .map(|q| {
-            let mut best = (f32::NEG_INFINITY, 0usize);
+            // The best k so far, best first: k is small (≤ 20), so an insertion beats a heap.
+            let mut best: Vec<(f32, usize)> = Vec::with_capacity(k + 1);
             for (i, r) in refs.chunks_exact(dim).enumerate() {
                 let s: f32 = q.iter().zip(r).map(|(a, b)| a * b).sum();
-                if s > best.0 {
-                    best = (s, i);
+                if best.len() < k || s > best[best.len() - 1].0 {
+                    let at = best.partition_point(|&(b, _)| b >= s);
+                    best.insert(at, (s, i));
+                    best.truncate(k);
                 }
             }
-            best.1
+            best.into_iter().map(|(_, i)| i).collect()
         })
         .collect()
 }
@@ -73,6 +86,11 @@ pub struct AccuracyRow {
     /// The training step of the network behind the row (0 for baselines and untrained ones).
     #[serde(default)]
     pub step: u64,
+    /// `recall[c][i]`: fraction of condition `c`'s queries with one of their top
+    /// `recall_n[i]` references within the table's `recall_m` (for the upper bound: with any
+    /// reference that close). Empty in tables written before Recall@N.
+    #[serde(default)]
+    pub recall: Vec<Vec<f64>>,
 }
 
 impl AccuracyRow {
@@ -99,6 +117,12 @@ pub struct AccuracyTable {
     pub in_mean: Vec<bool>,
     /// Result rows.
     pub rows: Vec<AccuracyRow>,
+    /// The N of the rows' Recall@N.
+    #[serde(default)]
+    pub recall_n: Vec<usize>,
+    /// The radius of Recall@N, metres.
+    #[serde(default)]
+    pub recall_m: f64,
 }
 
 /// Positions and condition of queries, positions of references.
@@ -113,6 +137,8 @@ pub struct EvalSet<'a> {
     pub conditions: Vec<String>,
     /// Thresholds, metres.
     pub thresholds: Vec<f64>,
+    /// Radius of Recall@N, metres ([`RECALL_M`] by default).
+    pub recall_m: f64,
 }
 
 fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
@@ -120,31 +146,55 @@ fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
 }
 
 impl EvalSet<'_> {
-    fn row(&self, name: &str, dist_of: impl Fn(usize) -> f64) -> AccuracyRow {
-        let mut dist_m = vec![Vec::new(); self.conditions.len()];
+    /// A row from each query's top-1 distance and, per query, the rank of its first reference
+    /// within the recall radius (None: none among those retrieved).
+    fn row(
+        &self,
+        name: &str,
+        dist_of: impl Fn(usize) -> f64,
+        first_hit: impl Fn(usize) -> Option<usize>,
+    ) -> AccuracyRow {
+        let n = self.conditions.len();
+        let mut dist_m = vec![Vec::new(); n];
+        let mut hits = vec![vec![0usize; RECALL_N.len()]; n];
+        let mut counts = vec![0usize; n];
         for (q, &c) in self.query_condition.iter().enumerate() {
             dist_m[c].push(dist_of(q));
+            counts[c] += 1;
+            if let Some(rank) = first_hit(q) {
+                for (i, &top) in RECALL_N.iter().enumerate() {
+                    hits[c][i] += usize::from(rank < top);
+                }
+            }
         }
         dist_m.iter_mut().for_each(|d| d.sort_by(f64::total_cmp));
-        let mut row = AccuracyRow { name: name.to_string(), acc: vec![], dist_m, step: 0 };
-        row.acc =
-            (0..self.conditions.len()).map(|c| self.thresholds.iter().map(|&t| row.within(c, t)).collect()).collect();
+        let recall = (0..n)
+            .map(|c| hits[c].iter().map(|&h| if counts[c] > 0 { h as f64 / counts[c] as f64 } else { 0.0 }).collect())
+            .collect();
+        let mut row = AccuracyRow { name: name.to_string(), acc: vec![], dist_m, step: 0, recall };
+        row.acc = (0..n).map(|c| self.thresholds.iter().map(|&t| row.within(c, t)).collect()).collect();
         row
     }
 
-    /// The row for a retrieval result (`top1[q]` = reference index retrieved for query q).
-    pub fn retrieval_row(&self, name: &str, top1: &[usize]) -> AccuracyRow {
-        self.row(name, |q| dist(self.queries[q], self.refs[top1[q]]))
+    /// The row for a retrieval result: `ranked[q]`, the references retrieved for query q, best
+    /// first (at least [`RECALL_N`]'s largest N of them for a full Recall@N).
+    pub fn retrieval_row(&self, name: &str, ranked: &[Vec<usize>]) -> AccuracyRow {
+        self.row(
+            name,
+            |q| ranked[q].first().map_or(f64::INFINITY, |&r| dist(self.queries[q], self.refs[r])),
+            |q| ranked[q].iter().position(|&r| dist(self.queries[q], self.refs[r]) <= self.recall_m),
+        )
     }
 
-    /// The ground-truth upper bound: some reference lies within the threshold.
+    /// The ground-truth upper bound: some reference lies within the threshold (and, for
+    /// Recall@N, within the recall radius).
     pub fn upper_bound_row(&self) -> AccuracyRow {
         let nearest: Vec<f64> = self
             .queries
             .par_iter()
             .map(|&q| self.refs.iter().map(|&r| dist(q, r)).fold(f64::INFINITY, f64::min))
             .collect();
-        self.row("upper bound", |q| nearest[q])
+        self.row("upper bound", |q| nearest[q], |q| (nearest[q] <= self.recall_m).then_some(0))
     }
 
     /// An empty table with this set's columns.
@@ -158,6 +208,8 @@ impl EvalSet<'_> {
             counts,
             in_mean,
             rows: vec![],
+            recall_n: RECALL_N.to_vec(),
+            recall_m: self.recall_m,
         }
     }
 }
@@ -176,6 +228,17 @@ impl AccuracyTable {
             .collect()
     }
 
+    /// Mean Recall@N over conditions with queries, per N (empty for a row without Recall@N).
+    pub fn recall_mean(&self, row: &AccuracyRow) -> Vec<f64> {
+        if row.recall.is_empty() {
+            return vec![];
+        }
+        let used = self.mean_conditions();
+        (0..self.recall_n.len())
+            .map(|i| used.iter().map(|&c| row.recall[c][i]).sum::<f64>() / used.len().max(1) as f64)
+            .collect()
+    }
+
     /// Mean over conditions of the fraction within `t` metres, at any `t` (for curves).
     pub fn mean_within(&self, row: &AccuracyRow, t: f64) -> f64 {
         let used = self.mean_conditions();
@@ -190,37 +253,71 @@ impl AccuracyTable {
     }
 }
 
-impl std::fmt::Display for AccuracyTable {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let th: Vec<String> = self.thresholds.iter().map(|t| format!("{t}m")).collect();
+impl AccuracyTable {
+    /// One block of the printed table: `title`, sub-column labels, and per row the values
+    /// (fractions) of a condition and of the mean; rows without values are left out.
+    fn block(
+        &self,
+        f: &mut std::fmt::Formatter<'_>,
+        title: &str,
+        labels: &[String],
+        values: impl Fn(&AccuracyRow, usize) -> Option<f64>,
+        mean: impl Fn(&AccuracyRow) -> Vec<f64>,
+    ) -> std::fmt::Result {
         let cols: Vec<usize> = (0..self.conditions.len()).filter(|&c| self.counts[c] > 0).collect();
         let nw = self.rows.iter().map(|r| r.name.chars().count() + 1).max().unwrap_or(0).max(22);
-        write!(f, "{:<nw$}", "% top-1 within")?;
+        let w = 6 * labels.len();
+        write!(f, "{title:<nw$}")?;
         for &c in &cols {
-            write!(f, "| {:^w$} ", format!("{} (n={})", self.conditions[c], self.counts[c]), w = 6 * th.len())?;
+            write!(f, "| {:^w$} ", format!("{} (n={})", self.conditions[c], self.counts[c]))?;
         }
-        writeln!(f, "| {:^w$}", "mean (cross)", w = 6 * th.len())?;
+        writeln!(f, "| {:^w$}", "mean (cross)")?;
         write!(f, "{:<nw$}", "")?;
         for _ in 0..=cols.len() {
             write!(f, "| ")?;
-            for t in &th {
-                write!(f, "{t:>5} ")?;
+            for l in labels {
+                write!(f, "{l:>5} ")?;
             }
         }
         writeln!(f)?;
         for row in &self.rows {
+            let m = mean(row);
+            if m.is_empty() {
+                continue;
+            }
             write!(f, "{:<nw$}", row.name)?;
             for &c in &cols {
                 write!(f, "| ")?;
-                for k in 0..th.len() {
-                    write!(f, "{:>5.1} ", 100.0 * row.acc[c][k])?;
+                for k in 0..labels.len() {
+                    write!(f, "{:>5.1} ", 100.0 * values(row, c * labels.len() + k).unwrap_or(f64::NAN))?;
                 }
             }
             write!(f, "| ")?;
-            for m in self.mean(row) {
-                write!(f, "{:>5.1} ", 100.0 * m)?;
+            for v in m {
+                write!(f, "{:>5.1} ", 100.0 * v)?;
             }
             writeln!(f)?;
+        }
+        Ok(())
+    }
+}
+
+impl std::fmt::Display for AccuracyTable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let th: Vec<String> = self.thresholds.iter().map(|t| format!("{t}m")).collect();
+        let k = th.len();
+        self.block(f, "% top-1 within", &th, |r, i| r.acc.get(i / k)?.get(i % k).copied(), |r| self.mean(r))?;
+        if self.rows.iter().any(|r| !r.recall.is_empty()) && !self.recall_n.is_empty() {
+            let ns: Vec<String> = self.recall_n.iter().map(|n| format!("R@{n}")).collect();
+            let n = ns.len();
+            writeln!(f)?;
+            self.block(
+                f,
+                &format!("% Recall@N ({} m)", self.recall_m),
+                &ns,
+                |r, i| r.recall.get(i / n)?.get(i % n).copied(),
+                |r| self.recall_mean(r),
+            )?;
         }
         Ok(())
     }
@@ -231,10 +328,62 @@ mod tests {
     use super::*;
 
     #[test]
-    fn top1_finds_the_best_inner_product() {
-        let refs = [1.0, 0.0, 0.0, 1.0, -1.0, 0.0];
+    fn topk_ranks_by_inner_product_best_first() {
+        let refs = [1.0, 0.0, 0.0, 1.0, -1.0, 0.0, 0.7, 0.7];
         let queries = [0.1, 0.9, -0.9, 0.1];
-        assert_eq!(top1(&refs, &queries, 2), vec![1, 2]);
+        assert_eq!(topk(&refs, &queries, 2, 1), vec![vec![1], vec![2]]);
+        assert_eq!(topk(&refs, &queries, 2, 3), vec![vec![1, 3, 0], vec![2, 1, 3]]);
+        assert_eq!(topk(&refs, &queries, 2, 9)[0].len(), 4, "k is capped at the references");
+    }
+
+    #[test]
+    fn recall_at_n_equals_a_brute_force_count() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (nr, nq, dim) = (300, 120, 8);
+        let refs: Vec<[f64; 2]> = (0..nr).map(|i| [i as f64 * 4.0, rng.random_range(-3.0..3.0)]).collect();
+        let queries: Vec<[f64; 2]> = (0..nq).map(|_| [rng.random_range(-50.0..1250.0), 0.0]).collect();
+        let cond: Vec<usize> = (0..nq).map(|q| q % 3).collect();
+        let rd: Vec<f32> = (0..nr * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+        // Queries near their place's descriptor, with noise: some right at 1, more by 20.
+        let qd: Vec<f32> = (0..nq)
+            .flat_map(|q| {
+                let near = ((queries[q][0] / 4.0).round().clamp(0.0, nr as f64 - 1.0)) as usize;
+                (0..dim).map(|k| rd[near * dim + k] + rng.random_range(-1.5..1.5)).collect::<Vec<f32>>()
+            })
+            .collect();
+        let set = EvalSet {
+            refs: &refs,
+            queries: &queries,
+            query_condition: &cond,
+            conditions: vec!["a".into(), "b".into(), "c".into()],
+            thresholds: vec![5.0],
+            recall_m: 25.0,
+        };
+        let ranked = topk(&rd, &qd, dim, 20);
+        let row = set.retrieval_row("x", &ranked);
+        for c in 0..3 {
+            for (i, &n) in RECALL_N.iter().enumerate() {
+                // Brute force: sort every reference by score, take the top n, look for one within 25 m.
+                let qs: Vec<usize> = (0..nq).filter(|&q| cond[q] == c).collect();
+                let hit = qs
+                    .iter()
+                    .filter(|&&q| {
+                        let mut order: Vec<(f32, usize)> =
+                            (0..nr).map(|r| ((0..dim).map(|k| rd[r * dim + k] * qd[q * dim + k]).sum(), r)).collect();
+                        order.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+                        order[..n].iter().any(|&(_, r)| dist(queries[q], refs[r]) <= 25.0)
+                    })
+                    .count();
+                assert_eq!(row.recall[c][i], hit as f64 / qs.len() as f64, "condition {c}, R@{n}");
+            }
+            assert!(row.recall[c].windows(2).all(|w| w[0] <= w[1]), "recall grows with N");
+        }
+        let ub = set.upper_bound_row();
+        assert!(row.recall[0][3] > row.recall[0][0] && ub.recall[0][0] >= row.recall[0][3]);
+        let mut table = set.table();
+        table.rows = vec![row, ub];
+        assert!(table.to_string().contains("% Recall@N (25 m)") && table.to_string().contains("R@20"));
     }
 
     #[test]
@@ -247,8 +396,9 @@ mod tests {
             query_condition: &[0, 0, 1],
             conditions: vec!["a".into(), "b".into()],
             thresholds: vec![5.0, 15.0],
+            recall_m: 25.0,
         };
-        let row = set.retrieval_row("x", &[0, 0, 0]);
+        let row = set.retrieval_row("x", &[vec![0], vec![0], vec![0]]);
         assert_eq!(row.acc, vec![vec![0.5, 1.0], vec![0.0, 0.0]]);
         assert_eq!(row.dist_m, vec![vec![3.0, 12.0], vec![96.0]]);
         assert_eq!(

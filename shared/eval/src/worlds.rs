@@ -199,8 +199,11 @@ mod tests {
                     acc: a.iter().map(|&x| vec![0.0, x]).collect(),
                     dist_m: vec![],
                     step: 0,
+                    recall: vec![],
                 })
                 .collect(),
+            recall_n: vec![],
+            recall_m: 25.0,
         }
     }
 
