@@ -465,6 +465,21 @@ pub struct ImportCommon {
     /// Encoding.
     #[command(flatten)]
     pub encode: EncodeArgs,
+    /// Test region, chosen by place: share:F (the half of the route, across its main
+    /// direction, holding the share F of the reference traversal's images at its east or
+    /// north end; default share:0.25), box:E0,N0,E1,N1 (metres), or none (split by traversal
+    /// only: evaluation then reports places the network was trained on).
+    #[arg(long, default_value = "share:0.25")]
+    pub test_region: String,
+    /// Images outside the test region closer than this to one inside go to val, metres
+    /// (default: the data set's negative radius, 25 m; 4 m for COLD).
+    #[arg(long)]
+    pub buffer_m: Option<f64>,
+    /// Split of the query traversals' images outside the test region: val (held out; the
+    /// queries of `quarry eval --split val`) or train (default: val for robotcar and cold,
+    /// which have other traversals to train on; train for pittsburgh and csv).
+    #[arg(long)]
+    pub queries_outside: Option<String>,
 }
 
 /// `quarry store import ...`.
@@ -477,9 +492,17 @@ pub enum ImportCommand {
         /// Directory the `name` column is relative to.
         #[arg(long)]
         images: PathBuf,
-        /// Split of every image (train unless the CSV has a `split` column).
-        #[arg(long, default_value = "train")]
-        split: String,
+        /// Split of every row that does not give one in a `split` column (train, val, test,
+        /// query, reference); no test region is drawn then. Without it and without a `split`
+        /// column the splits are drawn by place (--test-region) from --reference and --queries.
+        #[arg(long)]
+        split: Option<String>,
+        /// Reference sequence for a split by place (default: the CSV's first sequence).
+        #[arg(long)]
+        reference: Option<String>,
+        /// Query sequences for a split by place (default: every sequence but the reference).
+        #[arg(long, value_delimiter = ',')]
+        queries: Vec<String>,
         /// Common options.
         #[command(flatten)]
         common: ImportCommon,

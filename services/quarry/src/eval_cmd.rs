@@ -133,6 +133,9 @@ pub fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
 /// The table for `args` (also used by the demo).
 pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
     let store = crate::open_store(&args.store)?;
+    if crate::store_cmd::leaky(&store) {
+        eprintln!("warning: {}: {}", args.store.display(), crate::store_cmd::separation_line(&store));
+    }
     let set = match args.split {
         EvalSplit::Test => QuerySet::of(&store, args.max_queries),
         EvalSplit::Val => QuerySet::validation(&store, args.max_queries),

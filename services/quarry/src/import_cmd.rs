@@ -4,46 +4,90 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
+use quarry_import::regions::{self, RegionOptions, TestRegion};
 use quarry_import::{cold, csv_import, pipeline, pittsburgh, robotcar, ImportItem, ImportOptions, ImportReport};
-use quarry_store::{ManifestParts, RgbImage};
+use quarry_store::{ManifestParts, RgbImage, Split};
 
 use crate::cli::{ImportCommand, ImportCommon};
 
 /// Runs the chosen importer and prints its report.
 pub fn run(cmd: ImportCommand) -> Result<()> {
     type Loader = fn(&Path) -> Result<RgbImage, String>;
-    let (items, parts, report, common, loader, source): (
+    // Whether the splits are drawn by place, and where query traversals outside the test region go.
+    let (mut items, parts, report, common, loader, source, by_place, queries_outside): (
         Vec<ImportItem>,
         ManifestParts,
         ImportReport,
         ImportCommon,
         Loader,
         String,
+        bool,
+        Split,
     ) = match cmd {
-        ImportCommand::Csv { csv, images, split, common } => {
-            let split = csv_import::parse_split(&split)
-                .with_context(|| format!("unknown --split {split:?} (train, val, test, query, reference)"))?;
-            let (i, p, r) = csv_import::read(&csv, &images, split)?;
-            (i, p, r, common, pipeline::load_rgb, format!("quarry store import csv {}", csv.display()))
+        ImportCommand::Csv { csv, images, split, reference, queries, common } => {
+            let fallback = match split.as_deref() {
+                Some(s) => Some(
+                    csv_import::parse_split(s)
+                        .with_context(|| format!("unknown --split {s:?} (train, val, test, query, reference)"))?,
+                ),
+                None => None,
+            };
+            let (mut i, p, r) = csv_import::read(&csv, &images, fallback)?;
+            let by_place = fallback.is_none() && !csv_import::has_split_column(&csv)?;
+            if by_place {
+                csv_import::traversal_roles(&mut i, &p, reference.as_deref(), &queries, &csv)?;
+            } else if reference.is_some() || !queries.is_empty() {
+                anyhow::bail!("--reference and --queries draw splits by place; the CSV's split column or --split gives them here: drop one or the other");
+            }
+            let source = format!("quarry store import csv {}", csv.display());
+            (i, p, r, common, pipeline::load_rgb, source, by_place, Split::Train)
         }
         ImportCommand::Robotcar { root, sequences, reference, queries, every, common } => {
             anyhow::ensure!(every >= 1, "--every must be at least 1");
             let opts = robotcar::RobotcarOptions { root: root.clone(), sequences, reference, queries, every };
             let (i, p, r) = robotcar::read(&opts)?;
-            (i, p, r, common, robotcar::load, format!("quarry store import robotcar {}", root.display()))
+            let source = format!("quarry store import robotcar {}", root.display());
+            (i, p, r, common, robotcar::load, source, true, Split::Val)
         }
         ImportCommand::Pittsburgh { mat, images, queries_root, keep_pitch2, max_ref_dist, common } => {
             let opts =
                 pittsburgh::PittsburghOptions { mat: mat.clone(), images, queries_root, keep_pitch2, max_ref_dist };
             let (i, p, r) = pittsburgh::read(&opts)?;
-            (i, p, r, common, pipeline::load_rgb, format!("quarry store import pittsburgh {}", mat.display()))
+            let source = format!("quarry store import pittsburgh {}", mat.display());
+            (i, p, r, common, pipeline::load_rgb, source, true, Split::Train)
         }
         ImportCommand::Cold { root, reference, queries, common } => {
             let opts = cold::ColdOptions { root: root.clone(), reference, queries };
             let (i, p, r) = cold::read(&opts)?;
-            (i, p, r, common, pipeline::load_rgb, format!("quarry store import cold {}", root.display()))
+            let source = format!("quarry store import cold {}", root.display());
+            (i, p, r, common, pipeline::load_rgb, source, true, Split::Val)
         }
     };
+    let region =
+        if by_place { common.test_region.parse::<TestRegion>().map_err(anyhow::Error::msg)? } else { TestRegion::None };
+    let queries_outside = match common.queries_outside.as_deref() {
+        None => queries_outside,
+        Some("val") => Split::Val,
+        Some("train") => Split::Train,
+        Some(other) => anyhow::bail!("--queries-outside {other:?}: use val or train"),
+    };
+    let buffer_m =
+        common.buffer_m.unwrap_or_else(|| parts.mining.as_ref().map_or(regions::DEFAULT_BUFFER_M, |m| m.r2_m));
+    let regions = regions::separate(&mut items, &RegionOptions { region: region.clone(), buffer_m, queries_outside })
+        .map_err(anyhow::Error::msg)?;
+    println!("{regions}");
+    if region == TestRegion::None {
+        let why = if by_place { "--test-region none" } else { "the CSV's split column or --split" };
+        println!(
+            "note: no test region ({why}): the splits are as given, not drawn by place{}",
+            match regions.separation_m {
+                Some(d) if d < buffer_m => format!(
+                    "; a train image lies {d:.1} m from an evaluated one (under {buffer_m} m): `quarry eval` on this store reports places trained on"
+                ),
+                _ => String::new(),
+            }
+        );
+    }
     anyhow::ensure!((16..=4096).contains(&common.longer_side), "--longer-side must be within 16..=4096");
     let opts = ImportOptions {
         out: common.out.clone(),

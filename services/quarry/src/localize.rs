@@ -247,7 +247,7 @@ fn folder_images(dir: &Path) -> Result<Vec<PathBuf>> {
 /// The store a folder of images with positions (`csv` over `root`) becomes: imported once into
 /// `dir/store-<key>`, keyed by the CSV's bytes and each listed image's size and time.
 fn csv_database(csv: &Path, root: &Path, dir: &Path) -> Result<PathBuf> {
-    let (items, parts, report) = quarry_import::csv_import::read(csv, root, Split::Train)
+    let (items, parts, report) = quarry_import::csv_import::read(csv, root, Some(Split::Train))
         .with_context(|| format!("reading the database list {}", csv.display()))?;
     if items.is_empty() {
         bail!("{}: no images to build the database from ({})", csv.display(), report);

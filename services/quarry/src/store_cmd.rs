@@ -80,6 +80,7 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
     println!("  source: {}", m.source);
     println!("  extent: easting {:.1}..{:.1}, northing {:.1}..{:.1} m", extent[0], extent[2], extent[1], extent[3]);
     println!("  per split:     {}", fmt_counts(&per_split));
+    println!("  separation:    {}", separation_line(&store));
     println!("  per condition: {}", fmt_counts(&per_condition));
     println!("  {:<32} {:<22} {:>8} {:>10}", "sequence", "tags", "images", "spacing m");
     for (name, tags, n, sp) in &sequences {
@@ -170,6 +171,58 @@ fn contact_sheet(store: &Store, path: &Path) -> Result<()> {
     std::fs::rename(&tmp, path).with_context(|| format!("renaming into {}", path.display()))?;
     Ok(())
 }
+
+/// The smallest train-to-evaluation distance of `store` in words, with a warning under 25 m.
+pub fn separation_line(store: &Store) -> String {
+    match quarry_geo::separation(store) {
+        Some(s) => {
+            let split = |id: u64| Split::from_u8(store.entries()[id as usize].split).map_or("?", |s| s.name());
+            let mut line = format!(
+                "nearest train image to a test/query/reference image {:.1} m (train {} to {} {})",
+                s.metres,
+                s.train_id,
+                split(s.held_id),
+                s.held_id
+            );
+            let limit = separation_limit(store);
+            if s.metres < limit && synthetic(store) {
+                line += &format!(
+                    " (the synthetic world keeps its regions {limit} m apart in true position; its measured \
+                     positions carry its GPS error of about a metre)"
+                );
+            } else if s.metres < limit {
+                line += &format!(
+                    " — under {limit} m: evaluation reports places the network was trained on \
+                     (re-import with a test region: --test-region)"
+                );
+            }
+            line
+        }
+        None => "no train image, or no test, query or reference image".into(),
+    }
+}
+
+/// Whether `store` is a rendered world (`quarry synth`), whose regions are separated by true
+/// position rather than by the measured positions the store holds.
+pub fn synthetic(store: &Store) -> bool {
+    store.manifest().source.starts_with("quarry synth")
+}
+
+/// Whether `store`'s evaluation would report places trained on: its train images lie closer
+/// than [`SEPARATION_M`] (its own negative radius where that is smaller, as for COLD) to an
+/// evaluated image, and it is not a rendered world.
+pub fn leaky(store: &Store) -> bool {
+    !synthetic(store) && quarry_geo::separation(store).is_some_and(|s| s.metres < separation_limit(store))
+}
+
+/// The separation `store` needs: [`SEPARATION_M`], or its own smaller negative radius.
+fn separation_limit(store: &Store) -> f64 {
+    store.manifest().mining.as_ref().map_or(SEPARATION_M, |m| m.r2_m.min(SEPARATION_M))
+}
+
+/// The train-to-test distance below which an evaluation is not of unseen places, metres (the
+/// paper's negative radius).
+pub const SEPARATION_M: f64 = 25.0;
 
 fn subsample(mut ids: Vec<u64>, max: usize) -> Vec<u64> {
     if ids.len() > max {

@@ -533,6 +533,63 @@ pub fn reference_track(store: &Store) -> Vec<[f64; 2]> {
     pts.into_iter().map(|p| p.1).collect()
 }
 
+/// For each point of `from`, the distance in metres to the nearest point of `to` (infinite when
+/// `to` is empty): what a buffer between regions and a store's separation are measured with.
+pub fn nearest_distances(from: &[[f64; 2]], to: &[[f64; 2]]) -> Vec<f64> {
+    if to.is_empty() {
+        return vec![f64::INFINITY; from.len()];
+    }
+    let tree: ImmutableKdTree<f64, 2> = ImmutableKdTree::new_from_slice(to);
+    from.iter().map(|p| tree.nearest_one::<SquaredEuclidean>(p).distance.sqrt()).collect()
+}
+
+/// How far the images a network is trained on lie from those it is evaluated on.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Separation {
+    /// The smallest distance from a train image to a test, query or reference image, metres.
+    pub metres: f64,
+    /// That train image's id.
+    pub train_id: u64,
+    /// The nearest held-out image to it.
+    pub held_id: u64,
+}
+
+/// Splits a network never trains on and is evaluated on: test, query, reference.
+pub fn held_out(split: u8) -> bool {
+    [Split::Test, Split::Query, Split::Reference].iter().any(|&s| s as u8 == split)
+}
+
+/// The separation of `store`'s train split from its evaluation splits ([`held_out`]); None
+/// when either is empty. Under 25 m (the paper's negative radius) an evaluation reports places
+/// the network has seen.
+pub fn separation(store: &Store) -> Option<Separation> {
+    let entries = store.entries();
+    let (mut train, mut held) = (Vec::new(), Vec::new());
+    for e in entries {
+        if e.split == Split::Train as u8 {
+            train.push(e);
+        } else if held_out(e.split) {
+            held.push(e);
+        }
+    }
+    if train.is_empty() || held.is_empty() {
+        return None;
+    }
+    let pos =
+        |v: &[&quarry_store::IndexEntry]| -> Vec<[f64; 2]> { v.iter().map(|e| [e.easting, e.northing]).collect() };
+    let held_pos = pos(&held);
+    let tree: ImmutableKdTree<f64, 2> = ImmutableKdTree::new_from_slice(&held_pos);
+    train
+        .iter()
+        .map(|e| (e, tree.nearest_one::<SquaredEuclidean>(&[e.easting, e.northing])))
+        .min_by(|a, b| a.1.distance.total_cmp(&b.1.distance))
+        .map(|(e, n)| Separation {
+            metres: n.distance.sqrt(),
+            train_id: e.image_id,
+            held_id: held[n.item as usize].image_id,
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

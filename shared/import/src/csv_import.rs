@@ -18,10 +18,13 @@ pub fn parse_split(s: &str) -> Option<Split> {
 }
 
 /// Reads the CSV into items (in file order) and manifest parts; bad rows are skipped and counted.
+/// A row's split comes from its `split` column, else `fallback`; a row with neither is
+/// refused. Without a `split` column and without `fallback` every image is given split
+/// `train` as a placeholder, for [`traversal_roles`] and [`crate::regions::separate`] to replace.
 pub fn read(
     csv_path: &Path,
     image_root: &Path,
-    default_split: Split,
+    fallback: Option<Split>,
 ) -> Result<(Vec<ImportItem>, ManifestParts, ImportReport), ImportError> {
     let mut rdr = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
@@ -45,6 +48,11 @@ pub fn read(
     }
     let idx: Vec<usize> = REQUIRED.iter().map(|c| col(c).expect("checked")).collect();
     let split_col = col("split");
+    let default_split = match (split_col, fallback) {
+        (_, Some(s)) => Some(s),
+        (None, None) => Some(Split::Train),
+        (Some(_), None) => None,
+    };
     let mut seqs = Names::default();
     let mut conds = Names::default();
     let mut report = ImportReport::default();
@@ -77,7 +85,15 @@ pub fn read(
                     continue;
                 }
             },
-            _ => default_split,
+            _ => match default_split {
+                Some(s) => s,
+                None => {
+                    report.skip("empty split (fill the `split` column, or give --split S for such rows)", || {
+                        format!("line {line}")
+                    });
+                    continue;
+                }
+            },
         };
         let Some(path) = crate::pipeline::inside_root(image_root, field(0)) else {
             report
@@ -118,4 +134,53 @@ pub fn read(
         mining: None,
     };
     Ok((items, parts, report))
+}
+
+/// Gives the traversals their roles for a place-separated split: the images of sequence
+/// `reference` (default: the CSV's first) get split `reference`, those of `queries` (default:
+/// every other sequence) `query`, the rest `train`. Fails naming a sequence the CSV lacks.
+pub fn traversal_roles(
+    items: &mut [ImportItem],
+    parts: &ManifestParts,
+    reference: Option<&str>,
+    queries: &[String],
+    csv_path: &Path,
+) -> Result<(), ImportError> {
+    let names: Vec<&str> = parts.sequences.iter().map(|s| s.name.as_str()).collect();
+    let find = |name: &str| {
+        names.iter().position(|n| *n == name).ok_or_else(|| {
+            ImportError::format(csv_path, format!("no sequence {name:?} in the CSV (it has: {})", names.join(", ")))
+        })
+    };
+    let reference = match reference {
+        Some(r) => find(r)?,
+        None => 0,
+    };
+    let queries: Vec<usize> = if queries.is_empty() {
+        (0..names.len()).filter(|&s| s != reference).collect()
+    } else {
+        queries.iter().map(|q| find(q)).collect::<Result<_, _>>()?
+    };
+    for it in items {
+        let s = it.meta.sequence as usize;
+        it.meta.split = if s == reference {
+            Split::Reference
+        } else if queries.contains(&s) {
+            Split::Query
+        } else {
+            Split::Train
+        };
+    }
+    Ok(())
+}
+
+/// Whether the CSV's header row names a `split` column.
+pub fn has_split_column(csv_path: &Path) -> Result<bool, ImportError> {
+    let mut rdr = csv::ReaderBuilder::new()
+        .trim(csv::Trim::All)
+        .from_path(csv_path)
+        .map_err(|e| ImportError::format(csv_path, format!("cannot open CSV: {e}")))?;
+    let headers =
+        rdr.headers().map_err(|e| ImportError::format(csv_path, format!("cannot read the header row: {e}")))?;
+    Ok(headers.iter().any(|h| h.eq_ignore_ascii_case("split")))
 }

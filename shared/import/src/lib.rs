@@ -5,6 +5,7 @@
 //! # Layout
 //! - [`pipeline`]: the shared part: load, resize, encode in parallel, append in order, report.
 //! - [`csv_import`], [`robotcar`], [`pittsburgh`], [`cold`]: one module per dataset layout.
+//! - [`regions`]: place-separated splits (a test region, a buffer) for every importer.
 //! - [`mat`]: a reader for MATLAB v5 `.mat` files (plain and compressed), enough for `dbStruct`.
 //! - [`bayer`]: GBRG demosaicing of RobotCar's raw stereo images.
 
@@ -14,6 +15,7 @@ pub mod csv_import;
 pub mod mat;
 pub mod pipeline;
 pub mod pittsburgh;
+pub mod regions;
 pub mod robotcar;
 
 pub use pipeline::{ImportError, ImportItem, ImportOptions, ImportReport};

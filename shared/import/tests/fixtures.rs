@@ -52,7 +52,7 @@ fn csv_import_reads_keeps_and_skips_with_reasons() {
          0.png,abc,1,0,1,runB,night,\n",
     )
     .unwrap();
-    let (items, parts, report) = csv_import::read(&csv, &root, Split::Train).unwrap();
+    let (items, parts, report) = csv_import::read(&csv, &root, Some(Split::Train)).unwrap();
     assert_eq!(report.read, 5);
     assert_eq!(report.skipped_total(), 2);
     assert!(report.to_string().contains("image file missing"), "{report}");
@@ -69,7 +69,7 @@ fn csv_import_reads_keeps_and_skips_with_reasons() {
     assert_eq!(s.manifest().sequences.len(), 2);
 
     std::fs::write(&csv, "name,easting,northing,timestamp\n0.png,1,2,3\n").unwrap();
-    let err = csv_import::read(&csv, &root, Split::Train).unwrap_err().to_string();
+    let err = csv_import::read(&csv, &root, Some(Split::Train)).unwrap_err().to_string();
     assert!(err.contains("missing column(s) yaw, sequence, condition") && err.contains("list.csv"), "{err}");
 }
 
@@ -273,7 +273,7 @@ fn unreadable_images_are_skipped_and_import_resumes() {
     std::fs::write(root.join("2.png"), b"this is not a png").unwrap();
     let csv = tmp.path().join("l.csv");
     std::fs::write(&csv, rows).unwrap();
-    let (items, parts, report) = csv_import::read(&csv, &root, Split::Train).unwrap();
+    let (items, parts, report) = csv_import::read(&csv, &root, Some(Split::Train)).unwrap();
     let out = tmp.path().join("store");
     let report =
         pipeline::write_store(&items, parts.clone(), &options(&out), report, &pipeline::load_rgb, &|_, _| {}).unwrap();

@@ -37,7 +37,7 @@ proptest! {
         for bytes in [b, random] {
             let p = tmp.path().join("list.csv");
             write(&p, &bytes);
-            match csv_import::read(&p, &imgs, Split::Train) {
+            match csv_import::read(&p, &imgs, Some(Split::Train)) {
                 Ok((items, _, report)) => {
                     prop_assert!(items.len() as u64 + report.skipped_total() <= report.read);
                     for it in &items {
@@ -101,7 +101,7 @@ fn csv_names_outside_the_image_root_are_skipped_with_their_reason() {
     );
     let p = tmp.path().join("list.csv");
     write(&p, csv.as_bytes());
-    let (items, _, report) = csv_import::read(&p, &imgs, Split::Train).unwrap();
+    let (items, _, report) = csv_import::read(&p, &imgs, Some(Split::Train)).unwrap();
     assert_eq!(items.len(), 1);
     assert_eq!(report.skipped_total(), 3);
     let why = format!("{report:?}");
