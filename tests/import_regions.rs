@@ -184,3 +184,68 @@ fn robotcar_pittsburgh_and_cold_are_split_by_place() {
     let report = ok(&["store", "import", "cold", cold.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     check(&out, 4.0, &report);
 }
+
+/// A file name of the field's layout: `@east@north@zone@letter@lat@lon@pano@tile@heading@pitch@roll@height@time@note@.jpg`.
+fn vpr_name(e: f64, n: f64, zone: &str, heading: &str, time: &str, note: &str) -> String {
+    format!("@{e}@{n}@{zone}@T@40.4@-79.9@pano@0@{heading}@0@0@2@{time}@{note}@.jpg")
+}
+
+#[test]
+fn the_vpr_layout_is_read_from_its_file_names_with_clear_skips_and_one_zone() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("pitts30k");
+    let img = |split: &str, set: &str, name: &str, k: u32| {
+        save(&picture(32, 24, k), &root.join("images").join(split).join(set).join(name));
+    };
+    let (e0, n0) = (585_000.0, 4_477_000.0);
+    let mut k = 0;
+    for (split, offset, places) in [("train", 0.0, 20u32), ("val", 2000.0, 6), ("test", 4000.0, 8)] {
+        for p in 0..places {
+            let e = e0 + offset + 20.0 * p as f64;
+            k += 1;
+            img(split, "database", &vpr_name(e, n0, "17", "90", &format!("{}", 1000 + p), ""), k);
+            k += 1;
+            // Query names with empty fields: no heading on the test queries, a note per set.
+            let heading = if split == "test" { "" } else { "180" };
+            img(split, "queries", &vpr_name(e + 3.0, n0 + 2.0, "17", heading, "", "night"), k);
+        }
+    }
+    // One train image right beside the test map (buffered to val), a malformed name, not an image.
+    img("train", "database", &vpr_name(e0 + 4000.0, n0 + 5.0, "17", "90", "", ""), 99);
+    img("train", "queries", "@abc@4477000@17@T@@@@@@@@@@@.jpg", 98);
+    std::fs::write(root.join("images/train/queries/README.txt"), "not an image").unwrap();
+    let out = tmp.path().join("vpr-store");
+    let (r, o) = (root.to_str().unwrap(), out.to_str().unwrap());
+    let report = ok(&["store", "import", "vpr", r, "--out", o]);
+    assert!(report.contains("read 71, kept 69, skipped 2"), "{report}");
+    assert!(
+        report.contains("malformed file name") && report.contains("UTM easting \"abc\" is not a number"),
+        "{report}"
+    );
+    assert!(report.contains("8 images without a heading: positives are not filtered by heading"), "{report}");
+    assert!(report.contains("as the data set's folders give it") && report.contains("(1 images to val)"), "{report}");
+    // SAFETY: the test's own store.
+    let store = unsafe { Store::open(&out) }.unwrap();
+    let m = store.manifest();
+    assert_eq!((m.frame.kind.as_str(), m.frame.zone.as_str()), ("utm", "17T"));
+    assert_eq!(m.mining.map(|r| r.max_yaw_deg), Some(180.0), "no heading filter");
+    let count = |s: Split| store.entries().iter().filter(|e| e.split == s as u8).count();
+    assert_eq!((count(Split::Train), count(Split::Reference), count(Split::Query)), (40, 8, 8));
+    assert_eq!(count(Split::Val), 12 + 1, "val/* and the buffered train image");
+    let first = &store.entries()[0];
+    assert_eq!((first.easting, first.northing, first.timestamp_us), (e0, n0, 1000));
+    assert!(first.yaw.abs() < 1e-9, "heading 90° (east) is yaw 0");
+    assert!(m.conditions.contains(&"night".to_string()) && m.conditions.contains(&"database".to_string()));
+    // The val folders are the validation set: raw pixels of val/queries against val/database.
+    let ev = tmp.path().join("ev");
+    let table = ok(&["eval", "--store", o, "--split", "val", "--out", ev.to_str().unwrap(), "--device", "cpu"]);
+    assert!(table.contains("night (n=6)") && table.contains("raw pixels"), "{table}");
+    // A file of another UTM zone is an error naming it.
+    img("test", "queries", &vpr_name(e0, n0, "18", "0", "", ""), 97);
+    let o2 = run(&["store", "import", "vpr", r, "--out", tmp.path().join("x").to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o2.stderr);
+    assert!(
+        !o2.status.success() && err.contains("@18@T@") && err.contains("UTM zone 18T, but this store's zone is 17T"),
+        "{err}"
+    );
+}

@@ -468,9 +468,10 @@ pub struct ImportCommon {
     /// Test region, chosen by place: share:F (the half of the route, across its main
     /// direction, holding the share F of the reference traversal's images at its east or
     /// north end; default share:0.25), box:E0,N0,E1,N1 (metres), or none (split by traversal
-    /// only: evaluation then reports places the network was trained on).
-    #[arg(long, default_value = "share:0.25")]
-    pub test_region: String,
+    /// only: evaluation then reports places the network was trained on). `vpr` keeps the data
+    /// set's own train/val/test folders and draws only the buffer (none: not even that).
+    #[arg(long)]
+    pub test_region: Option<String>,
     /// Images outside the test region closer than this to one inside go to val, metres
     /// (default: the data set's negative radius, 25 m; 4 m for COLD).
     #[arg(long)]
@@ -547,6 +548,18 @@ pub enum ImportCommand {
         /// Drop references farther than this from every query (metres; the paper: 100). 0 keeps all.
         #[arg(long, default_value_t = 100.0)]
         max_ref_dist: f64,
+        /// Common options.
+        #[command(flatten)]
+        common: ImportCommon,
+    },
+    /// The field's VPR layout: `images/{train,val,test}/{database,queries*}/` with the labels in
+    /// the file name, `@UTM_east@UTM_north@zone@letter@lat@lon@pano@tile@heading@pitch@roll@height@timestamp@note@.jpg`
+    /// (only the UTM pair required). Heading: degrees clockwise from north (stored as yaw
+    /// π/2 − heading); when any image lacks one, positives are not filtered by heading.
+    /// Condition: the note field, else the set folder's name. One UTM zone per store.
+    Vpr {
+        /// Data set root (holding `images/`, or the split folders themselves).
+        root: PathBuf,
         /// Common options.
         #[command(flatten)]
         common: ImportCommon,

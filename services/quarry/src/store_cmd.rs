@@ -274,8 +274,31 @@ impl QuerySet {
     /// image of the reference traversal, against those reference images. Never trained on,
     /// never the test region: settings and checkpoints are chosen on it, the test set reports.
     /// None without a reference traversal or such queries.
+    /// A store whose layout has its own validation map (a sequence tagged `val-reference`, as
+    /// `quarry store import vpr` tags `val/database`) is validated on it instead: that map
+    /// against the other sequences' `val` images, per condition.
     pub fn validation(store: &Store, max_queries: usize) -> Option<Self> {
         let entries = store.entries();
+        let tagged = store
+            .manifest()
+            .sequences
+            .iter()
+            .position(|s| s.conditions.iter().any(|c| c == quarry_store::manifest::VAL_REFERENCE));
+        if let Some(map) = tagged.map(|s| s as u32) {
+            let refs: Vec<u64> = entries.iter().filter(|e| e.sequence == map).map(|e| e.image_id).collect();
+            let mut columns: Vec<(String, Vec<u64>)> = Vec::new();
+            for c in 0..store.manifest().conditions.len() as u8 {
+                let q: Vec<u64> = entries
+                    .iter()
+                    .filter(|e| e.sequence != map && e.split == Split::Val as u8 && e.condition == c)
+                    .map(|e| e.image_id)
+                    .collect();
+                if !q.is_empty() {
+                    columns.push((store.condition_name(c).to_string(), subsample(q, max_queries)));
+                }
+            }
+            return (!refs.is_empty() && !columns.is_empty()).then_some(Self { refs, columns });
+        }
         let first_ref = entries.iter().find(|e| e.split == Split::Reference as u8)?;
         let (ref_seq, ref_cond) = (first_ref.sequence, first_ref.condition);
         let refs: Vec<u64> = entries

@@ -85,6 +85,8 @@ pub struct ImportReport {
     pub skipped: BTreeMap<String, u64>,
     /// One example (record and detail) per skip reason.
     pub examples: BTreeMap<String, String>,
+    /// What the importer decided that a user should know (a filter turned off, ...).
+    pub notes: Vec<String>,
 }
 
 impl ImportReport {
@@ -105,6 +107,9 @@ impl std::fmt::Display for ImportReport {
         write!(f, "read {}, kept {}, skipped {}", self.read, self.kept, self.skipped_total())?;
         for (reason, n) in &self.skipped {
             write!(f, "\n  skipped {n}: {reason} (e.g. {})", self.examples[reason])?;
+        }
+        for note in &self.notes {
+            write!(f, "\n  note: {note}")?;
         }
         Ok(())
     }

@@ -22,6 +22,9 @@ pub enum TestRegion {
     Share(f64),
     /// An easting/northing box: (min easting, min northing, max easting, max northing).
     Box([f64; 4]),
+    /// The data set's own splits (its folders say train, val, test): only the buffer is drawn,
+    /// train images near an evaluated one go to `val`.
+    Given,
     /// No test region: splits by traversal only. Evaluation then reports places the network
     /// was trained on; only for a user who asks for it.
     None,
@@ -71,6 +74,7 @@ impl std::fmt::Display for TestRegion {
         match self {
             TestRegion::Share(s) => write!(f, "share:{s}"),
             TestRegion::Box(b) => write!(f, "box:{},{},{},{}", b[0], b[1], b[2], b[3]),
+            TestRegion::Given => write!(f, "as the data set's folders give it"),
             TestRegion::None => write!(f, "none"),
         }
     }
@@ -131,6 +135,7 @@ fn positions<'a>(items: impl Iterator<Item = &'a ImportItem>) -> Vec<[f64; 2]> {
 fn in_region(items: &[ImportItem], region: &TestRegion) -> Result<Vec<bool>, String> {
     match region {
         TestRegion::None => Ok(vec![false; items.len()]),
+        TestRegion::Given => Ok(items.iter().map(|it| quarry_geo::held_out(it.meta.split as u8)).collect()),
         TestRegion::Box(b) => Ok(items
             .iter()
             .map(|it| (b[0]..=b[2]).contains(&it.meta.easting) && (b[1]..=b[3]).contains(&it.meta.northing))
@@ -171,8 +176,9 @@ fn in_region(items: &[ImportItem], region: &TestRegion) -> Result<Vec<bool>, Str
 /// Turns the traversal roles of `items` (split `reference`, `query`, or `train` for any other
 /// traversal) into place-separated splits: in the test region reference → `reference`, query
 /// → `query`, other → `test`; outside it within `buffer_m` of a test-region image → `val`;
-/// beyond, query → `opts.queries_outside`, the rest → `train`. With [`TestRegion::None`] the
-/// roles stay the splits. Fails (naming what to change) when the region holds no reference
+/// beyond, query → `opts.queries_outside`, the rest → `train`. With [`TestRegion::Given`] the
+/// splits stay but train images within the buffer of a test, query or reference image go to
+/// `val`; with [`TestRegion::None`] the roles stay the splits. Fails (naming what to change) when the region holds no reference
 /// image or no query image, or leaves nothing to train on.
 pub fn separate(items: &mut [ImportItem], opts: &RegionOptions) -> Result<RegionReport, String> {
     let mut report = RegionReport { region: opts.region.to_string(), buffer_m: opts.buffer_m, ..Default::default() };
@@ -182,7 +188,7 @@ pub fn separate(items: &mut [ImportItem], opts: &RegionOptions) -> Result<Region
         }
         let inside = in_region(items, &opts.region)?;
         let role_in = |split: Split| items.iter().zip(&inside).filter(|(it, &i)| i && it.meta.split == split).count();
-        if role_in(Split::Reference) == 0 || role_in(Split::Query) == 0 {
+        if opts.region != TestRegion::Given && (role_in(Split::Reference) == 0 || role_in(Split::Query) == 0) {
             return Err(format!(
                 "the test region {} holds {} reference and {} query images: it needs both (move or widen it)",
                 opts.region,
@@ -191,13 +197,16 @@ pub fn separate(items: &mut [ImportItem], opts: &RegionOptions) -> Result<Region
             ));
         }
         let test_pos = positions(items.iter().zip(&inside).filter(|(_, &i)| i).map(|(it, _)| it));
-        let outside: Vec<usize> = (0..items.len()).filter(|&k| !inside[k]).collect();
+        let given = opts.region == TestRegion::Given;
+        // With the data set's splits only its train images can move (its val stays val).
+        let outside: Vec<usize> =
+            (0..items.len()).filter(|&k| !inside[k] && (!given || items[k].meta.split == Split::Train)).collect();
         let dist = quarry_geo::nearest_distances(&positions(outside.iter().map(|&k| &items[k])), &test_pos);
         let mut bounds = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
         for p in &test_pos {
             bounds = [bounds[0].min(p[0]), bounds[1].min(p[1]), bounds[2].max(p[0]), bounds[3].max(p[1])];
         }
-        report.bounds = Some(bounds);
+        report.bounds = (!test_pos.is_empty()).then_some(bounds);
         for (it, _) in items.iter_mut().zip(&inside).filter(|(it, &i)| i && it.meta.split == Split::Train) {
             it.meta.split = Split::Test;
         }
@@ -212,7 +221,7 @@ pub fn separate(items: &mut [ImportItem], opts: &RegionOptions) -> Result<Region
                 Split::Train
             };
         }
-        if !items.iter().any(|it| it.meta.split == Split::Train) {
+        if !given && !items.iter().any(|it| it.meta.split == Split::Train) {
             return Err(format!(
                 "the test region {} and its {} m buffer leave no image to train on: make it smaller",
                 opts.region, opts.buffer_m

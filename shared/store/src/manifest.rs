@@ -69,6 +69,11 @@ pub struct Frame {
     pub zone: String,
 }
 
+/// The tag of the sequence that is a store's validation map (`quarry eval --split val`
+/// matches the other sequences' `val` images against it), as importers of layouts with their
+/// own validation split set it.
+pub const VAL_REFERENCE: &str = "val-reference";
+
 /// One traversal of the route.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
