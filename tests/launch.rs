@@ -321,29 +321,28 @@ fn a_planted_run_directory_is_refused_and_nothing_it_points_to_is_deleted() {
     }
 }
 
-#[test]
-fn a_miners_configuration_error_ends_the_run_at_once_with_its_own_message() {
-    let _g = shared();
-    let tmp = tempfile::tempdir().unwrap();
-    // Two traversals of places 100 m apart: the epoch's anchors (one per metre of the
-    // reference track, gaps of at most 20 m) are none, which no restart can change.
-    let images = tmp.path().join("img");
+/// Imports a CSV store of `traversals` traversals of `places` places `spacing` metres apart
+/// along easting (each traversal 2 m beside the last), 64 × 48 pictures, into `tmp`/`name`.
+fn csv_store(tmp: &Path, name: &str, traversals: u32, places: u32, spacing: f64) -> PathBuf {
+    let images = tmp.join(format!("{name}-img"));
     std::fs::create_dir_all(&images).unwrap();
     let mut csv = String::from("name,easting,northing,yaw,timestamp,sequence,condition\n");
-    for seq in 0..2 {
-        for k in 0..30 {
-            let name = format!("{seq}-{k}.png");
-            image::RgbImage::from_pixel(16, 12, image::Rgb([k as u8 * 8, 90, 40 * seq as u8]))
-                .save(images.join(&name))
-                .unwrap();
-            csv += &format!("{name},{},0,0,{},s{seq},c{seq}\n", 100 * k, 1_000_000 * k + seq);
+    for seq in 0..traversals {
+        for k in 0..places {
+            let file = format!("{seq}-{k}.png");
+            let img = image::RgbImage::from_fn(64, 48, |x, y| {
+                image::Rgb([(x * 4 + k * 37) as u8, (y * 5 + k * 11) as u8, (40 * seq + (x ^ y) * (k % 7)) as u8])
+            });
+            img.save(images.join(&file)).unwrap();
+            csv += &format!("{file},{},{},0,{},s{seq},c{seq}\n", spacing * k as f64, 2 * seq, 1_000_000 * k + seq);
         }
     }
-    std::fs::write(tmp.path().join("places.csv"), csv).unwrap();
-    let store = tmp.path().join("sparse");
+    let list = tmp.join(format!("{name}.csv"));
+    std::fs::write(&list, csv).unwrap();
+    let store = tmp.join(name);
     let o = quarry()
         .args(["store", "import", "csv"])
-        .arg(tmp.path().join("places.csv"))
+        .arg(&list)
         .arg("--images")
         .arg(&images)
         .arg("--out")
@@ -351,23 +350,77 @@ fn a_miners_configuration_error_ends_the_run_at_once_with_its_own_message() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", text(&o));
-    let spec = tmp.path().join("sparse.toml");
+    store
+}
+
+#[test]
+fn a_store_too_small_for_its_negatives_is_refused_before_any_process_starts() {
+    let _g = shared();
+    let tmp = tempfile::tempdir().unwrap();
+    // Places 1 m apart over 60 m: anchors and positives, but no room for negatives beyond
+    // r2 = 40 m, which no restart can change (every anchor would be skipped, the trainer starved).
+    let store = csv_store(tmp.path(), "dense", 2, 60, 1.0);
+    let spec = tmp.path().join("dense.toml");
     std::fs::write(
         &spec,
         format!(
-            "[run]\nstore = \"{}\"\nsteps = 10\n\n[mining]\nnegatives = 2\nhard_negatives = 1\n\n[trainer]\nkind = \"null\"\n",
+            "[run]\nstore = \"{}\"\nsteps = 10\n\n[mining]\nnegatives = 2\nhard_negatives = 1\nr2 = 40.0\n\n[trainer]\nkind = \"null\"\n",
             store.display()
         ),
     )
     .unwrap();
-    let run = unique("sparse");
+    let run = unique("dense");
     let mut c = quarry();
     c.arg("launch").arg(&spec).args(["--run-id", &run, "--no-progress", "--log-dir"]).arg(tmp.path().join("logs"));
     let o = output(c);
     let t = text(&o);
     assert!(!o.status.success(), "{t}");
-    assert!(t.contains("miner-0 cannot run") && t.contains("no anchors") && t.contains("not restarting it"), "{t}");
-    assert!(!t.contains("restarting miners and decoders") && !t.contains("the trainer failed"), "{t}");
+    assert!(
+        t.contains("no anchor has room for 2 negatives beyond r2 = 40 m")
+            && t.contains("lower [mining] negatives or r2"),
+        "{t}"
+    );
+    assert!(!t.contains("miner-0") && !t.contains("the trainer failed"), "no process started: {t}");
+}
+
+#[test]
+fn a_store_of_places_100_m_apart_trains_and_one_that_cannot_is_refused_before_it_starts() {
+    let _g = shared();
+    let tmp = tempfile::tempdir().unwrap();
+    // Nordland-like: two traversals of 60 places 100 m apart, the only positive of an anchor
+    // its own place in the other traversal (copied into every positive slot).
+    let store = csv_store(tmp.path(), "sparse", 2, 60, 100.0);
+    let spec = tmp.path().join("sparse.toml");
+    let body = |trainer: &str, extra: &str| {
+        format!(
+            "[run]\nstore = \"{}\"\nsteps = 24\ntuples_per_step = 2\n\n[mining]\npositives = 4\nhard_positives = 2\nnegatives = 4\nhard_negatives = 2\n{extra}\n\
+             [cache]\ndim = 16\n\n[trainer]\n{trainer}",
+            store.display()
+        )
+    };
+    let torch = format!("{TORCH_SMALL}loss = \"volume\"\nvolume_form = \"log\"\n");
+    std::fs::write(&spec, body(&torch, "")).unwrap();
+    let run = unique("sparse");
+    let logs = tmp.path().join("logs");
+    let mut c = quarry();
+    c.arg("launch").arg(&spec).args(["--run-id", &run, "--no-progress", "--log-dir"]).arg(&logs);
+    let o = output(c);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("100.0 m apart (median)") && t.contains("100% with a positive within r1 = 10 m"), "{t}");
+    assert!(t.contains(": 24 steps"), "{t}");
+    // The volume loss stays a few units from zero with one true positive per anchor (without
+    // distinct positives its log ran to −160 within 2,000 steps on Nordland).
+    let losses: Vec<f64> = metrics(&logs).iter().filter_map(|m| m["loss"].as_f64()).collect();
+    assert!(!losses.is_empty() && losses.iter().all(|l| l.is_finite() && l.abs() < 20.0), "{losses:?}");
+    // r1 below the 2 m between the traversals: no anchor has a positive; refused at once.
+    std::fs::write(&spec, body("kind = \"null\"\n", "r1 = 1.0\nr2 = 30.0\n")).unwrap();
+    let mut c = quarry();
+    c.arg("launch").arg(&spec).args(["--run-id", &unique("sparse-r1"), "--no-progress", "--log-dir"]).arg(&logs);
+    let o = output(c);
+    let t = text(&o);
+    assert!(!o.status.success() && t.contains("no anchor has a positive") && t.contains("raise [mining] r1"), "{t}");
+    assert!(!t.contains("miner-0") && !t.contains("the trainer failed"), "no process started: {t}");
 }
 
 #[test]

@@ -49,6 +49,14 @@ pub enum LaunchError {
     /// The spec is unusable.
     #[error(transparent)]
     Spec(#[from] SpecError),
+    /// The store cannot give the run's epochs (no anchors, or none with a positive).
+    #[error("store {}: {detail}", store.display())]
+    Epoch {
+        /// The store.
+        store: PathBuf,
+        /// What is wrong and what to change.
+        detail: String,
+    },
     /// The store named by the spec does not open.
     #[error("store of {spec}: {source}")]
     Store {
@@ -512,13 +520,27 @@ impl<'a> Fleet<'a> {
     }
 }
 
+/// Opens the run's store and checks what its spacing allows an epoch under the run's mining
+/// radii ([`quarry_geo::check_epoch`]): a store that cannot give anchors with positives is
+/// refused before any process starts, with what to change.
+pub fn check_store(launch: &Launch) -> Result<quarry_geo::EpochCheck, LaunchError> {
+    let spec = &launch.spec;
+    // SAFETY: quarry never modifies a committed store in place; opened only to check it.
+    let store = unsafe { quarry_store::Store::open(&spec.run.store) }
+        .map_err(|source| LaunchError::Store { spec: launch.spec_path.clone(), source })?;
+    let m = &spec.mining;
+    let geo = quarry_geo::GeoConfig { other_traversal: m.other_traversal, ..quarry_geo::GeoConfig::of_store(&store) }
+        .with(quarry_geo::Radii { r1: m.r1, r2: m.r2, max_yaw_deg: m.max_yaw_deg });
+    quarry_geo::check_epoch(&store, &geo, spec.run.seed, m.negatives, m.pn)
+        .map_err(|detail| LaunchError::Epoch { store: spec.run.store.clone(), detail })
+}
+
 /// Launches the run and supervises it to the end (trainer done), a fatal failure, or `stop`.
 pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary, LaunchError> {
     let t0 = Instant::now();
     let spec = &launch.spec;
-    // SAFETY: quarry never modifies a committed store in place; opened only to check it.
-    unsafe { quarry_store::Store::open(&spec.run.store) }
-        .map_err(|source| LaunchError::Store { spec: launch.spec_path.clone(), source })?;
+    let check = check_store(launch)?;
+    println!("store {}: {check}", spec.run.store.display());
     let ckpt = proc::checkpoint_dir(launch, &opts.log_dir);
     if launch.trainer != TrainerKind::Null && !opts.resume && ckpt.join("latest").is_file() {
         if !opts.force {

@@ -189,8 +189,17 @@ impl Trainer {
 
     /// One Adam step on a batch of training step `step` (in mining epoch `epoch`): `x`
     /// preprocessed images (n, 3, H, W) laid out as `layout`, `dist_m` (tuples, positives)
-    /// anchor–positive distances in metres.
-    pub fn step(&mut self, x: &Tensor, layout: Layout, dist_m: &Tensor, step: u64, epoch: u64) -> StepOut {
+    /// anchor–positive distances in metres, `distinct_p` the distinct positives per tuple
+    /// ([`distinct_positives`]; None: all distinct).
+    pub fn step(
+        &mut self,
+        x: &Tensor,
+        layout: Layout,
+        dist_m: &Tensor,
+        distinct_p: Option<&Tensor>,
+        step: u64,
+        epoch: u64,
+    ) -> StepOut {
         let desc = self.net.forward_preprocessed(x);
         // A diverged network gives non-finite descriptors, on which the volume loss's SVD would
         // abort; report it as a non-finite loss (the caller's clear error) without a step.
@@ -200,7 +209,7 @@ impl Trainer {
         }
         let (a, p, n, o) = loss::split_tuples(&desc, layout.tuples, layout.positives, layout.negatives, layout.other);
         let dist = dist_m.to_device(desc.device()).to_kind(desc.kind());
-        let t = Tuples { a: &a, p: &p, n: &n, o: o.as_ref(), dist_m: &dist };
+        let t = Tuples { a: &a, p: &p, n: &n, o: o.as_ref(), dist_m: &dist, distinct_p };
         let per = loss::per_tuple(self.setup.loss, &t, &self.setup.loss_cfg);
         let l = per.mean(None::<Kind>);
         l.backward();
@@ -282,6 +291,22 @@ struct Received {
     batch_first_step: u64,
     /// Images per tuple.
     per_tuple: usize,
+    /// Distinct positives per tuple (tuples, int64).
+    distinct_p: Tensor,
+}
+
+/// The number of distinct positive ids of each tuple of `ids` (tuples of `per` images: the
+/// anchor, then `positives` positives), as a (tuples) int64 tensor: a miner repeats positives
+/// where a place has fewer true matches than the tuple has slots.
+pub fn distinct_positives(ids: &[u64], per: usize, positives: usize) -> Tensor {
+    let counts: Vec<i64> = ids
+        .chunks(per.max(1))
+        .map(|t| {
+            let p = &t[1..(1 + positives).min(t.len())];
+            p.iter().enumerate().filter(|(i, id)| !p[..*i].contains(id)).count() as i64
+        })
+        .collect();
+    Tensor::from_slice(&counts)
 }
 
 fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize) -> Result<Received, TrainerError> {
@@ -310,6 +335,7 @@ fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize)
         dist.extend_from_slice(&h.dist_m[t * per + 1..t * per + 1 + layout.positives as usize]);
     }
     let dist = Tensor::from_slice(&dist).view([layout.tuples, layout.positives]);
+    let distinct_p = distinct_positives(&ids, per, layout.positives as usize);
     Ok(Received {
         x,
         layout,
@@ -320,6 +346,7 @@ fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize)
         batch: h.batch,
         batch_first_step: h.batch_first_step,
         per_tuple: per,
+        distinct_p,
     })
 }
 
@@ -395,7 +422,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         }
         let r = input.next(step, |h, px| receive(&trainer.net, h, px, step, store.len()))??;
         let tc = Instant::now();
-        let out = trainer.step(&r.x, r.layout, &r.dist, step, r.epoch);
+        let out = trainer.step(&r.x, r.layout, &r.dist, Some(&r.distinct_p), step, r.epoch);
         report.compute_s += tc.elapsed().as_secs_f64();
         if !out.loss.is_finite() {
             return Err(TrainerError::BadBatch {

@@ -148,6 +148,10 @@ pub struct Tuples<'a> {
     pub o: Option<&'a Tensor>,
     /// Anchor–positive metric distances (T, P), metres.
     pub dist_m: &'a Tensor,
+    /// Distinct positives per tuple (T, int64), where the miner had to repeat some (a place
+    /// with one true match, as Nordland's frames): the volume loss then uses that many singular
+    /// values on both sides. None: every positive distinct.
+    pub distinct_p: Option<&'a Tensor>,
 }
 
 /// Squared distances of each row of `x` (T, K, D) to `y` (T, D): (T, K).
@@ -166,12 +170,23 @@ fn reduce(h: &Tensor, lazy: bool) -> Tensor {
 }
 
 /// Product (or, in the log form, sum of logs) of the top-`rank` singular values of each (K, D)
-/// matrix in `s` (T, K, D). Only the singular values are differentiated, whose gradient
-/// U diag(g) Vᵀ stays finite for repeated or zero values (rank-deficient tuples).
-fn top_singular(s: &Tensor, rank: i64, log: bool) -> Tensor {
+/// matrix in `s` (T, K, D), or of the top `ranks[t]` (T, int64) where given. Only the singular
+/// values are differentiated, whose gradient U diag(g) Vᵀ stays finite for repeated or zero
+/// values (rank-deficient tuples).
+fn top_singular(s: &Tensor, rank: i64, ranks: Option<&Tensor>, log: bool) -> Tensor {
     let (_, sv, _) = s.svd(true, true);
     let r = rank.min(sv.size()[1]);
     let top = sv.narrow(-1, 0, r);
+    // Values past a tuple's own rank count as 1: a factor of 1, a log of 0.
+    let top = match ranks {
+        Some(k) => {
+            let keep = Tensor::arange(r, (Kind::Int64, top.device()))
+                .unsqueeze(0)
+                .lt_tensor(&k.to_device(top.device()).unsqueeze(1));
+            top.where_self(&keep, &top.ones_like())
+        }
+        None => top,
+    };
     if log {
         top.clamp_min(1e-12).log().sum_dim_intlist(-1i64, false, None::<Kind>)
     } else {
@@ -179,11 +194,15 @@ fn top_singular(s: &Tensor, rank: i64, log: bool) -> Tensor {
     }
 }
 
-/// The volume loss of each tuple (T), in the form `c.volume_form`.
+/// The volume loss of each tuple (T), in the form `c.volume_form`. A tuple with fewer distinct
+/// positives than `c.rank` ([`Tuples::distinct_p`]) uses that many singular values for both
+/// P − a and N − a: copies of one positive span one direction, and the product of the rest
+/// (zeros, their logs unbounded below) would reward nothing the network can change.
 fn volume(t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     let log = c.volume_form == VolumeForm::Log;
-    let plus = top_singular(&(t.p - t.a.unsqueeze(1)), c.rank, log);
-    let minus = top_singular(&(t.n - t.a.unsqueeze(1)), c.rank, log);
+    let ranks = t.distinct_p.map(|d| d.clamp(1, c.rank));
+    let plus = top_singular(&(t.p - t.a.unsqueeze(1)), c.rank, ranks.as_ref(), log);
+    let minus = top_singular(&(t.n - t.a.unsqueeze(1)), c.rank, ranks.as_ref(), log);
     let v = plus - minus + c.volume_margin;
     if c.volume_form == VolumeForm::Hinged {
         v.clamp_min(0.0)

@@ -94,7 +94,7 @@ fn check_losses(inputs: [(String, Tensor); 5], what: &str) {
         // Fresh leaves per case, so gradients do not accumulate across losses.
         let xs: Vec<Tensor> = ["a", "p", "n", "o"].iter().map(|k| get(k).copy().set_requires_grad(true)).collect();
         let dist = get("dist");
-        let t = Tuples { a: &xs[0], p: &xs[1], n: &xs[2], o: Some(&xs[3]), dist_m: &dist };
+        let t = Tuples { a: &xs[0], p: &xs[1], n: &xs[2], o: Some(&xs[3]), dist_m: &dist, distinct_p: None };
         let l = loss::loss(kind, &t, &cfg);
         l.backward();
         let (got, exp) = (l.double_value(&[]), want[&format!("{name}.value")].double_value(&[0]));
@@ -130,7 +130,7 @@ fn the_log_volume_loss_with_ratio_hinges_is_scale_free_and_with_plain_hinges_is_
     let log = LossConfig { volume_form: VolumeForm::Log, ..LossConfig::default() };
     let at = |kind: LossKind, s: f64| {
         let (a, p, n, dist) = (&x[0].1 * s, &x[1].1 * s, &x[2].1 * s, x[4].1.shallow_clone());
-        let t = Tuples { a: &a, p: &p, n: &n, o: None, dist_m: &dist };
+        let t = Tuples { a: &a, p: &p, n: &n, o: None, dist_m: &dist, distinct_p: None };
         loss::loss(kind, &t, &log).double_value(&[])
     };
     let (ratio, ratio_small) = (at(LossKind::VolumeRatio, 1.0), at(LossKind::VolumeRatio, 0.01));
@@ -193,7 +193,7 @@ fn train(tr: &mut Trainer, steps: std::ops::Range<u64>) -> Vec<f64> {
         .map(|s| {
             let (img, layout, dist) = batch(s);
             let x = tr.net.preprocess(&img);
-            tr.step(&x, layout, &dist, s, s / 3).loss
+            tr.step(&x, layout, &dist, None, s, s / 3).loss
         })
         .collect()
 }
@@ -289,11 +289,47 @@ fn a_diverged_network_reports_a_non_finite_loss_instead_of_aborting_in_the_svd()
     let before: Vec<f64> =
         tr.net.vs.trainable_variables().iter().map(|v| v.sum(Kind::Double).double_value(&[])).collect();
     let bad = x.fill(f64::NAN);
-    let out = tr.step(&bad, layout, &dist, 0, 0);
+    let out = tr.step(&bad, layout, &dist, None, 0, 0);
     assert!(out.loss.is_nan(), "loss {}", out.loss);
     let after: Vec<f64> =
         tr.net.vs.trainable_variables().iter().map(|v| v.sum(Kind::Double).double_value(&[])).collect();
     assert_eq!(before, after, "no step is taken on a diverged batch");
     // A finite batch still trains.
-    assert!(tr.step(&x, layout, &dist, 0, 0).loss.is_finite());
+    assert!(tr.step(&x, layout, &dist, None, 0, 0).loss.is_finite());
+}
+
+#[test]
+fn the_volume_loss_stays_bounded_when_the_positives_are_copies_of_one_image() {
+    // One true match per place (Nordland's frames): the miner repeats it in all 12 slots.
+    tch::manual_seed(7);
+    let opts = (Kind::Float, tch::Device::Cpu);
+    let unit = |x: Tensor| &x / x.norm_scalaropt_dim(2, [-1i64], true);
+    let a = unit(Tensor::randn([3, 32], opts));
+    let one = unit(Tensor::randn([3, 1, 32], opts)).repeat([1, 12, 1]).set_requires_grad(true);
+    let n = unit(Tensor::randn([3, 12, 32], opts));
+    let dist = Tensor::zeros([3, 12], opts);
+    let cfg = LossConfig { volume_form: VolumeForm::Log, ..LossConfig::default() };
+    let distinct = tsr_distinct(&[1, 1, 1]);
+    let with = Tuples { a: &a, p: &one, n: &n, o: None, dist_m: &dist, distinct_p: Some(&distinct) };
+    let without = Tuples { distinct_p: None, ..with };
+    let (bounded, unbounded) =
+        (loss::loss(LossKind::Volume, &with, &cfg), loss::loss(LossKind::Volume, &without, &cfg).double_value(&[]));
+    // With one distinct positive: log σ₁ of the 12 copies (√12 ‖p − a‖) − log σ₁(N − a) +
+    // margin, a few units at most.
+    let want = 0.5 * 12f64.ln() + {
+        let dp = (&one.narrow(1, 0, 1).squeeze_dim(1) - &a).norm_scalaropt_dim(2, [-1i64], false).log();
+        let (_, sv, _) = (&n - a.unsqueeze(1)).svd(true, true);
+        (dp - sv.narrow(1, 0, 1).squeeze_dim(1).log() + cfg.volume_margin).mean(Kind::Float).double_value(&[])
+    };
+    assert!((bounded.double_value(&[]) - want).abs() < 1e-4, "{} vs {want}", bounded.double_value(&[]));
+    assert!(unbounded < -50.0, "the zeros of the copies' spread count without it: {unbounded}");
+    bounded.backward();
+    assert!(one.grad().isfinite().all().int64_value(&[]) == 1, "finite gradients");
+    // The trainer counts distinct ids per tuple: anchor, 3 positives (two the same), 2 negatives.
+    let ids = [10, 4, 4, 5, 8, 9, 11, 6, 7, 8, 1, 2];
+    assert_eq!(Vec::<i64>::try_from(quarry_trainer::distinct_positives(&ids, 6, 3)).unwrap(), vec![2, 3]);
+}
+
+fn tsr_distinct(v: &[i64]) -> Tensor {
+    Tensor::from_slice(v)
 }

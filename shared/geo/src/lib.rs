@@ -489,6 +489,21 @@ pub fn resample_track(track: &[[f64; 2]], step: f64, max_gap: f64) -> Vec<[f64; 
     out
 }
 
+/// Where an epoch's anchors are drawn (a random train image within 1 m of each point): every
+/// metre of the reference track where it is dense (steps of at most [`MAX_TRACK_GAP_M`]), and
+/// every reference position no such point comes near, so a track of places farther apart
+/// (Pittsburgh's, Nordland's frames 100 m apart) gives one anchor per place instead of none.
+pub fn anchor_points(track: &[[f64; 2]]) -> Vec<[f64; 2]> {
+    let mut points = resample_track(track, 1.0, MAX_TRACK_GAP_M);
+    // A dense stretch's positions lie within a metre of its samples; the rest are places alone.
+    let near = nearest_distances(track, &points);
+    points.extend(track.iter().zip(near).filter(|(_, d)| *d > 1.5).map(|(p, _)| *p));
+    points
+}
+
+/// The longest step of the reference track that its per-metre anchors bridge, metres.
+pub const MAX_TRACK_GAP_M: f64 = 20.0;
+
 /// The anchors (train indices) of `epoch`, shuffled deterministically from `(seed, epoch)`.
 /// `reference_track` is the reference traversal's train-split positions in time order.
 pub fn epoch_anchors(
@@ -501,7 +516,7 @@ pub fn epoch_anchors(
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15));
     let mut anchors: Vec<u32> = match mode {
         EpochMode::AllTrain => (0..index.len() as u32).collect(),
-        EpochMode::ReferenceMetre => resample_track(reference_track, 1.0, 20.0)
+        EpochMode::ReferenceMetre => anchor_points(reference_track)
             .into_iter()
             .filter_map(|p| {
                 let near = index.within(p, 1.0);
@@ -531,6 +546,119 @@ pub fn reference_track(store: &Store) -> Vec<[f64; 2]> {
         .collect();
     pts.sort_by_key(|p| p.0);
     pts.into_iter().map(|p| p.1).collect()
+}
+
+/// What a store's spacing allows an epoch under some radii, checked before a run starts (see
+/// [`check_epoch`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EpochCheck {
+    /// Train images.
+    pub train: usize,
+    /// Positions of the reference track.
+    pub track: usize,
+    /// Median step between consecutive reference positions, metres.
+    pub track_step_m: f64,
+    /// Anchors of the first epoch.
+    pub anchors: usize,
+    /// Anchors whose positives were counted (all, or an even sample of 2,000).
+    pub sampled: usize,
+    /// Of those, anchors with at least one positive.
+    pub with_positive: usize,
+    /// Median positives per sampled anchor.
+    pub median_positives: usize,
+    /// The positive radius, metres.
+    pub r1: f64,
+    /// Anchors tried for room for their negatives (an even sample of at most 200), and of
+    /// those, the ones with room.
+    pub negatives_tried: usize,
+    /// See `negatives_tried`.
+    pub negatives_room: usize,
+}
+
+impl std::fmt::Display for EpochCheck {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} train images; reference track of {} positions, {:.1} m apart (median); an epoch of {} anchors, \
+             {:.0}% with a positive within r1 = {} m (median {} positives), {:.0}% with room for their negatives",
+            self.train,
+            self.track,
+            self.track_step_m,
+            self.anchors,
+            100.0 * self.with_positive as f64 / self.sampled.max(1) as f64,
+            self.r1,
+            self.median_positives,
+            100.0 * self.negatives_room as f64 / self.negatives_tried.max(1) as f64
+        )
+    }
+}
+
+/// Checks what `store`'s train split and reference track give an epoch under `cfg` (the
+/// first epoch's anchors of `seed`, their positives, and room for `negatives` negatives beyond
+/// r2, pairwise with `pn`), so that a store whose spacing cannot train is refused before any
+/// process starts, with what to change.
+pub fn check_epoch(
+    store: &Store,
+    cfg: &GeoConfig,
+    seed: u64,
+    negatives: usize,
+    pn: bool,
+) -> Result<EpochCheck, String> {
+    let index = GeoIndex::from_store(store, Split::Train).map_err(|e| e.to_string())?;
+    let track = reference_track(store);
+    let mut steps: Vec<f64> =
+        track.windows(2).map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2)).sqrt()).collect();
+    steps.sort_by(f64::total_cmp);
+    let track_step_m = steps.get(steps.len() / 2).copied().unwrap_or(0.0);
+    let anchors = epoch_anchors(&index, &track, EpochMode::ReferenceMetre, seed, 0);
+    if anchors.is_empty() {
+        return Err(format!(
+            "the store has {} train images but no anchors: its reference track (the train images of the sequence \
+             tagged `reference`, else of the largest train sequence) has {} positions and none has a train image \
+             within 1 m; check the store's splits (`quarry store inspect`)",
+            index.len(),
+            track.len()
+        ));
+    }
+    let stride = anchors.len().div_ceil(2000);
+    let mut counts: Vec<usize> = anchors.iter().step_by(stride).map(|&a| index.positives(a, cfg).len()).collect();
+    let with_positive = counts.iter().filter(|&&c| c > 0).count();
+    counts.sort_unstable();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let tried: Vec<u32> = anchors.iter().step_by(anchors.len().div_ceil(200)).copied().collect();
+    let negatives_room = tried
+        .iter()
+        .filter(|&&a| index.random_negatives(a, &mut Vec::new(), negatives, pn, cfg.r2, &mut rng).is_ok())
+        .count();
+    let check = EpochCheck {
+        train: index.len(),
+        track: track.len(),
+        track_step_m,
+        anchors: anchors.len(),
+        sampled: counts.len(),
+        with_positive,
+        median_positives: counts[counts.len() / 2],
+        r1: cfg.r1,
+        negatives_tried: tried.len(),
+        negatives_room,
+    };
+    if with_positive == 0 {
+        return Err(format!(
+            "no anchor has a positive ({check}): a positive lies within r1 of its anchor, heading within {:.0}°{}; \
+             raise [mining] r1 above the spacing of the places, or import a second traversal of them",
+            cfg.max_yaw.to_degrees(),
+            if cfg.other_traversal { ", of another traversal" } else { "" }
+        ));
+    }
+    if negatives_room == 0 {
+        return Err(format!(
+            "no anchor has room for {negatives} negatives beyond r2 = {} m{} ({check}): the train region is too small \
+             or too dense for these settings; lower [mining] negatives or r2",
+            cfg.r2,
+            if pn { " and of each other (pn)" } else { "" }
+        ));
+    }
+    Ok(check)
 }
 
 /// For each point of `from`, the distance in metres to the nearest point of `to` (infinite when
@@ -717,9 +845,25 @@ mod tests {
             assert!(g.pos(i)[0] <= 198.0 + 1.0);
         }
         assert_eq!(epoch_anchors(&g, &track, EpochMode::AllTrain, 5, 0).len(), 400);
-        // Gaps longer than 20 m are not bridged.
+        // Gaps longer than 20 m are not bridged, and their ends are covered already.
         let gap = [[0.0, 0.0], [10.0, 0.0], [150.0, 0.0], [160.0, 0.0]];
         assert_eq!(resample_track(&gap, 1.0, 20.0).len(), 20);
+        assert_eq!(anchor_points(&gap).len(), 20);
+        assert_eq!(anchor_points(&track).len(), 198, "a dense track: one point per metre, nothing more");
+    }
+
+    #[test]
+    fn a_track_of_places_100_m_apart_gives_one_anchor_per_place() {
+        // Two traversals of 30 places 100 m apart, the second 2 m beside the first.
+        let pos: Vec<[f64; 2]> = (0..60).map(|i| [100.0 * (i % 30) as f64, 2.0 * (i / 30) as f64]).collect();
+        let g = GeoIndex::new((0..60).collect(), pos.clone(), vec![0.0; 60]).unwrap();
+        let track = &pos[..30];
+        assert!(resample_track(track, 1.0, MAX_TRACK_GAP_M).is_empty(), "per metre: none");
+        let a = epoch_anchors(&g, track, EpochMode::ReferenceMetre, 3, 0);
+        assert_eq!(a.len(), 30);
+        let mut places: Vec<u32> = a.iter().map(|&i| i % 30).collect();
+        places.sort_unstable();
+        assert_eq!(places, (0..30).collect::<Vec<_>>(), "every place once");
     }
 }
 
