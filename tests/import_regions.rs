@@ -249,3 +249,50 @@ fn the_vpr_layout_is_read_from_its_file_names_with_clear_skips_and_one_zone() {
         "{err}"
     );
 }
+
+#[test]
+fn nordland_is_cut_into_train_validation_and_test_stretches_along_the_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("nordland");
+    // 40 frames a season (images-00010 … images-00400), one frame in summer only, two frames of
+    // low texture (one in the test stretch).
+    for (s, season) in ["summer", "winter"].iter().enumerate() {
+        for f in 1..=40u32 {
+            save(&picture(64, 32, f + 50 * s as u32), &root.join(season).join(format!("images-{:05}.png", f * 10)));
+        }
+    }
+    save(&picture(64, 32, 99), &root.join("summer/images-00410.png"));
+    std::fs::write(root.join("low_texture.txt"), "images-00010.png\nimages-00390.png\n").unwrap();
+    let out = tmp.path().join("store");
+    let (r, o) = (root.to_str().unwrap(), out.to_str().unwrap());
+    let report = ok(&["store", "import", "nordland", r, "--out", o]);
+    assert!(report.contains("frame in one season only") && report.contains("40 frames in both seasons"), "{report}");
+    // SAFETY: the test's own store.
+    let store = unsafe { Store::open(&out) }.unwrap();
+    let frames = |split: Split, season: u8| -> Vec<u32> {
+        let cond = |c: u8| if season == 1 { c >= 1 } else { c == 0 };
+        let mut v: Vec<u32> = store
+            .entries()
+            .iter()
+            .filter(|e| e.split == split as u8 && cond(e.condition))
+            .map(|e| (e.easting / 100.0) as u32)
+            .collect();
+        v.sort_unstable();
+        v
+    };
+    // Train the first half (frames 1-20), 2 left out, validation 23-30, 2 left out, test 33-40.
+    assert_eq!(frames(Split::Train, 0), (1..=20).collect::<Vec<_>>());
+    assert_eq!(frames(Split::Train, 1), (1..=20).collect::<Vec<_>>());
+    assert_eq!(frames(Split::Val, 0), (23..=30).collect::<Vec<_>>());
+    assert_eq!(frames(Split::Reference, 0), (33..=40).collect::<Vec<_>>());
+    assert_eq!(frames(Split::Query, 1), (33..=40).collect::<Vec<_>>());
+    let low = store.entries().iter().filter(|e| e.condition == 2).count();
+    assert_eq!(low, 1, "the test stretch's low-texture winter query has its own condition");
+    assert_eq!(store.manifest().mining.map(|m| (m.r1_m, m.r2_m)), Some((10.0, 150.0)));
+    // Evaluated at the same frame (50 m) and ±1 frame (150 m), the validation stretch apart.
+    let ev = tmp.path().join("ev");
+    let test = ok(&["eval", "--store", o, "--out", ev.to_str().unwrap(), "--device", "cpu"]);
+    assert!(test.contains("winter (n=7)") && test.contains("50m  150m") && test.contains("Recall@N (50 m)"), "{test}");
+    let val = ok(&["eval", "--store", o, "--split", "val", "--out", ev.to_str().unwrap(), "--device", "cpu"]);
+    assert!(val.contains("winter (n=8)"), "{val}");
+}

@@ -386,6 +386,22 @@ pub struct DemoArgs {
     /// Train images the evaluation's PCA is fitted on.
     #[arg(long, default_value_t = 5000)]
     pub pca_images: usize,
+    /// The data: the rendered town (`synthetic`), or Nordland's real summer and winter images
+    /// (`nordland`, read from --nordland; trained with deploy/nordland.toml unless --spec).
+    #[arg(long, value_enum, default_value = "synthetic")]
+    pub data: DemoData,
+    /// Nordland's folder (summer/, winter/, low_texture.txt).
+    #[arg(long, default_value = "../shared/data/nordland")]
+    pub nordland: PathBuf,
+}
+
+/// The demo's data.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DemoData {
+    /// The synthetic town (`--preset`, `--seed`).
+    Synthetic,
+    /// Nordland, summer and winter.
+    Nordland,
 }
 
 /// `quarry synth`.
@@ -560,6 +576,25 @@ pub enum ImportCommand {
     Vpr {
         /// Data set root (holding `images/`, or the split folders themselves).
         root: PathBuf,
+        /// Common options.
+        #[command(flatten)]
+        common: ImportCommon,
+    },
+    /// Nordland (NRK railway line, summer and winter): `ROOT/{summer,winter}/images-NNNNN.png`
+    /// and `low_texture.txt`. Places from the frame index (--spacing-m a frame), the same frame
+    /// in the other season the only true match; train the first half of the line, validation the
+    /// third quarter, test the last, --buffer-frames left out between them; summer is the map,
+    /// winter the queries (low-texture frames a condition of their own).
+    Nordland {
+        /// Folder holding summer/, winter/ and low_texture.txt.
+        #[arg(default_value = "../shared/data/nordland")]
+        root: PathBuf,
+        /// Metres between consecutive frames.
+        #[arg(long, default_value_t = 100.0)]
+        spacing_m: f64,
+        /// Frames left out between two stretches.
+        #[arg(long, default_value_t = 2)]
+        buffer_frames: usize,
         /// Common options.
         #[command(flatten)]
         common: ImportCommon,

@@ -130,6 +130,12 @@ pub fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
     Ok((net, state.step))
 }
 
+/// The metres between frames of a Nordland store (`quarry store import nordland`), else None.
+pub fn nordland_spacing(store: &Store) -> Option<f64> {
+    let m = store.manifest();
+    m.source.contains("import nordland").then(|| m.mining.map_or(100.0, |r| r.r2_m / 1.5))
+}
+
 /// The table for `args` (also used by the demo).
 pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
     let store = crate::open_store(&args.store)?;
@@ -151,14 +157,20 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
             .collect::<Result<Vec<_>>>()?,
         // COLD stores (indoor, metres apart) use the paper's tenfold smaller thresholds.
         None if store.manifest().source.contains("import cold") => vec![0.5, 1.0, 1.5],
+        // Nordland: the same frame (strict), and ±1 frame (lenient).
+        None if nordland_spacing(&store).is_some() => {
+            let s = nordland_spacing(&store).expect("checked");
+            vec![s / 2.0, 1.5 * s]
+        }
         None => vec![5.0, 10.0, 15.0],
     };
     let (mut table, ..) = set.table(&store, &thresholds);
     // COLD's radius is tenfold smaller too, as its thresholds are.
-    table.recall_m = args.recall_m.unwrap_or(if thresholds.iter().all(|&t| t < 2.0) {
-        quarry_eval::RECALL_M / 10.0
-    } else {
-        quarry_eval::RECALL_M
+    table.recall_m = args.recall_m.unwrap_or(match nordland_spacing(&store) {
+        // Nordland's Recall@N counts the same frame only.
+        Some(s) => s / 2.0,
+        None if thresholds.iter().all(|&t| t < 2.0) => quarry_eval::RECALL_M / 10.0,
+        None => quarry_eval::RECALL_M,
     });
     tch::set_num_threads(args.threads.max(1) as i32);
     let device = quarry_trainer::device::choose(&args.device).map_err(anyhow::Error::msg)?;

@@ -5,7 +5,9 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use quarry_import::regions::{self, RegionOptions, TestRegion};
-use quarry_import::{cold, csv_import, pipeline, pittsburgh, robotcar, vpr, ImportItem, ImportOptions, ImportReport};
+use quarry_import::{
+    cold, csv_import, nordland, pipeline, pittsburgh, robotcar, vpr, ImportItem, ImportOptions, ImportReport,
+};
 use quarry_store::{ManifestParts, RgbImage, Split};
 
 use crate::cli::{ImportCommand, ImportCommon};
@@ -64,6 +66,12 @@ pub fn run(cmd: ImportCommand) -> Result<()> {
         ImportCommand::Vpr { root, common } => {
             let (i, p, r) = vpr::read(&root)?;
             let source = format!("quarry store import vpr {}", root.display());
+            (i, p, r, common, pipeline::load_rgb, source, Some(TestRegion::Given), Split::Val)
+        }
+        ImportCommand::Nordland { root, spacing_m, buffer_frames, common } => {
+            let (i, p, r) =
+                nordland::read(&nordland::NordlandOptions { root: root.clone(), spacing_m, buffer_frames })?;
+            let source = format!("quarry store import nordland {} --spacing-m {spacing_m}", root.display());
             (i, p, r, common, pipeline::load_rgb, source, Some(TestRegion::Given), Split::Val)
         }
         ImportCommand::Cold { root, reference, queries, common } => {

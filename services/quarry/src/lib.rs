@@ -26,7 +26,7 @@ pub mod progress;
 pub mod store_cmd;
 pub mod synth;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 
@@ -80,27 +80,21 @@ pub fn run(cli: cli::Cli) -> Result<()> {
 /// multi-process training launch for the spec's time budget, and prints the table again with
 /// the trained network.
 fn demo(args: &cli::DemoArgs) -> Result<()> {
-    let name = format!("{:?}", args.preset).to_lowercase();
-    let store = args.dir.join(&name);
-    let synth_args = cli::SynthArgs {
-        out: store.clone(),
-        preset: args.preset,
-        images: None,
-        seed: args.seed,
-        metadata_only: false,
-        width: 240,
-        encode: EncodeArgs { codec: CodecArg::Jpeg, quality: 90, zstd_level: 3, resume: true },
-    };
-    let expected = synth::source_of(&synth_args);
-    // SAFETY: see open_store.
-    let existing = unsafe { Store::open(&store) }.ok().map(|s| s.manifest().source.clone());
-    if existing.as_deref() == Some(expected.as_str()) {
-        println!("reusing {} (built earlier with the same settings)", store.display());
+    let nordland = args.data == cli::DemoData::Nordland;
+    // Nordland's run goes beside the synthetic one's, not over it, and trains with its own spec.
+    let dir =
+        if nordland && args.dir == Path::new("runs/demo") { PathBuf::from("runs/nordland") } else { args.dir.clone() };
+    let (store, spec) = if nordland {
+        let spec = if args.spec == Path::new("deploy/demo.toml") {
+            PathBuf::from("deploy/nordland.toml")
+        } else {
+            args.spec.clone()
+        };
+        (nordland_store(&dir, &args.nordland)?, spec)
     } else {
-        std::fs::create_dir_all(&args.dir).with_context(|| format!("creating {}", args.dir.display()))?;
-        synth::run(&synth_args)?;
-    }
-    let mut launch = quarry_launcher::Launch::from_file(&args.spec, Some("demo"))?;
+        (synthetic_store(&dir, args)?, args.spec.clone())
+    };
+    let mut launch = quarry_launcher::Launch::from_file(&spec, Some("demo"))?;
     launch.spec.run.store = store.clone();
     if let Some(m) = args.minutes {
         launch.spec.trainer.max_minutes = Some(m);
@@ -124,13 +118,13 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
             batch: 32,
             device: launch.spec.trainer.device.clone(),
             threads: 2,
-            out: args.dir.join("eval"),
+            out: dir.join("eval"),
         };
     println!("\n== before training: raw pixels and the untrained {arch} network (PCA-whitened to 256-d)");
     let before = eval_cmd::evaluate(&eval_args(Some(arch.clone()), vec![], vec![]))?;
     println!("{before}");
 
-    let log_dir = args.dir.join("launch");
+    let log_dir = dir.join("launch");
     // A new demo trains from scratch: the previous run's checkpoints would be resumed otherwise.
     let _ = std::fs::remove_dir_all(log_dir.join("checkpoints"));
     let minutes = launch.spec.trainer.max_minutes.map_or("its step budget".to_string(), |m| format!("{m} minutes"));
@@ -165,10 +159,95 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
     table.rows.extend(upper);
     println!("\n== after {} training steps ({} tuples)", summary.steps, summary.tuples);
     println!("{table}");
-    let (json, png) = eval_cmd::write_outputs(&table, &args.dir.join("eval"))?;
-    println!("{}", eval_cmd::verdict(&table, 10.0, 5.0));
+    let (json, png) = eval_cmd::write_outputs(&table, &dir.join("eval"))?;
+    match eval_cmd::nordland_spacing(&open_store(&store)?) {
+        // Nordland's bar: strict top-1 (the same frame), 10 points above both baselines.
+        Some(s) => {
+            println!("{}", eval_cmd::verdict(&table, s / 2.0, 10.0));
+            println!("{}", low_texture_line(&table, s / 2.0));
+        }
+        None => println!("{}", eval_cmd::verdict(&table, 10.0, 5.0)),
+    }
     println!("wrote {} and {}", json.display(), png.display());
     Ok(())
+}
+
+/// The demo's synthetic world in `dir` (reused when built earlier with the same settings).
+fn synthetic_store(dir: &Path, args: &cli::DemoArgs) -> Result<PathBuf> {
+    let name = format!("{:?}", args.preset).to_lowercase();
+    let store = dir.join(&name);
+    let synth_args = cli::SynthArgs {
+        out: store.clone(),
+        preset: args.preset,
+        images: None,
+        seed: args.seed,
+        metadata_only: false,
+        width: 240,
+        encode: EncodeArgs { codec: CodecArg::Jpeg, quality: 90, zstd_level: 3, resume: true },
+    };
+    let expected = synth::source_of(&synth_args);
+    // SAFETY: see open_store.
+    let existing = unsafe { Store::open(&store) }.ok().map(|s| s.manifest().source.clone());
+    if existing.as_deref() == Some(expected.as_str()) {
+        println!("reusing {} (built earlier with the same settings)", store.display());
+    } else {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        synth::run(&synth_args)?;
+    }
+    Ok(store)
+}
+
+/// The Nordland store in `dir`, imported from `root` (reused when imported from it before).
+fn nordland_store(dir: &Path, root: &Path) -> Result<PathBuf> {
+    anyhow::ensure!(
+        root.join("summer").is_dir() && root.join("winter").is_dir(),
+        "no Nordland images at {} (summer/, winter/): the demo reads them from the kit beside the clone; \
+         give their folder with --nordland DIR",
+        root.display()
+    );
+    let store = dir.join("nordland");
+    let spacing_m = 100.0;
+    let expected = format!("quarry store import nordland {} --spacing-m {spacing_m}", root.display());
+    // SAFETY: see open_store.
+    if unsafe { Store::open(&store) }.ok().is_some_and(|s| s.manifest().source == expected) {
+        println!("reusing {} (imported earlier from {})", store.display(), root.display());
+        return Ok(store);
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    // The 64 × 32 thumbnails are upsampled to 240 × 120 on import (the networks' input scale).
+    let common = cli::ImportCommon {
+        out: store.clone(),
+        longer_side: 240,
+        encode: EncodeArgs { codec: CodecArg::Png, quality: 90, zstd_level: 3, resume: false },
+        test_region: None,
+        buffer_m: None,
+        queries_outside: None,
+    };
+    import_cmd::run(cli::ImportCommand::Nordland { root: root.to_path_buf(), spacing_m, buffer_frames: 2, common })?;
+    Ok(store)
+}
+
+/// Nordland's strict top-1 (within `at` metres: the same frame) per row over every winter
+/// query, with the low-texture frames and without them.
+fn low_texture_line(table: &quarry_eval::AccuracyTable, at: f64) -> String {
+    let col = |name: &str| table.conditions.iter().position(|c| c == name);
+    let (Some(w), low) = (col("winter"), col(quarry_import::nordland::LOW_TEXTURE)) else {
+        return String::new();
+    };
+    let rows: Vec<String> = table
+        .rows
+        .iter()
+        .filter(|r| r.name != "upper bound")
+        .map(|r| {
+            let (nw, nl) = (table.counts[w] as f64, low.map_or(0.0, |l| table.counts[l] as f64));
+            let with = (r.within(w, at) * nw + low.map_or(0.0, |l| r.within(l, at) * nl)) / (nw + nl).max(1.0);
+            format!("{} {:.1} / {:.1}", r.name, 100.0 * with, 100.0 * r.within(w, at))
+        })
+        .collect();
+    format!(
+        "strict top-1 (same frame), winter against summer, with / without the low-texture frames: {}",
+        rows.join("; ")
+    )
 }
 
 /// Resolves the encoding flags.

@@ -369,9 +369,10 @@ impl QuerySet {
             recall_m: quarry_eval::RECALL_M,
         };
         let mut table = set.table();
-        // The mean is over the cross-condition columns, as in the paper; the same-condition column is a control.
+        // The mean is over the cross-condition columns, as in the paper; the same-condition
+        // column is a control, and Nordland's low-texture frames are reported beside the mean.
         for (c, (name, _)) in self.columns.iter().enumerate() {
-            table.in_mean[c] = !name.starts_with(SAME_PREFIX);
+            table.in_mean[c] = !name.starts_with(SAME_PREFIX) && name != quarry_import::nordland::LOW_TEXTURE;
         }
         (table, ref_pos, qpos, qcond)
     }

@@ -4,7 +4,7 @@
 //!
 //! # Layout
 //! - [`pipeline`]: the shared part: load, resize, encode in parallel, append in order, report.
-//! - [`csv_import`], [`robotcar`], [`pittsburgh`], [`cold`], [`vpr`] (the field's
+//! - [`csv_import`], [`robotcar`], [`pittsburgh`], [`cold`], [`nordland`], [`vpr`] (the field's
 //!   `images/{train,val,test}/{database,queries}/@...@.jpg` layout): one module per dataset layout.
 //! - [`regions`]: place-separated splits (a test region, a buffer) for every importer.
 //! - [`mat`]: a reader for MATLAB v5 `.mat` files (plain and compressed), enough for `dbStruct`.
@@ -14,6 +14,7 @@ pub mod bayer;
 pub mod cold;
 pub mod csv_import;
 pub mod mat;
+pub mod nordland;
 pub mod pipeline;
 pub mod pittsburgh;
 pub mod regions;
