@@ -5,26 +5,13 @@
 //! by traversal only (asked for) is named as such.
 
 use std::path::Path;
-use std::process::{Command, Output};
 
 use quarry_import::{bayer, mat};
 use quarry_store::{RgbImage, Split, Store};
 
-fn quarry() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_quarry"));
-    c.env("RUST_LOG", "warn").env("RAYON_NUM_THREADS", "2");
-    c
-}
+mod common;
 
-fn run(args: &[&str]) -> Output {
-    quarry().args(args).output().expect("quarry runs")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(out.status.success(), "quarry {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+use common::{ok, run};
 
 /// A small picture that differs per `k`.
 fn picture(w: u32, h: u32, k: u32) -> RgbImage {

@@ -2,26 +2,12 @@
 //! corruption and truncation reports, and several processes reading one store at once.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 mod common;
 
-fn quarry() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_quarry"));
-    c.env("RUST_LOG", "warn").env("RAYON_NUM_THREADS", "2");
-    c
-}
-
-fn run(args: &[&str]) -> Output {
-    quarry().args(args).output().expect("quarry runs")
-}
-
-fn ok(args: &[&str]) -> String {
-    let out = run(args);
-    assert!(out.status.success(), "quarry {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+use common::{ok, quarry, run};
 
 fn synth(dir: &Path, images: u64, extra: &[&str]) -> String {
     let d = dir.to_str().unwrap();

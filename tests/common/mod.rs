@@ -2,7 +2,7 @@
 #![allow(dead_code)] // each test crate uses its own share of them
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::process::{Child, Command, Output};
 use std::time::{Duration, Instant};
 
 /// A small tmpfs mounted for a test (a disk that fills up); unmounted when dropped. Mounting
@@ -112,4 +112,23 @@ pub fn kill9(run: &str, role: &str, worker: usize) {
     assert_eq!(pids.len(), 1, "one {role} {worker} of run {run}");
     // SAFETY: plain kill(2) of a process this test started (through the launcher).
     unsafe { libc::kill(pids[0], libc::SIGKILL) };
+}
+
+/// The `quarry` binary under test (warn-level logs, 2 rayon threads).
+pub fn quarry() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_quarry"));
+    c.env("RUST_LOG", "warn").env("RAYON_NUM_THREADS", "2");
+    c
+}
+
+/// `quarry args`, run to its end.
+pub fn run(args: &[&str]) -> Output {
+    quarry().args(args).output().expect("quarry runs")
+}
+
+/// `quarry args`, which must succeed: its standard output.
+pub fn ok(args: &[&str]) -> String {
+    let out = run(args);
+    assert!(out.status.success(), "quarry {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
 }
