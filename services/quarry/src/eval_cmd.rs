@@ -133,14 +133,14 @@ pub fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
 /// The metres between frames of a Nordland store (`quarry store import nordland`), else None.
 pub fn nordland_spacing(store: &Store) -> Option<f64> {
     let m = store.manifest();
-    m.source.contains("import nordland").then(|| m.mining.map_or(100.0, |r| r.r2_m / 1.5))
+    m.mining.filter(|_| m.source.contains("import nordland")).map(quarry_import::nordland::spacing_m)
 }
 
 /// The table for `args` (also used by the demo).
 pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
     let store = crate::open_store(&args.store)?;
-    if crate::store_cmd::leaky(&store) {
-        eprintln!("warning: {}: {}", args.store.display(), crate::store_cmd::separation_line(&store));
+    if let (line, true) = crate::store_cmd::separation(&store) {
+        eprintln!("warning: {}: {line}", args.store.display());
     }
     let set = match args.split {
         EvalSplit::Test => QuerySet::of(&store, args.max_queries),
@@ -150,6 +150,7 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
         format!("{} has no reference traversal or no {:?} queries to evaluate", args.store.display(), args.split)
     })?
     .with_spacing(&store, args.spacing);
+    let nordland = nordland_spacing(&store);
     let thresholds = match args.thresholds.as_deref() {
         Some(t) => t
             .split(',')
@@ -158,15 +159,14 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
         // COLD stores (indoor, metres apart) use the paper's tenfold smaller thresholds.
         None if store.manifest().source.contains("import cold") => vec![0.5, 1.0, 1.5],
         // Nordland: the same frame (strict), and ±1 frame (lenient).
-        None if nordland_spacing(&store).is_some() => {
-            let s = nordland_spacing(&store).expect("checked");
-            vec![s / 2.0, 1.5 * s]
-        }
-        None => vec![5.0, 10.0, 15.0],
+        None => match nordland {
+            Some(s) => vec![s / 2.0, 1.5 * s],
+            None => vec![5.0, 10.0, 15.0],
+        },
     };
     let (mut table, ..) = set.table(&store, &thresholds);
     // COLD's radius is tenfold smaller too, as its thresholds are.
-    table.recall_m = args.recall_m.unwrap_or(match nordland_spacing(&store) {
+    table.recall_m = args.recall_m.unwrap_or(match nordland {
         // Nordland's Recall@N counts the same frame only.
         Some(s) => s / 2.0,
         None if thresholds.iter().all(|&t| t < 2.0) => quarry_eval::RECALL_M / 10.0,

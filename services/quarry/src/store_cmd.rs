@@ -80,7 +80,7 @@ pub fn inspect(args: &InspectArgs) -> Result<()> {
     println!("  source: {}", m.source);
     println!("  extent: easting {:.1}..{:.1}, northing {:.1}..{:.1} m", extent[0], extent[2], extent[1], extent[3]);
     println!("  per split:     {}", fmt_counts(&per_split));
-    println!("  separation:    {}", separation_line(&store));
+    println!("  separation:    {}", separation(&store).0);
     println!("  per condition: {}", fmt_counts(&per_condition));
     println!("  {:<32} {:<22} {:>8} {:>10}", "sequence", "tags", "images", "spacing m");
     for (name, tags, n, sp) in &sequences {
@@ -172,47 +172,37 @@ fn contact_sheet(store: &Store, path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The smallest train-to-evaluation distance of `store` in words, with a warning under 25 m.
-pub fn separation_line(store: &Store) -> String {
-    match quarry_geo::separation(store) {
-        Some(s) => {
-            let split = |id: u64| Split::from_u8(store.entries()[id as usize].split).map_or("?", |s| s.name());
-            let mut line = format!(
-                "nearest train image to a test/query/reference image {:.1} m (train {} to {} {})",
-                s.metres,
-                s.train_id,
-                split(s.held_id),
-                s.held_id
-            );
-            let limit = separation_limit(store);
-            if s.metres < limit && synthetic(store) {
-                line += &format!(
-                    " (the synthetic world keeps its regions {limit} m apart in true position; its measured \
-                     positions carry its GPS error of about a metre)"
-                );
-            } else if s.metres < limit {
-                line += &format!(
-                    " — under {limit} m: evaluation reports places the network was trained on \
-                     (re-import with a test region: --test-region)"
-                );
-            }
-            line
-        }
-        None => "no train image, or no test, query or reference image".into(),
+/// The smallest train-to-evaluation distance of `store` in words, and whether its evaluation
+/// would report places trained on: a train image closer than [`SEPARATION_M`] (its own
+/// negative radius where that is smaller, as for COLD) to an evaluated one, in a store that is
+/// not a rendered world (whose regions are apart in true position, not in the measured
+/// positions it holds).
+pub fn separation(store: &Store) -> (String, bool) {
+    let Some(s) = quarry_geo::separation(store) else {
+        return ("no train image, or no test, query or reference image".into(), false);
+    };
+    let split = |id: u64| Split::from_u8(store.entries()[id as usize].split).map_or("?", |s| s.name());
+    let mut line = format!(
+        "nearest train image to a test/query/reference image {:.1} m (train {} to {} {})",
+        s.metres,
+        s.train_id,
+        split(s.held_id),
+        s.held_id
+    );
+    let limit = separation_limit(store);
+    let synthetic = store.manifest().source.starts_with("quarry synth");
+    if s.metres < limit && synthetic {
+        line += &format!(
+            " (the synthetic world keeps its regions {limit} m apart in true position; its measured \
+             positions carry its GPS error of about a metre)"
+        );
+    } else if s.metres < limit {
+        line += &format!(
+            " — under {limit} m: evaluation reports places the network was trained on \
+             (re-import with a test region: --test-region)"
+        );
     }
-}
-
-/// Whether `store` is a rendered world (`quarry synth`), whose regions are separated by true
-/// position rather than by the measured positions the store holds.
-pub fn synthetic(store: &Store) -> bool {
-    store.manifest().source.starts_with("quarry synth")
-}
-
-/// Whether `store`'s evaluation would report places trained on: its train images lie closer
-/// than [`SEPARATION_M`] (its own negative radius where that is smaller, as for COLD) to an
-/// evaluated image, and it is not a rendered world.
-pub fn leaky(store: &Store) -> bool {
-    !synthetic(store) && quarry_geo::separation(store).is_some_and(|s| s.metres < separation_limit(store))
+    (line, s.metres < limit && !synthetic)
 }
 
 /// The separation `store` needs: [`SEPARATION_M`], or its own smaller negative radius.

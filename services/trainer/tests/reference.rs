@@ -309,7 +309,7 @@ fn the_volume_loss_stays_bounded_when_the_positives_are_copies_of_one_image() {
     let n = unit(Tensor::randn([3, 12, 32], opts));
     let dist = Tensor::zeros([3, 12], opts);
     let cfg = LossConfig { volume_form: VolumeForm::Log, ..LossConfig::default() };
-    let distinct = tsr_distinct(&[1, 1, 1]);
+    let distinct = Tensor::from_slice(&[1i64, 1, 1]);
     let with = Tuples { a: &a, p: &one, n: &n, o: None, dist_m: &dist, distinct_p: Some(&distinct) };
     let without = Tuples { distinct_p: None, ..with };
     let (bounded, unbounded) =
@@ -328,8 +328,4 @@ fn the_volume_loss_stays_bounded_when_the_positives_are_copies_of_one_image() {
     // The trainer counts distinct ids per tuple: anchor, 3 positives (two the same), 2 negatives.
     let ids = [10, 4, 4, 5, 8, 9, 11, 6, 7, 8, 1, 2];
     assert_eq!(Vec::<i64>::try_from(quarry_trainer::distinct_positives(&ids, 6, 3)).unwrap(), vec![2, 3]);
-}
-
-fn tsr_distinct(v: &[i64]) -> Tensor {
-    Tensor::from_slice(v)
 }

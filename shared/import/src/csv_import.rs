@@ -26,13 +26,7 @@ pub fn read(
     image_root: &Path,
     fallback: Option<Split>,
 ) -> Result<(Vec<ImportItem>, ManifestParts, ImportReport), ImportError> {
-    let mut rdr = csv::ReaderBuilder::new()
-        .trim(csv::Trim::All)
-        .flexible(true)
-        .from_path(csv_path)
-        .map_err(|e| ImportError::format(csv_path, format!("cannot open CSV: {e}")))?;
-    let headers =
-        rdr.headers().map_err(|e| ImportError::format(csv_path, format!("cannot read the header row: {e}")))?.clone();
+    let (mut rdr, headers) = open(csv_path)?;
     let col = |name: &str| headers.iter().position(|h| h.eq_ignore_ascii_case(name));
     let missing: Vec<&str> = REQUIRED.iter().copied().filter(|c| col(c).is_none()).collect();
     if !missing.is_empty() {
@@ -176,11 +170,17 @@ pub fn traversal_roles(
 
 /// Whether the CSV's header row names a `split` column.
 pub fn has_split_column(csv_path: &Path) -> Result<bool, ImportError> {
+    Ok(open(csv_path)?.1.iter().any(|h| h.eq_ignore_ascii_case("split")))
+}
+
+/// The CSV's reader (fields trimmed, rows of any length) and its header row.
+fn open(csv_path: &Path) -> Result<(csv::Reader<std::fs::File>, csv::StringRecord), ImportError> {
     let mut rdr = csv::ReaderBuilder::new()
         .trim(csv::Trim::All)
+        .flexible(true)
         .from_path(csv_path)
         .map_err(|e| ImportError::format(csv_path, format!("cannot open CSV: {e}")))?;
     let headers =
-        rdr.headers().map_err(|e| ImportError::format(csv_path, format!("cannot read the header row: {e}")))?;
-    Ok(headers.iter().any(|h| h.eq_ignore_ascii_case("split")))
+        rdr.headers().map_err(|e| ImportError::format(csv_path, format!("cannot read the header row: {e}")))?.clone();
+    Ok((rdr, headers))
 }

@@ -34,6 +34,14 @@ pub struct NordlandOptions {
 /// The condition of winter queries of low-texture frames (reported beside the mean, not in it).
 pub const LOW_TEXTURE: &str = "winter, low texture";
 
+/// The negative radius in frames: ±1 frame (the lenient tolerance) is neither positive nor negative.
+const R2_FRAMES: f64 = 1.5;
+
+/// The metres between frames of a Nordland store, from the radii [`read`] gave it.
+pub fn spacing_m(radii: MiningRadii) -> f64 {
+    radii.r2_m / R2_FRAMES
+}
+
 /// Condition names of a Nordland store, by id.
 pub const CONDITIONS: [&str; 3] = ["summer", "winter", LOW_TEXTURE];
 
@@ -163,7 +171,7 @@ pub fn read(opts: &NordlandOptions) -> Result<(Vec<ImportItem>, ManifestParts, I
             seq("winter/test", &["winter"]),
         ],
         // The same frame is the only positive; ±1 frame is neither positive nor negative.
-        mining: Some(MiningRadii { r1_m: opts.spacing_m / 10.0, r2_m: 1.5 * opts.spacing_m, max_yaw_deg: 30.0 }),
+        mining: Some(MiningRadii { r1_m: opts.spacing_m / 10.0, r2_m: R2_FRAMES * opts.spacing_m, max_yaw_deg: 30.0 }),
     };
     Ok((items, parts, report))
 }
