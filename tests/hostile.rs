@@ -2,15 +2,17 @@
 //! upstream peer (a miner before the decoder, a decoder before the trainer, a trainer before the
 //! feature cache) and publishes malformed headers and payloads — random bytes, huge counts,
 //! wrong lengths, ids outside the store — among valid ones. Every malformed message is refused
-//! and counted, and the service goes on with the valid ones.
+//! and counted, and the service goes on with the valid ones. The same stand-ins check the
+//! decoder's step boundaries at paper windows.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use quarry_ipc::{batches_qos, features_qos, plans_qos, Sender, SliceReceiver, SliceSender};
+use quarry_ipc::{batches_qos, control_qos, features_qos, plans_qos, Sender, SliceReceiver, SliceSender};
 use quarry_proto::{
-    batch_service, features_service, plan_service, role, BatchHeader, FeatureUpdateHeader, TuplePlan, LAYOUT_VERSION,
-    MAX_NEGATIVES, MAX_POSITIVES, MAX_UPDATE_ROWS, NO_IMAGE, PLAN_LAST_IN_BATCH,
+    batch_service, control_service, features_service, plan_service, role, BatchHeader, Control, FeatureUpdateHeader,
+    TuplePlan, LAYOUT_VERSION, MAX_NEGATIVES, MAX_POSITIVES, MAX_UPDATE_ROWS, NO_IMAGE, PLAN_LAST_IN_BATCH,
+    PLAN_LAST_IN_WINDOW,
 };
 use quarry_store::{BuildOptions, Codec, EncodeOptions, Store};
 use quarry_world::{World, WorldConfig};
@@ -202,6 +204,59 @@ fn a_decoder_waiting_for_its_trainer_loses_no_plan_of_a_miner_that_started_after
         assert_eq!(steps, vec![0, 2], "every plan reached the decoder");
         report.expect("the decoder ends well");
     });
+}
+
+#[test]
+fn a_decoder_never_builds_a_step_across_paper_windows_and_says_where_each_window_starts() {
+    quarry_ipc::quiet_logs();
+    let tmp = tempfile::tempdir().unwrap();
+    let st = store(&tmp.path().join("s"));
+    let run = run_id("windows");
+    let stop = AtomicBool::new(false);
+    let cfg = quarry_decoder::DecoderConfig { tuples_per_step: 2, steps: 4, ..decoder_config(tmp.path(), &run) };
+    std::thread::scope(|s| {
+        let node = quarry_ipc::node("windows-miner").unwrap();
+        let beats: quarry_ipc::Receiver<Control> =
+            quarry_ipc::Receiver::open(&node, &control_service(&run), control_qos()).unwrap();
+        let decoder = s.spawn(|| quarry_decoder::run(&cfg, &stop));
+        let tx: Sender<TuplePlan> = Sender::open(&node, &plan_service(&run, 0), plans_qos(1)).unwrap();
+        let rx: SliceReceiver<BatchHeader> =
+            SliceReceiver::open_slice(&node, &batch_service(&run, 0, 0), batches_qos(4)).unwrap();
+        tx.wait_for_subscribers(1, Duration::from_secs(30)).unwrap();
+        // Window 0 has three tuples (its third cannot fill a step with the next window's
+        // first), window 1 four.
+        for i in 0..7u64 {
+            let mut p = plan(i, 0, i == 6);
+            p.window = u64::from(i >= 3);
+            if i == 2 || i == 6 {
+                p.flags |= PLAN_LAST_IN_WINDOW;
+            }
+            tx.send(p).unwrap();
+        }
+        let mut steps = Vec::new();
+        while steps.len() < 3 {
+            let got = rx.recv_with(Duration::from_secs(30), |h, _| (h.step, h.ids[0], h.ids[5])).unwrap();
+            steps.push(got.expect("a batch"));
+        }
+        // Anchors are plan index % 10; a tuple is 5 images, so ids[5] is the second anchor.
+        assert_eq!(steps, vec![(0, 0, 1), (1, 3, 4), (2, 5, 6)], "window 0's third tuple was dropped");
+        // Read while the decoder is up (a sample lives in its sender's memory).
+        let mut starts = Vec::new();
+        let t = std::time::Instant::now();
+        while starts.len() < 2 && t.elapsed() < Duration::from_secs(10) {
+            if let Some(c) = beats.recv_timeout(Duration::from_millis(100)).unwrap() {
+                if c.process == quarry_proto::process::DECODER && c.window != quarry_proto::NO_WINDOW {
+                    starts.push((c.window, c.window_step));
+                    starts.dedup();
+                }
+            }
+        }
+        assert_eq!(starts, vec![(1, 1), (2, 3)], "window 1's tuples start at step 1, window 2's at step 3");
+        stop.store(true, Ordering::Relaxed);
+        drop(rx);
+        decoder.join().unwrap().unwrap();
+    });
+    drop(st);
 }
 
 #[test]
@@ -498,7 +553,7 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
                 max_age: None,
                 seed: 1,
                 tuples_per_step: 2,
-                paper_lead_steps: 500,
+                paper_refresh_steps: 125,
                 start: Default::default(),
                 max_lead_steps: 512,
                 refresh_margin: 2.0,

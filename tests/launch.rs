@@ -985,19 +985,37 @@ fn a_resumed_run_drops_the_rows_its_discarded_trajectory_stamped() {
 }
 
 #[test]
-fn the_paper_policy_refreshes_windows_before_their_anchors_are_mined() {
+fn the_paper_policy_trains_each_window_on_rows_no_older_than_paper_refresh_steps() {
     let _g = shared();
     let fx = Fixture::new();
     let run = unique("paper");
-    let spec = fx.spec_cache("paper", 300, "", "policy = \"paper\"\n\n[refreshers]\ncount = 1\n", TORCH_SMALL);
+    // Miners allowed far ahead of the trainer, weights published rarely: neither may make the
+    // rows a window's steps train on older than the bound.
+    let spec = fx.spec_cache(
+        "paper",
+        400,
+        "",
+        "policy = \"paper\"\n\n[refreshers]\ncount = 1\n",
+        &TORCH_SMALL.replace("weights_every = 5", "weights_every = 1000"),
+    );
+    let body = std::fs::read_to_string(&spec).unwrap();
+    std::fs::write(&spec, body.replace("[miners]\ncount = 2\n", "[miners]\ncount = 2\nmax_lead_steps = 2000\n"))
+        .unwrap();
     let o = output(fx.launch(&spec, &run));
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     let m = metrics(&fx.logs(&run));
     let last = m.last().unwrap();
-    // 300 steps of 2 tuples: anchors of at least two windows of 250.
-    assert!(last["paper_windows"].as_u64().unwrap() >= 2, "{last}");
+    // 400 steps of 2 tuples: anchors of at least three windows of 250.
+    assert!(last["paper_windows"].as_u64().unwrap() >= 3, "{last}");
     assert!(last["hard_fallback"].as_f64().unwrap() < 0.5, "hard examples came from the windows: {last}");
+    // The age of the rows the trainer trained on, at the steps that trained them (from the
+    // tuples it received): at most paper_refresh_steps (125) on every line of the run.
+    let ages: Vec<f64> = m.iter().filter_map(|l| l["trained_row_age_max"].as_f64()).filter(|&a| a >= 0.0).collect();
+    assert!(!ages.is_empty(), "no trained row ages: {last}");
+    assert!(ages.iter().all(|&a| a <= 125.0), "trained-row ages {ages:?}");
+    let cache = std::fs::read_to_string(fx.logs(&run).join("feature-cache.log")).unwrap();
+    assert!(!cache.contains("older than paper_refresh_steps allows"), "{cache}");
 }
 
 #[test]

@@ -19,7 +19,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of every message layout in this crate.
-pub const LAYOUT_VERSION: u32 = 5;
+pub const LAYOUT_VERSION: u32 = 6;
 /// Most positives a plan carries.
 pub const MAX_POSITIVES: usize = 16;
 /// Most negatives a plan carries.
@@ -33,7 +33,7 @@ pub const NO_STEP: u64 = u64::MAX;
 /// the distance losses. Ids are store image ids.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::TuplePlan::v5")]
+#[type_name("quarry::TuplePlan::v6")]
 pub struct TuplePlan {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -67,6 +67,9 @@ pub struct TuplePlan {
     /// when it was mined; [`NO_STEP`] when mined without a trainer clock): the staleness bound
     /// holds for `train_step_bound − oldest_row_step`, so it holds at the step that trains it.
     pub train_step_bound: u64,
+    /// The paper window whose refreshed rows it was mined against ([`NO_WINDOW`]: other
+    /// policies). Steps never span two windows, so a window's rows train only its own steps.
+    pub window: u64,
     /// Anchor image id.
     pub anchor: u64,
     /// Positive image ids (hard ones first), [`NO_IMAGE`] past `n_positives`.
@@ -97,6 +100,7 @@ impl TuplePlan {
             cache_version: 0,
             oldest_row_step: NO_STEP,
             train_step_bound: NO_STEP,
+            window: NO_WINDOW,
             anchor: NO_IMAGE,
             positives: [NO_IMAGE; MAX_POSITIVES],
             negatives: [NO_IMAGE; MAX_NEGATIVES],
@@ -149,6 +153,9 @@ impl TuplePlan {
 pub const PLAN_SKIP: u8 = 1;
 /// Plan flag: the last plan of its mining batch (consumers move on to the next miner).
 pub const PLAN_LAST_IN_BATCH: u8 = 2;
+/// Plan flag: the last plan of its paper window (consumers drop the remainder of less than a
+/// step, as at a batch's end, so no step spans two windows).
+pub const PLAN_LAST_IN_WINDOW: u8 = 4;
 /// Anchors of one mining batch: an epoch's anchors are cut into batches of this many (the last
 /// one shorter), so plan `index` runs from a multiple of it, one by one, within a batch.
 pub const PLANS_PER_BATCH: u64 = 512;
@@ -174,7 +181,7 @@ pub mod role {
 /// u8 (HWC RGB), image k at byte `k × height × width × 3`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::BatchHeader::v5")]
+#[type_name("quarry::BatchHeader::v6")]
 pub struct BatchHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -293,7 +300,7 @@ pub const MAX_FEATURE_DIM: usize = 4096;
 /// little-endian), row k belonging to `ids[k]`.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::FeatureUpdateHeader::v5")]
+#[type_name("quarry::FeatureUpdateHeader::v6")]
 pub struct FeatureUpdateHeader {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -323,7 +330,7 @@ pub const NO_WINDOW: u64 = u64::MAX;
 /// the rows back as a feature update naming this request.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, ZeroCopySend)]
-#[type_name("quarry::RefreshRequest::v5")]
+#[type_name("quarry::RefreshRequest::v6")]
 pub struct RefreshRequest {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -333,6 +340,9 @@ pub struct RefreshRequest {
     pub request: u64,
     /// The paper window these rows belong to, [`NO_WINDOW`] for the whole-database policy.
     pub window: u64,
+    /// Embed with the weights the trainer published at this step, so a window's rows come
+    /// from one network whichever refresher embeds them ([`NO_STEP`]: the newest).
+    pub weights_step: u64,
     /// Store image ids, [`NO_IMAGE`] past `n_ids`.
     pub ids: [u64; MAX_UPDATE_ROWS],
 }
@@ -344,6 +354,7 @@ impl Default for RefreshRequest {
             n_ids: 0,
             request: 0,
             window: NO_WINDOW,
+            weights_step: NO_STEP,
             ids: [NO_IMAGE; MAX_UPDATE_ROWS],
         }
     }
@@ -404,8 +415,10 @@ pub const CONTROL_FIGURES: usize = 8;
 ///   [1] anchors with no room for their negatives, [2] its lead when it last mined: the bound on
 ///   the trained step of its newest plans minus the trainer's step (−1: no trainer clock).
 /// - decoder: `step` = last step it published + 1, `count` = images, `batch` = the mining
-///   batch it is reading plans of, `batch_first_step` = plans of that batch it has; [0]
-///   corrupt records, [1] tuples replaced, [2] plans refused.
+///   batch it is reading plans of, `batch_first_step` = plans of that batch it has; `window`
+///   = the paper window whose plans come next once it has every plan of the one before, and
+///   `window_step` = the step that window's first tuples make; [0] corrupt records, [1]
+///   tuples replaced, [2] plans refused.
 /// - cache: `step` = cache version (newest row's step), `count` = rows present, `batch` = rows
 ///   of the matrix, `batch_first_step` = updates refused (malformed, or stamped ahead of the
 ///   trainer's clock); [0] mean row age (on the trainer's clock), [1] max row age, [2] snapshots written, [3] p50 and [4] p99 row age
@@ -414,14 +427,14 @@ pub const CONTROL_FIGURES: usize = 8;
 /// - refresher: `step` = step of the weights it embeds with, `count` = rows embedded;
 ///   [0] rows/s.
 /// - trainer: `step` = steps done, `count` = images; `batch`/`batch_first_step` of its last
-///   step; [0] input stall fraction, [1] loss, [2] learning rate, [3] the largest age, over
+///   step; `window_step` = the step of the newest weights it published ([`NO_STEP`]: none); [0] input stall fraction, [1] loss, [2] learning rate, [3] the largest age, over
 ///   the last [`TRAINED_AGE_WINDOW`] steps' oldest hard rows at the step that trained them (steps, −1:
 ///   none), [4] steps/s since its first batch, [5] share of the hard slots of those steps'
 ///   tuples that fell back to random examples, [6] and [7] the median and 99th percentile of
 ///   those ages.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, ZeroCopySend)]
-#[type_name("quarry::Control::v5")]
+#[type_name("quarry::Control::v6")]
 pub struct Control {
     /// [`LAYOUT_VERSION`] of the sender.
     pub layout_version: u32,
@@ -445,6 +458,11 @@ pub struct Control {
     pub batch: u64,
     /// Trainer: first step of that mining batch.
     pub batch_first_step: u64,
+    /// Decoder: the paper window it reached ([`NO_WINDOW`]: none).
+    pub window: u64,
+    /// Decoder: the first step of `window`; trainer: the step of its newest published weights
+    /// ([`NO_STEP`]: none).
+    pub window_step: u64,
     /// Role-specific figures (see above).
     pub figures: [f32; CONTROL_FIGURES],
 }
@@ -463,6 +481,8 @@ impl Control {
             worker: worker as u32,
             pid: std::process::id(),
             time_us,
+            window: NO_WINDOW,
+            window_step: NO_STEP,
             ..Self::default()
         }
     }
@@ -558,7 +578,7 @@ mod tests {
         c[..16].rotate_left(8);
         assert_ne!(pixel_checksum(&a), pixel_checksum(&c));
         // SAFETY: type_name only returns the static string set by the derive.
-        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v5");
+        assert_eq!(unsafe { <TuplePlan as ZeroCopySend>::type_name() }, "quarry::TuplePlan::v6");
     }
 
     #[test]

@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use quarry_ipc::{batches_qos, plans_qos, Heartbeat, Receiver, SliceSender};
 use quarry_proto::{
     batch_service, control, pixel_checksum, plan_service, process, role, BatchHeader, TuplePlan, MAX_BATCH_IMAGES,
-    NO_STEP, PLANS_PER_BATCH, PLAN_LAST_IN_BATCH, PLAN_SKIP,
+    NO_STEP, NO_WINDOW, PLANS_PER_BATCH, PLAN_LAST_IN_BATCH, PLAN_LAST_IN_WINDOW, PLAN_SKIP,
 };
 use quarry_store::{codec, RgbImage, Store};
 
@@ -180,6 +180,9 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
     let mut waited = Instant::now();
     // (epoch, index) of the previous plan of the current batch.
     let mut prev: Option<(u64, u64)> = None;
+    // The paper window whose plans come next and the step its first tuples make, once every
+    // plan of the one before is here (NO_WINDOW: none yet).
+    let (mut reached, mut reached_news) = ((NO_WINDOW, NO_STEP), false);
     tracing::info!(batch, step, publish_from = cfg.publish_from, "decoder {} starts", cfg.worker);
     while step < cfg.steps {
         if stop.load(Ordering::Relaxed) {
@@ -188,15 +191,23 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         // The plans this decoder has of its current mining batch: miners always mine what a
         // decoder waits for, whatever their lead (the cache passes this on in its clock).
         let have = prev.map_or(0, |(_, i)| i % PLANS_PER_BATCH + 1);
-        beat.maybe(|c| {
+        let fill = |c: &mut quarry_proto::Control| {
             c.step = published;
             c.count = report.images;
             c.batch = batch;
             c.batch_first_step = have;
+            (c.window, c.window_step) = reached;
             c.figures[0] = report.corrupt as f32;
             c.figures[1] = report.replaced as f32;
             c.figures[2] = report.rejected as f32;
-        });
+        };
+        // A window's end at once: the cache refreshes the next window when it knows where
+        // that window's steps begin and the trainer has weights from close enough to there.
+        if std::mem::take(&mut reached_news) {
+            beat.now(control::HEARTBEAT, fill);
+        } else {
+            beat.maybe(fill);
+        }
         let k = (batch % cfg.miners as u64) as usize;
         let Some(plan) = plans[k].recv_timeout(Duration::from_millis(200))? else {
             if plans[k].publishers() == 0 && waited.elapsed() > Duration::from_secs(30) {
@@ -250,6 +261,7 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         }
         prev = Some((plan.epoch, plan.index));
         let last_in_batch = plan.flags & PLAN_LAST_IN_BATCH != 0;
+        let last_in_window = plan.flags & PLAN_LAST_IN_WINDOW != 0 && plan.window != NO_WINDOW;
         if plan.flags & PLAN_SKIP == 0 {
             match tuple_images(&plan).find_map(|(id, _, _)| store.payload(id).err().map(|e| (id, e))) {
                 None => pending.push(plan),
@@ -328,6 +340,12 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
                 published = step + 1;
             }
             step += 1;
+        }
+        if last_in_window {
+            // Nor do they span paper windows: a window's rows then train only its own steps,
+            // and its successor's first step is where the next weights are wanted.
+            pending.clear();
+            (reached, reached_news) = ((plan.window.saturating_add(1), step), true);
         }
         if last_in_batch {
             // Steps never span batches: the remainder (< one step) is dropped.

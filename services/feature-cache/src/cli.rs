@@ -45,9 +45,10 @@ struct Args {
     /// Tuples per training step.
     #[arg(long, default_value_t = 2)]
     tuples_per_step: usize,
-    /// Paper policy: refresh a window this many steps before the trainer reaches it.
-    #[arg(long, default_value_t = 500)]
-    paper_lead_steps: u64,
+    /// Paper policy: a window's rows are embedded with weights at most this many steps older
+    /// than the steps that train its tuples (at least a window's steps).
+    #[arg(long, default_value_t = 125)]
+    paper_refresh_steps: u64,
     /// Mining batch the run (re)starts at.
     #[arg(long, default_value_t = 0)]
     start_batch: u64,
@@ -98,7 +99,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         max_age: a.max_age_steps,
         seed: a.seed,
         tuples_per_step: a.tuples_per_step,
-        paper_lead_steps: a.paper_lead_steps,
+        paper_refresh_steps: a.paper_refresh_steps,
         start: quarry_features::Clock {
             step: a.start_step,
             batch: a.start_batch,

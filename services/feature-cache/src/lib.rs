@@ -28,7 +28,7 @@ use quarry_ipc::{control_qos, features_qos, refresh_qos, Heartbeat, Receiver, Se
 use quarry_mining::PaperWindows;
 use quarry_proto::{
     check_version, control, control_service, features_service, process, refresh_service, Control, FeatureUpdateHeader,
-    RefreshRequest, MAX_UPDATE_ROWS, NO_REQUEST, NO_WINDOW,
+    RefreshRequest, MAX_UPDATE_ROWS, NO_REQUEST, NO_STEP, NO_WINDOW,
 };
 use quarry_store::{Split, Store};
 
@@ -89,9 +89,12 @@ pub struct CacheConfig {
     pub seed: u64,
     /// Tuples per training step (turns anchors into steps).
     pub tuples_per_step: usize,
-    /// Paper policy: a window is refreshed once the trainer is this many steps from its first
-    /// anchor (covers the plans and batches queued between miners and trainer).
-    pub paper_lead_steps: u64,
+    /// Paper policy: a window's rows are embedded with weights at most this many steps older
+    /// than any step that trains its tuples (the paper's 125: each window re-embedded with the
+    /// current weights before its 125 training batches). At least a window's steps (its 250
+    /// anchors over the tuples per step); each further window's worth lets a window be embedded
+    /// that much earlier, while the one before trains.
+    pub paper_refresh_steps: u64,
     /// Whole policy with a bound: refresh at this many times the rate the bound needs (N rows
     /// every `max_age` steps at the trainer's pace) rather than flat out, so refreshers leave
     /// the rest of the CPU to the trainer (0: flat out).
@@ -169,6 +172,10 @@ pub struct CacheReport {
     pub snapshots: u64,
     /// Newest step seen.
     pub version: u64,
+    /// Paper windows refreshed without weights close enough to their steps, because the
+    /// trainer waited for them with no weights of its step published (a trainer that never
+    /// publishes at its waits, or a window's end the decoders never reported).
+    pub late_windows: u64,
 }
 
 /// What [`Cache::open`] started with, and what it could not keep.
@@ -423,6 +430,19 @@ struct Refresh<'a> {
     open_windows: BTreeMap<u64, HashSet<u64>>,
     /// Work queued to send: (window, ids).
     queue: std::collections::VecDeque<(u64, Vec<u64>)>,
+    /// Paper policy: the weights step each open window is embedded with.
+    pins: HashMap<u64, u64>,
+    /// The first window of this cache's life: embedded with the trainer's newest weights
+    /// whatever they are (where its steps start is not known).
+    first_window: u64,
+    /// The step of the trainer's newest published weights, from its heartbeats.
+    weights: Option<u64>,
+    /// Where each window's steps start, from the decoders' heartbeats (the furthest few).
+    starts: BTreeMap<u64, u64>,
+    /// Since when the trainer's clock has stood still (a window's refresh may be what it
+    /// waits for).
+    still: (u64, Instant),
+    late_windows: u64,
     /// Paper policy: how often each id's row came back with NaN.
     retries: HashMap<u64, u32>,
     /// Whole policy: the pace of requests.
@@ -456,6 +476,29 @@ impl Pace {
 }
 
 impl Refresh<'_> {
+    /// Nothing asked for yet, sending to `txs`; the trainer's clock stands at `step`.
+    fn new(policy: Policy, txs: Vec<Sender<RefreshRequest>>, step: u64) -> Self {
+        Refresh {
+            policy,
+            txs,
+            pending: HashMap::new(),
+            retries: HashMap::new(),
+            next_request: 0,
+            cursor: 0,
+            windows: None,
+            next_window: 0,
+            open_windows: BTreeMap::new(),
+            queue: Default::default(),
+            pace: Pace { origin: None, allowance: 0.0, at: Instant::now() },
+            pins: HashMap::new(),
+            first_window: 0,
+            weights: None,
+            starts: BTreeMap::new(),
+            still: (step, Instant::now()),
+            late_windows: 0,
+        }
+    }
+
     fn in_flight(&self, k: usize) -> usize {
         self.pending.values().filter(|p| p.refresher == k).count()
     }
@@ -492,20 +535,59 @@ impl Refresh<'_> {
             }
             Policy::Paper => {
                 let Some(windows) = &self.windows else { return };
-                // The next window once the trainer is within the lead of its first anchor,
-                // at most two windows open at a time.
-                let first_step = windows.anchors_before(self.next_window) / cfg.tuples_per_step.max(1) as u64;
-                let now = cache.matrix.clock().map_or(0, |c| c.step);
-                if self.open_windows.len() < 2 && first_step <= now + cfg.paper_lead_steps {
-                    let w = self.next_window;
-                    let members: Vec<u64> = windows.members(w).iter().map(|&r| cache.ids[r as usize]).collect();
-                    self.open_windows.insert(w, members.iter().copied().collect());
-                    for chunk in members.chunks(MAX_UPDATE_ROWS) {
-                        self.queue.push_back((w, chunk.to_vec()));
-                    }
-                    self.next_window += 1;
+                let Some(s) = self.weights else { return };
+                let w = self.next_window;
+                if self.open_windows.len() >= 2 {
+                    return;
+                }
+                let clock = cache.matrix.clock().unwrap_or_default();
+                if clock.step != self.still.0 {
+                    self.still = (clock.step, Instant::now());
+                }
+                let last = window_last_step(windows, w, clock, self.starts.get(&w).copied(), cfg.tuples_per_step);
+                let waited = self.still.1.elapsed();
+                let fresh = last <= s.saturating_add(cfg.paper_refresh_steps);
+                // Every window before is done and the trainer still waits at its step, with its
+                // weights of that step published, but no window start says this window is its
+                // next: refreshed anyway (counted), a run never waits on its own freshness.
+                let late = !fresh && self.open_windows.is_empty() && s >= clock.step && waited >= LATE_WINDOW;
+                if !(fresh || w == self.first_window || late) {
+                    return;
+                }
+                if late {
+                    self.late_windows += 1;
+                    tracing::warn!(
+                        window = w,
+                        weights = s,
+                        last,
+                        "paper window refreshed with weights older than paper_refresh_steps allows: the trainer waited {waited:?} for it"
+                    );
+                }
+                let members: Vec<u64> = windows.members(w).iter().map(|&r| cache.ids[r as usize]).collect();
+                self.open_windows.insert(w, members.iter().copied().collect());
+                self.pins.insert(w, s);
+                for chunk in members.chunks(MAX_UPDATE_ROWS) {
+                    self.queue.push_back((w, chunk.to_vec()));
+                }
+                self.next_window += 1;
+            }
+        }
+    }
+
+    /// Takes in what a heartbeat says of the paper windows: the trainer's newest weights, or
+    /// where a decoder found a window's steps to start.
+    fn heard(&mut self, c: &Control) {
+        match c.process {
+            process::TRAINER if c.window_step != NO_STEP => {
+                self.weights = Some(self.weights.map_or(c.window_step, |s| s.max(c.window_step)));
+            }
+            process::DECODER if c.window != NO_WINDOW && c.window_step != NO_STEP => {
+                self.starts.insert(c.window, c.window_step);
+                while self.starts.len() > 8 {
+                    self.starts.pop_first();
                 }
             }
+            _ => {}
         }
     }
 
@@ -533,6 +615,7 @@ impl Refresh<'_> {
                     n_ids: ids.len() as u32,
                     request: self.next_request,
                     window,
+                    weights_step: self.pins.get(&window).copied().unwrap_or(NO_STEP),
                     ..Default::default()
                 };
                 req.ids[..ids.len()].copy_from_slice(&ids);
@@ -587,10 +670,32 @@ impl Refresh<'_> {
                 break;
             }
             self.open_windows.remove(&w);
+            self.pins.remove(&w);
             done = Some(w + 1);
         }
         (done, given_up)
     }
+}
+
+/// How long the trainer's clock stands still, with its weights of its step published, before
+/// the next paper window is refreshed with them however far its steps may reach.
+const LATE_WINDOW: Duration = Duration::from_secs(5);
+
+/// An upper bound on the last step that trains paper window `w`'s tuples: from the step its
+/// tuples start at when a decoder said so (`start`), else from the trainer's clock, as if
+/// every anchor from the trainer's mining batch to the window's end made a tuple (steps never
+/// span windows or batches, and skipped anchors make none, so there are never more).
+fn window_last_step(windows: &PaperWindows, w: u64, clock: Clock, start: Option<u64>, tps: usize) -> u64 {
+    let tps = tps.max(1) as u64;
+    let end = windows.anchors_before(w + 1);
+    if let Some(first) = start {
+        return first + ((end - windows.anchors_before(w)) / tps).saturating_sub(1);
+    }
+    let per_epoch = windows.anchors_per_epoch();
+    let batch = quarry_mining::BATCH as u64;
+    let batches = per_epoch.div_ceil(batch).max(1);
+    let before = (clock.batch / batches) * per_epoch + (clock.batch % batches) * batch;
+    clock.batch_first_step + (end.saturating_sub(before) / tps).saturating_sub(1)
 }
 
 /// How often a paper window's row that came back with NaN is asked for again before it is
@@ -655,21 +760,10 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::CACHE, 0)?;
     let geo = GeoIndex::from_store(&store, Split::Train)?;
     let track = reference_track(&store);
-    let mut refresh = Refresh {
-        policy: cfg.policy,
-        txs: (0..cfg.refreshers)
-            .map(|k| Sender::open(&node, &refresh_service(&cfg.run_id, k), refresh_qos()))
-            .collect::<Result<_, _>>()?,
-        pending: HashMap::new(),
-        retries: HashMap::new(),
-        next_request: 0,
-        cursor: 0,
-        windows: None,
-        next_window: 0,
-        open_windows: BTreeMap::new(),
-        queue: Default::default(),
-        pace: Pace { origin: None, allowance: 0.0, at: Instant::now() },
-    };
+    let txs = (0..cfg.refreshers)
+        .map(|k| Sender::open(&node, &refresh_service(&cfg.run_id, k), refresh_qos()))
+        .collect::<Result<_, _>>()?;
+    let mut refresh = Refresh::new(cfg.policy, txs, cfg.start.step);
     if cfg.policy == Policy::Paper {
         let w = PaperWindows::new(&geo, &track, cfg.seed, quarry_features::policy::CachePolicy::PAPER);
         // Resume at the window of the run's (re)start, or after the windows already done.
@@ -677,6 +771,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
         let (e, b) = (cfg.start.batch / batches_per_epoch, cfg.start.batch % batches_per_epoch);
         let start = w.window_of(e, b * quarry_mining::BATCH as u64);
         refresh.next_window = start.max(cache.matrix.windows_done());
+        refresh.first_window = refresh.next_window;
         cache.matrix.set_windows_done(refresh.next_window);
         refresh.windows = Some(w);
     }
@@ -697,6 +792,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
             if c.layout_version != quarry_proto::LAYOUT_VERSION || c.kind == control::RESYNC {
                 continue;
             }
+            refresh.heard(&c);
             let seen = match c.process {
                 process::TRAINER if c.batch_first_step <= c.step => {
                     Clock { step: c.step, batch: c.batch, batch_first_step: c.batch_first_step, wanted: (0, 0) }
@@ -813,6 +909,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
             Err(e) => tracing::warn!(%e, "final snapshot failed; the previous one is kept"),
         }
     }
+    report.late_windows = refresh.late_windows;
     beat.now(control::DONE, |c| c.step = report.version);
     Ok(report)
 }
@@ -950,19 +1047,9 @@ mod tests {
 
     #[test]
     fn a_paper_window_with_nan_rows_waits_for_them_and_a_failed_image_settles_its_row() {
-        let mut r = Refresh {
-            policy: Policy::Paper,
-            txs: Vec::new(),
-            pending: HashMap::new(),
-            retries: HashMap::new(),
-            next_request: 0,
-            cursor: 0,
-            windows: None,
-            next_window: 2,
-            open_windows: BTreeMap::from([(0, HashSet::from([1, 2, 3])), (1, HashSet::from([5]))]),
-            queue: Default::default(),
-            pace: Pace { origin: None, allowance: 0.0, at: Instant::now() },
-        };
+        let mut r = Refresh::new(Policy::Paper, Vec::new(), 0);
+        r.next_window = 2;
+        r.open_windows = BTreeMap::from([(0, HashSet::from([1, 2, 3])), (1, HashSet::from([5]))]);
         // Row 2 came back NaN: window 0 stays open and asks for it again.
         assert_eq!(r.answered(0, 0, &[1, 2, 3], &[2]), (None, 0));
         assert_eq!(r.queue.pop_front(), Some((0, vec![2])));
@@ -975,6 +1062,99 @@ mod tests {
         }
         assert_eq!(r.answered(3, 1, &[5], &[5]), (Some(2), 1));
         assert!(r.queue.is_empty() && r.open_windows.is_empty());
+    }
+
+    #[test]
+    fn a_paper_window_is_embedded_only_with_weights_close_enough_to_every_step_it_trains() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("s");
+        World::generate(WorldConfig::new(3, 3000))
+            .write_store(
+                &dir,
+                BuildOptions { encode: Default::default(), metadata_only: true, source: "test".into() },
+                false,
+                &|_, _| {},
+            )
+            .unwrap();
+        // SAFETY: private test store.
+        let store = unsafe { Store::open(&dir) }.unwrap();
+        let (cache, _) = Cache::open(&store, 4, &tmp.path().join(SHARED), None, 0).unwrap();
+        let geo = GeoIndex::from_store(&store, Split::Train).unwrap();
+        let track = reference_track(&store);
+        let cfg = CacheConfig {
+            store: dir.clone(),
+            run_id: "t".into(),
+            dim: 4,
+            shared: tmp.path().join(SHARED),
+            snapshot: None,
+            snapshot_every: Duration::from_secs(60),
+            policy: Policy::Paper,
+            refreshers: 1,
+            max_age: None,
+            seed: 1,
+            tuples_per_step: 2,
+            paper_refresh_steps: 125,
+            start: Clock::default(),
+            max_lead_steps: 512,
+            refresh_margin: 2.0,
+        };
+        let w = PaperWindows::new(&geo, &track, 1, quarry_features::policy::CachePolicy::PAPER);
+        let ends: Vec<u64> = (1..4).map(|k| w.anchors_before(k)).collect();
+        let mut r = Refresh::new(Policy::Paper, Vec::new(), 0);
+        r.windows = Some(w);
+        let trainer = |weights: u64| Control { process: process::TRAINER, window_step: weights, ..Control::default() };
+        let decoder = |window: u64, first: u64| Control {
+            process: process::DECODER,
+            window,
+            window_step: first,
+            ..Control::default()
+        };
+        let opened = |r: &Refresh| (r.next_window, r.pins.clone());
+        // No weights published yet: nothing to embed with.
+        r.plan(&cache, &cfg);
+        assert_eq!(r.next_window, 0);
+        // The first window of the cache's life: the trainer's first weights.
+        r.heard(&trainer(0));
+        r.plan(&cache, &cfg);
+        assert_eq!(opened(&r), (1, HashMap::from([(0, 0)])));
+        // (Sent: more is planned only once the queue has run dry.)
+        r.queue.clear();
+        // Window 1 could reach step ends[1] / 2 - 1 by the clock's bound: weights of step 30
+        // are too old for that with a bound of 125, and for where it starts (a decoder says
+        // step 124, so its last step is at most 124 + (ends[1] - ends[0]) / 2 - 1).
+        let last1 = 124 + (ends[1] - ends[0]) / 2 - 1;
+        assert!(ends[1] / 2 - 1 > 30 + 125 && last1 > 30 + 125, "{ends:?}");
+        cache.matrix.set_clock(Clock { step: 30, ..Clock::default() });
+        r.heard(&trainer(30));
+        r.plan(&cache, &cfg);
+        r.heard(&decoder(1, 124));
+        r.plan(&cache, &cfg);
+        assert_eq!(r.next_window, 1, "window 1 waits for weights within 125 steps of its last step");
+        // Nor does a trainer that has stood still long make it late while window 0 is open.
+        r.still = (30, Instant::now() - LATE_WINDOW);
+        r.plan(&cache, &cfg);
+        assert_eq!((r.next_window, r.late_windows), (1, 0), "the trainer waits for window 0");
+        // The trainer waits at step 124 for it and publishes that step's weights: refreshed.
+        cache.matrix.set_clock(Clock { step: 124, ..Clock::default() });
+        r.heard(&trainer(124));
+        r.plan(&cache, &cfg);
+        assert_eq!(opened(&r), (2, HashMap::from([(0, 0), (1, 124)])));
+        assert!(r.queue.iter().all(|(win, ids)| *win <= 1 && !ids.is_empty()));
+        // At most two windows open; once they are done, window 2 waits (no start heard, and the
+        // clock's bound is beyond the weights' reach) until the trainer has stood at its step
+        // with that step's weights published for LATE_WINDOW: refreshed then, and counted.
+        r.queue.clear();
+        r.plan(&cache, &cfg);
+        assert_eq!(r.next_window, 2);
+        r.open_windows.clear();
+        cache.matrix.set_clock(Clock { step: 150, ..Clock::default() });
+        r.heard(&trainer(150));
+        assert!(ends[2] / 2 - 1 > 150 + 125, "{ends:?}");
+        r.plan(&cache, &cfg);
+        assert_eq!((r.next_window, r.late_windows), (2, 0));
+        r.still = (150, Instant::now() - LATE_WINDOW);
+        r.plan(&cache, &cfg);
+        assert_eq!((r.next_window, r.late_windows, r.pins.get(&2)), (3, 1, Some(&150)));
     }
 
     #[test]

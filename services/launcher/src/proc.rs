@@ -386,7 +386,7 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("refreshers", s.refreshers.count.to_string()),
                 ("seed", s.run.seed.to_string()),
                 ("tuples-per-step", s.run.tuples_per_step.to_string()),
-                ("paper-lead-steps", s.cache.paper_lead_steps.to_string()),
+                ("paper-refresh-steps", s.cache.paper_refresh_steps.to_string()),
                 ("refresh-margin", s.cache.refresh_margin.to_string()),
                 ("start-batch", batch.to_string()),
                 ("start-first-step", first.to_string()),

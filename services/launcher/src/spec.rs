@@ -225,8 +225,11 @@ pub struct CacheSpec {
     /// Seconds between snapshots of the matrix into the log directory (a restarted cache
     /// whose shared matrix is gone, or a resumed run, reloads it).
     pub snapshot_s: f64,
-    /// Paper policy: refresh a window this many steps before the trainer reaches its anchors.
-    pub paper_lead_steps: u64,
+    /// Paper policy: a window's rows are embedded with weights at most this many steps older
+    /// than any step that trains its tuples (the paper's 125). At least the window's steps
+    /// (250 anchors over `tuples_per_step`); every further window's worth lets a window be
+    /// embedded while the one before it trains instead of the trainer waiting for it.
+    pub paper_refresh_steps: u64,
     /// Whole policy with a bound: refresh at this many times the rate the bound needs (0: as
     /// fast as the refreshers go), leaving the rest of the CPU to the trainer.
     pub refresh_margin: f64,
@@ -239,7 +242,7 @@ impl Default for CacheSpec {
             policy: "trainer".into(),
             max_age_steps: None,
             snapshot_s: 10.0,
-            paper_lead_steps: 500,
+            paper_refresh_steps: 125,
             refresh_margin: 2.0,
         }
     }
@@ -401,6 +404,12 @@ pub struct SuperviseSpec {
 /// The time a data-plane restart may take after a hang is found (kill, backoff, new processes,
 /// the first batch mined again), which a trainer's `timeout_s` must leave on top of `hang_s`.
 pub const RESTART_ALLOWANCE_S: f64 = 30.0;
+
+/// Anchors a paper window serves (its tuples train only on its rows).
+const PAPER_WINDOW_ANCHORS: u64 = match quarry_features::policy::CachePolicy::PAPER {
+    quarry_features::policy::CachePolicy::PaperWindow { lookahead, .. } => lookahead as u64,
+    quarry_features::policy::CachePolicy::WholeDatabase => 0,
+};
 
 impl Default for SuperviseSpec {
     fn default() -> Self {
@@ -681,6 +690,15 @@ impl Launch {
             }
             other => {
                 return Err(invalid(format!("[cache] policy = \"{other}\": use \"trainer\", \"whole\" or \"paper\"")))
+            }
+        }
+        if c.policy == "paper" {
+            let window = PAPER_WINDOW_ANCHORS / spec.run.tuples_per_step.max(1) as u64;
+            if c.paper_refresh_steps < window {
+                return Err(invalid(format!(
+                    "[cache] paper_refresh_steps = {}: a paper window's {PAPER_WINDOW_ANCHORS} anchors make up to {window} steps of {} tuples, all trained on its rows; use at least {window}",
+                    c.paper_refresh_steps, spec.run.tuples_per_step
+                )));
             }
         }
         if !(c.refresh_margin.is_finite() && c.refresh_margin >= 0.0) {

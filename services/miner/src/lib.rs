@@ -23,7 +23,7 @@ use quarry_features::{Clock, FeatureCache, RowSource, SharedCache};
 use quarry_geo::{epoch_anchors, reference_track, EpochMode, GeoConfig, GeoError, GeoIndex, Radii};
 use quarry_ipc::{plans_qos, Heartbeat, Sender};
 use quarry_mining::{CacheView, Miner, MiningConfig, MiningError, PaperWindows, BATCH};
-use quarry_proto::{plan_service, process, TuplePlan, NO_STEP, PLAN_LAST_IN_BATCH};
+use quarry_proto::{plan_service, process, TuplePlan, NO_STEP, PLAN_LAST_IN_BATCH, PLAN_LAST_IN_WINDOW};
 use quarry_store::{Split, Store};
 
 /// Settings of one miner.
@@ -122,6 +122,24 @@ pub struct MinerReport {
 /// tuples_per_step` steps more strictly than they need to be, and a lead of a few chunks keeps
 /// a short run's first steps from being mined against an empty cache.
 pub const CHUNK: usize = 128;
+
+/// The chunks of the batch of anchors `start..end`: [`CHUNK`] anchors each, cut also where a
+/// paper window (of `window` anchors from the epoch's first) ends, so a window's last plans
+/// are published before its successor's refresh is waited for (the trainer's weights at the
+/// successor's first step are what that refresh embeds with).
+fn chunks(start: usize, end: usize, window: Option<usize>) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut c0 = start;
+    while c0 < end {
+        let mut c1 = (c0 + CHUNK).min(end);
+        if let Some(w) = window.filter(|&w| w > 0) {
+            c1 = c1.min((c0 / w + 1) * w);
+        }
+        out.push((c0, c1));
+        c0 = c1;
+    }
+    out
+}
 
 /// The upper bound on the step that trains a plan, from the trainer's clock: the first step of
 /// mining batch g is at most the first step of the trainer's batch plus the steps each batch
@@ -288,8 +306,7 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                 return Ok(report);
             }
             let end = (start + BATCH).min(anchors.len());
-            for c0 in (start..end).step_by(CHUNK) {
-                let c1 = (c0 + CHUNK).min(end);
+            for (c0, c1) in chunks(start, end, windows.as_ref().map(|w| w.lookahead())) {
                 // The trained-step bound of the chunk's last plan, once the trainer is close
                 // enough; None without a trainer clock (no features: nothing to age).
                 let trained = match &shared {
@@ -388,6 +405,13 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
                     if c0 + k + 1 == end {
                         plan.flags |= PLAN_LAST_IN_BATCH;
                     }
+                    if let Some(w) = &windows {
+                        let i = c0 + k;
+                        plan.window = w.window_of(epoch, i as u64);
+                        if (i + 1) % w.lookahead() == 0 || i + 1 == anchors.len() {
+                            plan.flags |= PLAN_LAST_IN_WINDOW;
+                        }
+                    }
                     if tx.send(plan)? == 0 {
                         // Every consumer is gone: the run is over downstream.
                         return Ok(report);
@@ -415,6 +439,15 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn chunks_cover_the_batch_and_end_where_a_paper_window_ends() {
+        assert_eq!(chunks(512, 1000, None), vec![(512, 640), (640, 768), (768, 896), (896, 1000)]);
+        let c = chunks(512, 1024, Some(250));
+        assert_eq!(c, vec![(512, 640), (640, 750), (750, 878), (878, 1000), (1000, 1024)]);
+        assert!(c.windows(2).all(|p| p[0].1 == p[1].0));
+        assert!(c.iter().all(|&(a, b)| b > a && b - a <= CHUNK && a / 250 == (b - 1) / 250));
+    }
 
     #[test]
     fn the_trained_step_bound_counts_every_batch_between_at_its_most_steps() {

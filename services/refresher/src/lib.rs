@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use quarry_ipc::{features_qos, refresh_qos, Heartbeat, Receiver, SliceSender};
 use quarry_proto::{
     check_version, control, features_service, process, refresh_service, FeatureUpdateHeader, RefreshRequest,
-    MAX_UPDATE_ROWS,
+    MAX_UPDATE_ROWS, NO_STEP,
 };
 use quarry_store::{RgbImage, Store};
 use quarry_trainer::embed::{publish_rows, Embedder};
@@ -106,16 +106,22 @@ pub fn run(cfg: &RefresherConfig, stop: &AtomicBool) -> Result<RefresherReport, 
     let mut beat = Heartbeat::open(&node, &cfg.run_id, process::REFRESHER, cfg.worker)?;
     let mut report = RefresherReport::default();
     let mut img = RgbImage::new(1, 1);
+    // Whether the last request was pinned to a step (then no newest weights are loaded
+    // between requests only to be swapped out again).
+    let mut pinned = false;
     let (mut looked, mut rate) = (Instant::now() - Duration::from_secs(1), (Instant::now(), 0u64, 0.0f32));
     while !stop.load(Ordering::Relaxed) {
-        if looked.elapsed() >= Duration::from_millis(500) {
+        // The newest weights now and then, for requests that pin none; a request pinned to a
+        // step (a paper window) loads exactly those, so every row of the window comes from
+        // one network whichever refresher embeds it.
+        if embedder.step.is_none() || (!pinned && looked.elapsed() >= Duration::from_millis(500)) {
             if embedder.load_newest(&cfg.weights_dir)? {
                 report.loads += 1;
                 tracing::debug!(step = embedder.step, "weights loaded");
             }
             looked = Instant::now();
         }
-        let Some(step) = embedder.step else {
+        let Some(newest) = embedder.step else {
             // No weights published yet: nothing to embed with.
             quarry_ipc::keepalive();
             std::thread::sleep(Duration::from_millis(50));
@@ -124,6 +130,26 @@ pub fn run(cfg: &RefresherConfig, stop: &AtomicBool) -> Result<RefresherReport, 
         if let Some(req) = rx.recv_timeout(Duration::from_millis(100))? {
             match ids_of(&req, store.len()) {
                 Ok(ids) => {
+                    pinned = req.weights_step != NO_STEP;
+                    if req.weights_step != NO_STEP && embedder.step != Some(req.weights_step) {
+                        if embedder.load_step(&cfg.weights_dir, req.weights_step)? {
+                            report.loads += 1;
+                        } else {
+                            // Removed as older than the newest kept: newer weights make rows
+                            // younger than the window asked for, never older.
+                            tracing::warn!(
+                                window = req.window,
+                                pinned = req.weights_step,
+                                newest,
+                                "the weights this window is pinned to are gone; embedding with the newest"
+                            );
+                            embedder.step = None;
+                            embedder.load_newest(&cfg.weights_dir)?;
+                        }
+                    } else if req.weights_step == NO_STEP && embedder.step != Some(newest) {
+                        embedder.load_newest(&cfg.weights_dir)?;
+                    }
+                    let step = embedder.step.unwrap_or(newest);
                     let e = embedder.embed(&store, &ids, &mut img)?;
                     // A record that fails to decode is named to the cache as failed: its row is
                     // absent, never a zero image's embedding that mining would trust.
@@ -150,7 +176,7 @@ pub fn run(cfg: &RefresherConfig, stop: &AtomicBool) -> Result<RefresherReport, 
             rate = (Instant::now(), report.rows, ((report.rows - rate.1) as f64 / dt) as f32);
         }
         beat.maybe(|c| {
-            c.step = step;
+            c.step = embedder.step.unwrap_or(newest);
             c.count = report.rows;
             c.figures[0] = rate.2;
             c.figures[1] = report.refused as f32;

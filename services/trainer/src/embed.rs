@@ -106,13 +106,17 @@ pub fn publish_rows(
     Ok(())
 }
 
+/// Published weights kept in a weights directory.
+pub const WEIGHTS_KEPT: usize = 4;
+
 /// File name of the weights of `step` in a weights directory.
 fn weights_name(step: u64) -> String {
     format!("weights-{step:010}.safetensors")
 }
 
 /// Writes `net`'s weights for `step` into `dir` atomically (temporary file, rename) and
-/// removes all but the previous older ones (a refresher may be reading it).
+/// removes all but the newest [`WEIGHTS_KEPT`] (a refresher may be reading an older one, or
+/// be asked for one a paper window is pinned to).
 pub fn publish_weights(dir: &Path, net: &Network, step: u64) -> Result<PathBuf, TrainerError> {
     let io = |what: String| move |e: std::io::Error| TrainerError::Config(format!("{what}: {e}"));
     std::fs::create_dir_all(dir).map_err(io(format!("creating {}", dir.display())))?;
@@ -121,8 +125,7 @@ pub fn publish_weights(dir: &Path, net: &Network, step: u64) -> Result<PathBuf, 
     let path = dir.join(weights_name(step));
     std::fs::rename(&tmp, &path).map_err(io(format!("renaming {}", path.display())))?;
     let mut all = list_weights(dir);
-    all.pop();
-    all.pop();
+    all.truncate(all.len().saturating_sub(WEIGHTS_KEPT));
     for (_, old) in all {
         let _ = std::fs::remove_file(old);
     }
@@ -178,6 +181,23 @@ impl Embedder {
                 Ok(true)
             }
             // Removed between the listing and the load (a newer one replaced it): next time.
+            Err(_) if !path.exists() => Ok(false),
+            Err(e) => Err(TrainerError::Config(format!("weights {}: {e}", path.display()))),
+        }
+    }
+
+    /// Loads the weights published at `step` unless they are the ones loaded; returns whether
+    /// they are loaded now (false: no such file, say removed as older than the newest kept).
+    pub fn load_step(&mut self, dir: &Path, step: u64) -> Result<bool, TrainerError> {
+        if self.step == Some(step) {
+            return Ok(true);
+        }
+        let path = dir.join(weights_name(step));
+        match self.net.vs.load(&path) {
+            Ok(()) => {
+                self.step = Some(step);
+                Ok(true)
+            }
             Err(_) if !path.exists() => Ok(false),
             Err(e) => Err(TrainerError::Config(format!("weights {}: {e}", path.display()))),
         }

@@ -32,7 +32,8 @@ use tch::{Device, Kind, Tensor};
 
 use quarry_ipc::{features_qos, Heartbeat, SliceSender, StepInput, StepReader};
 use quarry_proto::{
-    control, features_service, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_REQUEST, NO_WINDOW,
+    control, features_service, process, role, BatchHeader, FeatureUpdateHeader, MAX_UPDATE_ROWS, NO_REQUEST, NO_STEP,
+    NO_WINDOW,
 };
 
 pub use adam::Adam;
@@ -40,6 +41,11 @@ pub use checkpoint::{CheckpointError, TrainState};
 pub use loss::{LossConfig, LossKind, Tuples, VolumeForm};
 pub use model::{Arch, Network};
 pub use quarry_schedule::LrSchedule;
+
+/// How long the trainer waits for its next batch before it publishes the weights of the step
+/// it waits at: long enough that a pipeline keeping up never pays a save, short against a
+/// paper window's refresh, which waits for those weights.
+const PUBLISH_AFTER_WAITING: std::time::Duration = std::time::Duration::from_millis(20);
 
 /// What the network is trained with.
 #[derive(Clone, Debug)]
@@ -404,8 +410,20 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     let train_ids: Vec<u64> =
         store.entries().iter().filter(|e| e.split == quarry_store::Split::Train as u8).map(|e| e.image_id).collect();
     let mut refresh_img = quarry_store::RgbImage::new(1, 1);
+    // The step of the newest weights published (in every heartbeat: the cache pins a paper
+    // window's refresh to weights from close enough to the steps that train it).
+    // Every new one is announced at once (a window's refresh may wait for it): `announced` is
+    // the step of the newest a heartbeat has carried.
+    let (mut published, mut announced) = (None, None);
     if let Some(dir) = &cfg.weights_dir {
         embed::publish_weights(dir, &trainer.net, step)?;
+        published = Some(step);
+        // The first paper window is embedded with these, before the first step can be made.
+        beat.amend(|c| {
+            (c.step, c.batch, c.batch_first_step) = (step, position.1, position.2);
+            c.window_step = step;
+        });
+        announced = published;
     }
     // The diagnostics are a view of the run: when they cannot be written the run goes on.
     let mut diagnostics = cfg.diagnostics_dir.as_ref().and_then(|dir| {
@@ -419,6 +437,21 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         if cfg.max_time.is_some_and(|m| started.elapsed() >= m) {
             tracing::info!(step, "time budget reached; stopping with a checkpoint");
             break;
+        }
+        // Waiting for input (under the paper policy, at every window's start, for the window's
+        // refresh): the weights of this step are published, so the refresh can use them.
+        if let Some(dir) = cfg.weights_dir.as_ref().filter(|_| announced != Some(step)) {
+            if !input.arrived(step, PUBLISH_AFTER_WAITING)? {
+                if published != Some(step) {
+                    embed::publish_weights(dir, &trainer.net, step)?;
+                    published = Some(step);
+                }
+                beat.amend(|c| {
+                    (c.step, c.batch, c.batch_first_step) = (step, position.1, position.2);
+                    c.window_step = step;
+                });
+                announced = published;
+            }
         }
         let r = input.next(step, |h, px| receive(&trainer.net, h, px, step, store.len()))??;
         let tc = Instant::now();
@@ -472,6 +505,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         }
         if let Some(dir) = cfg.weights_dir.as_ref().filter(|_| cfg.weights_every > 0 && step % cfg.weights_every == 0) {
             embed::publish_weights(dir, &trainer.net, step)?;
+            published = Some(step);
         }
         position = (r.epoch, r.batch, r.batch_first_step);
         report.last_loss = out.loss;
@@ -498,12 +532,17 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             c.figures[1] = out.loss as f32;
             c.figures[2] = lr as f32;
             c.figures[4] = ((step - report.first_step) as f64 / elapsed) as f32;
+            c.window_step = published.unwrap_or(NO_STEP);
             // The age of the rows trained on, at the step that trained them, and the hard
             // slots that fell back, over the last steps (what the miners find now).
             input.trained.fill(c);
         };
         if step == cfg.input.steps {
             beat.now(control::DONE, fill);
+        } else if announced != published {
+            // New weights (every weights_every steps): said now, not at the next period.
+            beat.now(control::HEARTBEAT, fill);
+            announced = published;
         } else {
             beat.maybe(fill);
         }

@@ -811,6 +811,19 @@ impl Heartbeat {
         }
     }
 
+    /// Sends the last heartbeat again now, changed by `fill`: news of one field between two
+    /// ordinary heartbeats, every other figure as it was.
+    pub fn amend(&mut self, fill: impl FnOnce(&mut Control)) {
+        let fresh = Control::heartbeat(self.process, self.worker);
+        let last = BEATING.with(|b| b.borrow().as_ref().map(|b| b.last));
+        let mut c = last.unwrap_or(fresh);
+        (c.kind, c.time_us) = (control::HEARTBEAT, fresh.time_us);
+        self.now(control::HEARTBEAT, |m| {
+            *m = c;
+            fill(m);
+        });
+    }
+
     /// Sends a message of `kind` now (e.g. [`control::DONE`] at the end).
     pub fn now(&mut self, kind: u32, fill: impl FnOnce(&mut Control)) {
         let mut c = Control::heartbeat(self.process, self.worker);

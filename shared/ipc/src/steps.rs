@@ -419,6 +419,27 @@ impl StepReader {
         }
     }
 
+    /// Whether a batch from the decoder of `step` is here within `wait` (kept for
+    /// [`StepReader::next_held`], which checks it): a trainer can use a wait for its input,
+    /// say to publish the weights a refresher waits for, instead of only sitting in it. The
+    /// wait counts as input stall.
+    pub fn arrived(&mut self, step: u64, wait: Duration) -> Result<bool, StepError> {
+        let j = self.routing.decoder(step);
+        let Some(rx) = self.rxs[j].as_ref().filter(|_| self.pending[j].is_none()) else {
+            // Here already, or not this rank's step (next_held says so).
+            return Ok(true);
+        };
+        let t = Instant::now();
+        let got = rx.recv_held(wait)?;
+        let waited = t.elapsed().as_secs_f64();
+        match self.first_at {
+            None => self.startup_s += waited,
+            Some(_) => self.stall_s += waited,
+        }
+        self.pending[j] = got;
+        Ok(self.pending[j].is_some())
+    }
+
     /// While this rank waits on decoder `j` for `step`, drops the batches of steps it already
     /// has (below `step`) from its other decoders' queues and keeps the first later one aside.
     /// After a data-plane restart at the slowest rank's position, every decoder re-sends the

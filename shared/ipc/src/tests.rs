@@ -28,6 +28,7 @@ fn plan(i: u64) -> TuplePlan {
         batch: i / 8,
         oldest_row_step: 3,
         train_step_bound: 9,
+        window: quarry_proto::NO_WINDOW,
         cache_version: 7,
         anchor: i * 3,
         positives: [i; MAX_POSITIVES],

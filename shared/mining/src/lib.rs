@@ -183,6 +183,7 @@ impl Tuple {
             oldest_row_step: self.oldest_row_step.map(|s| s.max(0) as u64).unwrap_or(NO_STEP),
             // The miner that publishes it knows the trainer's clock and sets the bound.
             train_step_bound: NO_STEP,
+            window: quarry_proto::NO_WINDOW,
             anchor: geo.image_id(self.anchor),
             positives: [NO_IMAGE; MAX_POSITIVES],
             negatives: [NO_IMAGE; MAX_NEGATIVES],

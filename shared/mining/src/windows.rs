@@ -57,6 +57,11 @@ impl<'a> PaperWindows<'a> {
         self.per_epoch.div_ceil(self.lookahead).max(1) as u64
     }
 
+    /// Anchors of every epoch.
+    pub fn anchors_per_epoch(&self) -> u64 {
+        self.per_epoch as u64
+    }
+
     /// Anchors each window serves.
     pub fn lookahead(&self) -> usize {
         self.lookahead
