@@ -583,8 +583,8 @@ mod tests {
 
     #[test]
     fn layout_is_fixed_and_names_are_namespaced() {
-        // 4 + 4×1 + 2 + 6 + 7×8 + 16×8 + 16×8 + 8 + 16×4 bytes, no hidden padding.
-        assert_eq!(std::mem::size_of::<TuplePlan>(), 16 + 56 + 128 + 128 + 8 + 64);
+        // 4 + 4×1 + 2 + 6 + 8×8 + 16×8 + 16×8 + 8 + 16×4 bytes, no hidden padding.
+        assert_eq!(std::mem::size_of::<TuplePlan>(), 16 + 64 + 128 + 128 + 8 + 64);
         assert_eq!(service_name("r1", SERVICE_PLANS), "quarry/r1/plans");
         assert_ne!(service_name("r1", SERVICE_PLANS), service_name("r2", SERVICE_PLANS));
     }

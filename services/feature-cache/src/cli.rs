@@ -116,6 +116,12 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
                  {} reloaded at start ({} dropped: stamped after the start), {} snapshots, version {}",
                 r.updates, r.refused, r.future, r.rows, r.refreshed, r.ignored, r.reloaded, r.dropped, r.snapshots, r.version
             );
+            if cfg.policy == crate::Policy::Paper {
+                println!(
+                    "paper windows: {} refreshed late (with weights older than paper_refresh_steps = {} allows)",
+                    r.late_windows, cfg.paper_refresh_steps
+                );
+            }
             ExitCode::SUCCESS
         }
         Err(e) => {

@@ -547,10 +547,12 @@ impl Refresh<'_> {
                 let last = window_last_step(windows, w, clock, self.starts.get(&w).copied(), cfg.tuples_per_step);
                 let waited = self.still.1.elapsed();
                 let fresh = last <= s.saturating_add(cfg.paper_refresh_steps);
-                // Every window before is done and the trainer still waits at its step, with its
-                // weights of that step published, but no window start says this window is its
-                // next: refreshed anyway (counted), a run never waits on its own freshness.
-                let late = !fresh && self.open_windows.is_empty() && s >= clock.step && waited >= LATE_WINDOW;
+                // The decoders have every plan before this window, the trainer still waits at
+                // its step with its weights of that step published, and no decoder said where
+                // the window starts (its last plan refused): refreshed anyway (counted), a run
+                // never waits on its own freshness.
+                let reached = clock.wanted >= window_first_plan(windows, w);
+                let late = !fresh && reached && s >= clock.step && waited >= LATE_WINDOW;
                 if !(fresh || w == self.first_window || late) {
                     return;
                 }
@@ -696,6 +698,14 @@ fn window_last_step(windows: &PaperWindows, w: u64, clock: Clock, start: Option<
     let batches = per_epoch.div_ceil(batch).max(1);
     let before = (clock.batch / batches) * per_epoch + (clock.batch % batches) * batch;
     clock.batch_first_step + (end.saturating_sub(before) / tps).saturating_sub(1)
+}
+
+/// Where paper window `w`'s first plan lies: (mining batch, plans of it before).
+fn window_first_plan(windows: &PaperWindows, w: u64) -> (u64, u64) {
+    let (per_epoch, batch) = (windows.anchors_per_epoch(), quarry_mining::BATCH as u64);
+    let first = windows.anchors_before(w);
+    let (e, i) = (first / per_epoch.max(1), first % per_epoch.max(1));
+    (e * per_epoch.div_ceil(batch).max(1) + i / batch, i % batch)
 }
 
 /// How often a paper window's row that came back with NaN is asked for again before it is
@@ -1130,7 +1140,8 @@ mod tests {
         r.heard(&decoder(1, 124));
         r.plan(&cache, &cfg);
         assert_eq!(r.next_window, 1, "window 1 waits for weights within 125 steps of its last step");
-        // Nor does a trainer that has stood still long make it late while window 0 is open.
+        // Nor does a trainer that has stood still long make it late while the decoders have
+        // not every plan before it (the trainer waits for window 0's).
         r.still = (30, Instant::now() - LATE_WINDOW);
         r.plan(&cache, &cfg);
         assert_eq!((r.next_window, r.late_windows), (1, 0), "the trainer waits for window 0");
@@ -1147,11 +1158,16 @@ mod tests {
         r.plan(&cache, &cfg);
         assert_eq!(r.next_window, 2);
         r.open_windows.clear();
-        cache.matrix.set_clock(Clock { step: 150, ..Clock::default() });
         r.heard(&trainer(150));
         assert!(ends[2] / 2 - 1 > 150 + 125, "{ends:?}");
+        let first = window_first_plan(r.windows.as_ref().unwrap(), 2);
+        assert_eq!((ends[1], first), (324, (1, 0)), "window 2 opens epoch 1 (324 anchors, one mining batch, an epoch)");
+        let before = (0, 300);
+        cache.matrix.set_clock(Clock { step: 150, wanted: before, ..Clock::default() });
+        r.still = (150, Instant::now() - LATE_WINDOW);
         r.plan(&cache, &cfg);
-        assert_eq!((r.next_window, r.late_windows), (2, 0));
+        assert_eq!((r.next_window, r.late_windows), (2, 0), "a plan before window 2 is still to come");
+        cache.matrix.set_clock(Clock { step: 150, wanted: first, ..Clock::default() });
         r.still = (150, Instant::now() - LATE_WINDOW);
         r.plan(&cache, &cfg);
         assert_eq!((r.next_window, r.late_windows, r.pins.get(&2)), (3, 1, Some(&150)));
