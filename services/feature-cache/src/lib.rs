@@ -942,21 +942,25 @@ mod tests {
         (h, bytes)
     }
 
-    #[test]
-    fn updates_land_in_their_rows_with_their_step_and_bad_ones_are_refused() {
-        let tmp = tempfile::tempdir().unwrap();
-        let dir = tmp.path().join("s");
-        let world = World::generate(WorldConfig::new(2, 300));
-        world
+    /// A metadata-only store of a world of about `images` images in `dir`.
+    fn metadata_store(dir: &std::path::Path, seed: u64, images: u64) -> Store {
+        World::generate(WorldConfig::new(seed, images))
             .write_store(
-                &dir,
+                dir,
                 BuildOptions { encode: Default::default(), metadata_only: true, source: "test".into() },
                 false,
                 &|_, _| {},
             )
             .unwrap();
         // SAFETY: private test store.
-        let store = unsafe { Store::open(&dir) }.unwrap();
+        unsafe { Store::open(dir) }.unwrap()
+    }
+
+    #[test]
+    fn updates_land_in_their_rows_with_their_step_and_bad_ones_are_refused() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("s");
+        let store = metadata_store(&dir, 2, 300);
         let shared = tmp.path().join(SHARED);
         let (mut cache, Opened { present, .. }) = Cache::open(&store, 4, &shared, None, 0).unwrap();
         assert_eq!(present, 0);
@@ -1078,16 +1082,7 @@ mod tests {
     fn a_paper_window_is_embedded_only_with_weights_close_enough_to_every_step_it_trains() {
         let tmp = tempfile::tempdir().unwrap();
         let dir = tmp.path().join("s");
-        World::generate(WorldConfig::new(3, 3000))
-            .write_store(
-                &dir,
-                BuildOptions { encode: Default::default(), metadata_only: true, source: "test".into() },
-                false,
-                &|_, _| {},
-            )
-            .unwrap();
-        // SAFETY: private test store.
-        let store = unsafe { Store::open(&dir) }.unwrap();
+        let store = metadata_store(&dir, 3, 3000);
         let (cache, _) = Cache::open(&store, 4, &tmp.path().join(SHARED), None, 0).unwrap();
         let geo = GeoIndex::from_store(&store, Split::Train).unwrap();
         let track = reference_track(&store);

@@ -175,12 +175,17 @@ impl Embedder {
         if self.step.is_some_and(|s| s >= step) {
             return Ok(false);
         }
-        match self.net.vs.load(&path) {
+        // Removed between the listing and the load (a newer one replaced it): next time.
+        self.load(&path, step)
+    }
+
+    /// Loads the weights file `path` of `step`; false when it is not there (any more).
+    fn load(&mut self, path: &Path, step: u64) -> Result<bool, TrainerError> {
+        match self.net.vs.load(path) {
             Ok(()) => {
                 self.step = Some(step);
                 Ok(true)
             }
-            // Removed between the listing and the load (a newer one replaced it): next time.
             Err(_) if !path.exists() => Ok(false),
             Err(e) => Err(TrainerError::Config(format!("weights {}: {e}", path.display()))),
         }
@@ -192,15 +197,7 @@ impl Embedder {
         if self.step == Some(step) {
             return Ok(true);
         }
-        let path = dir.join(weights_name(step));
-        match self.net.vs.load(&path) {
-            Ok(()) => {
-                self.step = Some(step);
-                Ok(true)
-            }
-            Err(_) if !path.exists() => Ok(false),
-            Err(e) => Err(TrainerError::Config(format!("weights {}: {e}", path.display()))),
-        }
+        self.load(&dir.join(weights_name(step)), step)
     }
 
     /// Embeddings of `ids` from the store, a few images per forward pass with a heartbeat in

@@ -47,6 +47,15 @@ pub use quarry_schedule::LrSchedule;
 /// paper window's refresh, which waits for those weights.
 const PUBLISH_AFTER_WAITING: std::time::Duration = std::time::Duration::from_millis(20);
 
+/// Says at once, in the last heartbeat sent, that the weights of `step` are published (the
+/// trainer at `step`, its last step from mining batch `position.1` of first step `position.2`).
+fn announce(beat: &mut Heartbeat, step: u64, position: (u64, u64, u64)) {
+    beat.amend(|c| {
+        (c.step, c.batch, c.batch_first_step) = (step, position.1, position.2);
+        c.window_step = step;
+    });
+}
+
 /// What the network is trained with.
 #[derive(Clone, Debug)]
 pub struct TrainSetup {
@@ -419,10 +428,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         embed::publish_weights(dir, &trainer.net, step)?;
         published = Some(step);
         // The first paper window is embedded with these, before the first step can be made.
-        beat.amend(|c| {
-            (c.step, c.batch, c.batch_first_step) = (step, position.1, position.2);
-            c.window_step = step;
-        });
+        announce(&mut beat, step, position);
         announced = published;
     }
     // The diagnostics are a view of the run: when they cannot be written the run goes on.
@@ -446,10 +452,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
                     embed::publish_weights(dir, &trainer.net, step)?;
                     published = Some(step);
                 }
-                beat.amend(|c| {
-                    (c.step, c.batch, c.batch_first_step) = (step, position.1, position.2);
-                    c.window_step = step;
-                });
+                announce(&mut beat, step, position);
                 announced = published;
             }
         }
