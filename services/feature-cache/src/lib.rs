@@ -580,9 +580,9 @@ impl Refresh<'_> {
     /// where a decoder found a window's steps to start.
     fn heard(&mut self, c: &Control) {
         match c.process {
-            process::TRAINER if c.window_step != NO_STEP => {
-                self.weights = Some(self.weights.map_or(c.window_step, |s| s.max(c.window_step)));
-            }
+            // The latest, not the largest: a trainer resumed from a checkpoint publishes weights
+            // older than those of its discarded steps (a stale resend only pins a window older).
+            process::TRAINER if c.window_step != NO_STEP => self.weights = Some(c.window_step),
             process::DECODER if c.window != NO_WINDOW && c.window_step != NO_STEP => {
                 self.starts.insert(c.window, c.window_step);
                 while self.starts.len() > 8 {
