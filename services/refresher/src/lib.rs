@@ -130,8 +130,8 @@ pub fn run(cfg: &RefresherConfig, stop: &AtomicBool) -> Result<RefresherReport, 
         if let Some(req) = rx.recv_timeout(Duration::from_millis(100))? {
             match ids_of(&req, store.len()) {
                 Ok(ids) => {
-                    pinned = req.weights_step != NO_STEP;
-                    if req.weights_step != NO_STEP && embedder.step != Some(req.weights_step) {
+                    let was_pinned = std::mem::replace(&mut pinned, req.weights_step != NO_STEP);
+                    if pinned && embedder.step != Some(req.weights_step) {
                         if embedder.load_step(&cfg.weights_dir, req.weights_step)? {
                             report.loads += 1;
                         } else {
@@ -146,7 +146,8 @@ pub fn run(cfg: &RefresherConfig, stop: &AtomicBool) -> Result<RefresherReport, 
                             embedder.step = None;
                             embedder.load_newest(&cfg.weights_dir)?;
                         }
-                    } else if req.weights_step == NO_STEP && embedder.step != Some(newest) {
+                    } else if !pinned && was_pinned {
+                        // Back from a pinned window's weights to the newest.
                         embedder.load_newest(&cfg.weights_dir)?;
                     }
                     let step = embedder.step.unwrap_or(newest);
