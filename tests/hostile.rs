@@ -552,6 +552,7 @@ fn a_feature_cache_refuses_malformed_updates_and_applies_the_valid_ones() {
                 refreshers: 0,
                 max_age: None,
                 seed: 1,
+                anchors: quarry_geo::EpochMode::ReferenceMetre,
                 tuples_per_step: 2,
                 paper_refresh_steps: 125,
                 start: Default::default(),

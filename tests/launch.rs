@@ -174,6 +174,32 @@ fn killed_miner_and_decoder_are_restarted_and_every_step_arrives_once() {
     assert_eq!(digests(&logs), digests(&clean), "the same steps, each once, in order");
 }
 
+#[test]
+fn a_rebuild_that_deletes_the_executable_mid_run_does_not_stop_a_restart() {
+    let _g = shared();
+    let fx = Fixture::new();
+    // The launch runs from a copy, which is then deleted as `cargo build` replaces a binary:
+    // the launcher must still start the killed miner again, with the code it started with.
+    let bin = fx.tmp.path().join("bin");
+    std::fs::create_dir(&bin).unwrap();
+    let exe = bin.join("quarry");
+    std::fs::copy(env!("CARGO_BIN_EXE_quarry"), &exe).unwrap();
+    let spec = fx.spec("rebuilt", 150, 25, "use_cache = false\n");
+    let run = unique("rebuilt");
+    let mut c = Command::new(&exe);
+    c.env("RUST_LOG", "warn").arg("launch").arg(&spec);
+    c.args(["--run-id", &run, "--no-progress", "--log-dir"]).arg(fx.logs(&run));
+    let mut child = c.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    wait_for_step(&fx.logs(&run), &mut child, 20);
+    std::fs::remove_file(&exe).unwrap();
+    kill9(&run, "miner", 0);
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("miner-0 died") && t.contains("restarts: data plane 1"), "{t}");
+    assert_eq!(digests(&fx.logs(&run)).len(), 150, "every step arrived: {t}");
+}
+
 /// Runs `clean` uninterrupted, then `spec` with `kill -9` of each (role, worker) once the
 /// metrics reach its step: the killed run's output, its logs, the clean run's logs, its run id.
 fn clean_and_killed(
@@ -1332,4 +1358,55 @@ fn a_fresh_launch_starts_its_cache_empty_instead_of_reloading_an_earlier_runs_ro
         // The second launch finds the first one's snapshot in the same log directory.
         assert!(reloaded().contains(" 0 reloaded at start"), "launch {k}: {}", reloaded());
     }
+}
+
+#[test]
+fn an_ablation_repeats_each_recipe_with_its_own_seeds_reports_the_spread_and_resumes() {
+    let _g = shared();
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = |name: &str, loss: &str| {
+        let p = tmp.path().join(format!("{name}.toml"));
+        let text = format!(
+            "[run]\nstore = \"unused\"\nsteps = 6\nseed = 1\n\n[mining]\nnegatives = 4\nhard_negatives = 2\n\n\
+             [cache]\ndim = 16\n\n[trainer]\n{TORCH_SMALL}loss = \"{loss}\"\n"
+        );
+        std::fs::write(&p, text).unwrap();
+        p
+    };
+    let (a, b) = (spec("a", "triplet"), spec("b", "volume"));
+    let dir = tmp.path().join("abl");
+    let ablate = |extra: &[&str]| {
+        let mut c = quarry();
+        c.args(["ablate", "--preset", "tiny", "--worlds", "3", "--repeats", "2", "--pca-images", "300", "--dir"]);
+        c.arg(&dir).arg("--spec").arg(&a).arg("--spec").arg(&b).args(extra);
+        output(c)
+    };
+    let o = ablate(&[]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("= 4 runs, 0 finished, 4 to run") && t.contains("ablate run 4/4"), "{t}");
+    assert!(t.contains("recipe b, world 3, training seed 2"), "{t}");
+    assert!(t.contains("world 3") && t.contains("b: trained small (volume"), "{t}");
+    assert!(t.contains("b - a on 3: ") && t.contains("2+2 runs"), "{t}");
+    assert!(t.contains("bar on the means over runs") && t.contains("of 2 runs met it alone"), "{t}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("ablate.json")).unwrap()).unwrap();
+    let seeds: Vec<u64> = report["runs"].as_array().unwrap().iter().map(|r| r["seed"].as_u64().unwrap()).collect();
+    assert_eq!(seeds, [1, 2, 1, 2]);
+    // Each seed has its own untrained network: the two runs' untrained rows differ somewhere.
+    let group = &report["ablation"]["groups"][0]["runs"];
+    let rows: Vec<&str> = group["rows"].as_array().unwrap().iter().map(|r| r.as_str().unwrap()).collect();
+    let u = rows.iter().position(|r| r.starts_with("untrained")).unwrap();
+    let cells = group["acc"][u].as_array().unwrap();
+    assert!(cells.iter().any(|runs| runs[0] != runs[1]), "seeds 1 and 2 gave one untrained network: {cells:?}");
+
+    // A second call reuses every finished run; a changed recipe is refused, not overwritten.
+    let o = ablate(&["--report-only"]);
+    let t2 = text(&o);
+    assert!(o.status.success() && t2.contains("4 finished, 0 to run") && !t2.contains("=== ablate run"), "{t2}");
+    std::fs::write(&b, std::fs::read_to_string(&b).unwrap().replace("steps = 6", "steps = 7")).unwrap();
+    let o = ablate(&[]);
+    let t3 = text(&o);
+    assert!(!o.status.success() && t3.contains("holds a finished run of another recipe"), "{t3}");
+    assert!(t3.contains("seed-1"), "names the directory: {t3}");
 }

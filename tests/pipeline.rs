@@ -33,6 +33,7 @@ fn serve_if_child() {
                 workers: num("WORKERS"),
                 decoders: num("DECODERS"),
                 seed: 5,
+                anchors: quarry_geo::EpochMode::ReferenceMetre,
                 epochs: None,
                 mining,
                 radii: Default::default(),

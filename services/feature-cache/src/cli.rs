@@ -42,6 +42,10 @@ struct Args {
     /// Seed of the run's epochs (paper windows).
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// How the epochs' anchors are chosen (as the miners do): reference-metre or
+    /// condition-balanced.
+    #[arg(long, default_value = "reference-metre", value_parser = quarry_geo::parse_epoch_mode)]
+    anchors: quarry_geo::EpochMode,
     /// Tuples per training step.
     #[arg(long, default_value_t = 2)]
     tuples_per_step: usize,
@@ -98,6 +102,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         refreshers: a.refreshers,
         max_age: a.max_age_steps,
         seed: a.seed,
+        anchors: a.anchors,
         tuples_per_step: a.tuples_per_step,
         paper_refresh_steps: a.paper_refresh_steps,
         start: quarry_features::Clock {

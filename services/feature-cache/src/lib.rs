@@ -87,6 +87,8 @@ pub struct CacheConfig {
     pub max_age: Option<u64>,
     /// Seed of the run's epochs (the paper windows follow them).
     pub seed: u64,
+    /// How the epochs' anchors are chosen (the miners' choice: the windows follow it).
+    pub anchors: quarry_geo::EpochMode,
     /// Tuples per training step (turns anchors into steps).
     pub tuples_per_step: usize,
     /// Paper policy: a window's rows are embedded with weights at most this many steps older
@@ -775,7 +777,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
         .collect::<Result<_, _>>()?;
     let mut refresh = Refresh::new(cfg.policy, txs, cfg.start.step);
     if cfg.policy == Policy::Paper {
-        let w = PaperWindows::new(&geo, &track, cfg.seed, quarry_features::policy::CachePolicy::PAPER);
+        let w = PaperWindows::new(&geo, &track, cfg.seed, cfg.anchors, quarry_features::policy::CachePolicy::PAPER);
         // Resume at the window of the run's (re)start, or after the windows already done.
         let batches_per_epoch = w.anchors(0).len().div_ceil(quarry_mining::BATCH).max(1) as u64;
         let (e, b) = (cfg.start.batch / batches_per_epoch, cfg.start.batch % batches_per_epoch);
@@ -927,6 +929,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
 #[cfg(test)]
 mod tests {
     use super::*;
+    use quarry_geo::EpochMode;
     use quarry_store::BuildOptions;
     use quarry_world::{World, WorldConfig};
 
@@ -1097,13 +1100,15 @@ mod tests {
             refreshers: 1,
             max_age: None,
             seed: 1,
+            anchors: EpochMode::ReferenceMetre,
             tuples_per_step: 2,
             paper_refresh_steps: 125,
             start: Clock::default(),
             max_lead_steps: 512,
             refresh_margin: 2.0,
         };
-        let w = PaperWindows::new(&geo, &track, 1, quarry_features::policy::CachePolicy::PAPER);
+        let w =
+            PaperWindows::new(&geo, &track, 1, EpochMode::ReferenceMetre, quarry_features::policy::CachePolicy::PAPER);
         let ends: Vec<u64> = (1..4).map(|k| w.anchors_before(k)).collect();
         let mut r = Refresh::new(Policy::Paper, Vec::new(), 0);
         r.windows = Some(w);

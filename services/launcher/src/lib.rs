@@ -40,7 +40,7 @@ use std::time::{Duration, Instant};
 use quarry_ipc::{control_qos, Receiver};
 use quarry_proto::{check_version, control, control_service, process, Control};
 
-pub use proc::{Child, Role};
+pub use proc::{own_exe, Child, Role};
 pub use spec::{Hosts, Launch, Spec, SpecError, TrainerKind};
 
 /// Why a launch failed.
@@ -163,7 +163,8 @@ fn io(what: impl Into<String>) -> impl FnOnce(std::io::Error) -> LaunchError {
 /// Runtime knobs of a launch (the spec says what runs; these say how it is shown and logged).
 #[derive(Clone, Debug)]
 pub struct Options {
-    /// The `quarry` executable to start services with (`<exe> serve <role> ...`).
+    /// The `quarry` executable to start services with (`<exe> serve <role> ...`); [`own_exe`]
+    /// for the running one.
     pub exe: PathBuf,
     /// Directory of the process logs and the metrics file.
     pub log_dir: PathBuf,

@@ -8,6 +8,20 @@ use std::time::{Duration, Instant};
 use crate::spec::{Launch, TrainerKind};
 use crate::LaunchError;
 
+/// The kernel's name for the running executable's image.
+const SELF_EXE: &str = "/proc/self/exe";
+
+/// The running executable as a path that stays valid for the whole run: `/proc/self/exe` names
+/// the image this process runs, not a directory entry, so a rebuild that replaces or deletes
+/// the file mid-run (`cargo build`) cannot stop the launcher from starting or restarting its
+/// processes with the code it was started with. Elsewhere than Linux, the file's path.
+pub fn own_exe() -> std::io::Result<PathBuf> {
+    match Path::new(SELF_EXE).exists() {
+        true => Ok(PathBuf::from(SELF_EXE)),
+        false => std::env::current_exe(),
+    }
+}
+
 /// What a child process does.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Role {
@@ -110,6 +124,13 @@ impl Child {
     /// Starts `exe serve <role> args`, output appended to `log`.
     pub fn spawn(exe: &Path, role: Role, args: &[String], threads: usize, log: &Path) -> Result<Self, LaunchError> {
         let mut cmd = Command::new(exe);
+        if exe == Path::new(SELF_EXE) {
+            // `ps` and the logs show the file's name, not the kernel's alias for it.
+            if let Ok(name) = std::env::current_exe() {
+                let name = name.to_string_lossy().into_owned();
+                std::os::unix::process::CommandExt::arg0(&mut cmd, name.trim_end_matches(" (deleted)"));
+            }
+        }
         cmd.arg("serve").args(args);
         Self::spawn_command(cmd, role, threads, log)
     }
@@ -307,6 +328,7 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("workers", s.miners.count.to_string()),
                 ("decoders", s.decoders.count.to_string()),
                 ("seed", s.run.seed.to_string()),
+                ("anchors", s.mining.anchors.clone()),
                 ("positives", s.mining.positives.to_string()),
                 ("hard-positives", s.mining.hard_positives.to_string()),
                 ("negatives", s.mining.negatives.to_string()),
@@ -385,6 +407,7 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("policy", s.cache.policy.clone()),
                 ("refreshers", s.refreshers.count.to_string()),
                 ("seed", s.run.seed.to_string()),
+                ("anchors", s.mining.anchors.clone()),
                 ("tuples-per-step", s.run.tuples_per_step.to_string()),
                 ("paper-refresh-steps", s.cache.paper_refresh_steps.to_string()),
                 ("refresh-margin", s.cache.refresh_margin.to_string()),
@@ -572,7 +595,7 @@ mod tests {
 
     #[test]
     fn service_arguments_follow_the_spec_and_the_resume_point() {
-        let text = "[run]\nstore = \"s\"\nsteps = 9\n[mining]\npn = false\nother_traversal = true\nnegatives = 4\nhard_negatives = 2\nr2 = 4.5\n[miners]\ncount = 3\n";
+        let text = "[run]\nstore = \"s\"\nsteps = 9\n[mining]\npn = false\nother_traversal = true\nnegatives = 4\nhard_negatives = 2\nr2 = 4.5\nanchors = \"condition-balanced\"\n[miners]\ncount = 3\n";
         let l = Launch::from_str(Path::new("t.toml"), text, None).unwrap();
         let a = service_args(&l, Role::Miner(2), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(a.starts_with("miner --store s --run-id t --worker 2 --workers 3"), "{a}");
@@ -583,6 +606,9 @@ mod tests {
             "{a}"
         );
         assert!(a.contains("--features /dev/shm/") && a.contains("--r2 4.5") && !a.contains("--r1"), "{a}");
+        // The cache computes the paper's windows from the same epochs as the miners.
+        let c = service_args(&l, Role::Cache, Path::new("/l"), (5, 40, 43)).join(" ");
+        assert!(a.contains("--anchors condition-balanced") && c.contains("--anchors condition-balanced"), "{c}");
         let d = service_args(&l, Role::Decoder(0), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(d.contains("--miners 3") && d.contains("--start-batch 5 --start-step 40 --publish-from 43"), "{d}");
         assert!(alive(std::process::id()) && !alive(u32::MAX - 1));

@@ -114,6 +114,11 @@ pub struct MiningSpec {
     pub pn: bool,
     /// Positives only from other traversals than the anchor's (the paper: any image within r1).
     pub other_traversal: bool,
+    /// How each epoch's anchors are chosen: `reference-metre` (the paper's: a random train image
+    /// within 1 m of each metre of the reference traversal, so conditions with more traversals
+    /// are anchors more often) or `condition-balanced` (a condition first, uniformly among those
+    /// with an image there, then an image of it).
+    pub anchors: String,
     /// Also mine the quadruplet's other negative.
     pub quadruplet: bool,
     /// The released code's mining.
@@ -138,6 +143,7 @@ impl Default for MiningSpec {
             hp: true,
             pn: true,
             other_traversal: false,
+            anchors: "reference-metre".into(),
             quadruplet: false,
             compat: false,
             use_cache: true,
@@ -293,7 +299,7 @@ pub struct TrainerSpec {
     /// Torch: network (small, small-relu, vgg16-netvlad, vgg16-flat).
     pub arch: String,
     /// Torch: loss (triplet, quadruplet, lazy-*, evil-*, triplet-distance, triplet-huber, volume,
-    /// volume-triplet, volume-ratio).
+    /// volume-triplet, volume-ratio, and multi-similarity as a comparison).
     pub loss: String,
     /// Torch: volume loss form (plain, log, hinged).
     pub volume_form: String,
@@ -484,6 +490,7 @@ impl Launch {
             return Err(invalid(format!("run id `{run_id}`: use 1-48 characters of letters, digits, `-` and `_`")));
         }
         let m = &spec.mining;
+        quarry_geo::parse_epoch_mode(&m.anchors).map_err(|e| invalid(format!("[mining] anchors = {e}")))?;
         if m.positives == 0 || m.negatives == 0 || m.hard_positives > m.positives || m.hard_negatives > m.negatives {
             return Err(invalid(format!(
                 "[mining] needs 1+ positives and negatives and hard counts within them (positives {}, hard {}, negatives {}, hard {})",
@@ -601,7 +608,7 @@ impl Launch {
             }));
         }
         const ARCHS: [&str; 4] = ["small", "small-relu", "vgg16-netvlad", "vgg16-flat"];
-        const LOSSES: [&str; 11] = [
+        const LOSSES: [&str; 12] = [
             "triplet",
             "quadruplet",
             "lazy-triplet",
@@ -613,6 +620,7 @@ impl Launch {
             "volume",
             "volume-triplet",
             "volume-ratio",
+            "multi-similarity",
         ];
         if !ARCHS.contains(&t.arch.as_str()) {
             return Err(invalid(format!("[trainer] arch = \"{}\": use one of {}", t.arch, ARCHS.join(", "))));
@@ -873,6 +881,7 @@ mod tests {
             (format!("{GOOD}[decoders]\nsize = [0, 10]\n"), "size"),
             (format!("{GOOD}[mining]\nr1 = 30.0\nr2 = 25.0\n"), "must be below"),
             (format!("{GOOD}[mining]\nmax_yaw_deg = 0.0\n"), "max_yaw_deg"),
+            (format!("{GOOD}[mining]\nanchors = \"balanced\"\n"), "anchors = `balanced`: use reference-metre or"),
             (format!("{GOOD}[decoders]\nclutter = 1.5\n"), "clutter = 1.5"),
             (format!("{GOOD}[decoders]\nfog_density = 0.0\n"), "fog_density = 0"),
             (format!("{GOOD}[trainer]\ndiagnostics_every = 0\n"), "diagnostics_every"),

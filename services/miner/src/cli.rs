@@ -28,6 +28,11 @@ struct Args {
     /// Seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// How each epoch's anchors are chosen: reference-metre (the paper's: a random train image
+    /// within 1 m of each metre of the reference traversal) or condition-balanced (a condition
+    /// first, uniformly among those there, then an image of it).
+    #[arg(long, default_value = "reference-metre", value_parser = quarry_geo::parse_epoch_mode)]
+    anchors: quarry_geo::EpochMode,
     /// Stop after this many epochs (default: until stopped).
     #[arg(long)]
     epochs: Option<u64>,
@@ -119,6 +124,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         workers: a.workers,
         decoders: a.decoders,
         seed: a.seed,
+        anchors: a.anchors,
         epochs: a.epochs,
         mining,
         radii: quarry_geo::Radii { r1: a.r1, r2: a.r2, max_yaw_deg: a.max_yaw_deg },

@@ -41,6 +41,8 @@ pub struct MinerConfig {
     pub decoders: usize,
     /// Seed of the epochs and tuples.
     pub seed: u64,
+    /// How each epoch's anchors are chosen.
+    pub anchors: EpochMode,
     /// Stop after this many epochs (None: until stopped).
     pub epochs: Option<u64>,
     /// Mining options (its radii are replaced by the store's defaults and `radii`).
@@ -268,8 +270,9 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     };
     // No features: an empty in-memory cache (every hard slot falls back to random).
     let empty = FeatureCache::new(geo.len(), 1)?;
-    let windows =
-        cfg.paper.then(|| PaperWindows::new(&geo, &track, cfg.seed, quarry_features::policy::CachePolicy::PAPER));
+    let windows = cfg
+        .paper
+        .then(|| PaperWindows::new(&geo, &track, cfg.seed, cfg.anchors, quarry_features::policy::CachePolicy::PAPER));
     tx.wait_for_subscribers(cfg.decoders, Duration::from_secs(60))?;
     let mut report = MinerReport::default();
     let mut global_batch = 0u64;
@@ -280,7 +283,7 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     let mut epochs_seen: [(u64, u64); 2] = [(0, 0); 2];
     let mut lead = -1.0f32;
     while cfg.epochs.is_none_or(|e| epoch < e) {
-        let anchors = epoch_anchors(&geo, &track, EpochMode::ReferenceMetre, cfg.seed, epoch);
+        let anchors = epoch_anchors(&geo, &track, cfg.anchors, cfg.seed, epoch);
         if anchors.is_empty() {
             return Err(MinerError::Config(
                 "the epoch has no anchors (no reference traversal in the train split?)".into(),

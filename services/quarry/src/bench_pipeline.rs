@@ -101,7 +101,7 @@ fn launch(
         .with_context(|| format!("writing {}", spec_path.display()))?;
     let launch = quarry_launcher::Launch::from_file(&spec_path, Some(&name))?;
     let opts = quarry_launcher::Options {
-        exe: std::env::current_exe().context("locating the quarry executable")?,
+        exe: quarry_launcher::own_exe().context("locating the quarry executable")?,
         log_dir: args.out.join("logs").join(&name),
         progress: false,
         resume: false,

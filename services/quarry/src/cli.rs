@@ -41,6 +41,11 @@ pub enum Command {
     /// --dir D` runs) into one table of the mean and range per condition, and checks the
     /// demo's bar on each world.
     EvalWorlds(EvalWorldsArgs),
+    /// Recipes with their noise: each launch spec trained `--repeats` times on each synthetic
+    /// world (`--worlds`, validation worlds 2 and 5 by default) with different training seeds,
+    /// as the demo trains one; prints every figure as mean ± sd over the runs, each recipe
+    /// against the first, and the demo's bar per world. Resumes: finished runs are reused.
+    Ablate(AblateArgs),
     /// What a network sees of each condition: for places of the test region, how much of the
     /// place survives each stage of the small CNN (image at 60 × 45, per-image
     /// standardisation, first layer, whitened descriptor) under each condition, with rain's
@@ -234,6 +239,45 @@ pub struct EvalWorldsArgs {
     /// Also write the table and the bar as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+}
+
+/// `quarry ablate`.
+#[derive(Debug, Args)]
+pub struct AblateArgs {
+    /// A recipe: a launch spec (deploy/*.toml), named by its file name; repeat. The first is
+    /// the reference the others are compared with.
+    #[arg(long = "spec", required = true)]
+    pub specs: Vec<PathBuf>,
+    /// Seeds of the synthetic worlds, comma-separated (choose settings on the validation worlds
+    /// 2 and 5; report on 1, 3 and 4).
+    #[arg(long, value_delimiter = ',', default_value = "2,5")]
+    pub worlds: Vec<u64>,
+    /// Runs per recipe and world; run r trains with the spec's `[run] seed` + r, so every
+    /// recipe meets the same seeds.
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// Training budget of each run in minutes (default: each spec's `max_minutes`).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Working directory: a store per world (`<dir>/world-<w>/<preset>`), a run per recipe,
+    /// world and seed (`<dir>/world-<w>/<recipe>/seed-<s>`), and the report (`ablate.json`).
+    #[arg(long, default_value = "runs/ablate")]
+    pub dir: PathBuf,
+    /// Size preset of the worlds.
+    #[arg(long, value_enum, default_value = "small")]
+    pub preset: PresetArg,
+    /// Threshold of the table, metres.
+    #[arg(long, default_value_t = 10.0)]
+    pub at: f64,
+    /// Points the trained network's cross-condition mean must stand above both baselines.
+    #[arg(long, default_value_t = 5.0)]
+    pub margin: f64,
+    /// Train images the evaluation's PCA is fitted on.
+    #[arg(long, default_value_t = 5000)]
+    pub pca_images: usize,
+    /// Train nothing: the report of the runs already finished.
+    #[arg(long)]
+    pub report_only: bool,
 }
 
 /// `quarry look`.

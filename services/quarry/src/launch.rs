@@ -60,7 +60,7 @@ pub fn run(args: &LaunchArgs) -> Result<()> {
             })?;
         }
     }
-    let exe = std::env::current_exe().context("locating the quarry executable")?;
+    let exe = quarry_launcher::own_exe().context("locating the quarry executable")?;
     let opts = quarry_launcher::Options {
         exe,
         log_dir: args.log_dir.clone().unwrap_or_else(|| std::path::Path::new("runs/launch").join(&launch.run_id)),

@@ -7,9 +7,11 @@
 //! - [`bench_store`], [`bench_mining`], [`bench_pipeline`], [`bench_cache`]: `quarry bench
 //!   store|mining|pipeline|cache`.
 //! - [`eval_cmd`]: `quarry eval` (the paper's table; PCA-whitening).
+//! - [`ablate`]: `quarry ablate` (recipes trained repeatedly per world: mean ± sd).
 //! - [`launch`]: `quarry launch` and `quarry serve <role>` (the processes it starts).
 //! - [`progress`]: progress bars shared by long jobs.
 
+pub mod ablate;
 pub mod bench_cache;
 pub mod bench_mining;
 pub mod bench_pipeline;
@@ -68,6 +70,7 @@ pub fn run(cli: cli::Cli) -> Result<()> {
         Command::Launch(args) => launch::run(&args),
         Command::Eval(args) => eval_cmd::run(&args),
         Command::EvalWorlds(args) => eval_cmd::worlds(&args),
+        Command::Ablate(args) => ablate::run(&args),
         Command::Look(args) => look::run(&args),
         Command::Localize(args) => localize::run(&args),
         Command::Export(args) => export::run(&args),
@@ -92,12 +95,66 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
         };
         (nordland_store(&dir, &args.nordland)?, spec)
     } else {
-        (synthetic_store(&dir, args)?, args.spec.clone())
+        (synthetic_store(&dir, args.preset, args.seed)?, args.spec.clone())
     };
-    let mut launch = quarry_launcher::Launch::from_file(&spec, Some("demo"))?;
+    let plan = TrainEval { store, spec, dir, minutes: args.minutes, seed: None, pca_images: args.pca_images };
+    let done = train_and_evaluate(&plan)?;
+    println!("{}", demo_verdict(&done.table, &plan.store)?);
+    println!("wrote {} and {}", done.json.display(), done.png.display());
+    Ok(())
+}
+
+/// The demo's verdict for `table` of `store`: Nordland's strict top-1 bar (10 points above
+/// both baselines at the same frame) with its low-texture line, else the synthetic world's
+/// (5 points at 10 m).
+pub fn demo_verdict(table: &quarry_eval::AccuracyTable, store: &Path) -> Result<String> {
+    Ok(match eval_cmd::nordland_spacing(&open_store(store)?) {
+        Some(s) => format!("{}\n{}", eval_cmd::verdict(table, s / 2.0, 10.0), low_texture_line(table, s / 2.0)),
+        None => eval_cmd::verdict(table, 10.0, 5.0),
+    })
+}
+
+/// One training run of a recipe on a store, evaluated before and after training: what
+/// `quarry demo` runs once and `quarry ablate` runs per recipe, world and seed.
+pub struct TrainEval {
+    /// The store trained and evaluated on (replaces the spec's).
+    pub store: PathBuf,
+    /// The launch spec.
+    pub spec: PathBuf,
+    /// Working directory: the launch's logs in `<dir>/launch`, the tables in `<dir>/eval`.
+    pub dir: PathBuf,
+    /// Training budget in minutes (default: the spec's `max_minutes`).
+    pub minutes: Option<f64>,
+    /// Training seed (default: the spec's `[run] seed`): the network's initialisation, the
+    /// anchors' order and the mining's draws, and the untrained row's network.
+    pub seed: Option<u64>,
+    /// Train images the evaluation's PCA is fitted on.
+    pub pca_images: usize,
+}
+
+/// What a [`TrainEval`] produced.
+pub struct Trained {
+    /// Raw pixels, the untrained and the trained network (and the upper bound).
+    pub table: quarry_eval::AccuracyTable,
+    /// The launch's summary.
+    pub summary: quarry_launcher::Summary,
+    /// The eval.json and the chart written.
+    pub json: PathBuf,
+    /// The chart.
+    pub png: PathBuf,
+}
+
+/// Evaluates raw pixels and the untrained network, trains in a multi-process launch, evaluates
+/// the trained network, and writes the combined table to `<dir>/eval`.
+pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
+    let (store, dir) = (&p.store, &p.dir);
+    let mut launch = quarry_launcher::Launch::from_file(&p.spec, Some("demo"))?;
     launch.spec.run.store = store.clone();
-    if let Some(m) = args.minutes {
+    if let Some(m) = p.minutes {
         launch.spec.trainer.max_minutes = Some(m);
+    }
+    if let Some(s) = p.seed {
+        launch.spec.run.seed = s;
     }
     let arch = launch.spec.trainer.arch.clone();
     let eval_args =
@@ -109,7 +166,7 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
             seed: launch.spec.run.seed,
             no_raw_pixels: false,
             dim: 256,
-            pca_images: args.pca_images,
+            pca_images: p.pca_images,
             max_queries: 1500,
             split: cli::EvalSplit::Test,
             thresholds: None,
@@ -125,23 +182,24 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
     println!("{before}");
 
     let log_dir = dir.join("launch");
-    // A new demo trains from scratch: the previous run's checkpoints would be resumed otherwise.
+    // A new run trains from scratch: the previous run's checkpoints would be resumed otherwise.
     let _ = std::fs::remove_dir_all(log_dir.join("checkpoints"));
     let minutes = launch.spec.trainer.max_minutes.map_or("its step budget".to_string(), |m| format!("{m} minutes"));
     println!(
-        "== training: {} miner(s), {} decoder(s), feature cache, {} trainer ({arch}, {} loss), for {minutes}; logs in {}",
+        "== training: {} miner(s), {} decoder(s), feature cache, {} trainer ({arch}, {} loss, seed {}), for {minutes}; logs in {}",
         launch.spec.miners.count,
         launch.spec.decoders.count,
         launch.spec.trainer.kind,
         launch.spec.trainer.loss,
+        launch.spec.run.seed,
         log_dir.display()
     );
     let opts = quarry_launcher::Options {
-        exe: std::env::current_exe().context("locating the quarry executable")?,
+        exe: quarry_launcher::own_exe().context("locating the quarry executable")?,
         log_dir: log_dir.clone(),
         progress: crate::progress::live(),
         resume: false,
-        // Each demo trains afresh: the previous demo's checkpoints are replaced.
+        // Each run trains afresh: the previous run's checkpoints are replaced.
         force: true,
     };
     quarry_ipc::quiet_logs();
@@ -160,27 +218,19 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
     println!("\n== after {} training steps ({} tuples)", summary.steps, summary.tuples);
     println!("{table}");
     let (json, png) = eval_cmd::write_outputs(&table, &dir.join("eval"))?;
-    match eval_cmd::nordland_spacing(&open_store(&store)?) {
-        // Nordland's bar: strict top-1 (the same frame), 10 points above both baselines.
-        Some(s) => {
-            println!("{}", eval_cmd::verdict(&table, s / 2.0, 10.0));
-            println!("{}", low_texture_line(&table, s / 2.0));
-        }
-        None => println!("{}", eval_cmd::verdict(&table, 10.0, 5.0)),
-    }
-    println!("wrote {} and {}", json.display(), png.display());
-    Ok(())
+    Ok(Trained { table, summary, json, png })
 }
 
-/// The demo's synthetic world in `dir` (reused when built earlier with the same settings).
-fn synthetic_store(dir: &Path, args: &cli::DemoArgs) -> Result<PathBuf> {
-    let name = format!("{:?}", args.preset).to_lowercase();
+/// The synthetic world `seed` at `preset` in `dir` (reused when built earlier with the same
+/// settings).
+pub fn synthetic_store(dir: &Path, preset: cli::PresetArg, seed: u64) -> Result<PathBuf> {
+    let name = format!("{preset:?}").to_lowercase();
     let store = dir.join(&name);
     let synth_args = cli::SynthArgs {
         out: store.clone(),
-        preset: args.preset,
+        preset,
         images: None,
-        seed: args.seed,
+        seed,
         metadata_only: false,
         width: 240,
         encode: EncodeArgs { codec: CodecArg::Jpeg, quality: 90, zstd_level: 3, resume: true },

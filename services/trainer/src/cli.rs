@@ -19,7 +19,7 @@ struct Args {
     #[arg(long, default_value = "small")]
     arch: String,
     /// Loss: triplet, quadruplet, lazy-triplet, lazy-quadruplet, evil-triplet, evil-quadruplet,
-    /// triplet-distance, triplet-huber, volume, volume-triplet, volume-ratio.
+    /// triplet-distance, triplet-huber, volume, volume-triplet, volume-ratio, multi-similarity.
     #[arg(long, default_value = "triplet")]
     loss: String,
     /// Volume loss form: plain (as released), log, hinged.

@@ -36,11 +36,24 @@ pub enum LossKind {
     /// the log volume loss, which lets the features shrink below volume-triplet's fixed margin;
     /// tried on a validation world and not kept (docs/experiments.md, "Where the rain collapse comes from").
     VolumeRatio,
+    /// Multi-similarity (Wang et al. 2019, as current VPR training uses it, e.g. GSV-Cities and
+    /// MixVPR) with its own pair mining inside each tuple: a comparison row beside the paper's
+    /// losses, not one of them. Constants [`MS_ALPHA`], [`MS_BETA`], [`MS_BASE`], [`MS_EPS`].
+    MultiSimilarity,
 }
+
+/// Multi-similarity's weight of the positive pairs (GSV-Cities' 1).
+pub const MS_ALPHA: f64 = 1.0;
+/// Multi-similarity's weight of the negative pairs (GSV-Cities' 50).
+pub const MS_BETA: f64 = 50.0;
+/// Multi-similarity's similarity offset λ (GSV-Cities' 0).
+pub const MS_BASE: f64 = 0.0;
+/// Multi-similarity's pair-mining margin ε (GSV-Cities' 0.1).
+pub const MS_EPS: f64 = 0.1;
 
 impl LossKind {
     /// Every loss, in the order tables show them.
-    pub const ALL: [LossKind; 11] = [
+    pub const ALL: [LossKind; 12] = [
         Self::Triplet,
         Self::Quadruplet,
         Self::LazyTriplet,
@@ -52,6 +65,7 @@ impl LossKind {
         Self::Volume,
         Self::VolumeTriplet,
         Self::VolumeRatio,
+        Self::MultiSimilarity,
     ];
 
     /// The spec/CLI name (kebab-case).
@@ -68,6 +82,7 @@ impl LossKind {
             Self::Volume => "volume",
             Self::VolumeTriplet => "volume-triplet",
             Self::VolumeRatio => "volume-ratio",
+            Self::MultiSimilarity => "multi-similarity",
         }
     }
 
@@ -211,6 +226,22 @@ fn volume(t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     }
 }
 
+/// Multi-similarity per tuple (T): with s = 1 − d²/2 the cosine similarity of the anchor to each
+/// positive and negative, a negative counts when s + ε exceeds the least similar positive's, a
+/// positive when s − ε falls below the most similar negative's, and the loss is
+/// log(1 + Σ e^(−α(s⁺ − λ))) / α + log(1 + Σ e^(β(s⁻ − λ))) / β over the pairs that count.
+fn multi_similarity(dp: &Tensor, dn: &Tensor) -> Tensor {
+    let (sp, sn): (Tensor, Tensor) = (-(dp / 2.0) + 1.0, -(dn / 2.0) + 1.0);
+    let keep_n = (&sn + MS_EPS).gt_tensor(&sp.min_dim(1, true).0);
+    let keep_p = (&sp - MS_EPS).lt_tensor(&sn.max_dim(1, true).0);
+    // log(1 + Σ over kept e^x): pairs left out are -inf beside a 0 for the 1.
+    let soft = |x: Tensor, keep: &Tensor| {
+        let x = x.where_self(keep, &x.full_like(f64::NEG_INFINITY));
+        Tensor::cat(&[x.zeros_like().narrow(1, 0, 1), x], 1).logsumexp(1i64, false)
+    };
+    soft((sp - MS_BASE) * -MS_ALPHA, &keep_p) / MS_ALPHA + soft((sn - MS_BASE) * MS_BETA, &keep_n) / MS_BETA
+}
+
 /// The loss `kind` of a batch (a scalar tensor with gradient): the mean of [`per_tuple`].
 pub fn loss(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     per_tuple(kind, t, c).mean(None::<Kind>)
@@ -229,6 +260,9 @@ pub fn per_tuple(kind: LossKind, t: &Tuples<'_>, c: &LossConfig) -> Tensor {
     }
     let dp = sqdist(t.p, t.a); // (T, P)
     let dn = sqdist(t.n, t.a); // (T, N)
+    if kind == MultiSimilarity {
+        return multi_similarity(&dp, &dn);
+    }
     if kind == VolumeRatio {
         let log = |x: Tensor| x.clamp_min(1e-12).log();
         let d_plus = log(dp.min_dim(1, true).0);
@@ -281,4 +315,38 @@ pub fn split_tuples(
     let n = x.narrow(1, 1 + n_pos, n_neg);
     let o = other.then(|| x.select(1, 1 + n_pos + n_neg));
     (a, p, n, o)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    /// One tuple: anchor e0, positives and negatives at the given cosine similarities to it.
+    fn tuple(sp: &[f64], sn: &[f64]) -> (Tensor, Tensor, Tensor) {
+        let at = |s: f64| [s, (1.0 - s * s).sqrt()];
+        let rows = |v: &[f64]| {
+            let x: Vec<f64> = v.iter().flat_map(|&s| at(s)).collect();
+            Tensor::from_slice(&x).view([1, v.len() as i64, 2])
+        };
+        (Tensor::from_slice(&[1.0f64, 0.0]).view([1, 2]), rows(sp), rows(sn))
+    }
+
+    #[test]
+    fn multi_similarity_counts_only_the_pairs_its_mining_keeps() {
+        let ms = |sp: &[f64], sn: &[f64]| {
+            let (a, p, n) = tuple(sp, sn);
+            let dist = Tensor::zeros([1, sp.len() as i64], (Kind::Double, Device::Cpu));
+            let t = Tuples { a: &a, p: &p, n: &n, o: None, dist_m: &dist, distinct_p: None };
+            loss(LossKind::MultiSimilarity, &t, &LossConfig::default()).double_value(&[])
+        };
+        // Every positive more similar than every negative by more than ε: no pair counts.
+        assert_eq!(ms(&[0.9, 0.8], &[0.5, 0.6]), 0.0);
+        // A negative within ε of the least similar positive counts, with that positive:
+        // log(1 + e^(-α·0.8)) / α + log(1 + e^(β·0.75)) / β.
+        let want =
+            (1.0 + (-MS_ALPHA * 0.8f64).exp()).ln() / MS_ALPHA + (1.0 + (MS_BETA * 0.75f64).exp()).ln() / MS_BETA;
+        let got = ms(&[0.9, 0.8], &[0.5, 0.75]);
+        assert!((got - want).abs() < 1e-9, "{got} vs {want}");
+    }
 }

@@ -9,7 +9,10 @@
 //! - [`AccuracyTable`]: accuracy per condition and threshold, and Recall@N, printable as the
 //!   paper's table.
 //! - [`worlds`]: one recipe's tables on several worlds, with mean, range and the demo's bar.
+//! - [`repeats`]: recipes trained several times per world: mean ± sd, and differences judged
+//!   against the spread.
 
+pub mod repeats;
 pub mod worlds;
 
 use rayon::prelude::*;

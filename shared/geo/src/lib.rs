@@ -159,6 +159,9 @@ pub struct GeoIndex {
     /// Traversal (store sequence) of each point, for [`GeoConfig::other_traversal`]; without
     /// them every image counts as its own traversal.
     traversal: Option<Vec<u32>>,
+    /// Condition (the store's condition number) of each point, for
+    /// [`EpochMode::ConditionBalanced`]; without them every image shares one condition.
+    condition: Option<Vec<u8>>,
     tree: ImmutableKdTree<f64, 2>,
     /// Hashed grid of [`GRID_CELL`] cells over the points, for drawing random positives without
     /// enumerating all of them.
@@ -239,7 +242,7 @@ impl GeoIndex {
         let tree = ImmutableKdTree::new_from_slice(&pos);
         let heading = yaw.iter().map(|y| [y.cos(), y.sin()]).collect();
         let grid = Grid::new(&pos);
-        Ok(Self { pos, yaw, heading, ids, traversal: None, tree, grid })
+        Ok(Self { pos, yaw, heading, ids, traversal: None, condition: None, tree, grid })
     }
 
     /// Sets the traversal of every point (the store's sequence numbers).
@@ -247,6 +250,18 @@ impl GeoIndex {
         assert_eq!(traversal.len(), self.pos.len(), "one traversal per point");
         self.traversal = Some(traversal);
         self
+    }
+
+    /// Sets the condition of every point (the store's condition numbers).
+    pub fn with_conditions(mut self, condition: Vec<u8>) -> Self {
+        assert_eq!(condition.len(), self.pos.len(), "one condition per point");
+        self.condition = Some(condition);
+        self
+    }
+
+    /// Condition of index `i` (0 when the index has none).
+    pub fn condition(&self, i: u32) -> u8 {
+        self.condition.as_ref().map_or(0, |c| c[i as usize])
     }
 
     /// The index over a store's images of `split`.
@@ -260,7 +275,8 @@ impl GeoIndex {
             sel.iter().map(|e| [e.easting, e.northing]).collect(),
             sel.iter().map(|e| e.yaw).collect(),
         )?
-        .with_traversals(sel.iter().map(|e| e.sequence).collect()))
+        .with_traversals(sel.iter().map(|e| e.sequence).collect())
+        .with_conditions(sel.iter().map(|e| e.condition).collect()))
     }
 
     /// Number of indexed images.
@@ -463,8 +479,38 @@ pub enum EpochMode {
     /// The paper's: one anchor per metre of the reference traversal, a random train image within
     /// 1 m of that point (any traversal).
     ReferenceMetre,
+    /// One anchor per metre of the reference traversal as in [`EpochMode::ReferenceMetre`], but
+    /// drawn in two stages: a condition uniformly among those with a train image within 1 m, then
+    /// an image of it. Each condition is then an anchor equally often wherever every condition
+    /// passed, however many traversals of each the store holds.
+    ConditionBalanced,
     /// Every train image once.
     AllTrain,
+}
+
+/// [`EpochMode::parse`] as a clap value parser, naming the choices when it fails.
+pub fn parse_epoch_mode(s: &str) -> Result<EpochMode, String> {
+    EpochMode::parse(s).ok_or_else(|| format!("`{s}`: use reference-metre or condition-balanced"))
+}
+
+impl EpochMode {
+    /// Parses the spec/CLI name: `reference-metre` or `condition-balanced`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "reference-metre" => Some(Self::ReferenceMetre),
+            "condition-balanced" => Some(Self::ConditionBalanced),
+            _ => None,
+        }
+    }
+
+    /// The spec/CLI name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::ReferenceMetre => "reference-metre",
+            Self::ConditionBalanced => "condition-balanced",
+            Self::AllTrain => "all-train",
+        }
+    }
 }
 
 /// Points along a track every `step` metres, not bridging gaps longer than `max_gap`.
@@ -521,6 +567,18 @@ pub fn epoch_anchors(
             .filter_map(|p| {
                 let near = index.within(p, 1.0);
                 (!near.is_empty()).then(|| near[rng.random_range(0..near.len())])
+            })
+            .collect(),
+        EpochMode::ConditionBalanced => anchor_points(reference_track)
+            .into_iter()
+            .filter_map(|p| {
+                let near = index.within(p, 1.0);
+                let mut conditions: Vec<u8> = near.iter().map(|&i| index.condition(i)).collect();
+                conditions.sort_unstable();
+                conditions.dedup();
+                let c = *conditions.get(rng.random_range(0..conditions.len().max(1)))?;
+                let of: Vec<u32> = near.into_iter().filter(|&i| index.condition(i) == c).collect();
+                Some(of[rng.random_range(0..of.len())])
             })
             .collect(),
     };
@@ -850,6 +908,36 @@ mod tests {
         assert_eq!(resample_track(&gap, 1.0, 20.0).len(), 20);
         assert_eq!(anchor_points(&gap).len(), 20);
         assert_eq!(anchor_points(&track).len(), 198, "a dense track: one point per metre, nothing more");
+    }
+
+    #[test]
+    fn condition_balanced_anchors_give_each_condition_its_share_however_many_traversals_it_has() {
+        // Along 300 m, condition 0 passed five times (lanes 0.1 m apart), condition 1 once.
+        let lanes = [(0u8, 0.0), (0, 0.1), (0, 0.2), (0, 0.3), (0, 0.4), (1, 0.5)];
+        let (mut pos, mut cond) = (Vec::new(), Vec::new());
+        for &(c, y) in &lanes {
+            for x in 0..600 {
+                pos.push([x as f64 * 0.5, y]);
+                cond.push(c);
+            }
+        }
+        let n = pos.len();
+        let g = GeoIndex::new((0..n as u64).collect(), pos, vec![0.0; n]).unwrap().with_conditions(cond);
+        let track: Vec<[f64; 2]> = (0..300).map(|i| [i as f64, 0.0]).collect();
+        let share = |mode| {
+            let a = epoch_anchors(&g, &track, mode, 7, 0);
+            (a.len(), a.iter().filter(|&&i| g.condition(i) == 1).count() as f64 / a.len() as f64)
+        };
+        let (plain, plain_share) = share(EpochMode::ReferenceMetre);
+        let (balanced, balanced_share) = share(EpochMode::ConditionBalanced);
+        assert_eq!(plain, balanced, "one anchor per metre either way");
+        assert!((plain_share - 1.0 / 6.0).abs() < 0.06, "by traversal: {plain_share}");
+        assert!((balanced_share - 0.5).abs() < 0.08, "by condition: {balanced_share}");
+        let a = epoch_anchors(&g, &track, EpochMode::ConditionBalanced, 7, 0);
+        assert_eq!(a, epoch_anchors(&g, &track, EpochMode::ConditionBalanced, 7, 0), "deterministic");
+        assert_eq!(EpochMode::parse("condition-balanced"), Some(EpochMode::ConditionBalanced));
+        assert_eq!(EpochMode::parse(EpochMode::ReferenceMetre.name()), Some(EpochMode::ReferenceMetre));
+        assert_eq!(EpochMode::parse("all"), None);
     }
 
     #[test]

@@ -332,7 +332,7 @@ proptest! {
                 [[t, 0.0], [160.0, t], [160.0 - t, 160.0], [0.0, 160.0 - t]][leg]
             })
             .collect();
-        let windows = PaperWindows::new(&geo, &track, seed, quarry_features::policy::CachePolicy::PAPER);
+        let windows = PaperWindows::new(&geo, &track, seed, quarry_geo::EpochMode::ReferenceMetre, quarry_features::policy::CachePolicy::PAPER);
         let anchors = windows.anchors(epoch);
         prop_assume!(anchors.len() > 300);
         let mut cfg = MiningConfig::triplet();

@@ -18,6 +18,7 @@ pub struct PaperWindows<'a> {
     geo: &'a GeoIndex,
     track: Vec<[f64; 2]>,
     seed: u64,
+    mode: EpochMode,
     window: usize,
     lookahead: usize,
     /// Anchors per epoch: every epoch has the same count (one per reference metre with a
@@ -27,15 +28,17 @@ pub struct PaperWindows<'a> {
 }
 
 impl<'a> PaperWindows<'a> {
-    /// The windows of `policy` (a [`CachePolicy::PaperWindow`]) for the epochs of (`geo`, `track`, `seed`).
-    pub fn new(geo: &'a GeoIndex, track: &[[f64; 2]], seed: u64, policy: CachePolicy) -> Self {
+    /// The windows of `policy` (a [`CachePolicy::PaperWindow`]) for the epochs of (`geo`, `track`,
+    /// `seed`) with anchors chosen by `mode`.
+    pub fn new(geo: &'a GeoIndex, track: &[[f64; 2]], seed: u64, mode: EpochMode, policy: CachePolicy) -> Self {
         let (window, lookahead) = match policy {
             CachePolicy::PaperWindow { window, lookahead, .. } => (window, lookahead.max(1)),
             CachePolicy::WholeDatabase => (geo.len(), usize::MAX),
         };
-        let first = Arc::new(epoch_anchors(geo, track, EpochMode::ReferenceMetre, seed, 0));
+        let first = Arc::new(epoch_anchors(geo, track, mode, seed, 0));
         let per_epoch = first.len();
-        Self { geo, track: track.to_vec(), seed, window, lookahead, per_epoch, cache: Mutex::new(vec![(0, first)]) }
+        let cache = Mutex::new(vec![(0, first)]);
+        Self { geo, track: track.to_vec(), seed, mode, window, lookahead, per_epoch, cache }
     }
 
     /// The anchors of `epoch` (as the miners mine them).
@@ -44,7 +47,7 @@ impl<'a> PaperWindows<'a> {
         if let Some((_, a)) = c.iter().find(|(e, _)| *e == epoch) {
             return a.clone();
         }
-        let a = Arc::new(epoch_anchors(self.geo, &self.track, EpochMode::ReferenceMetre, self.seed, epoch));
+        let a = Arc::new(epoch_anchors(self.geo, &self.track, self.mode, self.seed, epoch));
         if c.len() >= 4 {
             c.remove(0);
         }

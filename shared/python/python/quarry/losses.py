@@ -1,7 +1,8 @@
 """The paper's losses in PyTorch, on L2-normalised descriptors of a step's tuples: triplet,
 quadruplet, lazy and "evil" (farthest positive) variants, the distance and Huber terms, and the
 volume loss in its plain, log and hinged forms, and the volume loss plus the triplet loss or
-plus hinges on log distances (squared Euclidean distances, mean over tuples).
+plus hinges on log distances (squared Euclidean distances, mean over tuples); beside them, as a
+comparison, the multi-similarity loss current VPR training uses.
 
 They are the same functions as the tch trainer's (`services/trainer/src/loss.rs`): its tests
 (`services/trainer/tests/reference.rs`) run both on the same random and degenerate tuples and
@@ -22,6 +23,9 @@ import torch
 #: the metric distance it is scaled by, the Huber delta, the volume loss's rank and margin, and
 #: the weight of volume-triplet's triplet term.
 M1, M2, LAM, FMAX2, DMAX, HUBER, RANK, VMARGIN, TW = 0.1, 0.2, 0.5, 2.0, 10.0, 0.1, 10, 0.1, 1.0
+#: Multi-similarity's positive and negative weights, similarity offset and pair-mining margin
+#: (GSV-Cities' and MixVPR's settings).
+MS_ALPHA, MS_BETA, MS_BASE, MS_EPS = 1.0, 50.0, 0.0, 0.1
 
 
 def d2(x, y):
@@ -77,6 +81,23 @@ def volume(a, p, n, form="plain"):
     return v.mean()
 
 
+def multi_similarity(a, p, n):
+    """Multi-similarity (Wang et al. 2019) with its pair mining inside each tuple: with s = 1 -
+    d2 / 2, a negative counts when s + MS_EPS exceeds the least similar positive's, a positive
+    when s - MS_EPS falls below the most similar negative's; log(1 + sum exp(-alpha (s_p -
+    base))) / alpha + log(1 + sum exp(beta (s_n - base))) / beta over the pairs that count."""
+    sp, sn = 1 - d2(p, a) / 2, 1 - d2(n, a) / 2
+    keep_n = sn + MS_EPS > sp.min(1, keepdim=True).values
+    keep_p = sp - MS_EPS < sn.max(1, keepdim=True).values
+
+    def soft(x, keep):
+        x = torch.where(keep, x, torch.full_like(x, float("-inf")))
+        return torch.logsumexp(torch.cat([torch.zeros_like(x[:, :1]), x], 1), 1)
+
+    pos = soft(-MS_ALPHA * (sp - MS_BASE), keep_p) / MS_ALPHA
+    return (pos + soft(MS_BETA * (sn - MS_BASE), keep_n) / MS_BETA).mean()
+
+
 LOSSES = {
     "triplet": lambda a, p, n, o, d: triplet_like(a, p, n, o, d),
     "quadruplet": lambda a, p, n, o, d: triplet_like(a, p, n, o, d, quad=True),
@@ -96,6 +117,7 @@ LOSSES = {
     # The same with hinges on log distances (scale-free, like the log volume loss).
     "volume-ratio": lambda a, p, n, o, d: volume(a, p, n, "plain") + TW * ratio_hinges(a, p, n),
     "volume-ratio-log": lambda a, p, n, o, d: volume(a, p, n, "log") + TW * ratio_hinges(a, p, n),
+    "multi-similarity": lambda a, p, n, o, d: multi_similarity(a, p, n),
 }
 
 

@@ -1,0 +1,318 @@
+//! `quarry ablate`: recipes (launch specs) each trained R times per synthetic world with
+//! different training seeds, as `quarry demo` trains one, and the table of every figure as
+//! mean ± sd over the runs, each recipe against the first, and the demo's bar per world.
+//!
+//! Every run keeps its directory (`<dir>/world-<w>/<recipe>/seed-<s>`: the launch's logs, the
+//! eval tables) and a `run.json` written last: a second call with the same recipes reuses the
+//! finished runs, so an interrupted ablation goes on where it stopped and `--report-only`
+//! prints the table of what is done.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use quarry_eval::repeats::Ablation;
+use quarry_eval::AccuracyTable;
+
+use crate::cli::AblateArgs;
+
+/// One run of the plan.
+struct Planned {
+    recipe: String,
+    spec: PathBuf,
+    world: u64,
+    seed: u64,
+    dir: PathBuf,
+}
+
+/// What `run.json` records of a finished run.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+struct Finished {
+    /// What was trained: the spec's text and the budget (a changed recipe is not reused).
+    recipe: String,
+    wall_s: f64,
+    steps: u64,
+    tuples: u64,
+}
+
+/// The recipe's identity: the spec's text and the settings that change what is trained.
+fn identity(spec: &Path, args: &AblateArgs) -> Result<String> {
+    let text = std::fs::read_to_string(spec).with_context(|| format!("reading spec {}", spec.display()))?;
+    Ok(format!("minutes: {:?}\npca_images: {}\n---\n{text}", args.minutes, args.pca_images))
+}
+
+/// The runs, recipe-major then world then seed; refuses two recipes of one name.
+fn plan(args: &AblateArgs) -> Result<Vec<Planned>> {
+    anyhow::ensure!(args.repeats >= 1, "--repeats must be at least 1");
+    anyhow::ensure!(!args.worlds.is_empty(), "--worlds names no world");
+    let mut names: Vec<String> = Vec::new();
+    let mut out = Vec::new();
+    for spec in &args.specs {
+        let recipe = spec
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .with_context(|| format!("{}: not a spec file", spec.display()))?;
+        if names.contains(&recipe) {
+            bail!("two recipes are named `{recipe}` (the spec's file name): rename one");
+        }
+        names.push(recipe.clone());
+        let base = quarry_launcher::Launch::from_file(spec, Some("ablate"))?.spec.run.seed;
+        for &world in &args.worlds {
+            for r in 0..args.repeats as u64 {
+                let seed = base + r;
+                let dir = args.dir.join(format!("world-{world}")).join(&recipe).join(format!("seed-{seed}"));
+                out.push(Planned { recipe: recipe.clone(), spec: spec.clone(), world, seed, dir });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A finished run's record, if `dir` holds one; an error when it was trained with another recipe
+/// (its results are not overwritten).
+fn finished(p: &Planned, recipe: &str) -> Result<Option<Finished>> {
+    let path = p.dir.join("run.json");
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
+    let f: Finished = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a run record (remove it to run again)", path.display()))?;
+    if f.recipe != recipe {
+        bail!(
+            "{} holds a finished run of another recipe than {} now is (or another --minutes / --pca-images): \
+             remove that directory, or give another --dir",
+            p.dir.display(),
+            p.spec.display()
+        );
+    }
+    Ok(Some(f))
+}
+
+/// The table of a finished run.
+fn table_of(dir: &Path) -> Result<AccuracyTable> {
+    let path = dir.join("eval").join("eval.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    serde_json::from_value(v["table"].clone()).with_context(|| format!("{}: no eval table", path.display()))
+}
+
+/// `quarry ablate`.
+pub fn run(args: &AblateArgs) -> Result<()> {
+    let plan = plan(args)?;
+    let mut recipes = Vec::new();
+    for spec in &args.specs {
+        recipes.push(identity(spec, args)?);
+    }
+    let recipe_of = |p: &Planned| &recipes[args.specs.iter().position(|s| s == &p.spec).expect("planned from specs")];
+    let mut todo = Vec::new();
+    let mut done: Vec<(usize, Finished)> = Vec::new();
+    for (i, p) in plan.iter().enumerate() {
+        match finished(p, recipe_of(p))? {
+            Some(f) => done.push((i, f)),
+            None => todo.push(i),
+        }
+    }
+    let budget = |p: &Planned| -> Result<String> {
+        let launch = quarry_launcher::Launch::from_file(&p.spec, Some("ablate"))?;
+        Ok(match args.minutes.or(launch.spec.trainer.max_minutes) {
+            Some(m) => format!("{m} min"),
+            None => format!("{} steps", launch.spec.run.steps),
+        })
+    };
+    println!(
+        "ablation: {} recipe(s) × {} world(s) × {} run(s) = {} runs, {} finished, {} to run \
+         (each: training for {} plus ~3 min of evaluation)",
+        args.specs.len(),
+        args.worlds.len(),
+        args.repeats,
+        plan.len(),
+        done.len(),
+        todo.len(),
+        plan.first().map(budget).transpose()?.unwrap_or_default()
+    );
+    if !args.report_only {
+        let started = Instant::now();
+        for (k, &i) in todo.iter().enumerate() {
+            let p = &plan[i];
+            let eta = match k {
+                0 => String::new(),
+                _ => format!(
+                    ", ~{:.0} min left",
+                    started.elapsed().as_secs_f64() / k as f64 * (todo.len() - k) as f64 / 60.0
+                ),
+            };
+            println!(
+                "\n=== ablate run {}/{}: recipe {}, world {}, training seed {} ({}){eta}",
+                k + 1,
+                todo.len(),
+                p.recipe,
+                p.world,
+                p.seed,
+                p.dir.display()
+            );
+            let store = crate::synthetic_store(&args.dir.join(format!("world-{}", p.world)), args.preset, p.world)?;
+            let _ = std::fs::remove_file(p.dir.join("eval").join("eval.json"));
+            std::fs::create_dir_all(&p.dir).with_context(|| format!("creating {}", p.dir.display()))?;
+            let t = Instant::now();
+            let trained = crate::train_and_evaluate(&crate::TrainEval {
+                store: store.clone(),
+                spec: p.spec.clone(),
+                dir: p.dir.clone(),
+                minutes: args.minutes,
+                seed: Some(p.seed),
+                pca_images: args.pca_images,
+            })?;
+            println!("{}", crate::demo_verdict(&trained.table, &store)?);
+            let f = Finished {
+                recipe: recipe_of(p).clone(),
+                wall_s: t.elapsed().as_secs_f64(),
+                steps: trained.summary.steps,
+                tuples: trained.summary.tuples,
+            };
+            quarry_store::writer::write_atomic(&p.dir.join("run.json"), serde_json::to_string_pretty(&f)?.as_bytes())?;
+            done.push((i, f));
+        }
+    }
+    report(args, &plan, &mut done)
+}
+
+/// Prints (and writes to `<dir>/ablate.json`) the table, the comparisons and the bars of the
+/// finished runs.
+fn report(args: &AblateArgs, plan: &[Planned], done: &mut [(usize, Finished)]) -> Result<()> {
+    done.sort_by_key(|(i, _)| *i);
+    if done.is_empty() {
+        println!("no run of this ablation has finished yet");
+        return Ok(());
+    }
+    let mut runs = Vec::new();
+    for (i, _) in done.iter() {
+        let p = &plan[*i];
+        runs.push((p.recipe.clone(), p.world.to_string(), p.seed, table_of(&p.dir)?));
+    }
+    let ablation = Ablation::new(&runs, args.at).map_err(anyhow::Error::msg)?;
+    println!("\n{ablation}");
+    let comparisons = ablation.comparisons();
+    if !comparisons.is_empty() {
+        println!("trained cross mean, each recipe against the first (a difference only beyond the sum of the sds):");
+        for c in &comparisons {
+            println!("  {c}");
+        }
+    }
+    let bars = ablation.bars(args.margin);
+    if !bars.is_empty() {
+        println!(
+            "bar on the means over runs: trained cross mean >= {} points above raw pixels and untrained, no condition below untrained",
+            args.margin
+        );
+        for b in &bars {
+            println!(
+                "  {:<24} world {:<4} {} ({} of {} runs met it alone)",
+                b.recipe, b.on_means.world, b.on_means, b.runs_met, b.runs
+            );
+        }
+    }
+    let wall: f64 = done.iter().map(|(_, f)| f.wall_s).sum();
+    println!(
+        "cost: {} finished runs, {} of wall time in all ({:.1} min a run), steps a run {}",
+        done.len(),
+        if wall >= 5400.0 { format!("{:.1} h", wall / 3600.0) } else { format!("{:.1} min", wall / 60.0) },
+        wall / 60.0 / done.len() as f64,
+        steps_range(done)
+    );
+    let json = serde_json::json!({
+        "ablation": ablation,
+        "comparisons": comparisons,
+        "bars": bars,
+        "runs": done.iter().map(|(i, f)| {
+            let p = &plan[*i];
+            serde_json::json!({
+                "recipe": p.recipe, "world": p.world, "seed": p.seed, "dir": p.dir,
+                "wall_s": f.wall_s, "steps": f.steps, "tuples": f.tuples,
+            })
+        }).collect::<Vec<_>>(),
+    });
+    std::fs::create_dir_all(&args.dir).with_context(|| format!("creating {}", args.dir.display()))?;
+    let out = args.dir.join("ablate.json");
+    quarry_store::writer::write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// "min-max" of the runs' steps (one number when equal).
+fn steps_range(done: &[(usize, Finished)]) -> String {
+    let lo = done.iter().map(|(_, f)| f.steps).min().unwrap_or(0);
+    let hi = done.iter().map(|(_, f)| f.steps).max().unwrap_or(0);
+    if lo == hi {
+        lo.to_string()
+    } else {
+        format!("{lo}-{hi}")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    fn args(extra: &[&str]) -> AblateArgs {
+        let mut v = vec!["quarry", "ablate"];
+        v.extend_from_slice(extra);
+        match crate::cli::Cli::parse_from(v).command {
+            crate::cli::Command::Ablate(a) => a,
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_plan_gives_each_recipe_the_same_seeds_on_every_world_and_refuses_twins() {
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = |name: &str, seed: u64| {
+            let p = tmp.path().join(format!("{name}.toml"));
+            std::fs::write(
+                &p,
+                format!("[run]\nstore = \"x\"\nsteps = 10\nseed = {seed}\n[trainer]\nkind = \"null\"\n"),
+            )
+            .unwrap();
+            p
+        };
+        let (a, b) = (spec("a", 1), spec("b", 1));
+        let dir = tmp.path().join("abl");
+        let d = dir.to_str().unwrap();
+        let x = args(&[
+            "--spec",
+            a.to_str().unwrap(),
+            "--spec",
+            b.to_str().unwrap(),
+            "--worlds",
+            "2,5",
+            "--repeats",
+            "2",
+            "--dir",
+            d,
+        ]);
+        let p = plan(&x).unwrap();
+        let got: Vec<(String, u64, u64)> = p.iter().map(|p| (p.recipe.clone(), p.world, p.seed)).collect();
+        let want = |r: &str| [(r, 2, 1), (r, 2, 2), (r, 5, 1), (r, 5, 2)].map(|(r, w, s)| (r.to_string(), w, s));
+        assert_eq!(got, [want("a"), want("b")].concat());
+        assert_eq!(p[3].dir, dir.join("world-5").join("a").join("seed-2"));
+
+        // A finished run is reused only for the recipe it trained.
+        let f = Finished { recipe: identity(&a, &x).unwrap(), wall_s: 1.0, steps: 5, tuples: 10 };
+        std::fs::create_dir_all(&p[0].dir).unwrap();
+        std::fs::write(p[0].dir.join("run.json"), serde_json::to_string(&f).unwrap()).unwrap();
+        assert_eq!(finished(&p[0], &f.recipe).unwrap().map(|f| f.steps), Some(5));
+        assert!(finished(&p[1], &f.recipe).unwrap().is_none(), "not run yet");
+        let longer = args(&["--spec", a.to_str().unwrap(), "--minutes", "30", "--dir", d]);
+        let e = finished(&p[0], &identity(&a, &longer).unwrap()).unwrap_err().to_string();
+        assert!(e.contains("another recipe") && e.contains("seed-1"), "{e}");
+        std::fs::write(p[0].dir.join("run.json"), "{").unwrap();
+        let e = format!("{:#}", finished(&p[0], &f.recipe).unwrap_err());
+        assert!(e.contains("run.json: not a run record"), "{e}");
+
+        let twin = tmp.path().join("sub");
+        std::fs::create_dir(&twin).unwrap();
+        std::fs::copy(&a, twin.join("a.toml")).unwrap();
+        let t = twin.join("a.toml");
+        let e = plan(&args(&["--spec", a.to_str().unwrap(), "--spec", t.to_str().unwrap()])).err().unwrap().to_string();
+        assert!(e.contains("two recipes are named `a`"), "{e}");
+        assert!(plan(&args(&["--spec", a.to_str().unwrap(), "--repeats", "0"])).is_err());
+    }
+}
