@@ -20,9 +20,39 @@ use crate::cli::AblateArgs;
 struct Planned {
     recipe: String,
     spec: PathBuf,
-    world: u64,
+    world: World,
     seed: u64,
     dir: PathBuf,
+}
+
+/// A world of the ablation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum World {
+    /// The synthetic world of this seed.
+    Synthetic(u64),
+    /// Nordland's real images.
+    Nordland,
+}
+
+impl World {
+    fn parse(s: &str) -> Result<Self> {
+        match s.trim() {
+            "nordland" => Ok(Self::Nordland),
+            t => t
+                .parse()
+                .map(Self::Synthetic)
+                .map_err(|_| anyhow::anyhow!("--worlds: `{t}` is neither a world's seed (a number) nor `nordland`")),
+        }
+    }
+}
+
+impl std::fmt::Display for World {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Synthetic(s) => write!(f, "{s}"),
+            Self::Nordland => write!(f, "nordland"),
+        }
+    }
 }
 
 /// What `run.json` records of a finished run.
@@ -57,7 +87,8 @@ fn plan(args: &AblateArgs) -> Result<Vec<Planned>> {
         }
         names.push(recipe.clone());
         let base = quarry_launcher::Launch::from_file(spec, Some("ablate"))?.spec.run.seed;
-        for &world in &args.worlds {
+        for w in &args.worlds {
+            let world = World::parse(w)?;
             for r in 0..args.repeats as u64 {
                 let seed = base + r;
                 let dir = args.dir.join(format!("world-{world}")).join(&recipe).join(format!("seed-{seed}"));
@@ -148,7 +179,11 @@ pub fn run(args: &AblateArgs) -> Result<()> {
                 p.seed,
                 p.dir.display()
             );
-            let store = crate::synthetic_store(&args.dir.join(format!("world-{}", p.world)), args.preset, p.world)?;
+            let home = args.dir.join(format!("world-{}", p.world));
+            let store = match p.world {
+                World::Synthetic(seed) => crate::synthetic_store(&home, args.preset, seed)?,
+                World::Nordland => crate::nordland_store(&home, &args.nordland)?,
+            };
             let _ = std::fs::remove_file(p.dir.join("eval").join("eval.json"));
             std::fs::create_dir_all(&p.dir).with_context(|| format!("creating {}", p.dir.display()))?;
             let t = Instant::now();
@@ -224,7 +259,7 @@ fn report(args: &AblateArgs, plan: &[Planned], done: &mut [(usize, Finished)]) -
         "runs": done.iter().map(|(i, f)| {
             let p = &plan[*i];
             serde_json::json!({
-                "recipe": p.recipe, "world": p.world, "seed": p.seed, "dir": p.dir,
+                "recipe": p.recipe, "world": p.world.to_string(), "seed": p.seed, "dir": p.dir,
                 "wall_s": f.wall_s, "steps": f.steps, "tuples": f.tuples,
             })
         }).collect::<Vec<_>>(),
@@ -289,8 +324,10 @@ mod tests {
             d,
         ]);
         let p = plan(&x).unwrap();
-        let got: Vec<(String, u64, u64)> = p.iter().map(|p| (p.recipe.clone(), p.world, p.seed)).collect();
-        let want = |r: &str| [(r, 2, 1), (r, 2, 2), (r, 5, 1), (r, 5, 2)].map(|(r, w, s)| (r.to_string(), w, s));
+        let got: Vec<(String, World, u64)> = p.iter().map(|p| (p.recipe.clone(), p.world, p.seed)).collect();
+        let want = |r: &str| {
+            [(r, 2, 1), (r, 2, 2), (r, 5, 1), (r, 5, 2)].map(|(r, w, s)| (r.to_string(), World::Synthetic(w), s))
+        };
         assert_eq!(got, [want("a"), want("b")].concat());
         assert_eq!(p[3].dir, dir.join("world-5").join("a").join("seed-2"));
 
@@ -314,5 +351,12 @@ mod tests {
         let e = plan(&args(&["--spec", a.to_str().unwrap(), "--spec", t.to_str().unwrap()])).err().unwrap().to_string();
         assert!(e.contains("two recipes are named `a`"), "{e}");
         assert!(plan(&args(&["--spec", a.to_str().unwrap(), "--repeats", "0"])).is_err());
+        let nordland = plan(&args(&["--spec", a.to_str().unwrap(), "--worlds", "nordland", "--dir", d])).unwrap();
+        assert_eq!(
+            (nordland[0].world, nordland[0].dir.parent().unwrap()),
+            (World::Nordland, &*dir.join("world-nordland").join("a"))
+        );
+        let e = plan(&args(&["--spec", a.to_str().unwrap(), "--worlds", "2,five"])).err().unwrap().to_string();
+        assert!(e.contains("`five` is neither"), "{e}");
     }
 }

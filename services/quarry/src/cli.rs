@@ -248,10 +248,11 @@ pub struct AblateArgs {
     /// the reference the others are compared with.
     #[arg(long = "spec", required = true)]
     pub specs: Vec<PathBuf>,
-    /// Seeds of the synthetic worlds, comma-separated (choose settings on the validation worlds
-    /// 2 and 5; report on 1, 3 and 4).
+    /// The worlds, comma-separated: seeds of synthetic worlds (choose settings on the validation
+    /// worlds 2 and 5; report on 1, 3 and 4), or `nordland` (the real summer/winter images of
+    /// `--nordland`, its test stretch).
     #[arg(long, value_delimiter = ',', default_value = "2,5")]
-    pub worlds: Vec<u64>,
+    pub worlds: Vec<String>,
     /// Runs per recipe and world; run r trains with the spec's `[run] seed` + r, so every
     /// recipe meets the same seeds.
     #[arg(long, default_value_t = 3)]
@@ -278,6 +279,9 @@ pub struct AblateArgs {
     /// Train nothing: the report of the runs already finished.
     #[arg(long)]
     pub report_only: bool,
+    /// Nordland's folder (summer/, winter/, low_texture.txt), for `--worlds nordland`.
+    #[arg(long, default_value = "../shared/data/nordland")]
+    pub nordland: PathBuf,
 }
 
 /// `quarry look`.

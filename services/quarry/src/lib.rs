@@ -248,7 +248,7 @@ pub fn synthetic_store(dir: &Path, preset: cli::PresetArg, seed: u64) -> Result<
 }
 
 /// The Nordland store in `dir`, imported from `root` (reused when imported from it before).
-fn nordland_store(dir: &Path, root: &Path) -> Result<PathBuf> {
+pub fn nordland_store(dir: &Path, root: &Path) -> Result<PathBuf> {
     anyhow::ensure!(
         root.join("summer").is_dir() && root.join("winter").is_dir(),
         "no Nordland images at {} (summer/, winter/): the demo reads them from the kit beside the clone; \

@@ -322,30 +322,10 @@ impl std::fmt::Display for Ablation {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::AccuracyRow;
 
     /// A table of raw pixels, untrained and trained rows; `acc` per row: [same, night, rain].
     fn table(trained: &str, acc: [[f64; 3]; 3]) -> AccuracyTable {
-        let names = ["raw pixels", "untrained small", trained];
-        AccuracyTable {
-            thresholds: vec![10.0],
-            conditions: vec!["same:overcast".into(), "night".into(), "rain".into()],
-            counts: vec![10, 10, 10],
-            in_mean: vec![false, true, true],
-            rows: names
-                .iter()
-                .zip(acc)
-                .map(|(name, a)| AccuracyRow {
-                    name: name.to_string(),
-                    acc: a.iter().map(|&x| vec![x]).collect(),
-                    dist_m: vec![],
-                    step: 0,
-                    recall: vec![],
-                })
-                .collect(),
-            recall_n: vec![],
-            recall_m: 25.0,
-        }
+        crate::worlds::tests::table(&[("raw pixels", acc[0]), ("untrained small", acc[1]), (trained, acc[2])])
     }
 
     #[test]

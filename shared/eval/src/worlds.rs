@@ -182,11 +182,13 @@ impl std::fmt::Display for Worlds {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::AccuracyRow;
 
-    fn table(acc: &[(&str, [f64; 3])]) -> AccuracyTable {
+    /// A table at 5 and 10 m (all 0 at 5 m) of conditions same:overcast, night, rain; `acc`
+    /// per row: the 10 m accuracies.
+    pub(crate) fn table(acc: &[(&str, [f64; 3])]) -> AccuracyTable {
         AccuracyTable {
             thresholds: vec![5.0, 10.0],
             conditions: vec!["same:overcast".into(), "night".into(), "rain".into()],
