@@ -19,9 +19,9 @@ pub struct Cli {
 /// Top-level commands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// The main job, about 20 minutes on 2 cores: build the `small` synthetic world (once, ~2
-    /// min), evaluate raw pixels and the untrained network, train for 15 minutes in a
-    /// multi-process launch (deploy/demo.toml), evaluate again and print the accuracy table,
+    /// The main job, about 25 minutes on 2 cores: build the `small` synthetic world (once, ~2
+    /// min), evaluate raw pixels and the untrained network, train for 5,000 steps (~20 minutes)
+    /// in a multi-process launch (deploy/demo.toml), evaluate again and print the accuracy table,
     /// its verdict, charts and TensorBoard scalars (under `--dir`).
     Demo(DemoArgs),
     /// Render the built-in synthetic world (a RobotCar stand-in) into a store.
@@ -873,7 +873,7 @@ mod tests {
     #[test]
     fn the_demo_help_says_it_trains_and_evaluates_and_for_how_long() {
         let h = help(&["demo"]);
-        for words in ["train for 15 minutes", "evaluate again", "TensorBoard", "~2"] {
+        for words in ["train for 5,000 steps", "evaluate again", "TensorBoard", "~2"] {
             assert!(h.contains(words), "`quarry demo --help` lacks {words:?}: {h}");
         }
         assert!(!help(&["store"]).contains("Build,"), "there is no `store build`");

@@ -41,8 +41,21 @@ impl Spread {
 }
 
 impl std::fmt::Display for Spread {
+    /// `mean ± sd`; one run has no spread, and shows its figure alone (in the same width).
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{:5.1} ± {:4.1}", self.mean, self.sd)
+        match self.n {
+            0 | 1 => write!(f, "{:5.1}       ", self.mean),
+            _ => write!(f, "{:5.1} ± {:4.1}", self.mean, self.sd),
+        }
+    }
+}
+
+/// "1 run", "3 runs".
+fn runs(n: usize) -> String {
+    if n == 1 {
+        "1 run".into()
+    } else {
+        format!("{n} runs")
     }
 }
 
@@ -284,12 +297,12 @@ impl std::fmt::Display for Ablation {
             let trained = |g: &Group| g.runs.bar_rows().map(|(t, _, _)| t);
             for (r, name) in first.runs.rows.iter().enumerate() {
                 if Some(r) != trained(first) && name != "upper bound" {
-                    lines.push((format!("{name} ({} runs)", first.seeds.len()), cells(first, r)));
+                    lines.push((format!("{name} ({})", runs(first.seeds.len())), cells(first, r)));
                 }
             }
             for g in &groups {
                 if let Some(t) = trained(g) {
-                    lines.push((format!("{}: {} ({} runs)", g.recipe, g.runs.rows[t], g.seeds.len()), cells(g, t)));
+                    lines.push((format!("{}: {} ({})", g.recipe, g.runs.rows[t], runs(g.seeds.len())), cells(g, t)));
                 }
             }
             let w = lines.iter().map(|l| l.0.chars().count()).max().unwrap_or(0);
@@ -311,7 +324,7 @@ impl std::fmt::Display for Ablation {
             writeln!(f, "\ntrained {MEAN} over worlds (mean of the world means ± pooled within-world sd):")?;
             for recipe in &self.recipes {
                 if let Some(s) = self.over_worlds(recipe) {
-                    writeln!(f, "  {recipe:<24} {s}  ({} runs)", s.n)?;
+                    writeln!(f, "  {recipe:<24} {s}  ({})", runs(s.n))?;
                 }
             }
         }
@@ -337,6 +350,7 @@ mod tests {
         let p = Spread::pooled(&[&[0.5, 0.6, 0.7], &[0.1, 0.2, 0.3]]);
         assert!((p.mean - 40.0).abs() < 1e-9 && (p.sd - 10.0).abs() < 1e-9 && p.n == 6, "{p:?}");
         assert_eq!(s.to_string(), " 60.0 ± 10.0");
+        assert_eq!(Spread::of(&[0.4]).to_string(), " 40.0       ", "one run: no spread shown");
     }
 
     #[test]
