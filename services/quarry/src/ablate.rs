@@ -65,10 +65,11 @@ struct Finished {
     tuples: u64,
 }
 
-/// The recipe's identity: the spec's text and the settings that change what is trained.
+/// The recipe's identity: the parsed spec (its defaults filled in, comments and layout left out)
+/// and the settings that change what is trained.
 fn identity(spec: &Path, args: &AblateArgs) -> Result<String> {
-    let text = std::fs::read_to_string(spec).with_context(|| format!("reading spec {}", spec.display()))?;
-    Ok(format!("minutes: {:?}\npca_images: {}\n---\n{text}", args.minutes, args.pca_images))
+    let text = format!("{:#?}", quarry_launcher::Launch::from_file(spec, Some("ablate"))?.spec);
+    Ok(format!("preset: {:?}\nminutes: {:?}\npca_images: {}\n---\n{text}", args.preset, args.minutes, args.pca_images))
 }
 
 /// The runs, recipe-major then world then seed; refuses two recipes of one name.
@@ -108,7 +109,7 @@ fn finished(p: &Planned, recipe: &str) -> Result<Option<Finished>> {
         .with_context(|| format!("{}: not a run record (remove it to run again)", path.display()))?;
     if f.recipe != recipe {
         bail!(
-            "{} holds a finished run of another recipe than {} now is (or another --minutes / --pca-images): \
+            "{} holds a finished run of another recipe than {} now is (or another --preset / --minutes / --pca-images): \
              remove that directory, or give another --dir",
             p.dir.display(),
             p.spec.display()
@@ -144,7 +145,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
     let budget = |p: &Planned| -> Result<String> {
         let launch = quarry_launcher::Launch::from_file(&p.spec, Some("ablate"))?;
         Ok(match args.minutes.or(launch.spec.trainer.max_minutes) {
-            Some(m) => format!("{m} min"),
+            Some(m) => format!("{} steps or {m} min, whichever comes first", launch.spec.run.steps),
             None => format!("{} steps", launch.spec.run.steps),
         })
     };
@@ -196,6 +197,15 @@ pub fn run(args: &AblateArgs) -> Result<()> {
                 pca_images: args.pca_images,
             })?;
             println!("{}", crate::demo_verdict(&trained.table, &store)?);
+            // A run cut short by Ctrl-C or SIGTERM trained less than its recipe: not a finished run.
+            if quarry_ipc::stop_flag().load(std::sync::atomic::Ordering::Relaxed) {
+                bail!(
+                    "stopped: run {} of {} ({}) was cut short and is not recorded; the same command runs it again",
+                    k + 1,
+                    todo.len(),
+                    p.dir.display()
+                );
+            }
             let f = Finished {
                 recipe: recipe_of(p).clone(),
                 wall_s: t.elapsed().as_secs_f64(),
