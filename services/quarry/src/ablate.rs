@@ -192,6 +192,8 @@ pub fn run(args: &AblateArgs) -> Result<()> {
                 store: store.clone(),
                 spec: p.spec.clone(),
                 dir: p.dir.clone(),
+                // Its own id: an ablation runs beside a demo or another ablation.
+                run_id: format!("ablate-{}", std::process::id()),
                 minutes: args.minutes,
                 seed: Some(p.seed),
                 pca_images: args.pca_images,

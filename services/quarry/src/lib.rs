@@ -97,7 +97,8 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
     } else {
         (synthetic_store(&dir, args.preset, args.seed)?, args.spec.clone())
     };
-    let plan = TrainEval { store, spec, dir, minutes: args.minutes, seed: None, pca_images: args.pca_images };
+    let run_id = "demo".to_string();
+    let plan = TrainEval { store, spec, dir, run_id, minutes: args.minutes, seed: None, pca_images: args.pca_images };
     let done = train_and_evaluate(&plan)?;
     println!("{}", demo_verdict(&done.table, &plan.store)?);
     println!("wrote {} and {}", done.json.display(), done.png.display());
@@ -123,6 +124,8 @@ pub struct TrainEval {
     pub spec: PathBuf,
     /// Working directory: the launch's logs in `<dir>/launch`, the tables in `<dir>/eval`.
     pub dir: PathBuf,
+    /// The launch's run id (two runs at once need two).
+    pub run_id: String,
     /// Training budget in minutes (default: the spec's `max_minutes`).
     pub minutes: Option<f64>,
     /// Training seed (default: the spec's `[run] seed`): the network's initialisation, the
@@ -148,7 +151,7 @@ pub struct Trained {
 /// the trained network, and writes the combined table to `<dir>/eval`.
 pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
     let (store, dir) = (&p.store, &p.dir);
-    let mut launch = quarry_launcher::Launch::from_file(&p.spec, Some("demo"))?;
+    let mut launch = quarry_launcher::Launch::from_file(&p.spec, Some(&p.run_id))?;
     launch.spec.run.store = store.clone();
     if let Some(m) = p.minutes {
         launch.spec.trainer.max_minutes = Some(m);
