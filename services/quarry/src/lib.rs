@@ -187,7 +187,9 @@ pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
     let log_dir = dir.join("launch");
     // A new run trains from scratch: the previous run's checkpoints would be resumed otherwise.
     let _ = std::fs::remove_dir_all(log_dir.join("checkpoints"));
-    let minutes = launch.spec.trainer.max_minutes.map_or("its step budget".to_string(), |m| format!("{m} minutes"));
+    let steps = launch.spec.run.steps;
+    let minutes =
+        launch.spec.trainer.max_minutes.map_or(format!("{steps} steps"), |m| format!("{steps} steps or {m} minutes"));
     println!(
         "== training: {} miner(s), {} decoder(s), feature cache, {} trainer ({arch}, {} loss, seed {}), for {minutes}; logs in {}",
         launch.spec.miners.count,
