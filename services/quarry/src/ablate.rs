@@ -7,19 +7,28 @@
 //! finished runs, so an interrupted ablation goes on where it stopped and `--report-only`
 //! prints the table of what is done.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use quarry_eval::repeats::Ablation;
-use quarry_eval::AccuracyTable;
 
 use crate::cli::AblateArgs;
 
+/// A recipe: a spec, parsed once.
+struct Recipe {
+    /// The spec's file name.
+    name: String,
+    spec: PathBuf,
+    launch: quarry_launcher::Launch,
+    /// What a finished run records of it ([`identity`]): a changed recipe is not reused.
+    identity: String,
+}
+
 /// One run of the plan.
 struct Planned {
-    recipe: String,
-    spec: PathBuf,
+    /// Index into the recipes.
+    recipe: usize,
     world: World,
     seed: u64,
     dir: PathBuf,
@@ -67,33 +76,42 @@ struct Finished {
 
 /// The recipe's identity: the parsed spec (its defaults filled in, comments and layout left out)
 /// and the settings that change what is trained.
-fn identity(spec: &Path, args: &AblateArgs) -> Result<String> {
-    let text = format!("{:#?}", quarry_launcher::Launch::from_file(spec, Some("ablate"))?.spec);
-    Ok(format!("preset: {:?}\nminutes: {:?}\npca_images: {}\n---\n{text}", args.preset, args.minutes, args.pca_images))
+fn identity(launch: &quarry_launcher::Launch, args: &AblateArgs) -> String {
+    format!(
+        "preset: {:?}\nminutes: {:?}\npca_images: {}\n---\n{:#?}",
+        args.preset, args.minutes, args.pca_images, launch.spec
+    )
 }
 
-/// The runs, recipe-major then world then seed; refuses two recipes of one name.
-fn plan(args: &AblateArgs) -> Result<Vec<Planned>> {
-    anyhow::ensure!(args.repeats >= 1, "--repeats must be at least 1");
-    anyhow::ensure!(!args.worlds.is_empty(), "--worlds names no world");
-    let mut names: Vec<String> = Vec::new();
-    let mut out = Vec::new();
+/// The recipes of `--spec`, each parsed once; refuses two of one name.
+fn recipes(args: &AblateArgs) -> Result<Vec<Recipe>> {
+    let mut out: Vec<Recipe> = Vec::new();
     for spec in &args.specs {
-        let recipe = spec
+        let name = spec
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .with_context(|| format!("{}: not a spec file", spec.display()))?;
-        if names.contains(&recipe) {
-            bail!("two recipes are named `{recipe}` (the spec's file name): rename one");
+        if out.iter().any(|r| r.name == name) {
+            bail!("two recipes are named `{name}` (the spec's file name): rename one");
         }
-        names.push(recipe.clone());
-        let base = quarry_launcher::Launch::from_file(spec, Some("ablate"))?.spec.run.seed;
-        for w in &args.worlds {
-            let world = World::parse(w)?;
-            for r in 0..args.repeats as u64 {
-                let seed = base + r;
-                let dir = args.dir.join(format!("world-{world}")).join(&recipe).join(format!("seed-{seed}"));
-                out.push(Planned { recipe: recipe.clone(), spec: spec.clone(), world, seed, dir });
+        let launch = quarry_launcher::Launch::from_file(spec, Some("ablate"))?;
+        let identity = identity(&launch, args);
+        out.push(Recipe { name, spec: spec.clone(), launch, identity });
+    }
+    Ok(out)
+}
+
+/// The runs, recipe-major then world then seed.
+fn plan(args: &AblateArgs, recipes: &[Recipe]) -> Result<Vec<Planned>> {
+    anyhow::ensure!(args.repeats >= 1, "--repeats must be at least 1");
+    anyhow::ensure!(!args.worlds.is_empty(), "--worlds names no world");
+    let worlds: Vec<World> = args.worlds.iter().map(|w| World::parse(w)).collect::<Result<_>>()?;
+    let mut out = Vec::new();
+    for (k, r) in recipes.iter().enumerate() {
+        for &world in &worlds {
+            for seed in (0..args.repeats as u64).map(|i| r.launch.spec.run.seed + i) {
+                let dir = args.dir.join(format!("world-{world}")).join(&r.name).join(format!("seed-{seed}"));
+                out.push(Planned { recipe: k, world, seed, dir });
             }
         }
     }
@@ -102,52 +120,37 @@ fn plan(args: &AblateArgs) -> Result<Vec<Planned>> {
 
 /// A finished run's record, if `dir` holds one; an error when it was trained with another recipe
 /// (its results are not overwritten).
-fn finished(p: &Planned, recipe: &str) -> Result<Option<Finished>> {
+fn finished(p: &Planned, recipe: &Recipe) -> Result<Option<Finished>> {
     let path = p.dir.join("run.json");
     let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
     let f: Finished = serde_json::from_str(&text)
         .with_context(|| format!("{}: not a run record (remove it to run again)", path.display()))?;
-    if f.recipe != recipe {
+    if f.recipe != recipe.identity {
         bail!(
             "{} holds a finished run of another recipe than {} now is (or another --preset / --minutes / --pca-images): \
              remove that directory, or give another --dir",
             p.dir.display(),
-            p.spec.display()
+            recipe.spec.display()
         );
     }
     Ok(Some(f))
 }
 
-/// The table of a finished run.
-fn table_of(dir: &Path) -> Result<AccuracyTable> {
-    let path = dir.join("eval").join("eval.json");
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-    serde_json::from_value(v["table"].clone()).with_context(|| format!("{}: no eval table", path.display()))
-}
-
 /// `quarry ablate`.
 pub fn run(args: &AblateArgs) -> Result<()> {
-    let plan = plan(args)?;
-    let mut recipes = Vec::new();
-    for spec in &args.specs {
-        recipes.push(identity(spec, args)?);
-    }
-    let recipe_of = |p: &Planned| &recipes[args.specs.iter().position(|s| s == &p.spec).expect("planned from specs")];
+    let recipes = recipes(args)?;
+    let plan = plan(args, &recipes)?;
     let mut todo = Vec::new();
     let mut done: Vec<(usize, Finished)> = Vec::new();
     for (i, p) in plan.iter().enumerate() {
-        match finished(p, recipe_of(p))? {
+        match finished(p, &recipes[p.recipe])? {
             Some(f) => done.push((i, f)),
             None => todo.push(i),
         }
     }
-    let budget = |p: &Planned| -> Result<String> {
-        let launch = quarry_launcher::Launch::from_file(&p.spec, Some("ablate"))?;
-        Ok(match args.minutes.or(launch.spec.trainer.max_minutes) {
-            Some(m) => format!("{} steps or {m} min, whichever comes first", launch.spec.run.steps),
-            None => format!("{} steps", launch.spec.run.steps),
-        })
+    let budget = |r: &Recipe| match args.minutes.or(r.launch.spec.trainer.max_minutes) {
+        Some(m) => format!("{} steps or {m} min, whichever comes first", r.launch.spec.run.steps),
+        None => format!("{} steps", r.launch.spec.run.steps),
     };
     println!(
         "ablation: {} recipe(s) × {} world(s) × {} run(s) = {} runs, {} finished, {} to run \
@@ -158,12 +161,13 @@ pub fn run(args: &AblateArgs) -> Result<()> {
         plan.len(),
         done.len(),
         todo.len(),
-        plan.first().map(budget).transpose()?.unwrap_or_default()
+        recipes.first().map(budget).unwrap_or_default()
     );
     if !args.report_only {
         let started = Instant::now();
         for (k, &i) in todo.iter().enumerate() {
             let p = &plan[i];
+            let recipe = &recipes[p.recipe];
             let eta = match k {
                 0 => String::new(),
                 _ => format!(
@@ -175,7 +179,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
                 "\n=== ablate run {}/{}: recipe {}, world {}, training seed {} ({}){eta}",
                 k + 1,
                 todo.len(),
-                p.recipe,
+                recipe.name,
                 p.world,
                 p.seed,
                 p.dir.display()
@@ -190,7 +194,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
             let t = Instant::now();
             let trained = crate::train_and_evaluate(&crate::TrainEval {
                 store: store.clone(),
-                spec: p.spec.clone(),
+                spec: recipe.spec.clone(),
                 dir: p.dir.clone(),
                 // Its own id: an ablation runs beside a demo or another ablation.
                 run_id: format!("ablate-{}", std::process::id()),
@@ -209,7 +213,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
                 );
             }
             let f = Finished {
-                recipe: recipe_of(p).clone(),
+                recipe: recipe.identity.clone(),
                 wall_s: t.elapsed().as_secs_f64(),
                 steps: trained.summary.steps,
                 tuples: trained.summary.tuples,
@@ -218,12 +222,12 @@ pub fn run(args: &AblateArgs) -> Result<()> {
             done.push((i, f));
         }
     }
-    report(args, &plan, &mut done)
+    report(args, &recipes, &plan, &mut done)
 }
 
 /// Prints (and writes to `<dir>/ablate.json`) the table, the comparisons and the bars of the
 /// finished runs.
-fn report(args: &AblateArgs, plan: &[Planned], done: &mut [(usize, Finished)]) -> Result<()> {
+fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(usize, Finished)]) -> Result<()> {
     done.sort_by_key(|(i, _)| *i);
     if done.is_empty() {
         println!("no run of this ablation has finished yet");
@@ -232,7 +236,7 @@ fn report(args: &AblateArgs, plan: &[Planned], done: &mut [(usize, Finished)]) -
     let mut runs = Vec::new();
     for (i, _) in done.iter() {
         let p = &plan[*i];
-        runs.push((p.recipe.clone(), p.world.to_string(), p.seed, table_of(&p.dir)?));
+        runs.push((recipes[p.recipe].name.clone(), p.world.to_string(), p.seed, crate::eval_cmd::read_table(&p.dir)?));
     }
     let ablation = Ablation::new(&runs, args.at).map_err(anyhow::Error::msg)?;
     println!("\n{ablation}");
@@ -271,7 +275,7 @@ fn report(args: &AblateArgs, plan: &[Planned], done: &mut [(usize, Finished)]) -
         "runs": done.iter().map(|(i, f)| {
             let p = &plan[*i];
             serde_json::json!({
-                "recipe": p.recipe, "world": p.world.to_string(), "seed": p.seed, "dir": p.dir,
+                "recipe": recipes[p.recipe].name, "world": p.world.to_string(), "seed": p.seed, "dir": p.dir,
                 "wall_s": f.wall_s, "steps": f.steps, "tuples": f.tuples,
             })
         }).collect::<Vec<_>>(),
@@ -335,8 +339,9 @@ mod tests {
             "--dir",
             d,
         ]);
-        let p = plan(&x).unwrap();
-        let got: Vec<(String, World, u64)> = p.iter().map(|p| (p.recipe.clone(), p.world, p.seed)).collect();
+        let r = recipes(&x).unwrap();
+        let p = plan(&x, &r).unwrap();
+        let got: Vec<(String, World, u64)> = p.iter().map(|p| (r[p.recipe].name.clone(), p.world, p.seed)).collect();
         let want = |r: &str| {
             [(r, 2, 1), (r, 2, 2), (r, 5, 1), (r, 5, 2)].map(|(r, w, s)| (r.to_string(), World::Synthetic(w), s))
         };
@@ -344,31 +349,39 @@ mod tests {
         assert_eq!(p[3].dir, dir.join("world-5").join("a").join("seed-2"));
 
         // A finished run is reused only for the recipe it trained.
-        let f = Finished { recipe: identity(&a, &x).unwrap(), wall_s: 1.0, steps: 5, tuples: 10 };
+        let f = Finished { recipe: r[0].identity.clone(), wall_s: 1.0, steps: 5, tuples: 10 };
         std::fs::create_dir_all(&p[0].dir).unwrap();
         std::fs::write(p[0].dir.join("run.json"), serde_json::to_string(&f).unwrap()).unwrap();
-        assert_eq!(finished(&p[0], &f.recipe).unwrap().map(|f| f.steps), Some(5));
-        assert!(finished(&p[1], &f.recipe).unwrap().is_none(), "not run yet");
-        let longer = args(&["--spec", a.to_str().unwrap(), "--minutes", "30", "--dir", d]);
-        let e = finished(&p[0], &identity(&a, &longer).unwrap()).unwrap_err().to_string();
+        assert_eq!(finished(&p[0], &r[0]).unwrap().map(|f| f.steps), Some(5));
+        assert!(finished(&p[1], &r[0]).unwrap().is_none(), "not run yet");
+        let longer = recipes(&args(&["--spec", a.to_str().unwrap(), "--minutes", "30", "--dir", d])).unwrap();
+        let e = finished(&p[0], &longer[0]).unwrap_err().to_string();
         assert!(e.contains("another recipe") && e.contains("seed-1"), "{e}");
+        // A comment is not a change of recipe.
+        std::fs::write(&a, format!("# a comment\n{}", std::fs::read_to_string(&a).unwrap())).unwrap();
+        assert!(finished(&p[0], &recipes(&x).unwrap()[0]).unwrap().is_some());
         std::fs::write(p[0].dir.join("run.json"), "{").unwrap();
-        let e = format!("{:#}", finished(&p[0], &f.recipe).unwrap_err());
+        let e = format!("{:#}", finished(&p[0], &r[0]).unwrap_err());
         assert!(e.contains("run.json: not a run record"), "{e}");
 
         let twin = tmp.path().join("sub");
         std::fs::create_dir(&twin).unwrap();
         std::fs::copy(&a, twin.join("a.toml")).unwrap();
         let t = twin.join("a.toml");
-        let e = plan(&args(&["--spec", a.to_str().unwrap(), "--spec", t.to_str().unwrap()])).err().unwrap().to_string();
+        let e =
+            recipes(&args(&["--spec", a.to_str().unwrap(), "--spec", t.to_str().unwrap()])).err().unwrap().to_string();
         assert!(e.contains("two recipes are named `a`"), "{e}");
-        assert!(plan(&args(&["--spec", a.to_str().unwrap(), "--repeats", "0"])).is_err());
-        let nordland = plan(&args(&["--spec", a.to_str().unwrap(), "--worlds", "nordland", "--dir", d])).unwrap();
+        let planned = |extra: &[&str]| {
+            let a = args(&[&["--spec", a.to_str().unwrap()], extra].concat());
+            plan(&a, &recipes(&a).unwrap())
+        };
+        assert!(planned(&["--repeats", "0"]).is_err());
+        let nordland = planned(&["--worlds", "nordland", "--dir", d]).unwrap();
         assert_eq!(
             (nordland[0].world, nordland[0].dir.parent().unwrap()),
             (World::Nordland, &*dir.join("world-nordland").join("a"))
         );
-        let e = plan(&args(&["--spec", a.to_str().unwrap(), "--worlds", "2,five"])).err().unwrap().to_string();
+        let e = planned(&["--worlds", "2,five"]).err().unwrap().to_string();
         assert!(e.contains("`five` is neither"), "{e}");
     }
 }

@@ -333,21 +333,24 @@ pub fn verdict(table: &AccuracyTable, at: f64, margin: f64) -> String {
     out.join("\n")
 }
 
+/// The table of an eval.json, or of a directory holding `eval.json` or `eval/eval.json` (a
+/// demo's `--dir`), as [`write_outputs`] wrote it.
+pub fn read_table(input: &Path) -> Result<AccuracyTable> {
+    let path = [input.join("eval").join("eval.json"), input.join("eval.json"), input.to_path_buf()]
+        .into_iter()
+        .find(|p| p.is_file())
+        .with_context(|| format!("{}: no eval.json there (nor in its eval/)", input.display()))?;
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    serde_json::from_value(v["table"].clone())
+        .with_context(|| format!("{}: no eval table (write it with `quarry eval` or `quarry demo`)", path.display()))
+}
+
 /// `quarry eval-worlds`: the multi-world table and the bar on each world.
 pub fn worlds(args: &crate::cli::EvalWorldsArgs) -> Result<()> {
     let mut tables = Vec::new();
     for input in &args.inputs {
-        let path = [input.join("eval").join("eval.json"), input.join("eval.json"), input.clone()]
-            .into_iter()
-            .find(|p| p.is_file())
-            .with_context(|| format!("{}: no eval.json there (nor in its eval/)", input.display()))?;
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
-        let table: AccuracyTable = serde_json::from_value(v["table"].clone()).with_context(|| {
-            format!("{}: no eval table (write it with `quarry eval` or `quarry demo`)", path.display())
-        })?;
-        tables.push((input.display().to_string(), table));
+        tables.push((input.display().to_string(), read_table(input)?));
     }
     let w = quarry_eval::worlds::Worlds::combine(&tables, args.at).map_err(anyhow::Error::msg)?;
     println!("{w}");

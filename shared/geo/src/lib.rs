@@ -573,10 +573,13 @@ pub fn epoch_anchors(
             .into_iter()
             .filter_map(|p| {
                 let near = index.within(p, 1.0);
+                if near.is_empty() {
+                    return None;
+                }
                 let mut conditions: Vec<u8> = near.iter().map(|&i| index.condition(i)).collect();
                 conditions.sort_unstable();
                 conditions.dedup();
-                let c = *conditions.get(rng.random_range(0..conditions.len().max(1)))?;
+                let c = conditions[rng.random_range(0..conditions.len())];
                 let of: Vec<u32> = near.into_iter().filter(|&i| index.condition(i) == c).collect();
                 Some(of[rng.random_range(0..of.len())])
             })
