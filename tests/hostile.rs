@@ -105,6 +105,7 @@ fn decoder_config(dir: &std::path::Path, run: &str) -> quarry_decoder::DecoderCo
         clutter: 0.0,
         fog: 0.0,
         fog_density: 1.0,
+        read_ahead: true,
     }
 }
 

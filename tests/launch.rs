@@ -146,11 +146,17 @@ fn a_tiny_launch_runs_every_service_and_reports() {
     assert!(o.status.success(), "{t}");
     assert!(t.contains(&format!("run {run}: 60 steps, 120 tuples")), "{t}");
     assert!(t.contains("restarts: data plane 0"), "{t}");
+    // What a run at scale is judged by: start-up, each process's memory, the shared memory.
+    let mem = t.lines().find(|l| l.contains("memory, MiB peak RSS / private:")).unwrap_or_else(|| panic!("{t}"));
+    for p in ["decoder-0 ", "miner-0 ", "feature-cache ", "trainer "] {
+        assert!(mem.contains(p), "{p}: {mem}");
+    }
+    assert!(mem.contains("shared memory") && t.contains("start-up: first step "), "{t}");
     let logs = fx.logs(&run);
     assert_eq!(digests(&logs).len(), 60);
     let metrics = std::fs::read_to_string(logs.join("metrics.jsonl")).unwrap();
     let last: serde_json::Value = serde_json::from_str(metrics.lines().last().expect("metrics written")).unwrap();
-    for key in ["tuples_per_s", "input_stall", "cache_version", "cpu_percent", "restarts"] {
+    for key in ["tuples_per_s", "input_stall", "cache_version", "cpu_percent", "shm_mib", "restarts"] {
         assert!(last.get(key).is_some(), "metrics lack {key}: {last}");
     }
     let cache = std::fs::read_to_string(logs.join("feature-cache.log")).unwrap();

@@ -69,6 +69,7 @@ fn serve_if_child() {
                 clutter: 0.0,
                 fog: 0.0,
                 fog_density: 1.0,
+                read_ahead: true,
             };
             quarry_decoder::run(&cfg, stop).map(|_| ()).map_err(|e| e.to_string())
         }

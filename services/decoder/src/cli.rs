@@ -67,6 +67,9 @@ struct Args {
     /// The fog's optical depth as a multiple of the default fog's (1: the default).
     #[arg(long, default_value_t = 1.0)]
     fog_density: f32,
+    /// Do not ask the kernel for a planned tuple's records ahead of reading them.
+    #[arg(long)]
+    no_read_ahead: bool,
     /// Output image size WxH (default: the store's).
     #[arg(long, value_parser = parse_size)]
     size: Option<(u32, u32)>,
@@ -103,6 +106,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         clutter: a.clutter,
         fog: a.fog,
         fog_density: a.fog_density,
+        read_ahead: !a.no_read_ahead,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {

@@ -79,6 +79,10 @@ pub struct DecoderConfig {
     /// getting through, 1 − blend, is raised to this power): 3 brings its peak near the
     /// renderer's rain fog, whose 55 m visibility leaves little beyond the nearest facades.
     pub fog_density: f32,
+    /// Ask the kernel for each planned tuple's records when its plan arrives
+    /// ([`quarry_store::Store::will_need`]): from a cold page cache its reads then overlap
+    /// instead of waiting one page fault at a time.
+    pub read_ahead: bool,
 }
 
 /// Why a decoder stopped with an error.
@@ -263,6 +267,9 @@ pub fn run(cfg: &DecoderConfig, stop: &AtomicBool) -> Result<DecoderReport, Deco
         let last_in_batch = plan.flags & PLAN_LAST_IN_BATCH != 0;
         let last_in_window = plan.flags & PLAN_LAST_IN_WINDOW != 0 && plan.window != NO_WINDOW;
         if plan.flags & PLAN_SKIP == 0 {
+            if cfg.read_ahead {
+                store.will_need(tuple_images(&plan).map(|(id, _, _)| id));
+            }
             match tuple_images(&plan).find_map(|(id, _, _)| store.payload(id).err().map(|e| (id, e))) {
                 None => pending.push(plan),
                 Some((id, err)) => {

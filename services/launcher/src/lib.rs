@@ -205,6 +205,13 @@ pub struct Summary {
     pub metrics: PathBuf,
     /// Shared-memory resources of dead processes cleaned at start.
     pub cleaned_at_start: usize,
+    /// Seconds from launch to the trainer's first step: the start-up (store checks, geo index,
+    /// windows, cache, the first mined and decoded batch); None when no step was trained.
+    pub first_step_s: Option<f64>,
+    /// Resident memory per process, by name (a restarted process's largest).
+    pub memory: Vec<(String, proc::Memory)>,
+    /// Most shared memory (`/dev/shm`) in use during the run beyond what was in use at its start, MiB.
+    pub shm_peak_mib: f64,
 }
 
 impl std::fmt::Display for Summary {
@@ -228,6 +235,22 @@ impl std::fmt::Display for Summary {
         writeln!(f, "  restarts: data plane {}, feature cache {}", self.restarts, self.cache_restarts)?;
         let cpu: Vec<String> = self.cpu_s.iter().map(|(r, s)| format!("{r} {s:.1}")).collect();
         writeln!(f, "  CPU seconds: {}", cpu.join(", "))?;
+        if let Some(t) = self.first_step_s {
+            writeln!(f, "  start-up: first step {t:.1} s after launch")?;
+        }
+        if !self.memory.is_empty() {
+            let mem: Vec<String> = self
+                .memory
+                .iter()
+                .map(|(n, m)| format!("{n} {:.0}/{:.0}", m.peak_kib as f64 / 1024.0, m.anon_kib as f64 / 1024.0))
+                .collect();
+            writeln!(
+                f,
+                "  memory, MiB peak RSS / private: {}; shared memory {:.0} MiB",
+                mem.join(", "),
+                self.shm_peak_mib
+            )?;
+        }
         write!(f, "  metrics: {}", self.metrics.display())
     }
 }
@@ -255,6 +278,10 @@ struct State {
     resynced: HashMap<u32, u64>,
     /// Heartbeats of another message layout refused, by sender pid.
     foreign: HashMap<u32, u64>,
+    /// When the trainer first reported a step past the start.
+    first_step: Option<Instant>,
+    /// Bytes in use on `/dev/shm`: at the start, now, and the most seen.
+    shm: (u64, u64, u64),
 }
 
 impl State {
@@ -287,6 +314,9 @@ impl State {
                 }
             }
             process::TRAINER if self.trainers.get(&c.worker).is_none_or(|t| c.step >= t.step) => {
+                if c.step > self.start.2 && self.first_step.is_none() {
+                    self.first_step = Some(Instant::now());
+                }
                 self.trainers.insert(c.worker, c);
             }
             process::TRAINER => {}
@@ -417,6 +447,8 @@ struct Fleet<'a> {
     data: Vec<Child>,
     /// CPU seconds of processes that have exited, per role name.
     cpu_done: HashMap<&'static str, f64>,
+    /// Resident memory of processes that have exited, per process name.
+    mem_done: HashMap<String, proc::Memory>,
 }
 
 impl<'a> Fleet<'a> {
@@ -481,6 +513,8 @@ impl<'a> Fleet<'a> {
 
     fn retire(&mut self, c: &mut Child) {
         *self.cpu_done.entry(c.role.kind()).or_default() += c.cpu_s();
+        let m = self.mem_done.entry(c.role.name()).or_default();
+        *m = m.max(c.memory());
     }
 
     fn stop_data_plane(&mut self) {
@@ -506,6 +540,17 @@ impl<'a> Fleet<'a> {
             *by.entry(c.role.kind()).or_default() += c.cpu_s();
         }
         let mut v: Vec<(String, f64)> = by.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    fn memory_by_process(&mut self) -> Vec<(String, proc::Memory)> {
+        let mut by = self.mem_done.clone();
+        for c in self.every_process() {
+            let m = by.entry(c.role.name()).or_default();
+            *m = m.max(c.memory());
+        }
+        let mut v: Vec<(String, proc::Memory)> = by.into_iter().collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     }
@@ -593,8 +638,11 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
         refreshers: Vec::new(),
         data: Vec::new(),
         cpu_done: HashMap::new(),
+        mem_done: HashMap::new(),
     };
     let result = supervise(&mut fleet, &heartbeats, &mut metrics, stop, t0);
+    // Sampled before the processes stop (a reaped one has no /proc entry to read).
+    let memory = fleet.memory_by_process();
     fleet.shutdown();
     let _ = metrics.jsonl.flush();
     drop(heartbeats);
@@ -624,7 +672,23 @@ pub fn run(launch: &Launch, opts: &Options, stop: &AtomicBool) -> Result<Summary
         cpu_s: fleet.cpu_by_kind(),
         metrics: metrics_path,
         cleaned_at_start,
+        first_step_s: state.first_step.map(|t| t.duration_since(t0).as_secs_f64()),
+        memory,
+        shm_peak_mib: state.shm.2.saturating_sub(state.shm.0) as f64 / (1024.0 * 1024.0),
     })
+}
+
+/// Bytes in use on `/dev/shm` (iceoryx2's services and the feature cache live there; tmpfs
+/// counts only the pages written); 0 where it cannot be read.
+fn shm_used() -> u64 {
+    let path = c"/dev/shm";
+    // SAFETY: statvfs is plain old data; an all-zero value is valid and is overwritten.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: `path` is NUL-terminated and `st` is a valid place to write to.
+    if unsafe { libc::statvfs(path.as_ptr(), &mut st) } != 0 {
+        return 0;
+    }
+    (st.f_blocks.saturating_sub(st.f_bfree) as u64).saturating_mul(st.f_frsize as u64)
 }
 
 /// Removes the run's shared-memory directory however the launch ends (then drops the lock).
@@ -691,7 +755,8 @@ fn supervise(
         (0, 0, 0)
     };
     let ranks = fleet.launch.local_ranks();
-    let mut state = State { start, ranks, max_age: spec.cache.max_age_steps, ..State::default() };
+    let shm = shm_used();
+    let mut state = State { start, ranks, max_age: spec.cache.max_age_steps, shm: (shm, shm, shm), ..State::default() };
     fleet.cache = Some(fleet.spawn(Role::Cache, start)?);
     fleet.spawn_trainers(start)?;
     for k in 0..spec.refreshers.count {
@@ -858,6 +923,8 @@ fn supervise(
             let rate = (steps - last_steps.1.min(steps)) as f64 / dt * spec.run.tuples_per_step as f64;
             last_steps = (Instant::now(), steps);
             let cpu = fleet.cpu_percent();
+            let shm = shm_used();
+            state.shm = (state.shm.0, shm, state.shm.2.max(shm));
             let line = progress::Line::new(&state, rate, restarts, &cpu);
             bar.update(steps, &line.text());
             metrics.record(&line.json(t0.elapsed().as_secs_f64(), steps))?;

@@ -77,6 +77,33 @@ pub struct Child {
     status: Option<ExitStatus>,
     cpu_last: (f64, Instant),
     cpu_final: f64,
+    mem: Memory,
+}
+
+/// Resident memory of one process, the largest seen while it ran.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Memory {
+    /// Peak resident set (VmHWM: private memory, mapped store pages and shared memory it touched), KiB.
+    pub peak_kib: u64,
+    /// Largest private anonymous part seen (RssAnon: what it costs beyond the shared pages), KiB.
+    pub anon_kib: u64,
+}
+
+impl Memory {
+    /// Reads `/proc/<pid>/status` (None once the process is gone).
+    fn of(pid: u32) -> Option<Self> {
+        let s = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+        let kib = |key: &str| -> Option<u64> {
+            let v = s.lines().find_map(|l| l.strip_prefix(key))?;
+            v.trim().trim_end_matches("kB").trim().parse().ok()
+        };
+        Some(Self { peak_kib: kib("VmHWM:")?, anon_kib: kib("RssAnon:").unwrap_or(0) })
+    }
+
+    /// The larger of each figure.
+    pub fn max(self, o: Self) -> Self {
+        Self { peak_kib: self.peak_kib.max(o.peak_kib), anon_kib: self.anon_kib.max(o.anon_kib) }
+    }
 }
 
 /// Clock ticks per second of `/proc/<pid>/stat` times.
@@ -118,6 +145,7 @@ impl Child {
             status: None,
             cpu_last: (0.0, Instant::now()),
             cpu_final: 0.0,
+            mem: Memory::default(),
         }
     }
 
@@ -180,6 +208,7 @@ impl Child {
             status: None,
             cpu_last: (0.0, Instant::now()),
             cpu_final: 0.0,
+            mem: Memory::default(),
         })
     }
 
@@ -216,8 +245,18 @@ impl Child {
         self.pid().and_then(cpu_of).unwrap_or(self.cpu_final)
     }
 
+    /// Its resident memory, the largest seen so far (sampled here and by [`Child::cpu_percent`],
+    /// once a second: VmHWM is itself a peak, so only the last moments before it exits escape).
+    pub fn memory(&mut self) -> Memory {
+        if let Some(m) = self.pid().and_then(Memory::of) {
+            self.mem = self.mem.max(m);
+        }
+        self.mem
+    }
+
     /// CPU use since the last call, percent of one core.
     pub fn cpu_percent(&mut self) -> f64 {
+        self.memory();
         let now = self.cpu_s();
         let (prev, t) = self.cpu_last;
         self.cpu_last = (now, Instant::now());
@@ -245,7 +284,21 @@ impl Child {
 /// How long processes get to exit after SIGTERM before SIGKILL.
 const GRACE: Duration = Duration::from_secs(3);
 
-/// Stops every process: SIGTERM, then SIGKILL after a grace period; reaps them all.
+/// The feature cache's grace: it writes its last snapshot on the way out (754k rows are a
+/// 400 MB file and an fsync; at 3 s a 1M-image run killed it mid-write, and a resumed run would
+/// have started from the snapshot 10 s older).
+const CACHE_GRACE: Duration = Duration::from_secs(30);
+
+/// How long `role` gets after SIGTERM.
+fn grace(role: Role) -> Duration {
+    if role == Role::Cache {
+        CACHE_GRACE
+    } else {
+        GRACE
+    }
+}
+
+/// Stops every process: SIGTERM, then SIGKILL once its grace period is over; reaps them all.
 pub fn terminate_all(children: &mut [Child]) {
     for c in children.iter_mut() {
         if c.exited().is_none() {
@@ -253,20 +306,31 @@ pub fn terminate_all(children: &mut [Child]) {
         }
     }
     let t = Instant::now();
-    while children.iter_mut().any(|c| c.child.is_some() && c.exited().is_none()) && t.elapsed() < GRACE {
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    for c in children.iter_mut() {
-        if c.child.is_some() && c.exited().is_none() {
-            tracing::warn!(role = c.role.name(), "did not stop within {GRACE:?}; killing it");
+    loop {
+        let mut waiting = false;
+        for c in children.iter_mut() {
+            if c.child.is_none() || c.exited().is_some() {
+                continue;
+            }
+            let g = grace(c.role);
+            if t.elapsed() < g {
+                waiting = true;
+                continue;
+            }
+            tracing::warn!(role = c.role.name(), "did not stop within {g:?}; killing it");
             // Its CPU time, read while it still runs: reaped by `wait` below, its /proc entry
             // is gone, and the run's CPU summary would count it as 0.
             c.cpu_final = c.cpu_s();
+            c.memory();
             c.signal(libc::SIGKILL);
             if let Some(ch) = c.child.as_mut() {
                 c.status = ch.wait().ok();
             }
         }
+        if !waiting {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
     }
 }
 
@@ -396,6 +460,9 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                     flags.push(("fog-density", s.decoders.fog_density.to_string()));
                 }
             }
+            if !s.run.read_ahead {
+                switches.push("--no-read-ahead");
+            }
             "decoder"
         }
         Role::Cache => {
@@ -431,6 +498,9 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("device", s.refreshers.device.clone()),
                 ("threads", s.refreshers.threads.to_string()),
             ]);
+            if !s.run.read_ahead {
+                switches.push("--no-read-ahead");
+            }
             "refresher"
         }
         Role::Trainer(rank) => match launch.trainer {
@@ -611,6 +681,17 @@ mod tests {
         assert!(a.contains("--anchors condition-balanced") && c.contains("--anchors condition-balanced"), "{c}");
         let d = service_args(&l, Role::Decoder(0), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(d.contains("--miners 3") && d.contains("--start-batch 5 --start-step 40 --publish-from 43"), "{d}");
+        assert!(!d.contains("read-ahead"), "read-ahead is the default: {d}");
+        let no_ra = Launch::from_str(
+            Path::new("t.toml"),
+            &text.replace("steps = 9\n", "steps = 9\nread_ahead = false\n"),
+            None,
+        )
+        .unwrap();
+        let d = service_args(&no_ra, Role::Decoder(0), Path::new("/l"), (5, 40, 43)).join(" ");
+        assert!(d.ends_with("--no-read-ahead"), "{d}");
+        let r = service_args(&no_ra, Role::Refresher(0), Path::new("/l"), (5, 40, 43)).join(" ");
+        assert!(r.ends_with("--no-read-ahead"), "{r}");
         assert!(alive(std::process::id()) && !alive(u32::MAX - 1));
         assert!(cpu_of(std::process::id()).is_some());
     }
@@ -623,9 +704,13 @@ mod tests {
         std::fs::set_permissions(&exe, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
         let mut c = vec![Child::spawn(&exe, Role::Miner(0), &[], 1, &dir.path().join("busy.log")).unwrap()];
         std::thread::sleep(Duration::from_millis(600));
+        c[0].cpu_percent();
+        let mem = c[0].memory();
+        assert!(mem.peak_kib > 0 && mem.anon_kib > 0 && mem.anon_kib <= mem.peak_kib, "{mem:?}");
         terminate_all(&mut c);
         assert!(c[0].exited().is_some(), "killed and reaped");
         let cpu = c[0].cpu_s();
         assert!(cpu > 0.1, "a busy process that was killed reports {cpu} CPU seconds");
+        assert!(c[0].memory().peak_kib >= mem.peak_kib, "its memory is kept once it is gone");
     }
 }

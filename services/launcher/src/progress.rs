@@ -128,6 +128,8 @@ pub struct Line {
     corrupt: u64,
     restarts: u32,
     cpu: Vec<(&'static str, f64)>,
+    /// Shared memory in use beyond the run's start, MiB.
+    shm_mib: f64,
     loss: Option<f64>,
     lr: Option<f64>,
 }
@@ -161,6 +163,7 @@ impl Line {
             corrupt: state.decoders.values().map(|d| d.figures[1] as u64).sum(),
             restarts,
             cpu: cpu.to_vec(),
+            shm_mib: state.shm.1.saturating_sub(state.shm.0) as f64 / (1024.0 * 1024.0),
             loss: t.filter(|t| t.figures[1] != 0.0).map(|t| t.figures[1] as f64),
             lr: t.filter(|t| t.figures[2] != 0.0).map(|t| t.figures[2] as f64),
         }
@@ -244,6 +247,7 @@ impl Line {
             "tuples_replaced": self.corrupt,
             "restarts": self.restarts,
             "cpu_percent": cpu,
+            "shm_mib": self.shm_mib,
             "loss": self.loss,
             "lr": self.lr,
         })

@@ -87,6 +87,15 @@ pub struct RunSpec {
     /// Tuples per training step (the paper: 2).
     #[serde(default = "two")]
     pub tuples_per_step: usize,
+    /// Decoders and refreshers ask the kernel for the records they are about to read (a
+    /// tuple's, a refresh request's) all at once, so reads from a cold page cache (a store
+    /// larger than memory) overlap instead of waiting a page fault at a time (docs/scale.md).
+    #[serde(default = "yes")]
+    pub read_ahead: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn one() -> u64 {
@@ -916,5 +925,19 @@ mod tests {
             }
         }
         assert!(n >= 3, "deploy/ ships the tiny, demo and bench specs");
+    }
+
+    #[test]
+    fn the_scale_specs_differ_only_in_their_store() {
+        // docs/scale.md compares the two launches as the same recipe on two stores.
+        let dir = std::env::var_os("CARGO_MANIFEST_DIR")
+            .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+            .join("../../deploy");
+        let big = Launch::from_file(&dir.join("scale-1m.toml"), None).unwrap().spec;
+        let small = Launch::from_file(&dir.join("scale-50k.toml"), None).unwrap().spec;
+        assert_ne!(big.run.store, small.run.store);
+        let mut same = big.clone();
+        (same.run.store, same.run.synth) = (small.run.store.clone(), small.run.synth.clone());
+        assert_eq!(format!("{same:?}"), format!("{small:?}"));
     }
 }

@@ -31,6 +31,68 @@ fn unit_row(rng: &mut ChaCha8Rng, d: usize) -> Vec<f32> {
     v
 }
 
+/// The feature cache's periodic snapshot of `full` (every row present) and of a cache of the
+/// same size with `--snapshot-present` of its rows present (a paper-policy run refreshes a few
+/// windows' rows): the streamed snapshot the service writes, absent rows left as holes, beside
+/// the dense file of the same bytes (`FeatureCache::save`, absent rows written as zeros, as
+/// snapshots were written before); seconds and the disk blocks each file takes.
+fn snapshots(full: &SharedCache, args: &BenchCacheArgs) -> Result<()> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::create_dir_all(&args.snapshot_dir).with_context(|| format!("creating {}", args.snapshot_dir.display()))?;
+    let (n, d) = (full.len(), full.dim());
+    let sparse_path = args.dir.join(format!("quarry-bench-cache-{}-sparse.shm", std::process::id()));
+    struct Remove(Vec<std::path::PathBuf>);
+    impl Drop for Remove {
+        fn drop(&mut self) {
+            for p in &self.0 {
+                let _ = std::fs::remove_file(p);
+            }
+        }
+    }
+    let (a, b) =
+        (args.snapshot_dir.join("bench-snapshot-streamed.bin"), args.snapshot_dir.join("bench-snapshot-dense.bin"));
+    let _rm = Remove(vec![sparse_path.clone(), a.clone(), b.clone()]);
+    let part =
+        SharedCache::create(&sparse_path, n, d).with_context(|| format!("creating {}", sparse_path.display()))?;
+    let present = ((n as f64 * args.snapshot_present.clamp(0.0, 1.0)).round() as usize).min(n);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    // Windows of consecutive rows, as the paper policy refreshes them.
+    let (mut i, mut written) = (0usize, 0usize);
+    while written < present {
+        let run = 1250.min(present - written);
+        let start = (i * 7919 * 1250) % n.saturating_sub(run).max(1);
+        for r in start..start + run {
+            if part.step(r) == quarry_features::NEVER {
+                part.write_row(r, &unit_row(&mut rng, d), 1)?;
+                written += 1;
+            }
+        }
+        i += 1;
+    }
+    let mb = |p: &Path| -> Result<(f64, f64)> {
+        let m = std::fs::metadata(p)?;
+        Ok((m.len() as f64 / 1e6, m.blocks() as f64 * 512.0 / 1e6))
+    };
+    println!(
+        "  snapshot of the cache (the service writes one every [cache] snapshot_s; to {}):",
+        args.snapshot_dir.display()
+    );
+    for (what, m) in [(format!("{present} of {n} rows present"), &part), (format!("all {n} rows present"), full)] {
+        let t = Instant::now();
+        m.save_snapshot(&a)?;
+        let streamed = t.elapsed().as_secs_f64();
+        let dense_cache = m.to_cache()?;
+        let t = Instant::now();
+        dense_cache.save(&b)?;
+        let dense = t.elapsed().as_secs_f64();
+        let ((len, on_disk_a), (_, on_disk_b)) = (mb(&a)?, mb(&b)?);
+        println!(
+            "    {what}: streamed with holes {streamed:.2} s, {on_disk_a:.0} MB on disk; dense (zeros written) {dense:.2} s, {on_disk_b:.0} MB; file {len:.0} MB"
+        );
+    }
+    Ok(())
+}
+
 /// RSS of process `pid`, MiB.
 fn rss_mib(pid: u32) -> f64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))
@@ -173,6 +235,7 @@ pub fn run(args: &BenchCacheArgs) -> Result<()> {
         busy.iter().map(|x| x.round()).collect::<Vec<_>>(),
         base.iter().map(|x| x.round()).collect::<Vec<_>>()
     );
+    snapshots(&m, args)?;
     drop(m);
     // Rows a training step the bound asks for.
     let need = n as f64 / args.max_age_steps.max(1) as f64;

@@ -65,13 +65,20 @@ enum Trainer<'a> {
     Python(&'a Path),
 }
 
-fn spec_text(store: &Path, args: &BenchPipelineArgs, miners: usize, decoders: usize, trainer: &Trainer) -> String {
+fn spec_text(
+    store: &Path,
+    args: &BenchPipelineArgs,
+    miners: usize,
+    decoders: usize,
+    trainer: &Trainer,
+    read_ahead: bool,
+) -> String {
     let trainer = match trainer {
         Trainer::Null { step_ms } => format!("kind = \"null\"\nstep_ms = {step_ms}\n"),
         Trainer::Python(script) => format!("kind = \"python\"\ncommand = [\"python\", \"{}\"]\n", script.display()),
     };
     format!(
-        "[run]\nstore = \"{}\"\nsteps = {}\nseed = {}\n\n[mining]\nnegatives = {}\nhard_negatives = {}\n\n\
+        "[run]\nstore = \"{}\"\nsteps = {}\nseed = {}\nread_ahead = {read_ahead}\n\n[mining]\nnegatives = {}\nhard_negatives = {}\n\n\
          [miners]\ncount = {miners}\n\n[decoders]\ncount = {decoders}\nprefetch = {}\n\n[cache]\ndim = {}\n\n\
          [trainer]\n{trainer}",
         store.display(),
@@ -91,13 +98,25 @@ fn launch(
     decoders: usize,
     trainer: &Trainer,
 ) -> Result<quarry_launcher::Summary> {
+    launch_with(store, args, miners, decoders, trainer, true)
+}
+
+fn launch_with(
+    store: &Path,
+    args: &BenchPipelineArgs,
+    miners: usize,
+    decoders: usize,
+    trainer: &Trainer,
+    read_ahead: bool,
+) -> Result<quarry_launcher::Summary> {
     let what = match trainer {
         Trainer::Null { step_ms } => step_ms.to_string(),
         Trainer::Python(_) => "py".into(),
     };
-    let name = format!("bench-{}-{miners}x{decoders}-{what}", std::process::id());
+    let ra = if read_ahead { "" } else { "-no-ra" };
+    let name = format!("bench-{}-{miners}x{decoders}-{what}{ra}", std::process::id());
     let spec_path = args.out.join(format!("{name}.toml"));
-    std::fs::write(&spec_path, spec_text(store, args, miners, decoders, trainer))
+    std::fs::write(&spec_path, spec_text(store, args, miners, decoders, trainer, read_ahead))
         .with_context(|| format!("writing {}", spec_path.display()))?;
     let launch = quarry_launcher::Launch::from_file(&spec_path, Some(&name))?;
     let opts = quarry_launcher::Options {
@@ -215,6 +234,55 @@ fn inline_rate(store: &Store, args: &BenchPipelineArgs, steps: usize) -> Result<
     Ok(done as f64 / t.elapsed().as_secs_f64())
 }
 
+/// One launch of the page-cache comparison.
+#[derive(Clone, Debug, serde::Serialize)]
+struct CacheRow {
+    what: &'static str,
+    read_ahead: bool,
+    evicted: bool,
+    tuples_per_s: f64,
+    stall: f64,
+    resident_before: u64,
+}
+
+/// The page-cache comparison: the launches and the size of the store's image file.
+struct ColdRuns {
+    rows: Vec<CacheRow>,
+    file_bytes: u64,
+}
+
+/// The `m` × `d` layout launched three times: the store's pages evicted first, with the
+/// decoders' read-ahead off, then on; then again without evicting (what the page cache holds
+/// after them, read-ahead on).
+fn cold_runs(store: &Store, dir: &Path, args: &BenchPipelineArgs, m: usize, d: usize) -> Result<ColdRuns> {
+    let mut rows = Vec::new();
+    for (what, evicted, read_ahead) in [
+        ("cold page cache, decoder read-ahead off", true, false),
+        ("cold page cache, decoder read-ahead on", true, true),
+        ("as the page cache holds it, read-ahead on", false, true),
+    ] {
+        if evicted {
+            store.evict().with_context(|| format!("evicting {} from the page cache", dir.display()))?;
+        }
+        let resident_before = store.resident_bytes();
+        log(&format!(
+            "page cache: {what} ({m} x {d}, {} steps, {:.0} MB resident) ...",
+            args.steps,
+            resident_before as f64 / 1e6
+        ));
+        let s = launch_with(dir, args, m, d, &Trainer::Null { step_ms: 0 }, read_ahead)?;
+        rows.push(CacheRow {
+            what,
+            read_ahead,
+            evicted,
+            tuples_per_s: s.trainer_steps_per_s * 2.0,
+            stall: s.stall,
+            resident_before,
+        });
+    }
+    Ok(ColdRuns { rows, file_bytes: store.manifest().images_len })
+}
+
 fn parse_layouts(s: &str) -> Result<Vec<(usize, usize)>> {
     s.split(',')
         .map(|p| {
@@ -314,6 +382,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
         let rust = (before.trainer_steps_per_s + after.trainer_steps_per_s) / 2.0;
         Some((py.trainer_steps_per_s, rust, py.stall, (before.stall + after.stall) / 2.0))
     };
+    let cold = if args.cold { Some(cold_runs(&store, &store_dir, args, sm, sd)?) } else { None };
     let limit = limits.iter().sum::<f64>() / limits.len() as f64 / per_tuple as f64;
     let spread = limits.iter().fold((f64::MAX, 0f64), |(a, b), &l| (a.min(l), b.max(l)));
 
@@ -407,6 +476,18 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
             if py >= 0.95 * rust { "met" } else { "missed" }
         );
     }
+    if let Some(c) = &cold {
+        println!("  page cache ({sm} x {sd}, null trainer; images.bin {:.0} MB):", c.file_bytes as f64 / 1e6);
+        for r in &c.rows {
+            println!(
+                "       {:<44} {:>8.1} tuples/s, stall {:>5.1}%  ({:.0} MB resident at its start)",
+                r.what,
+                r.tuples_per_s,
+                100.0 * r.stall,
+                r.resident_before as f64 / 1e6
+            );
+        }
+    }
     println!(
         "  input stall at a simulated {step_ms} ms step ({sm} x {sd}): {:.2}% ({:.1} tuples/s)",
         100.0 * stall.stall,
@@ -446,6 +527,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
         "inline_tuples_per_s": inline,
         "transport_batches_per_s": { "zero_copy": zc, "socket": sock, "zero_copy_decoding": zc_dec, "socket_decoding": sock_dec },
         "stall": { "step_ms": step_ms, "miners": sm, "decoders": sd, "input_stall": stall.stall },
+        "page_cache": cold.as_ref().map(|c| &c.rows),
         "python_client": python.map(|(py, rust, py_stall, rust_stall)| serde_json::json!({
             "miners": sm, "decoders": sd, "python_batches_per_s": py, "rust_batches_per_s": rust,
             "python_stall": py_stall, "rust_stall": rust_stall,

@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use anyhow::{ensure, Result};
+use anyhow::{ensure, Context, Result};
 use rand::{Rng, SeedableRng};
 use rayon::prelude::*;
 
@@ -42,6 +42,7 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
     let codec = store.manifest().codec;
     let bytes: u64 = ids.iter().map(|&id| store.entries()[id as usize].len as u64).sum();
     let threads = pool.current_num_threads();
+    let cold = if args.cold { Some(cold_reads(&store, &ids, &pool)?) } else { None };
     // Warm the page cache so every figure measures the same memory-resident bytes.
     ids.par_iter().for_each(|&id| {
         let _ = store.payload(id);
@@ -102,6 +103,20 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
     for f in [memcpy, checked, read_decode, decode_only] {
         println!("  {:<50} {:>12.0} {:>10.1}", f.name, f.rate(), f.mbps());
     }
+    if let Some(c) = &cold {
+        println!(
+            "  cold page cache: {:.0} of {:.0} MB of images.bin resident before the run; each round evicts it first",
+            c.resident_before as f64 / 1e6,
+            c.file_bytes as f64 / 1e6
+        );
+        for (name, secs) in [
+            ("cold: read + check + decode (page faults one by one)", c.faults),
+            ("cold: read-ahead of each tuple's 25, then the same", c.ahead),
+        ] {
+            let f = Figure { name, secs, records: ids.len(), bytes };
+            println!("  {:<50} {:>12.0} {:>10.1}", f.name, f.rate(), f.mbps());
+        }
+    }
     println!("  ratios:");
     println!(
         "    read+check+decode / decode-only  = {:.3}  (1.0 = the store adds nothing to decoding)",
@@ -112,8 +127,60 @@ pub fn run(args: &BenchStoreArgs) -> Result<()> {
         checked.rate() / memcpy.rate()
     );
     println!("    read+check+decode / memcpy        = {:.4}", read_decode.rate() / memcpy.rate());
+    if let Some(c) = &cold {
+        println!(
+            "    cold / warm read+check+decode     = {:.3}  (1.0 = the disk costs nothing)",
+            read_decode.secs / c.faults
+        );
+        println!("    cold with read-ahead / cold       = {:.3}  (above 1.0: read-ahead helps)", c.faults / c.ahead);
+    }
     if codec == Codec::RawZstd {
         println!("    (raw-zstd: decoding is a copy, so the memcpy limit is the relevant one)");
     }
     Ok(())
+}
+
+/// Images per tuple in the paper's layout (anchor, 12 positives, 12 negatives): the records a
+/// decoder knows it will read together.
+const TUPLE_IMAGES: usize = 25;
+
+/// Cold-cache read + check + decode times, best of three rounds each.
+struct Cold {
+    resident_before: u64,
+    file_bytes: u64,
+    /// Seconds with page faults as they come.
+    faults: f64,
+    /// Seconds with each tuple's records asked for ahead ([`quarry_store::Store::will_need`]).
+    ahead: f64,
+}
+
+/// Reads and decodes `ids` after evicting the store's pages, tuple by tuple on every thread,
+/// with and without read-ahead; the two are interleaved over three rounds.
+fn cold_reads(store: &quarry_store::Store, ids: &[u64], pool: &rayon::ThreadPool) -> Result<Cold> {
+    let resident_before = store.resident_bytes();
+    let file_bytes = store.manifest().images_len;
+    let mut best = [f64::INFINITY; 2];
+    for _ in 0..3 {
+        for (c, ahead) in [false, true].into_iter().enumerate() {
+            store.evict().with_context(|| format!("evicting {} from the page cache", store.dir().display()))?;
+            let t = Instant::now();
+            pool.install(|| {
+                ids.par_chunks(TUPLE_IMAGES).try_for_each(|tuple| {
+                    if ahead {
+                        store.will_need(tuple.iter().copied());
+                    }
+                    for &id in tuple {
+                        // Allocated per image, as the warm row does: the two differ only in the page cache.
+                        let e = store.entry(id)?;
+                        let mut img = RgbImage::new(e.width as u32, e.height as u32);
+                        store.decode_into(id, &mut img)?;
+                        std::hint::black_box(&img);
+                    }
+                    Ok::<_, quarry_store::RecordError>(())
+                })
+            })?;
+            best[c] = best[c].min(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(Cold { resident_before, file_bytes, faults: best[0], ahead: best[1] })
 }

@@ -711,6 +711,13 @@ pub struct BenchCacheArgs {
     /// Directory of the shared matrix (a tmpfs, as in a run).
     #[arg(long, default_value = "/dev/shm")]
     pub dir: PathBuf,
+    /// Directory the snapshot figures write to (a disk, as a run's snapshot in its log directory).
+    #[arg(long, default_value = "runs/bench")]
+    pub snapshot_dir: PathBuf,
+    /// Share of rows present in the sparse snapshot figure (a paper-policy run holds the rows
+    /// of the windows it refreshed).
+    #[arg(long, default_value_t = 0.05)]
+    pub snapshot_present: f64,
     /// Rows/s the writer process applies (0: as fast as it can). The default is twice what a
     /// 1M-row cache needs under a 1,000-step bound at 10 steps/s.
     #[arg(long, default_value_t = 20_000.0)]
@@ -763,6 +770,10 @@ pub struct BenchPipelineArgs {
     /// "none" skips that row.
     #[arg(long, default_value = "deploy/touch_pixels.py")]
     pub python_client: String,
+    /// Also launch the last layout from a cold page cache (the store's pages evicted first, as
+    /// on a store larger than memory), with the decoders' read-ahead off and on.
+    #[arg(long)]
+    pub cold: bool,
 }
 
 /// `quarry bench mining`.
@@ -854,6 +865,10 @@ pub struct BenchStoreArgs {
     /// Seed of the random access order.
     #[arg(long, default_value_t = 7)]
     pub seed: u64,
+    /// Also measure reads from a cold page cache (the store's pages evicted before each round,
+    /// as on a store larger than memory), with and without read-ahead of each tuple's records.
+    #[arg(long)]
+    pub cold: bool,
 }
 
 #[cfg(test)]

@@ -15,6 +15,13 @@ pub fn serve(args: &[OsString]) -> ExitCode {
         return ExitCode::FAILURE;
     };
     let argv = std::iter::once(OsString::from(format!("quarry serve {role}"))).chain(args[1..].iter().cloned());
+    // Started from /proc/self/exe, every process would be called `exe` in top and ps: named by
+    // its role instead (the kernel keeps 15 bytes).
+    if let Ok(name) = std::ffi::CString::new(format!("q-{role}").into_bytes().into_iter().take(15).collect::<Vec<u8>>())
+    {
+        // SAFETY: PR_SET_NAME reads a NUL-terminated string of at most 16 bytes, which `name` is.
+        unsafe { libc::prctl(libc::PR_SET_NAME, name.as_ptr() as libc::c_ulong, 0, 0, 0) };
+    }
     match role {
         "miner" => quarry_miner::cli::main_from(argv),
         "decoder" => quarry_decoder::cli::main_from(argv),

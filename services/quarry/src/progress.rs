@@ -21,6 +21,9 @@ pub struct Progress {
     total: u64,
     pos: AtomicU64,
     start: Instant,
+    /// The first position set and when: a resumed job starts past 0, and the rate and ETA
+    /// count only what this run does.
+    first: std::sync::OnceLock<(u64, Instant)>,
     /// When the last plain line was printed.
     last: Mutex<Instant>,
 }
@@ -60,13 +63,27 @@ impl Progress {
             pb
         });
         let now = Instant::now();
-        Self { bar, what: what.to_string(), total, pos: AtomicU64::new(0), start: now, last: Mutex::new(now) }
+        Self {
+            bar,
+            what: what.to_string(),
+            total,
+            pos: AtomicU64::new(0),
+            start: now,
+            first: std::sync::OnceLock::new(),
+            last: Mutex::new(now),
+        }
     }
 
     /// Sets the count done.
     pub fn set_position(&self, pos: u64) {
         self.pos.store(pos, Ordering::Relaxed);
+        let first = *self.first.get_or_init(|| (pos, Instant::now()));
         match &self.bar {
+            Some(b) if first.0 == pos && pos > 0 => {
+                // Resumed: the bar's rate and ETA start here, not at 0.
+                b.set_position(pos);
+                b.reset_eta();
+            }
             Some(b) => b.set_position(pos),
             None => self.maybe_line(),
         }
@@ -102,7 +119,8 @@ impl Progress {
     fn line(&self, done: bool) -> String {
         let pos = self.pos.load(Ordering::Relaxed);
         let secs = self.start.elapsed().as_secs_f64().max(1e-9);
-        let rate = pos as f64 / secs;
+        let (from, since) = self.first.get().copied().unwrap_or((0, self.start));
+        let rate = pos.saturating_sub(from) as f64 / since.elapsed().as_secs_f64().max(1e-9);
         let pct = if self.total > 0 { 100.0 * pos as f64 / self.total as f64 } else { 0.0 };
         let tail = if done {
             format!("done in {}", duration(secs))
@@ -138,6 +156,11 @@ mod tests {
         assert!(line.contains("/s, ETA "), "{line}");
         assert!(p.line(true).contains("done in"), "{}", p.line(true));
         assert_eq!((duration(8.2), duration(75.0), duration(3600.0)), ("8s".into(), "1m15s".into(), "60m00s".into()));
+        // A resumed job's rate counts only what it does itself: 100 kept, nothing new yet.
+        let r = Progress::new(200, "rendering", false);
+        r.set_position(100);
+        let line = r.line(false);
+        assert!(line.contains("(50%), 0.0/s, ETA unknown"), "{line}");
     }
 
     #[test]

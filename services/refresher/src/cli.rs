@@ -37,6 +37,9 @@ struct Args {
     /// libtorch threads (CPU).
     #[arg(long, default_value_t = 1)]
     threads: i32,
+    /// Do not ask the kernel for a request's records ahead of reading them.
+    #[arg(long)]
+    no_read_ahead: bool,
 }
 
 /// Runs the process with command-line `args` (program name first), as its binary does.
@@ -65,6 +68,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         cache_dim: a.cache_dim,
         weights_dir: a.weights_dir,
         device,
+        read_ahead: !a.no_read_ahead,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {

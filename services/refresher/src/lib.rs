@@ -45,6 +45,8 @@ pub struct RefresherConfig {
     pub weights_dir: PathBuf,
     /// Device of the network.
     pub device: tch::Device,
+    /// Ask the kernel for each request's records when it arrives ([`quarry_store::Store::will_need`]).
+    pub read_ahead: bool,
 }
 
 /// Why a refresher stopped with an error.
@@ -130,6 +132,12 @@ pub fn run(cfg: &RefresherConfig, stop: &AtomicBool) -> Result<RefresherReport, 
         if let Some(req) = rx.recv_timeout(Duration::from_millis(100))? {
             match ids_of(&req, store.len()) {
                 Ok(ids) => {
+                    // The records' reads start now and overlap the weight loading and each
+                    // other: from a cold page cache (a store larger than memory) a page fault
+                    // at a time would hold the window, and the trainer, up (docs/scale.md).
+                    if cfg.read_ahead {
+                        store.will_need(ids.iter().copied());
+                    }
                     let was_pinned = std::mem::replace(&mut pinned, req.weights_step != NO_STEP);
                     if pinned && embedder.step != Some(req.weights_step) {
                         if embedder.load_step(&cfg.weights_dir, req.weights_step)? {

@@ -305,6 +305,53 @@ impl Store {
         Ok(payload)
     }
 
+    /// Asks the kernel to start reading the records of `ids` now (madvise WILLNEED on each
+    /// record's bytes), so a batch's reads from a cold page cache overlap instead of waiting one
+    /// page fault at a time. Advice only: ids out of range and refusals are ignored.
+    pub fn will_need(&self, ids: impl IntoIterator<Item = u64>) {
+        let entries = self.entries();
+        for id in ids {
+            if let Some(e) = entries.get(id as usize).filter(|e| e.flags & FLAG_NO_PIXELS == 0) {
+                let len = RECORD_HEADER_LEN as usize + e.len as usize;
+                if (e.offset as usize).saturating_add(len) <= self.images.len() {
+                    let _ = self.images.advise_range(memmap2::Advice::WillNeed, e.offset as usize, len);
+                }
+            }
+        }
+    }
+
+    /// Drops the store's image pages from this process's map and, where no other process maps
+    /// them, from the page cache (posix_fadvise DONTNEED): the next reads go to the disk, as
+    /// on a store larger than memory. For benchmarks of cold reads.
+    pub fn evict(&self) -> std::io::Result<()> {
+        // SAFETY: a read-only shared file map: dropped pages are read again from the file on
+        // the next access, so no reader sees other bytes.
+        unsafe { self.images.unchecked_advise(memmap2::UncheckedAdvice::DontNeed) }?;
+        let path = self.dir.join(IMAGES_FILE);
+        let file = File::open(&path)?;
+        // SAFETY: posix_fadvise has no memory preconditions; the descriptor is open.
+        let rc =
+            unsafe { libc::posix_fadvise(std::os::fd::AsRawFd::as_raw_fd(&file), 0, 0, libc::POSIX_FADV_DONTNEED) };
+        if rc != 0 {
+            return Err(std::io::Error::from_raw_os_error(rc));
+        }
+        Ok(())
+    }
+
+    /// Bytes of the store's image file resident in the page cache (mincore over this map).
+    pub fn resident_bytes(&self) -> u64 {
+        // SAFETY: sysconf has no preconditions.
+        let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(1) as usize;
+        let len = self.images.len();
+        let mut vec = vec![0u8; len.div_ceil(page)];
+        // SAFETY: the map is `len` bytes from a page-aligned address; `vec` holds one byte per page.
+        let rc = unsafe { libc::mincore(self.images.as_ptr() as *mut libc::c_void, len, vec.as_mut_ptr()) };
+        if rc != 0 {
+            return 0;
+        }
+        vec.iter().filter(|&&b| b & 1 != 0).count() as u64 * page as u64
+    }
+
     /// The payload bytes of image `id` without any check (benchmarks' memcpy baseline only).
     ///
     /// Panics when the store has no pixels or `id` is out of range.
