@@ -56,18 +56,13 @@ fn snapshots(full: &SharedCache, args: &BenchCacheArgs) -> Result<()> {
         SharedCache::create(&sparse_path, n, d).with_context(|| format!("creating {}", sparse_path.display()))?;
     let present = ((n as f64 * args.snapshot_present.clamp(0.0, 1.0)).round() as usize).min(n);
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    // Windows of consecutive rows, as the paper policy refreshes them.
-    let (mut i, mut written) = (0usize, 0usize);
-    while written < present {
-        let run = 1250.min(present - written);
-        let start = (i * 7919 * 1250) % n.saturating_sub(run).max(1);
-        for r in start..start + run {
-            if part.step(r) == quarry_features::NEVER {
-                part.write_row(r, &unit_row(&mut rng, d), 1)?;
-                written += 1;
-            }
-        }
-        i += 1;
+    // Windows of 1,250 consecutive rows in a random order, as the paper policy refreshes them,
+    // until `present` rows are written (each window once, so it ends for any share).
+    let mut windows: Vec<usize> = (0..n.div_ceil(1250)).collect();
+    rand::seq::SliceRandom::shuffle(windows.as_mut_slice(), &mut rng);
+    let rows = windows.iter().flat_map(|&w| w * 1250..((w + 1) * 1250).min(n)).take(present);
+    for r in rows {
+        part.write_row(r, &unit_row(&mut rng, d), 1)?;
     }
     let mb = |p: &Path| -> Result<(f64, f64)> {
         let m = std::fs::metadata(p)?;
