@@ -971,9 +971,13 @@ fn a_resumed_run_drops_the_rows_its_discarded_trajectory_stamped() {
     // step 50: the steps it trained since are a trajectory the resume discards.
     let t = Instant::now();
     let after = |ckpt: u64| {
-        // SAFETY: snapshots are replaced by rename, never written in place.
-        let snap = unsafe { quarry_features::FeatureCache::open(&snapshot) }.ok()?;
-        Some(snap.versions().iter().filter(|&&v| v != quarry_features::NEVER && v > ckpt as i64).count())
+        let mut after = 0;
+        quarry_features::read_snapshot(&snapshot, None, |_, step, _| {
+            after += usize::from(step > ckpt as i64);
+            Ok(())
+        })
+        .ok()?;
+        Some(after)
     };
     loop {
         assert!(

@@ -22,7 +22,7 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use quarry_features::{Clock, FeatureCache, SharedCache, NEVER};
+use quarry_features::{Clock, SharedCache, NEVER};
 use quarry_geo::{reference_track, GeoIndex};
 use quarry_ipc::{control_qos, features_qos, refresh_qos, Heartbeat, Receiver, Sender, SliceReceiver};
 use quarry_mining::PaperWindows;
@@ -210,8 +210,8 @@ fn set_aside(p: &std::path::Path) -> std::io::Result<PathBuf> {
 /// The shared matrix and the map from store image id to row.
 pub struct Cache {
     matrix: SharedCache,
-    row_of: HashMap<u64, usize>,
-    ids: Vec<u64>,
+    /// The train split's rows (mapped, shared with the miners): row `r` is `geo.image_id(r)`.
+    geo: GeoIndex,
     /// The newest stamp accepted: the trainer's clock plus the allowed lead (None: any).
     stamp_limit: Option<u64>,
     /// When the clock was first seen, at which step: the trainer's pace, which the allowed
@@ -242,20 +242,19 @@ impl Cache {
         start_step: u64,
     ) -> Result<(Self, Opened), CacheError> {
         let geo = GeoIndex::from_store(store, Split::Train)?;
-        let ids: Vec<u64> = (0..geo.len()).map(|i| geo.image_id(i as u32)).collect();
-        let row_of = ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        tracing::info!(train = geo.len(), mib = geo.byte_len() >> 20, sharing = %geo.sharing(), "geo index");
         let mut opened = Opened::default();
         // SAFETY: the shared file belongs to this run's private directory and is only replaced
         // by rename, never truncated.
         let reopened = match unsafe { SharedCache::open(shared, true) } {
-            Ok(m) if (m.len(), m.dim()) == (ids.len(), dim) => Some(m),
+            Ok(m) if (m.len(), m.dim()) == (geo.len(), dim) => Some(m),
             Ok(m) => {
                 opened.lost = Some(format!(
                     "{} holds {} rows of {} values, the run wants {} of {dim}",
                     shared.display(),
                     m.len(),
                     m.dim(),
-                    ids.len()
+                    geo.len()
                 ));
                 None
             }
@@ -276,10 +275,9 @@ impl Cache {
         let matrix = match reopened {
             Some(m) => m,
             None => {
-                let m = SharedCache::create(shared, ids.len(), dim)?;
+                let m = SharedCache::create(shared, geo.len(), dim)?;
                 if let Some(p) = snapshot.filter(|p| p.exists()) {
-                    // SAFETY: snapshots are written by rename and never modified in place.
-                    let loaded = unsafe { FeatureCache::open(p) }.and_then(|snap| m.load(&snap));
+                    let loaded = m.load_snapshot(p);
                     match loaded {
                         Ok(n) => {
                             opened.dropped = m.drop_after(start_step.min(i64::MAX as u64) as i64);
@@ -291,6 +289,8 @@ impl Cache {
                             )
                         }
                         Err(e) => {
+                            // Rows read before the damage stay, under the same rule as a whole one.
+                            opened.dropped = m.drop_after(start_step.min(i64::MAX as u64) as i64);
                             let aside = set_aside(p);
                             tracing::warn!(
                                 path = %p.display(),
@@ -308,7 +308,7 @@ impl Cache {
             }
         };
         opened.present = (0..matrix.len()).filter(|&i| matrix.step(i) != NEVER).count();
-        Ok((Self { matrix, row_of, ids, stamp_limit: None, clock_origin: None, own_rows: true }, opened))
+        Ok((Self { matrix, geo, stamp_limit: None, clock_origin: None, own_rows: true }, opened))
     }
 
     /// The matrix.
@@ -372,7 +372,7 @@ impl Cache {
         let mut a = Applied::default();
         let mut row = vec![0f32; d];
         for (k, &id) in h.ids[..n].iter().enumerate() {
-            let Some(&r) = self.row_of.get(&id) else {
+            let Some(r) = self.geo.index_of(id).map(|r| r as usize) else {
                 a.ignored += 1;
                 continue;
             };
@@ -388,7 +388,7 @@ impl Cache {
         }
         // An image that failed to embed has no row: an older one would be trusted as its own.
         for id in &h.ids[n..n + h.n_failed as usize] {
-            if let Some(&r) = self.row_of.get(id) {
+            if let Some(r) = self.geo.index_of(*id).map(|r| r as usize) {
                 a.failed.push(*id);
                 self.matrix.clear_row(r);
             }
@@ -473,7 +473,7 @@ impl Pace {
             return None;
         }
         let steps_per_s = (step - s0) as f64 / dt;
-        Some(cfg.refresh_margin * cache.ids.len() as f64 * steps_per_s / s as f64)
+        Some(cfg.refresh_margin * cache.geo.len() as f64 * steps_per_s / s as f64)
     }
 }
 
@@ -513,7 +513,7 @@ impl Refresh<'_> {
         match self.policy {
             Policy::Trainer => {}
             Policy::Whole => {
-                let n = cache.ids.len();
+                let n = cache.geo.len();
                 // Paced: a request of 64 rows once the allowance has them.
                 if let Some(rate) = self.pace.rate(cache, cfg) {
                     let now = Instant::now();
@@ -524,13 +524,17 @@ impl Refresh<'_> {
                         return;
                     }
                     self.pace.allowance -= MAX_UPDATE_ROWS as f64;
-                    let ids: Vec<u64> = (0..MAX_UPDATE_ROWS.min(n)).map(|k| cache.ids[(self.cursor + k) % n]).collect();
+                    let ids: Vec<u64> = (0..MAX_UPDATE_ROWS.min(n))
+                        .map(|k| cache.geo.image_id(((self.cursor + k) % n) as u32))
+                        .collect();
                     self.cursor = (self.cursor + ids.len()) % n.max(1);
                     self.queue.push_back((NO_WINDOW, ids));
                     return;
                 }
                 for _ in 0..self.txs.len() * IN_FLIGHT {
-                    let ids: Vec<u64> = (0..MAX_UPDATE_ROWS.min(n)).map(|k| cache.ids[(self.cursor + k) % n]).collect();
+                    let ids: Vec<u64> = (0..MAX_UPDATE_ROWS.min(n))
+                        .map(|k| cache.geo.image_id(((self.cursor + k) % n) as u32))
+                        .collect();
                     self.cursor = (self.cursor + ids.len()) % n.max(1);
                     self.queue.push_back((NO_WINDOW, ids));
                 }
@@ -567,7 +571,7 @@ impl Refresh<'_> {
                         "paper window refreshed with weights older than paper_refresh_steps allows: the trainer waited {waited:?} for it"
                     );
                 }
-                let members: Vec<u64> = windows.members(w).iter().map(|&r| cache.ids[r as usize]).collect();
+                let members: Vec<u64> = windows.members(w).iter().map(|&r| cache.geo.image_id(r)).collect();
                 self.open_windows.insert(w, members.iter().copied().collect());
                 self.pins.insert(w, s);
                 for chunk in members.chunks(MAX_UPDATE_ROWS) {
@@ -763,7 +767,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
     // A paper window is embedded whole by the refreshers with one network: the trainer's rows
     // of other weights must not land among them.
     cache.own_rows = cfg.policy != Policy::Paper;
-    tracing::info!(rows = cache.ids.len(), present, policy = ?cfg.policy, bytes = cache.matrix.bytes(), "feature cache ready");
+    tracing::info!(rows = cache.geo.len(), present, policy = ?cfg.policy, bytes = cache.matrix.bytes(), "feature cache ready");
     let node = quarry_ipc::node("feature-cache")?;
     let rx: SliceReceiver<FeatureUpdateHeader> =
         SliceReceiver::open_slice(&node, &features_service(&cfg.run_id), features_qos())?;
@@ -897,7 +901,7 @@ pub fn run(cfg: &CacheConfig, stop: &AtomicBool) -> Result<CacheReport, CacheErr
             rate = (Instant::now(), report.refreshed, ((report.refreshed - rate.1) as f64 / dt) as f32);
         }
         let s = stats.1;
-        let rows = cache.ids.len() as u64;
+        let rows = cache.geo.len() as u64;
         beat.maybe(|c| {
             c.step = report.version;
             c.count = s.present as u64;
@@ -969,7 +973,7 @@ mod tests {
         assert_eq!(present, 0);
         let geo = GeoIndex::from_store(&store, Split::Train).unwrap();
         let (a, b) = (geo.image_id(3), geo.image_id(10));
-        let not_train = (0..store.len() as u64).find(|id| !cache.row_of.contains_key(id)).unwrap();
+        let not_train = (0..store.len() as u64).find(|id| cache.geo.index_of(*id).is_none()).unwrap();
         let (h, px) = update(7, &[a, b, not_train], 4, 0.5);
         assert_eq!(wi(cache.apply(&h, &px).unwrap()), (2, 1));
         let mut row = vec![half::f16::ZERO; 4];

@@ -933,11 +933,13 @@ mod tests {
         let dir = std::env::var_os("CARGO_MANIFEST_DIR")
             .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
             .join("../../deploy");
-        let big = Launch::from_file(&dir.join("scale-1m.toml"), None).unwrap().spec;
-        let small = Launch::from_file(&dir.join("scale-50k.toml"), None).unwrap().spec;
-        assert_ne!(big.run.store, small.run.store);
-        let mut same = big.clone();
-        (same.run.store, same.run.synth) = (small.run.store.clone(), small.run.synth.clone());
-        assert_eq!(format!("{same:?}"), format!("{small:?}"));
+        for (a, b) in [("scale-1m.toml", "scale-50k.toml"), ("scale-null-1m.toml", "scale-null-50k.toml")] {
+            let big = Launch::from_file(&dir.join(a), None).unwrap().spec;
+            let small = Launch::from_file(&dir.join(b), None).unwrap().spec;
+            assert_ne!(big.run.store, small.run.store);
+            let mut same = big.clone();
+            (same.run.store, same.run.synth) = (small.run.store.clone(), small.run.synth.clone());
+            assert_eq!(format!("{same:?}"), format!("{small:?}"), "{a} and {b}");
+        }
     }
 }

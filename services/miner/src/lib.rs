@@ -243,6 +243,7 @@ pub fn run(cfg: &MinerConfig, stop: &AtomicBool) -> Result<MinerReport, MinerErr
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
     let geo = GeoIndex::from_store(&store, Split::Train)?;
+    tracing::info!(train = geo.len(), mib = geo.byte_len() >> 20, sharing = %geo.sharing(), "geo index");
     let track = reference_track(&store);
     let mut mining = cfg.mining;
     let base = GeoConfig {

@@ -32,10 +32,10 @@ fn unit_row(rng: &mut ChaCha8Rng, d: usize) -> Vec<f32> {
 }
 
 /// The feature cache's periodic snapshot of `full` (every row present) and of a cache of the
-/// same size with `--snapshot-present` of its rows present (a paper-policy run refreshes a few
-/// windows' rows): the streamed snapshot the service writes, absent rows left as holes, beside
-/// the dense file of the same bytes (`FeatureCache::save`, absent rows written as zeros, as
-/// snapshots were written before); seconds and the disk blocks each file takes.
+/// same size with `--snapshot-present` of its rows present, scattered over the matrix as a
+/// paper-policy run's windows are (random train images): the snapshot the service writes
+/// (present rows only) beside the dense file of the same rows (`FeatureCache::save`, every
+/// row's slot written, as snapshots were before); seconds and the disk blocks each file takes.
 fn snapshots(full: &SharedCache, args: &BenchCacheArgs) -> Result<()> {
     use std::os::unix::fs::MetadataExt;
     std::fs::create_dir_all(&args.snapshot_dir).with_context(|| format!("creating {}", args.snapshot_dir.display()))?;
@@ -49,19 +49,16 @@ fn snapshots(full: &SharedCache, args: &BenchCacheArgs) -> Result<()> {
             }
         }
     }
-    let (a, b) =
-        (args.snapshot_dir.join("bench-snapshot-streamed.bin"), args.snapshot_dir.join("bench-snapshot-dense.bin"));
+    let (a, b) = (args.snapshot_dir.join("bench-snapshot.bin"), args.snapshot_dir.join("bench-snapshot-dense.bin"));
     let _rm = Remove(vec![sparse_path.clone(), a.clone(), b.clone()]);
     let part =
         SharedCache::create(&sparse_path, n, d).with_context(|| format!("creating {}", sparse_path.display()))?;
     let present = ((n as f64 * args.snapshot_present.clamp(0.0, 1.0)).round() as usize).min(n);
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    // Windows of 1,250 consecutive rows in a random order, as the paper policy refreshes them,
-    // until `present` rows are written (each window once, so it ends for any share).
-    let mut windows: Vec<usize> = (0..n.div_ceil(1250)).collect();
-    rand::seq::SliceRandom::shuffle(windows.as_mut_slice(), &mut rng);
-    let rows = windows.iter().flat_map(|&w| w * 1250..((w + 1) * 1250).min(n)).take(present);
-    for r in rows {
+    // Rows drawn at random, as a paper window's members are (its epoch's shuffled train order).
+    let mut rows: Vec<usize> = (0..n).collect();
+    rand::seq::SliceRandom::shuffle(rows.as_mut_slice(), &mut rng);
+    for &r in &rows[..present] {
         part.write_row(r, &unit_row(&mut rng, d), 1)?;
     }
     let mb = |p: &Path| -> Result<(f64, f64)> {
@@ -80,9 +77,9 @@ fn snapshots(full: &SharedCache, args: &BenchCacheArgs) -> Result<()> {
         let t = Instant::now();
         dense_cache.save(&b)?;
         let dense = t.elapsed().as_secs_f64();
-        let ((len, on_disk_a), (_, on_disk_b)) = (mb(&a)?, mb(&b)?);
+        let ((_, on_disk_a), (len, on_disk_b)) = (mb(&a)?, mb(&b)?);
         println!(
-            "    {what}: streamed with holes {streamed:.2} s, {on_disk_a:.0} MB on disk; dense (zeros written) {dense:.2} s, {on_disk_b:.0} MB; file {len:.0} MB"
+            "    {what}: snapshot (present rows) {streamed:.2} s, {on_disk_a:.0} MB on disk; dense file {dense:.2} s, {on_disk_b:.0} MB on disk ({len:.0} MB file)"
         );
     }
     Ok(())

@@ -20,5 +20,5 @@ pub mod shared;
 pub mod store;
 
 pub use search::{Neighbour, RowSource, SearchOrder};
-pub use shared::{Clock, Fresh, RowRead, SharedCache};
+pub use shared::{read_snapshot, Clock, Fresh, RowRead, SharedCache};
 pub use store::{FeatureCache, FeatureError, NEVER};

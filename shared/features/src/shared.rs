@@ -29,6 +29,19 @@ use crate::search::RowSource;
 use crate::store::{FeatureCache, FeatureError, NEVER};
 
 const MAGIC: [u8; 8] = *b"QRYSHM1\0";
+/// First bytes of a snapshot file: the magic, then n, d and the rows present (u64 each), then
+/// one record per present row in ascending row order: row (u64), step (i64), `d` f16 values.
+pub const SNAPSHOT_MAGIC: [u8; 8] = *b"QSNAP01\0";
+const SNAPSHOT_HEADER: usize = 32;
+
+fn snapshot_header(n: usize, d: usize, present: usize) -> [u8; SNAPSHOT_HEADER] {
+    let mut h = [0u8; SNAPSHOT_HEADER];
+    h[..8].copy_from_slice(&SNAPSHOT_MAGIC);
+    for (k, v) in [n, d, present].into_iter().enumerate() {
+        h[8 * (k + 1)..8 * (k + 2)].copy_from_slice(&(v as u64).to_le_bytes());
+    }
+    h
+}
 const FORMAT: u32 = 2;
 const HEADER: usize = 128;
 /// Byte offset of the clock's seqlock word; its five words follow.
@@ -445,10 +458,54 @@ impl SharedCache {
         self.header(1).fetch_max(count, Ordering::AcqRel);
     }
 
-    /// Writes a snapshot of every present row (each copied consistently) to `path` in the
-    /// [`FeatureCache`] file format, atomically; returns the rows written.
+    /// Writes a snapshot of every present row (each copied consistently) to `path`,
+    /// atomically (temporary file, fsync, rename); returns the rows written. Only present rows
+    /// go into the file, one record each in row order ([`SNAPSHOT_MAGIC`]): a paper-policy run
+    /// at a million images, whose windows hold a few thousand rows scattered over the matrix,
+    /// writes those in one sequential stream, not a matrix-sized file.
     pub fn save_snapshot(&self, path: &Path) -> Result<usize, FeatureError> {
-        FeatureCache::save_streaming(path, self.n, self.d, |i, out| self.read_row(i, out).map(|r| (r.step, r.norm)))
+        use std::io::{Seek, SeekFrom, Write};
+        let io = |op: &'static str, p: &Path| {
+            let p = p.to_path_buf();
+            move |source| FeatureError::Io { op, path: p, source }
+        };
+        let tmp = path.with_extension("tmp");
+        let file = File::create(&tmp).map_err(io("create", &tmp))?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+        w.write_all(&snapshot_header(self.n, self.d, 0)).map_err(io("write", &tmp))?;
+        let mut row = vec![f16::ZERO; self.d];
+        let mut present = 0usize;
+        for i in 0..self.n {
+            if let Some(r) = self.read_row(i, &mut row) {
+                w.write_all(&(i as u64).to_le_bytes()).map_err(io("write (is the disk full?)", &tmp))?;
+                w.write_all(&r.step.to_le_bytes()).map_err(io("write (is the disk full?)", &tmp))?;
+                w.write_all(bytemuck::cast_slice(&row)).map_err(io("write (is the disk full?)", &tmp))?;
+                present += 1;
+            }
+        }
+        w.seek(SeekFrom::Start(0)).map_err(io("seek", &tmp))?;
+        w.write_all(&snapshot_header(self.n, self.d, present)).map_err(io("write", &tmp))?;
+        let f =
+            w.into_inner().map_err(|e| FeatureError::Io { op: "write", path: tmp.clone(), source: e.into_error() })?;
+        f.sync_all().map_err(io("fsync", &tmp))?;
+        std::fs::rename(&tmp, path).map_err(io("rename", path))?;
+        Ok(present)
+    }
+
+    /// Writes every row of the snapshot at `path` into this cache where this cache has none (a
+    /// restarted cache reloading its last snapshot); returns the rows loaded. A snapshot of
+    /// another shape, a truncated or damaged one, is an error naming the file and what is wrong
+    /// (rows read before the damage stay).
+    pub fn load_snapshot(&self, path: &Path) -> Result<usize, FeatureError> {
+        let mut loaded = 0;
+        read_snapshot(path, Some((self.n, self.d)), |i, step, row| {
+            if self.step(i) == NEVER {
+                self.write_row(i, row, step)?;
+                loaded += 1;
+            }
+            Ok(())
+        })?;
+        Ok(loaded)
     }
 
     /// A consistent copy of every row into an in-memory cache (tests).
@@ -529,6 +586,80 @@ impl RowSource for Fresh<'_> {
     }
 }
 
+/// Reads the snapshot at `path` ([`SharedCache::save_snapshot`]'s format, or the dense
+/// [`FeatureCache`] file snapshots were before), calling `each(row, step, values)` for every
+/// present row in ascending row order; returns its rows and dimension. With `shape`, a
+/// snapshot of another one is refused before any row is read. A truncated or damaged file is an
+/// error naming it and what is wrong.
+pub fn read_snapshot(
+    path: &Path,
+    shape: Option<(usize, usize)>,
+    mut each: impl FnMut(usize, i64, &[f32]) -> Result<(), FeatureError>,
+) -> Result<(usize, usize), FeatureError> {
+    use std::io::Read;
+    let bad = |detail: String| FeatureError::Format { path: path.to_path_buf(), detail };
+    let io = |source| FeatureError::Io { op: "read", path: path.to_path_buf(), source };
+    let refuse = |n: usize, d: usize| match shape {
+        Some((sn, sd)) if (n, d) != (sn, sd) => {
+            Err(FeatureError::Shape(format!("snapshot of {n}×{d} for a cache of {sn}×{sd}")))
+        }
+        _ => Ok(()),
+    };
+    let file = File::open(path).map_err(io)?;
+    let len = file.metadata().map_err(io)?.len();
+    if len < SNAPSHOT_HEADER as u64 {
+        return Err(bad(format!("{len} bytes, shorter than a snapshot header")));
+    }
+    let mut r = std::io::BufReader::with_capacity(1 << 20, file);
+    let mut header = [0u8; SNAPSHOT_HEADER];
+    r.read_exact(&mut header).map_err(io)?;
+    if header[..8] != SNAPSHOT_MAGIC {
+        drop(r);
+        // SAFETY: snapshots are written by rename and never modified in place.
+        let snap = unsafe { FeatureCache::open(path) }?;
+        refuse(snap.len(), snap.dim())?;
+        for i in (0..snap.len()).filter(|&i| snap.has(i)) {
+            each(i, snap.versions()[i], &snap.row_f32(i))?;
+        }
+        return Ok((snap.len(), snap.dim()));
+    }
+    let word = |k: usize| u64::from_le_bytes(header[8 * k..8 * k + 8].try_into().expect("8 bytes"));
+    let (n, d, present) = (word(1), word(2), word(3));
+    let (Ok(n), Ok(d)) = (usize::try_from(n), usize::try_from(d)) else {
+        return Err(bad(format!("a header of {n} rows × {d} (damaged)")));
+    };
+    refuse(n, d)?;
+    let record = d.checked_mul(2).and_then(|b| b.checked_add(16)).ok_or_else(|| bad(format!("dimension {d}")))?;
+    let want = present.checked_mul(record as u64).and_then(|b| b.checked_add(SNAPSHOT_HEADER as u64));
+    if want != Some(len) || present > n as u64 {
+        return Err(bad(format!("{len} bytes where its {present} rows need {want:?} (truncated?)")));
+    }
+    if present == 0 {
+        return Ok((n, d));
+    }
+    // `record` ≤ the file's length here: no allocation larger than the file.
+    let mut rec = vec![0u8; record];
+    let mut row = vec![0f32; d];
+    let mut last = None;
+    for k in 0..present {
+        r.read_exact(&mut rec).map_err(io)?;
+        let i = u64::from_le_bytes(rec[..8].try_into().expect("8 bytes"));
+        let step = i64::from_le_bytes(rec[8..16].try_into().expect("8 bytes"));
+        if i >= n as u64 || last.is_some_and(|l| i <= l) || step == NEVER {
+            return Err(bad(format!("record {k}: row {i} at step {step} (rows ascend, below {n}; damaged)")));
+        }
+        last = Some(i);
+        for (x, h) in row.iter_mut().zip(rec[16..].chunks_exact(2)) {
+            *x = f16::from_le_bytes([h[0], h[1]]).to_f32();
+        }
+        if !row.iter().all(|x| x.is_finite()) {
+            return Err(bad(format!("record {k}: row {i} holds NaN or infinity (damaged)")));
+        }
+        each(i as usize, step, &row)?;
+    }
+    Ok((n, d))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -551,10 +682,11 @@ mod tests {
         let snap = r.to_cache().unwrap();
         assert_eq!(snap.versions()[3], 7);
         assert_eq!(r.save_snapshot(&tmp.path().join("snap.bin")).unwrap(), 1);
-        // SAFETY: private test file.
-        let saved = unsafe { FeatureCache::open(&tmp.path().join("snap.bin")) }.unwrap();
-        assert_eq!((saved.versions()[3], saved.row_f32(3)), (7, vec![1.0, 2.0, -0.5, 0.25, 3.0]));
-        assert!((saved.norms()[3] - 14.3125).abs() < 1e-6 && !saved.has(2));
+        let saved = SharedCache::create(&tmp.path().join("c.bin"), 10, 5).unwrap();
+        assert_eq!(saved.load_snapshot(&tmp.path().join("snap.bin")).unwrap(), 1);
+        assert_eq!(saved.read_row(3, &mut out), Some(RowRead { step: 7, norm: 14.3125 }));
+        assert_eq!(out.iter().map(|h| h.to_f32()).collect::<Vec<_>>(), vec![1.0, 2.0, -0.5, 0.25, 3.0]);
+        assert_eq!(saved.read_row(2, &mut out), None);
         let again = SharedCache::create(&tmp.path().join("b.bin"), 10, 5).unwrap();
         assert_eq!(again.load(&snap).unwrap(), 1);
         let bytes = std::fs::read(&p).unwrap();
@@ -696,5 +828,89 @@ mod tests {
             join_then_stop(readers, &stop);
         });
         assert!(searched.load(Ordering::Relaxed) > 0, "the searches found rows");
+    }
+
+    #[test]
+    fn a_snapshot_holds_only_its_present_rows_and_refuses_a_damaged_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let (n, d) = (1000, 6);
+        let src = SharedCache::create(&tmp.path().join("a.bin"), n, d).unwrap();
+        // Scattered rows, as a paper window's members lie in the matrix.
+        let rows: Vec<usize> = (0..n).filter(|i| (i * 7919) % 13 == 0).collect();
+        for &i in &rows {
+            src.write_row(i, &[i as f32, -1.0, 0.5, 0.0, 2.0, 0.25], i as i64 + 1).unwrap();
+        }
+        let snap = tmp.path().join("snap.bin");
+        assert_eq!(src.save_snapshot(&snap).unwrap(), rows.len());
+        let len = std::fs::metadata(&snap).unwrap().len();
+        assert_eq!(len, 32 + rows.len() as u64 * (16 + 2 * d as u64), "only the present rows are in the file");
+        let dst = SharedCache::create(&tmp.path().join("b.bin"), n, d).unwrap();
+        dst.write_row(rows[1], &[9.0; 6], 500).unwrap();
+        assert_eq!(dst.load_snapshot(&snap).unwrap(), rows.len() - 1, "a row already there is kept");
+        assert_eq!(dst.to_cache().unwrap().versions()[rows[1]], 500);
+        let (a, b) = (src.to_cache().unwrap(), dst.to_cache().unwrap());
+        assert!(rows.iter().skip(2).all(|&i| a.row_f32(i) == b.row_f32(i) && a.versions()[i] == b.versions()[i]));
+        assert!((0..n).filter(|i| !rows.contains(i)).all(|i| !b.has(i)));
+
+        // The dense file snapshots were before still loads.
+        let old = tmp.path().join("old.bin");
+        a.save(&old).unwrap();
+        let c = SharedCache::create(&tmp.path().join("c.bin"), n, d).unwrap();
+        assert_eq!(c.load_snapshot(&old).unwrap(), rows.len());
+
+        // Another shape, a truncated file, a damaged record: errors that say so.
+        let other = SharedCache::create(&tmp.path().join("d.bin"), n, d + 1).unwrap();
+        assert!(other.load_snapshot(&snap).unwrap_err().to_string().contains("snapshot of 1000×6"));
+        let bytes = std::fs::read(&snap).unwrap();
+        let cut = tmp.path().join("cut.bin");
+        std::fs::write(&cut, &bytes[..bytes.len() - 5]).unwrap();
+        let e = c.load_snapshot(&cut).unwrap_err().to_string();
+        assert!(e.contains("cut.bin") && e.contains("truncated"), "{e}");
+        let mut bad = bytes.clone();
+        bad[32..40].copy_from_slice(&(5000u64).to_le_bytes());
+        std::fs::write(&cut, &bad).unwrap();
+        assert!(c.load_snapshot(&cut).unwrap_err().to_string().contains("record 0: row 5000"));
+        std::fs::write(&cut, &bytes[..10]).unwrap();
+        assert!(c.load_snapshot(&cut).unwrap_err().to_string().contains("shorter than a snapshot header"));
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(200))]
+        /// A damaged snapshot (flipped bytes in its header or records, a truncation) loads rows
+        /// that are whole and finite, or fails with an error: never a panic, never a huge
+        /// allocation from a damaged header.
+        #[test]
+        fn damaged_snapshots_load_or_fail_cleanly(
+            flips in proptest::collection::vec((0usize..200, proptest::prelude::any::<u8>()), 1..6),
+            cut in proptest::option::of(0usize..200),
+        ) {
+            let tmp = tempfile::tempdir().unwrap();
+            let src = SharedCache::create(&tmp.path().join("a.bin"), 9, 5).unwrap();
+            for i in [1usize, 4, 8] {
+                src.write_row(i, &[1.0, -0.5, 0.25, 2.0, i as f32], 7).unwrap();
+            }
+            let p = tmp.path().join("snap.bin");
+            src.save_snapshot(&p).unwrap();
+            let mut b = std::fs::read(&p).unwrap();
+            for (i, v) in flips {
+                let i = i % b.len();
+                b[i] ^= v.max(1);
+            }
+            if let Some(k) = cut {
+                b.truncate(k % (b.len() + 1));
+            }
+            std::fs::write(&p, &b).unwrap();
+            let mut rows = Vec::new();
+            if let Ok((n, _)) = read_snapshot(&p, None, |i, _, row| {
+                rows.push((i, row.iter().all(|x| x.is_finite())));
+                Ok(())
+            }) {
+                proptest::prop_assert!(rows.iter().all(|&(i, finite)| i < n && finite), "{rows:?}");
+            }
+            let dst = SharedCache::create(&tmp.path().join("b.bin"), 9, 5).unwrap();
+            if let Ok(n) = dst.load_snapshot(&p) {
+                proptest::prop_assert!(n <= 9);
+            }
+        }
     }
 }

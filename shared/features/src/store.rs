@@ -217,65 +217,6 @@ impl FeatureCache {
         Ok(())
     }
 
-    /// Writes a snapshot of `n` rows of dimension `d` to `path` in this format without holding
-    /// the matrix in memory: `row(i, out)` fills row i and returns its (step, squared norm), or
-    /// `None` for an absent row. Atomic like [`FeatureCache::save`] (temporary file, fsync,
-    /// rename); returns the rows written.
-    pub fn save_streaming(
-        path: &Path,
-        n: usize,
-        d: usize,
-        mut row: impl FnMut(usize, &mut [f16]) -> Option<(i64, f32)>,
-    ) -> Result<usize, FeatureError> {
-        use std::io::{Seek, SeekFrom};
-        let io = |op: &'static str, p: &Path| {
-            let p = p.to_path_buf();
-            move |source| FeatureError::Io { op, path: p, source }
-        };
-        let (v, nn, r, end) = layout(n, d);
-        let tmp = path.with_extension("tmp");
-        let file = File::create(&tmp).map_err(io("create", &tmp))?;
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
-        let mut header = [0u8; HEADER];
-        header[..8].copy_from_slice(&MAGIC);
-        header[8..12].copy_from_slice(&FORMAT.to_le_bytes());
-        header[16..24].copy_from_slice(&(n as u64).to_le_bytes());
-        header[24..32].copy_from_slice(&(d as u64).to_le_bytes());
-        w.write_all(&header).map_err(io("write", &tmp))?;
-        w.seek(SeekFrom::Start(r as u64)).map_err(io("seek", &tmp))?;
-        let (mut versions, mut norms) = (vec![NEVER; n], vec![0f32; n]);
-        let mut buf = vec![f16::ZERO; d];
-        let mut present = 0;
-        // Absent rows are holes, not written zeros (they read back as zeros): a run that
-        // refreshes a few thousand rows of a million-row cache writes those, not the matrix.
-        let mut absent_run = 0i64;
-        for i in 0..n {
-            match row(i, &mut buf) {
-                Some((step, norm)) => {
-                    (versions[i], norms[i]) = (step, norm);
-                    present += 1;
-                    if absent_run > 0 {
-                        w.seek(SeekFrom::Current(absent_run * 2 * d as i64)).map_err(io("seek", &tmp))?;
-                        absent_run = 0;
-                    }
-                    w.write_all(bytemuck::cast_slice(&buf)).map_err(io("write (is the disk full?)", &tmp))?;
-                }
-                None => absent_run += 1,
-            }
-        }
-        w.seek(SeekFrom::Start(v as u64)).map_err(io("seek", &tmp))?;
-        w.write_all(bytemuck::cast_slice(&versions)).map_err(io("write", &tmp))?;
-        w.seek(SeekFrom::Start(nn as u64)).map_err(io("seek", &tmp))?;
-        w.write_all(bytemuck::cast_slice(&norms)).map_err(io("write", &tmp))?;
-        let f =
-            w.into_inner().map_err(|e| FeatureError::Io { op: "write", path: tmp.clone(), source: e.into_error() })?;
-        // Trailing absent rows end in a hole too.
-        f.set_len(end as u64).map_err(io("extend", &tmp))?;
-        f.sync_all().map_err(io("fsync", &tmp))?;
-        std::fs::rename(&tmp, path).map_err(io("rename", path))?;
-        Ok(present)
-    }
-
     /// Opens a saved cache read-only by memory-mapping it.
     ///
     /// # Safety
@@ -352,27 +293,6 @@ mod tests {
             let shared = unsafe { crate::SharedCache::open(&p, false) };
             proptest::prop_assert!(shared.is_err(), "a snapshot is not a shared matrix");
         }
-    }
-
-    #[test]
-    fn a_streamed_snapshot_leaves_absent_rows_as_holes_that_read_as_the_dense_file() {
-        // Present rows in the middle and at the start, absent runs between and at the end.
-        let mut c = FeatureCache::new(40, 6).unwrap();
-        for (i, step) in [(0usize, 3i64), (1, 4), (17, 9), (30, 2)] {
-            c.set_row(i, &[i as f32, -1.0, 0.5, 0.0, 2.0, 0.25], step).unwrap();
-        }
-        let tmp = tempfile::tempdir().unwrap();
-        let (dense, streamed) = (tmp.path().join("dense.bin"), tmp.path().join("streamed.bin"));
-        c.save(&dense).unwrap();
-        let written = FeatureCache::save_streaming(&streamed, c.len(), c.dim(), |i, out| {
-            (c.versions()[i] != NEVER).then(|| {
-                out.copy_from_slice(c.row(i));
-                (c.versions()[i], c.norms()[i])
-            })
-        })
-        .unwrap();
-        assert_eq!(written, 4);
-        assert_eq!(std::fs::read(&streamed).unwrap(), std::fs::read(&dense).unwrap());
     }
 
     #[test]

@@ -11,6 +11,9 @@
 //! draw count is bounded, so an impossible request is an error, never an endless loop.
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
+
+mod mapped;
+pub use mapped::Sharing;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -149,23 +152,31 @@ pub enum GeoError {
     Empty(&'static str),
 }
 
-/// Positions and headings of the mining set (the train split) with a kd-tree over them.
+/// Positions and headings of the mining set (the train split) with a kd-tree over them, all in
+/// one flat buffer: built here ([`GeoIndex::new`]) or mapped from the file beside the store that
+/// every process of a run shares ([`GeoIndex::from_store`], module `mapped`).
 pub struct GeoIndex {
-    pos: Vec<[f64; 2]>,
-    yaw: Vec<f64>,
+    pos: &'static [[f64; 2]],
+    yaw: &'static [f64],
     /// Unit heading vectors: with wrap-around, |Δyaw| < limit ⟺ cos Δyaw > cos limit, one dot product.
-    heading: Vec<[f64; 2]>,
-    ids: Vec<u64>,
+    heading: &'static [[f64; 2]],
+    ids: &'static [u64],
     /// Traversal (store sequence) of each point, for [`GeoConfig::other_traversal`]; without
     /// them every image counts as its own traversal.
-    traversal: Option<Vec<u32>>,
+    traversal: Option<&'static [u32]>,
     /// Condition (the store's condition number) of each point, for
     /// [`EpochMode::ConditionBalanced`]; without them every image shares one condition.
-    condition: Option<Vec<u8>>,
-    tree: ImmutableKdTree<f64, 2>,
+    condition: Option<&'static [u8]>,
+    tree: &'static mapped::ArchivedTree,
     /// Hashed grid of [`GRID_CELL`] cells over the points, for drawing random positives without
     /// enumerating all of them.
     grid: Grid,
+    sharing: Sharing,
+    /// Whether `ids` ascend (they do in an index of a store): [`GeoIndex::index_of`] searches.
+    ids_ascending: bool,
+    /// What every slice above points into (never moved or freed before them: the heap buffer
+    /// or the map stays where it is while the struct moves).
+    bytes: mapped::Bytes,
 }
 
 /// Cell size of the sampling grid, metres (the default r1).
@@ -178,27 +189,12 @@ const DRAWS_PER_POSITIVE: usize = 48;
 /// store spanning 1,000 km, or one outlier fix at (0, 0), costs no more than a compact one.
 struct Grid {
     cells: std::collections::HashMap<(i64, i64), (u32, u32)>,
-    items: Vec<u32>,
+    items: &'static [u32],
 }
 
 impl Grid {
     fn cell_of(p: &[f64; 2]) -> (i64, i64) {
-        // Saturating float-to-int casts: far-off or non-finite points land in edge cells.
-        ((p[0] / GRID_CELL).floor() as i64, (p[1] / GRID_CELL).floor() as i64)
-    }
-
-    fn new(pos: &[[f64; 2]]) -> Self {
-        let mut items: Vec<u32> = (0..pos.len() as u32).collect();
-        items.sort_by_key(|&i| Self::cell_of(&pos[i as usize]));
-        let mut cells = std::collections::HashMap::new();
-        let mut a = 0;
-        while a < items.len() {
-            let c = Self::cell_of(&pos[items[a] as usize]);
-            let b = a + items[a..].iter().take_while(|&&i| Self::cell_of(&pos[i as usize]) == c).count();
-            cells.insert(c, (a as u32, b as u32));
-            a = b;
-        }
-        Grid { cells, items }
+        mapped::cell_of(p, GRID_CELL)
     }
 
     /// The item ranges of the occupied cells covering the square of half-side `r` around `p`.
@@ -233,50 +229,116 @@ impl Grid {
 const DRAWS_PER_NEGATIVE: usize = 2000;
 
 impl GeoIndex {
-    /// Builds the index over points (store id, easting/northing, yaw).
+    /// Builds the index over points (store id, easting/northing, yaw), in this process.
     pub fn new(ids: Vec<u64>, pos: Vec<[f64; 2]>, yaw: Vec<f64>) -> Result<Self, GeoError> {
         if pos.is_empty() {
             return Err(GeoError::Empty("train"));
         }
         assert!(ids.len() == pos.len() && yaw.len() == pos.len(), "ids, positions and yaws differ in length");
-        let tree = ImmutableKdTree::new_from_slice(&pos);
-        let heading = yaw.iter().map(|y| [y.cos(), y.sin()]).collect();
-        let grid = Grid::new(&pos);
-        Ok(Self { pos, yaw, heading, ids, traversal: None, condition: None, tree, grid })
+        Ok(Self::built(mapped::Parts { ids, pos, yaw, traversal: None, condition: None }))
+    }
+
+    fn built(parts: mapped::Parts) -> Self {
+        Self::from_bytes(mapped::Bytes::Owned(mapped::encode(&parts, 0, GRID_CELL)), Sharing::Private)
+    }
+
+    /// The index over bytes in the file's layout, checked when they were mapped or built here.
+    fn from_bytes(bytes: mapped::Bytes, sharing: Sharing) -> Self {
+        let (l, n, n_cells) =
+            mapped::check(bytes.as_slice(), None, GRID_CELL, false).expect("index bytes checked before use");
+        let base = bytes.as_slice().as_ptr();
+        /// A section of `n` values at byte `at` of the buffer at `base`.
+        ///
+        /// # Safety
+        /// The section must lie inside the buffer, aligned for `T`, and the buffer must outlive
+        /// every use of the slice.
+        unsafe fn slice<T: bytemuck::Pod>(base: *const u8, at: usize, n: usize) -> &'static [T] {
+            // SAFETY: the caller's contract; `T: Pod` is valid for any bits.
+            unsafe { std::slice::from_raw_parts(base.add(at).cast::<T>(), n) }
+        }
+        // SAFETY: every section lies inside the buffer (`check` matched the layout to its length)
+        // and starts 64-byte aligned in a buffer that is (an AlignedVec<64>, or a page-aligned
+        // map); the buffer neither moves nor is freed while `self.bytes` lives, and the slices
+        // never leave `self` with a longer lifetime. The archived tree was written by rkyv from a
+        // tree over `pos` (when mapped, the checksum says the bytes are as written).
+        let (pos, heading, yaw, ids, items, traversal, condition, cells, tree) = unsafe {
+            (
+                slice::<[f64; 2]>(base, l.pos, n),
+                slice::<[f64; 2]>(base, l.heading, n),
+                slice::<f64>(base, l.yaw, n),
+                slice::<u64>(base, l.ids, n),
+                slice::<u32>(base, l.items, n),
+                l.traversal.map(|at| slice::<u32>(base, at, n)),
+                l.condition.map(|at| slice::<u8>(base, at, n)),
+                slice::<mapped::Cell>(base, l.cells, n_cells),
+                rkyv::access_unchecked::<mapped::ArchivedTree>(slice::<u8>(base, l.tree, l.end - l.tree)),
+            )
+        };
+        let cells = cells.iter().map(|c| ((c.cx, c.cy), (c.start, c.end))).collect();
+        let ids_ascending = ids.windows(2).all(|w| w[0] < w[1]);
+        Self {
+            pos,
+            yaw,
+            heading,
+            ids,
+            traversal,
+            condition,
+            tree,
+            grid: Grid { cells, items },
+            sharing,
+            ids_ascending,
+            bytes,
+        }
+    }
+
+    /// The points' columns, copied out (to build a variant of this index).
+    fn parts(&self) -> mapped::Parts {
+        mapped::Parts {
+            ids: self.ids.to_vec(),
+            pos: self.pos.to_vec(),
+            yaw: self.yaw.to_vec(),
+            traversal: self.traversal.map(<[u32]>::to_vec),
+            condition: self.condition.map(<[u8]>::to_vec),
+        }
     }
 
     /// Sets the traversal of every point (the store's sequence numbers).
-    pub fn with_traversals(mut self, traversal: Vec<u32>) -> Self {
+    pub fn with_traversals(self, traversal: Vec<u32>) -> Self {
         assert_eq!(traversal.len(), self.pos.len(), "one traversal per point");
-        self.traversal = Some(traversal);
-        self
+        Self::built(mapped::Parts { traversal: Some(traversal), ..self.parts() })
     }
 
     /// Sets the condition of every point (the store's condition numbers).
-    pub fn with_conditions(mut self, condition: Vec<u8>) -> Self {
+    pub fn with_conditions(self, condition: Vec<u8>) -> Self {
         assert_eq!(condition.len(), self.pos.len(), "one condition per point");
-        self.condition = Some(condition);
-        self
+        Self::built(mapped::Parts { condition: Some(condition), ..self.parts() })
     }
 
     /// Condition of index `i` (0 when the index has none).
     pub fn condition(&self, i: u32) -> u8 {
-        self.condition.as_ref().map_or(0, |c| c[i as usize])
+        self.condition.map_or(0, |c| c[i as usize])
     }
 
-    /// The index over a store's images of `split`.
+    /// The index over a store's images of `split`, mapped from the file beside the store that
+    /// the run's processes share (built there first by whichever process comes first; a
+    /// private copy when the store's directory cannot hold it).
     pub fn from_store(store: &Store, split: Split) -> Result<Self, GeoError> {
-        let sel: Vec<&quarry_store::IndexEntry> = store.entries().iter().filter(|e| e.split == split as u8).collect();
-        if sel.is_empty() {
+        let (key, n) = mapped::key_of(store, split);
+        if n == 0 {
             return Err(GeoError::Empty(split.name()));
         }
-        Ok(Self::new(
-            sel.iter().map(|e| e.image_id).collect(),
-            sel.iter().map(|e| [e.easting, e.northing]).collect(),
-            sel.iter().map(|e| e.yaw).collect(),
-        )?
-        .with_traversals(sel.iter().map(|e| e.sequence).collect())
-        .with_conditions(sel.iter().map(|e| e.condition).collect()))
+        let (bytes, sharing) = mapped::shared_bytes(store, split, key, GRID_CELL);
+        Ok(Self::from_bytes(bytes, sharing))
+    }
+
+    /// Whether this index is shared with the run's other processes, and where from.
+    pub fn sharing(&self) -> &Sharing {
+        &self.sharing
+    }
+
+    /// Bytes the index takes (shared through the page cache when mapped).
+    pub fn byte_len(&self) -> usize {
+        self.bytes.as_slice().len()
     }
 
     /// Number of indexed images.
@@ -302,6 +364,16 @@ impl GeoIndex {
     /// Store image id of index `i`.
     pub fn image_id(&self, i: u32) -> u64 {
         self.ids[i as usize]
+    }
+
+    /// Index of the image with store id `id` (None when it is not indexed): a binary search of
+    /// the ids, which an index of a store holds in ascending order; a scan otherwise.
+    pub fn index_of(&self, id: u64) -> Option<u32> {
+        match self.ids_ascending {
+            true => self.ids.binary_search(&id).ok(),
+            false => self.ids.iter().position(|&x| x == id),
+        }
+        .map(|i| i as u32)
     }
 
     /// Squared distance between two indexed images.
@@ -343,7 +415,7 @@ impl GeoIndex {
     /// The traversal test of positives.
     #[inline]
     fn traversal_ok(&self, a: u32, i: u32, cfg: &GeoConfig) -> bool {
-        match (&self.traversal, cfg.other_traversal) {
+        match (self.traversal, cfg.other_traversal) {
             (Some(t), true) => t[a as usize] != t[i as usize],
             _ => true,
         }
