@@ -891,15 +891,7 @@ mod tests {
             }
             let p = tmp.path().join("snap.bin");
             src.save_snapshot(&p).unwrap();
-            let mut b = std::fs::read(&p).unwrap();
-            for (i, v) in flips {
-                let i = i % b.len();
-                b[i] ^= v.max(1);
-            }
-            if let Some(k) = cut {
-                b.truncate(k % (b.len() + 1));
-            }
-            std::fs::write(&p, &b).unwrap();
+            crate::store::damage(&p, &flips, cut);
             let mut rows = Vec::new();
             if let Ok((n, _)) = read_snapshot(&p, None, |i, _, row| {
                 rows.push((i, row.iter().all(|x| x.is_finite())));

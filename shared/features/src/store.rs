@@ -256,6 +256,21 @@ impl FeatureCache {
     }
 }
 
+/// Flips bytes of the file at `path` (each `(at, mask)`, `at` taken modulo its length) and then
+/// truncates it to `cut` modulo its length + 1: the damage the snapshot property tests do.
+#[cfg(test)]
+pub(crate) fn damage(path: &Path, flips: &[(usize, u8)], cut: Option<usize>) {
+    let mut b = std::fs::read(path).unwrap();
+    for &(i, v) in flips {
+        let i = i % b.len();
+        b[i] ^= v.max(1);
+    }
+    if let Some(k) = cut {
+        b.truncate(k % (b.len() + 1));
+    }
+    std::fs::write(path, &b).unwrap();
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -274,15 +289,7 @@ mod tests {
             let tmp = tempfile::tempdir().unwrap();
             let p = tmp.path().join("f.bin");
             c.save(&p).unwrap();
-            let mut b = std::fs::read(&p).unwrap();
-            for (i, v) in flips {
-                let i = i % b.len();
-                b[i] ^= v.max(1);
-            }
-            if let Some(k) = cut {
-                b.truncate(k % (b.len() + 1));
-            }
-            std::fs::write(&p, &b).unwrap();
+            damage(&p, &flips, cut);
             // SAFETY: private test file.
             if let Ok(m) = unsafe { FeatureCache::open(&p) } {
                 for i in 0..m.len().min(64) {
