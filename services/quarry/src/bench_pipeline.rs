@@ -91,17 +91,9 @@ fn spec_text(
     )
 }
 
+/// One benchmark launch of `miners` × `decoders` feeding `trainer`, decoders and refreshers
+/// reading ahead when `read_ahead` (the `[run]` key); its summary.
 fn launch(
-    store: &Path,
-    args: &BenchPipelineArgs,
-    miners: usize,
-    decoders: usize,
-    trainer: &Trainer,
-) -> Result<quarry_launcher::Summary> {
-    launch_with(store, args, miners, decoders, trainer, true)
-}
-
-fn launch_with(
     store: &Path,
     args: &BenchPipelineArgs,
     miners: usize,
@@ -270,7 +262,7 @@ fn cold_runs(store: &Store, dir: &Path, args: &BenchPipelineArgs, m: usize, d: u
             args.steps,
             resident_before as f64 / 1e6
         ));
-        let s = launch_with(dir, args, m, d, &Trainer::Null { step_ms: 0 }, read_ahead)?;
+        let s = launch(dir, args, m, d, &Trainer::Null { step_ms: 0 }, read_ahead)?;
         rows.push(CacheRow {
             what,
             read_ahead,
@@ -346,7 +338,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
     let mut rows: Vec<PipelineRow> = Vec::new();
     for &(m, d) in &layouts {
         log(&format!("pipeline {m} miner(s) x {d} decoder(s), {} steps ...", args.steps));
-        let s = launch(&store_dir, args, m, d, &Trainer::Null { step_ms: 0 })?;
+        let s = launch(&store_dir, args, m, d, &Trainer::Null { step_ms: 0 }, true)?;
         limits.push(decode_rate(&store, &sample, threads)?);
         let local = (limits[limits.len() - 2] + limits[limits.len() - 1]) / 2.0 / per_tuple as f64;
         let tuples_per_s = s.trainer_steps_per_s * 2.0;
@@ -365,7 +357,7 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
     let step_ms = (batch_decode_ms * 1.25).ceil() as u64;
     let &(sm, sd) = layouts.last().expect("at least one layout");
     log(&format!("stall run: {sm} x {sd}, simulated step {step_ms} ms (1.25 x one batch's decode) ..."));
-    let stall = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms })?;
+    let stall = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms }, true)?;
     // The Python client as a null trainer on the last layout, between two Rust null runs of the
     // same layout (the machine's speed drifts): what the client costs per step.
     let python = if args.python_client == "none" {
@@ -376,9 +368,9 @@ pub fn run(args: &BenchPipelineArgs) -> Result<()> {
             bail!("--python-client {}: no such script (run from the repository root, or pass none)", script.display());
         }
         log(&format!("python client: {sm} x {sd}, {} steps, beside the Rust null trainer ...", args.steps));
-        let before = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms: 0 })?;
-        let py = launch(&store_dir, args, sm, sd, &Trainer::Python(&script))?;
-        let after = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms: 0 })?;
+        let before = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms: 0 }, true)?;
+        let py = launch(&store_dir, args, sm, sd, &Trainer::Python(&script), true)?;
+        let after = launch(&store_dir, args, sm, sd, &Trainer::Null { step_ms: 0 }, true)?;
         let rust = (before.trainer_steps_per_s + after.trainer_steps_per_s) / 2.0;
         Some((py.trainer_steps_per_s, rust, py.stall, (before.stall + after.stall) / 2.0))
     };

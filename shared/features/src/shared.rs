@@ -521,28 +521,6 @@ impl SharedCache {
         }
         Ok(c)
     }
-
-    /// Writes every present row of `snapshot` into this cache (a restarted cache reloading its
-    /// last snapshot); returns the rows loaded.
-    pub fn load(&self, snapshot: &FeatureCache) -> Result<usize, FeatureError> {
-        if (snapshot.len(), snapshot.dim()) != (self.n, self.d) {
-            return Err(FeatureError::Shape(format!(
-                "snapshot of {}×{} for a cache of {}×{}",
-                snapshot.len(),
-                snapshot.dim(),
-                self.n,
-                self.d
-            )));
-        }
-        let mut loaded = 0;
-        for i in 0..self.n {
-            if snapshot.has(i) && self.step(i) == NEVER {
-                self.write_row(i, &snapshot.row_f32(i), snapshot.versions()[i])?;
-                loaded += 1;
-            }
-        }
-        Ok(loaded)
-    }
 }
 
 /// A [`SharedCache`] under a staleness bound ([`SharedCache::fresh`]): what miners search.
@@ -688,7 +666,8 @@ mod tests {
         assert_eq!(out.iter().map(|h| h.to_f32()).collect::<Vec<_>>(), vec![1.0, 2.0, -0.5, 0.25, 3.0]);
         assert_eq!(saved.read_row(2, &mut out), None);
         let again = SharedCache::create(&tmp.path().join("b.bin"), 10, 5).unwrap();
-        assert_eq!(again.load(&snap).unwrap(), 1);
+        snap.save(&tmp.path().join("dense.bin")).unwrap();
+        assert_eq!(again.load_snapshot(&tmp.path().join("dense.bin")).unwrap(), 1);
         let bytes = std::fs::read(&p).unwrap();
         std::fs::write(tmp.path().join("t.bin"), &bytes[..bytes.len() - 8]).unwrap();
         // SAFETY: private test file.

@@ -370,6 +370,8 @@ fn open_or_build(path: &Path, key: u64, cell_size: f64, parts: impl FnOnce() -> 
         "built the shared geo index"
     );
     drop(bytes);
+    #[cfg(test)]
+    tests::BUILT.lock().unwrap().push(path.to_path_buf());
     // Map the file now in place (not the bytes just built), so that this process shares the
     // pages of the one inode every other process maps.
     map_valid(path, key, cell_size)?.ok_or_else(|| "it does not read back as written".to_string())
@@ -381,6 +383,13 @@ mod tests {
     use crate::{GeoConfig, GeoIndex};
     use quarry_store::BuildOptions;
     use quarry_world::{World, WorldConfig};
+
+    /// Every shared file this process built (the tests count the builds of their own store).
+    pub(super) static BUILT: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+
+    fn builds(path: &Path) -> usize {
+        BUILT.lock().unwrap().iter().filter(|p| *p == path).count()
+    }
 
     fn store(dir: &Path) -> Store {
         World::generate(WorldConfig::new(3, 4000))
@@ -428,6 +437,7 @@ mod tests {
         let ino = inode();
         let second = GeoIndex::from_store(&st, Split::Train).unwrap();
         assert_eq!(inode(), ino, "the second process maps the file, it does not rebuild it");
+        assert_eq!(builds(&path), 1);
         assert_eq!(answers(&first), answers(&private));
         let archived: Vec<Vec<u64>> = (0..p_len)
             .step_by(7)
@@ -492,6 +502,7 @@ mod tests {
             hs.into_iter().map(|h| h.join().unwrap()).collect()
         });
         assert!(gs.iter().all(|g| matches!(g.sharing(), Sharing::Mapped(_))));
+        assert_eq!(builds(&st.dir().join("geo-train.idx")), 1, "the others waited on the lock and mapped it");
         let left: Vec<_> = std::fs::read_dir(st.dir()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert!(!left.iter().any(|f| f.to_string_lossy().contains(".tmp")), "no temporary file left: {left:?}");
         assert!(gs.windows(2).all(|w| answers(&w[0]) == answers(&w[1])));
