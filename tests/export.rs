@@ -24,6 +24,7 @@ fn images(n: usize, seed: u64) -> Vec<u8> {
 const PYTHON: &str = r#"
 import sys, numpy as np, torch, quarry.models
 model = quarry.models.load(sys.argv[1])
+assert model.input_size == (240, 180), f"the size it trained at: {model.input_size}"
 x = torch.from_numpy(np.fromfile(sys.argv[2], dtype=np.uint8).reshape(-1, 180, 240, 3).copy())
 with torch.no_grad():
     d = model(x)
@@ -57,6 +58,7 @@ fn an_exported_network_gives_pytorch_the_descriptors_quarry_computes() {
         let config: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("config.json")).unwrap()).unwrap();
         assert_eq!(config["layout"]["arch"], name);
+        assert_eq!(config["input_size"], serde_json::json!([240, 180]), "the size it trained at");
         let theirs_path = tmp.path().join(format!("desc-{name}.f32"));
         let py = Command::new(common::python())
             .args(["-c", PYTHON])

@@ -671,7 +671,17 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     let _g = shared();
     let fx = Fixture::new();
     let torch = "kind = \"torch\"\narch = \"small\"\nlr = 1e-4\ncheckpoint_every = 3\nrefresh_per_step = 4\ndiagnostics_every = 2\n";
-    let spec_for = |steps: u64| fx.spec_with(&format!("torch-{steps}"), steps, "", torch);
+    // At a size of its own (the store's is 240 x 180): the checkpoints record it.
+    let spec_for = |steps: u64| {
+        let p = fx.spec_with(&format!("torch-{steps}"), steps, "", torch);
+        let t = std::fs::read_to_string(&p).unwrap().replace("prefetch = 2\n", "prefetch = 2\nsize = [96, 72]\n");
+        std::fs::write(&p, t).unwrap();
+        p
+    };
+    let input_size = |ckpt: PathBuf| -> serde_json::Value {
+        let s = std::fs::read_to_string(ckpt.join("state.json")).unwrap();
+        serde_json::from_str::<serde_json::Value>(&s).unwrap()["input_size"].clone()
+    };
     let run = unique("torch");
     let o = output(fx.launch(&spec_for(6), &run));
     let t = text(&o);
@@ -681,6 +691,7 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     assert!(trainer.contains("steps 0..6"), "{trainer}");
     let ckpts = logs.join("checkpoints");
     assert_eq!(std::fs::read_to_string(ckpts.join("latest")).unwrap().trim(), "step-00000006");
+    assert_eq!(input_size(ckpts.join("step-00000006")), serde_json::json!([96, 72]));
     let cache = std::fs::read_to_string(logs.join("feature-cache.log")).unwrap();
     assert!(
         cache.contains("rows written") && !cache.contains(" 0 rows written"),
@@ -711,6 +722,7 @@ fn a_torch_launch_trains_checkpoints_resumes_and_evaluates() {
     assert!(o.status.success(), "{}", text(&o));
     let trainer = std::fs::read_to_string(logs.join("trainer.log")).unwrap();
     assert!(trainer.contains("steps 6..9"), "the resumed trainer continues at step 6: {trainer}");
+    assert_eq!(input_size(ckpts.join("step-00000009")), serde_json::json!([96, 72]));
     // Evaluation of the untrained and the trained network beside raw pixels.
     let out_dir = fx.tmp.path().join("eval");
     let mut e = quarry();

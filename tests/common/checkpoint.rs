@@ -22,6 +22,8 @@ pub fn random(dir: &Path, arch: Arch, seed: i64) -> PathBuf {
         arch,
         loss: "volume".into(),
         last_loss: 0.0,
+        // The synthetic stores' size: what a launch on them records.
+        input_size: Some([240, 180]),
     };
     quarry_trainer::checkpoint::save(dir, &net, &Adam::new(&net.vs), &state).unwrap()
 }

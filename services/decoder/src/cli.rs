@@ -71,14 +71,8 @@ struct Args {
     #[arg(long)]
     no_read_ahead: bool,
     /// Output image size WxH (default: the store's).
-    #[arg(long, value_parser = parse_size)]
+    #[arg(long, value_parser = quarry_store::codec::parse_size)]
     size: Option<(u32, u32)>,
-}
-
-fn parse_size(s: &str) -> Result<(u32, u32), String> {
-    let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}`: expected WxH, e.g. 240x180"))?;
-    let n = |v: &str| v.parse::<u32>().ok().filter(|&v| v > 0).ok_or_else(|| format!("`{s}`: bad size"));
-    Ok((n(w)?, n(h)?))
 }
 
 /// Runs the process with command-line `args` (program name first), as its binary does.

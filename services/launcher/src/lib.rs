@@ -410,7 +410,16 @@ pub fn lock_run(run_id: &str) -> Result<(std::fs::File, usize), LaunchError> {
     }
     let (nodes, failed) = quarry_ipc::cleanup_dead_nodes();
     if failed > 0 {
-        tracing::warn!(failed, "some dead iceoryx2 nodes could not be cleaned");
+        // iceoryx2 0.10 keeps a dead node whose directory still holds a port or service tag
+        // (eclipse-iceoryx/iceoryx2#1967): such leftovers are listed and retried at each start.
+        // SAFETY: getuid cannot fail and has no preconditions.
+        let left = quarry_ipc::user_dir(unsafe { libc::getuid() }).join("iceoryx2").join("nodes");
+        tracing::warn!(
+            failed,
+            "dead iceoryx2 nodes left by killed processes could not be removed: harmless (retried at each start); \
+             to drop them, remove {} while no quarry run of this user is active",
+            left.display()
+        );
     }
     file.set_len(0).map_err(io("writing the pid file"))?;
     file.rewind().map_err(io("writing the pid file"))?;

@@ -498,6 +498,10 @@ pub fn service_args(launch: &Launch, role: Role, log_dir: &Path, resume: (u64, u
                 ("device", s.refreshers.device.clone()),
                 ("threads", s.refreshers.threads.to_string()),
             ]);
+            // The rows are embedded at the scale the network trains at.
+            if let Some([w, h]) = s.decoders.size {
+                flags.push(("size", format!("{w}x{h}")));
+            }
             if !s.run.read_ahead {
                 switches.push("--no-read-ahead");
             }
@@ -691,7 +695,18 @@ mod tests {
         let d = service_args(&no_ra, Role::Decoder(0), Path::new("/l"), (5, 40, 43)).join(" ");
         assert!(d.ends_with("--no-read-ahead"), "{d}");
         let r = service_args(&no_ra, Role::Refresher(0), Path::new("/l"), (5, 40, 43)).join(" ");
-        assert!(r.ends_with("--no-read-ahead"), "{r}");
+        assert!(r.ends_with("--no-read-ahead") && !r.contains("--size"), "{r}");
+        // A training size: the refreshers embed at the size the decoders give the trainer.
+        let sized = Launch::from_str(
+            Path::new("t.toml"),
+            &text.replace("[miners]", "[decoders]\nsize = [120, 90]\n[miners]"),
+            None,
+        )
+        .unwrap();
+        for role in [Role::Decoder(0), Role::Refresher(0)] {
+            let a = service_args(&sized, role, Path::new("/l"), (5, 40, 43)).join(" ");
+            assert!(a.contains("--size 120x90"), "{a}");
+        }
         assert!(alive(std::process::id()) && !alive(u32::MAX - 1));
         assert!(cpu_of(std::process::id()).is_some());
     }

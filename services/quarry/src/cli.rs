@@ -130,6 +130,10 @@ pub struct EvalArgs {
     /// libtorch threads.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
+    /// Image size WxH the networks see (default: the size each checkpoint trained at, else the
+    /// store's; `[decoders] size` of a launch is what its network trained at).
+    #[arg(long, value_parser = quarry_store::codec::parse_size)]
+    pub size: Option<(u32, u32)>,
     /// Where eval.json, the charts (eval-<k>-<row>.png per row; eval.png is the last row) and
     /// the TensorBoard scalars (events.out.tfevents.*) go.
     #[arg(long, default_value = "runs/eval")]

@@ -86,13 +86,15 @@ pub(crate) fn pca_ids(store: &Store, max: usize) -> Vec<u64> {
     (0..train.len().min(max)).map(|k| train[(k as f64 * step) as usize]).collect()
 }
 
-/// A network's row: descriptors of refs, queries and the PCA set, whitened.
+/// A network's row: descriptors of refs, queries and the PCA set (images resized to `size`,
+/// None: the store's), whitened.
 fn network_row(
     net: &Network,
     store: &Store,
     set: &QuerySet,
     table: &mut AccuracyTable,
     name: &str,
+    size: Option<(u32, u32)>,
     args: &EvalArgs,
 ) -> Result<()> {
     let queries = set.queries();
@@ -100,8 +102,10 @@ fn network_row(
     let total = (set.refs.len() + queries.len() + pca.len()) as u64;
     let pb = crate::progress::bar(total, "extracting");
     let extract = |ids: &[u64], offset: u64| -> Result<Tensor> {
-        let v = quarry_trainer::extract::extract(net, store, ids, args.batch, &|n| pb.set_position(offset + n as u64))
-            .map_err(|e| anyhow::anyhow!("extracting {name} descriptors: {e}"))?;
+        let v = quarry_trainer::extract::extract(net, store, ids, size, args.batch, &|n| {
+            pb.set_position(offset + n as u64)
+        })
+        .map_err(|e| anyhow::anyhow!("extracting {name} descriptors: {e}"))?;
         Ok(to_tensor(v, ids.len()))
     };
     let p = extract(&pca, 0)?;
@@ -120,14 +124,25 @@ pub fn resolve_checkpoint(path: &Path) -> Result<PathBuf> {
     Ok(if path.join("latest").exists() { quarry_trainer::checkpoint::latest(path)? } else { path.to_path_buf() })
 }
 
-/// Loads a checkpoint's network (its `state.json` names the architecture) and its step.
-pub fn load_checkpoint(path: &Path, device: Device) -> Result<(Network, u64)> {
+/// A trained network read from a checkpoint.
+pub struct Loaded {
+    /// The network with its weights.
+    pub net: Network,
+    /// Steps it trained.
+    pub step: u64,
+    /// The image size `(width, height)` it trained at, when the checkpoint records it: its
+    /// descriptors are computed at that size (None: the store's).
+    pub size: Option<(u32, u32)>,
+}
+
+/// Loads a checkpoint's network (its `state.json` names the architecture), its step and size.
+pub fn load_checkpoint(path: &Path, device: Device) -> Result<Loaded> {
     let ckpt = resolve_checkpoint(path)?;
     let state = quarry_trainer::checkpoint::read_state(&ckpt)?;
     let mut net = Network::new(state.arch, device);
     let w = ckpt.join("weights.safetensors");
     net.vs.load(&w).with_context(|| format!("loading {}", w.display()))?;
-    Ok((net, state.step))
+    Ok(Loaded { net, step: state.step, size: state.input_size.map(|[w, h]| (w, h)) })
 }
 
 /// The metres between frames of a Nordland store (`quarry store import nordland`), else None.
@@ -183,12 +198,12 @@ pub fn evaluate(args: &EvalArgs) -> Result<AccuracyTable> {
         let arch = Arch::parse(arch).with_context(|| format!("--untrained {arch}: use {}", Arch::NAMES))?;
         tch::manual_seed(args.seed as i64);
         let net = Network::new(arch, device);
-        network_row(&net, &store, &set, &mut table, &format!("untrained {}", arch.name()), args)?;
+        network_row(&net, &store, &set, &mut table, &format!("untrained {}", arch.name()), args.size, args)?;
     }
     for (i, c) in args.checkpoint.iter().enumerate() {
-        let (net, step) = load_checkpoint(c, device)?;
+        let Loaded { net, step, size } = load_checkpoint(c, device)?;
         let name = args.names.get(i).cloned().unwrap_or_else(|| format!("trained {}", net.arch.name()));
-        network_row(&net, &store, &set, &mut table, &name, args)?;
+        network_row(&net, &store, &set, &mut table, &name, args.size.or(size), args)?;
         table.rows.last_mut().expect("network_row adds a row").step = step;
     }
     set.add_upper_bound(&store, &mut table);
@@ -444,6 +459,7 @@ mod tests {
             batch: 8,
             device: "cpu".into(),
             threads: 1,
+            size: None,
             out: tmp.path().join("eval"),
         };
         let table = evaluate(&args).unwrap();

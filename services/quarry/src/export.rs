@@ -10,7 +10,7 @@ use crate::cli::ExportArgs;
 /// `quarry export`.
 pub fn run(args: &ExportArgs) -> Result<()> {
     let ckpt = crate::eval_cmd::resolve_checkpoint(&args.checkpoint)?;
-    let (net, step) = crate::eval_cmd::load_checkpoint(&ckpt, tch::Device::Cpu)?;
+    let crate::eval_cmd::Loaded { net, step, size } = crate::eval_cmd::load_checkpoint(&ckpt, tch::Device::Cpu)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     // The checkpoint's weights are already safetensors in torchvision's naming: copied whole.
     let weights = ckpt.join("weights.safetensors");
@@ -22,7 +22,9 @@ pub fn run(args: &ExportArgs) -> Result<()> {
         "layout": net.layout(),
         "step": step,
         "checkpoint": ckpt.display().to_string(),
-        "input": "uint8 images (N, H, W, 3), RGB, as the store decodes them",
+        "input": "uint8 images (N, H, W, 3), RGB, as the store decodes them, resized to input_size",
+        // [width, height] the network trained at (null: not recorded; the store's size).
+        "input_size": size.map(|(w, h)| [w, h]),
         "output": "L2-normalised descriptors (N, descriptor_dim); quarry eval and quarry localize PCA-whiten them",
     });
     write_atomic(&args.out.join("config.json"), &serde_json::to_vec_pretty(&config)?)?;

@@ -178,6 +178,8 @@ pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
             batch: 32,
             device: launch.spec.trainer.device.clone(),
             threads: 2,
+            // The untrained row at the size the trained one is evaluated at: the training size.
+            size: launch.spec.decoders.size.map(|[w, h]| (w, h)),
             out: dir.join("eval"),
         };
     println!("\n== before training: raw pixels and the untrained {arch} network (PCA-whitened to 256-d)");

@@ -301,10 +301,11 @@ pub fn run(args: &LocalizeArgs) -> Result<()> {
         _ => bail!("give the database as --database STORE, or --database-csv FILE --database-root DIR"),
     };
     let db_store = crate::open_store(&database)?;
-    let (net, step) = crate::eval_cmd::load_checkpoint(&ckpt, device)?;
+    let crate::eval_cmd::Loaded { net, step, size: trained_at } = crate::eval_cmd::load_checkpoint(&ckpt, device)?;
     let (ids, picked) = database_ids(&db_store, args.database_images)?;
     let first = db_store.entry(ids[0]).map_err(|e| anyhow::anyhow!("{}: {e}", database.display()))?;
-    let size = (first.width as u32, first.height as u32);
+    // Every image at the size the network trained at (else the database's own).
+    let size = trained_at.unwrap_or((first.width as u32, first.height as u32));
     let key = cache_key(&db_store, &ckpt.join("weights.safetensors"), picked, args)?;
     let cached = ckpt.join("localize").join(format!("database-{key}.safetensors"));
     let db = match Database::load(&cached, &key) {

@@ -213,7 +213,7 @@ pub fn run(args: &LookArgs) -> Result<()> {
     tch::set_num_threads(args.threads.max(1));
     let (net, what) = match &args.checkpoint {
         Some(p) => {
-            let (net, step) = crate::eval_cmd::load_checkpoint(p, device)?;
+            let crate::eval_cmd::Loaded { net, step, .. } = crate::eval_cmd::load_checkpoint(p, device)?;
             if !matches!(net.arch, Arch::Small | Arch::SmallRelu) {
                 bail!(
                     "{}: quarry look shows the small CNN's stages; this checkpoint is {}",

@@ -40,6 +40,9 @@ struct Args {
     /// Do not ask the kernel for a request's records ahead of reading them.
     #[arg(long)]
     no_read_ahead: bool,
+    /// Size WxH the images are resized to before embedding: the decoders' (default: the store's).
+    #[arg(long, value_parser = quarry_store::codec::parse_size)]
+    size: Option<(u32, u32)>,
 }
 
 /// Runs the process with command-line `args` (program name first), as its binary does.
@@ -69,6 +72,7 @@ pub fn main_from(args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode
         weights_dir: a.weights_dir,
         device,
         read_ahead: !a.no_read_ahead,
+        size: a.size,
     };
     match crate::run(&cfg, quarry_ipc::stop_flag()) {
         Ok(r) => {

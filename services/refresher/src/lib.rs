@@ -47,6 +47,9 @@ pub struct RefresherConfig {
     pub device: tch::Device,
     /// Ask the kernel for each request's records when it arrives ([`quarry_store::Store::will_need`]).
     pub read_ahead: bool,
+    /// The decoders' output size, which the network trains at (None: the store's): rows are
+    /// embedded at the same scale.
+    pub size: Option<(u32, u32)>,
 }
 
 /// Why a refresher stopped with an error.
@@ -97,6 +100,7 @@ pub fn run(cfg: &RefresherConfig, stop: &AtomicBool) -> Result<RefresherReport, 
     // SAFETY: quarry never modifies a committed store in place.
     let store = unsafe { Store::open(&cfg.store) }?;
     let mut embedder = Embedder::new(cfg.arch, cfg.cache_dim, cfg.seed, cfg.device)?;
+    embedder.size = cfg.size;
     let node = quarry_ipc::node(&format!("refresher-{}", cfg.worker))?;
     let rx: Receiver<RefreshRequest> = Receiver::open(&node, &refresh_service(&cfg.run_id, cfg.worker), refresh_qos())?;
     let tx = SliceSender::<FeatureUpdateHeader>::open_slice(

@@ -65,6 +65,10 @@ pub struct TrainState {
     pub loss: String,
     /// Loss of the last step.
     pub last_loss: f64,
+    /// Size `[width, height]` of the images trained on (None: not known, as in checkpoints
+    /// written before it was recorded; readers then use the store's size).
+    #[serde(default)]
+    pub input_size: Option<[u32; 2]>,
 }
 
 const FORMAT: u32 = 1;

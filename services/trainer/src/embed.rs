@@ -47,13 +47,15 @@ impl Embedded {
     }
 }
 
-/// Embeddings of `ids` decoded from the store at its own size, forwarded without gradients;
-/// a record that fails to decode is left out and listed.
+/// Embeddings of `ids` decoded from the store and resized to `size` (None: the store's own),
+/// forwarded without gradients; a record that fails to decode is left out and listed. The size
+/// is the one the network trains at: rows embedded at another scale would mislead mining.
 pub fn embed_store_images(
     net: &Network,
     projection: &Tensor,
     store: &Store,
     ids: &[u64],
+    size: Option<(u32, u32)>,
     img: &mut RgbImage,
 ) -> Result<Embedded, TrainerError> {
     let first = ids.first().ok_or_else(|| TrainerError::Config("no images to embed".into()))?;
@@ -61,13 +63,17 @@ pub fn embed_store_images(
     if (img.width, img.height) != (e.width as u32, e.height as u32) {
         *img = RgbImage::new(e.width as u32, e.height as u32);
     }
-    let mut px = Vec::with_capacity(ids.len() * img.pixels.len());
+    let (w, h) = size.unwrap_or((img.width, img.height));
+    let mut px = Vec::with_capacity(ids.len() * (w * h * 3) as usize);
     let (mut ok, mut failed) = (Vec::with_capacity(ids.len()), Vec::new());
     for &id in ids {
-        let size = store.entry(id).map(|e| (e.width as u32, e.height as u32));
-        match (size, store.decode_into(id, img)) {
+        let stored = store.entry(id).map(|e| (e.width as u32, e.height as u32));
+        match (stored, store.decode_into(id, img)) {
             (Ok(s), Ok(())) if s == (img.width, img.height) => {
-                px.extend_from_slice(&img.pixels);
+                match size {
+                    Some(_) => px.extend_from_slice(&quarry_store::codec::resize(img, w, h).pixels),
+                    None => px.extend_from_slice(&img.pixels),
+                }
                 ok.push(id);
             }
             (Ok(s), Ok(())) => failed.push((id, format!("{}x{} among {}x{} images", s.0, s.1, img.width, img.height))),
@@ -78,7 +84,7 @@ pub fn embed_store_images(
     let emb = if ok.is_empty() {
         Tensor::zeros([0, projection.size()[1]], (Kind::Float, Device::Cpu))
     } else {
-        let t = Tensor::from_slice(&px).view([ok.len() as i64, img.height as i64, img.width as i64, 3]);
+        let t = Tensor::from_slice(&px).view([ok.len() as i64, h as i64, w as i64, 3]);
         tch::no_grad(|| project(&net.forward(&t), projection))
     };
     Ok(Embedded { ids: ok, emb, failed })
@@ -158,6 +164,8 @@ pub struct Embedder {
     projection: Tensor,
     /// Step of the weights loaded (None: none yet).
     pub step: Option<u64>,
+    /// Size the images are resized to before embedding (None: the store's): the training size.
+    pub size: Option<(u32, u32)>,
 }
 
 impl Embedder {
@@ -166,7 +174,7 @@ impl Embedder {
         tch::manual_seed(seed as i64);
         let net = Network::new(arch, device);
         let projection = projection(net.dim() as usize, cache_dim, seed, device)?;
-        Ok(Self { net, projection, step: None })
+        Ok(Self { net, projection, step: None, size: None })
     }
 
     /// Loads the newest weights in `dir` when newer than those loaded; returns whether it did.
@@ -207,7 +215,7 @@ impl Embedder {
             .chunks(EMBED_CHUNK)
             .map(|c| {
                 quarry_ipc::keepalive();
-                embed_store_images(&self.net, &self.projection, store, c, img)
+                embed_store_images(&self.net, &self.projection, store, c, self.size, img)
             })
             .collect::<Result<Vec<_>, _>>()?;
         let emb = Tensor::cat(&parts.iter().map(|p| &p.emb).collect::<Vec<_>>(), 0);
@@ -225,13 +233,45 @@ mod tests {
     use super::*;
     use quarry_store::{BuildOptions, EncodeOptions};
 
-    #[test]
-    fn a_record_that_fails_to_decode_is_listed_as_failed_and_gets_no_embedding() {
-        let tmp = tempfile::tempdir().unwrap();
+    /// A store of 60 images (240 x 180) in `tmp`.
+    fn store_in(tmp: &tempfile::TempDir) -> PathBuf {
         let dir = tmp.path().join("s");
         let world = quarry_world::World::generate(quarry_world::WorldConfig::new(5, 60));
         let opts = BuildOptions { encode: EncodeOptions::default(), metadata_only: false, source: "embed test".into() };
         world.write_store(&dir, opts, false, &|_, _| {}).unwrap();
+        dir
+    }
+
+    #[test]
+    fn rows_and_descriptors_are_computed_at_the_training_size() {
+        let tmp = tempfile::tempdir().unwrap();
+        // SAFETY: the store is private to this test and never modified.
+        let store = unsafe { Store::open(&store_in(&tmp)) }.unwrap();
+        let mut e = Embedder::new(Arch::Small, 8, 1, Device::Cpu).unwrap();
+        let mut img = RgbImage::new(1, 1);
+        let full = e.embed(&store, &[0, 2], &mut img).unwrap();
+        e.size = Some((96, 72));
+        let small = e.embed(&store, &[0, 2], &mut img).unwrap();
+        // By hand: decoded, resized, forwarded, projected.
+        let px: Vec<u8> = [0, 2]
+            .iter()
+            .flat_map(|&id| quarry_store::codec::resize(&store.decode(id).unwrap(), 96, 72).pixels)
+            .collect();
+        let desc = tch::no_grad(|| e.net.forward(&Tensor::from_slice(&px).view([2, 72, 96, 3])));
+        let want = project(&desc, &e.projection);
+        let diff = |a: &Tensor, b: &Tensor| f64::try_from((a - b).abs().max()).unwrap();
+        assert!(diff(&small.emb, &want) < 1e-5, "the rows are the resized images' embeddings");
+        assert!(diff(&small.emb, &full.emb) > 1e-3, "and not the full-size images'");
+        // Evaluation's descriptors at the same size are the same network's on the same pixels.
+        let got = crate::extract::extract(&e.net, &store, &[0, 2], Some((96, 72)), 1, &|_| {}).unwrap();
+        let want: Vec<f32> = Vec::try_from(desc.flatten(0, 1)).unwrap();
+        assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-5) && got.len() == want.len());
+    }
+
+    #[test]
+    fn a_record_that_fails_to_decode_is_listed_as_failed_and_gets_no_embedding() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = store_in(&tmp);
         // Damage record 1's payload.
         // SAFETY: the store is private to this test and closed again before it is modified.
         let offset = unsafe { Store::open(&dir) }.unwrap().entries()[1].offset;

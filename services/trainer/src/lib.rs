@@ -308,6 +308,8 @@ struct Received {
     per_tuple: usize,
     /// Distinct positives per tuple (tuples, int64).
     distinct_p: Tensor,
+    /// The images' size `[width, height]`, as the decoders made them.
+    size: [u32; 2],
 }
 
 /// The number of distinct positive ids of each tuple of `ids` (tuples of `per` images: the
@@ -352,6 +354,7 @@ fn receive(net: &Network, h: &BatchHeader, px: &[u8], step: u64, n_store: usize)
     let dist = Tensor::from_slice(&dist).view([layout.tuples, layout.positives]);
     let distinct_p = distinct_positives(&ids, per, layout.positives as usize);
     Ok(Received {
+        size: [h.width, h.height],
         x,
         layout,
         dist,
@@ -372,6 +375,9 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     let mut trainer = Trainer::new(cfg.setup.clone())?;
     let mut report = TrainerReport::default();
     let mut position = (0u64, 0u64, 0u64); // (epoch, batch, batch_first_step)
+                                           // The size of the images trained on, recorded in every checkpoint so that evaluation,
+                                           // localization and export use the same scale (known once a batch has arrived).
+    let mut input_size: Option<[u32; 2]> = None;
     if let Some(from) = &cfg.resume {
         let ckpt = match from {
             Some(p) => p.clone(),
@@ -382,6 +388,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
         report.first_step = s.step;
         report.last_loss = s.last_loss;
         position = (s.epoch, s.batch, s.batch_first_step);
+        input_size = s.input_size;
     }
     let node = quarry_ipc::node("trainer")?;
     let mut input = StepReader::open(&node, &cfg.input, store.len() as u64)?;
@@ -397,7 +404,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     };
     // Pulsed: a large network's step on a CPU, or a checkpoint's fsync, can outlast hang_s.
     let mut beat = Heartbeat::open_pulsed(&node, &cfg.input.run_id, process::TRAINER, 0)?;
-    let save = |trainer: &Trainer, step: u64, loss: f64, pos: (u64, u64, u64)| {
+    let save = |trainer: &Trainer, step: u64, loss: f64, pos: (u64, u64, u64), input_size: Option<[u32; 2]>| {
         let state = TrainState {
             format: 1,
             step,
@@ -410,6 +417,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             arch: trainer.setup.arch,
             loss: trainer.setup.loss.name().to_string(),
             last_loss: loss,
+            input_size,
         };
         checkpoint::save(&cfg.checkpoint_dir, &trainer.net, &trainer.adam, &state)
     };
@@ -457,6 +465,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             }
         }
         let r = input.next(step, |h, px| receive(&trainer.net, h, px, step, store.len()))??;
+        input_size = Some(r.size);
         let tc = Instant::now();
         let out = trainer.step(&r.x, r.layout, &r.dist, Some(&r.distinct_p), step, r.epoch);
         report.compute_s += tc.elapsed().as_secs_f64();
@@ -477,7 +486,9 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
                 let ids: Vec<u64> = (0..cfg.refresh_per_step)
                     .map(|k| train_ids[(step as usize * cfg.refresh_per_step + k) % train_ids.len()])
                     .collect();
-                let e = embed::embed_store_images(&trainer.net, &trainer.projection, &store, &ids, &mut refresh_img)?;
+                let size = Some((r.size[0], r.size[1]));
+                let e =
+                    embed::embed_store_images(&trainer.net, &trainer.projection, &store, &ids, size, &mut refresh_img)?;
                 report.undecodable += e.failed.len() as u64;
                 if let Some((id, why)) = e.failed.first() {
                     tracing::warn!(id, total = report.undecodable, "image not embedded: {why}");
@@ -517,7 +528,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
             recent.pop_front();
         }
         if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < cfg.input.steps {
-            match save(&trainer, step, out.loss, position) {
+            match save(&trainer, step, out.loss, position, input_size) {
                 Ok(_) => report.checkpoints += 1,
                 // A full disk: the previous checkpoint is intact; training goes on and the
                 // next checkpoint tries again.
@@ -556,7 +567,7 @@ pub fn run(cfg: &TrainerConfig, stop: &AtomicBool) -> Result<TrainerReport, Trai
     report.stall_s = input.stall_s;
     report.duplicates = input.duplicates;
     if step > report.first_step {
-        save(&trainer, step, report.last_loss, position).map_err(|e| {
+        save(&trainer, step, report.last_loss, position, input_size).map_err(|e| {
             let kept = checkpoint::latest(&cfg.checkpoint_dir).map_or("no earlier checkpoint".to_string(), |p| {
                 format!("the previous checkpoint {} stays loadable", p.display())
             });

@@ -211,6 +211,7 @@ fn state(tr: &Trainer, step: u64) -> quarry_trainer::TrainState {
         arch: Arch::Small,
         loss: "triplet".into(),
         last_loss: 0.0,
+        input_size: None,
     }
 }
 

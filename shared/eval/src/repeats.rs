@@ -11,10 +11,13 @@ use crate::AccuracyTable;
 pub struct Spread {
     /// Mean, percent.
     pub mean: f64,
-    /// Sample standard deviation (n − 1), percent; 0 for one run.
+    /// Sample standard deviation (n − 1, or pooled within groups), percent; 0 with no repeats.
     pub sd: f64,
     /// Runs.
     pub n: usize,
+    /// Degrees of freedom behind `sd`: 0 when no group had two runs, so there is no spread to
+    /// judge a difference by (one run on each of two worlds is two runs, not a spread).
+    pub dof: usize,
 }
 
 impl Spread {
@@ -36,15 +39,17 @@ impl Spread {
             mean: 100.0 * means.iter().sum::<f64>() / means.len().max(1) as f64,
             sd: if dof == 0 { 0.0 } else { 100.0 * (ss / dof as f64).sqrt() },
             n,
+            dof,
         }
     }
 }
 
 impl std::fmt::Display for Spread {
-    /// `mean ± sd`; one run has no spread, and shows its figure alone (in the same width).
+    /// `mean ± sd`; without repeats there is no spread, and the figure shows alone (in the
+    /// same width).
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self.n {
-            0 | 1 => write!(f, "{:5.1}       ", self.mean),
+        match self.dof {
+            0 => write!(f, "{:5.1}       ", self.mean),
             _ => write!(f, "{:5.1} ± {:4.1}", self.mean, self.sd),
         }
     }
@@ -108,15 +113,15 @@ impl Comparison {
     /// The difference exceeds the sum of the two standard deviations, and both sides had
     /// repeats: only then is it called a difference.
     pub fn beyond_spread(&self) -> bool {
-        self.spreads.iter().all(|s| s.n >= 2) && self.delta().abs() > self.spreads[0].sd + self.spreads[1].sd
+        self.spreads.iter().all(|s| s.dof >= 1) && self.delta().abs() > self.spreads[0].sd + self.spreads[1].sd
     }
 }
 
 impl std::fmt::Display for Comparison {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let [a, b] = self.spreads;
-        let word = if a.n < 2 || b.n < 2 {
-            "no spread to judge it by (one run)"
+        let word = if a.dof == 0 || b.dof == 0 {
+            "no spread to judge it by (no repeats)"
         } else if self.beyond_spread() {
             "a difference: beyond the sum of the sds"
         } else {
@@ -345,12 +350,32 @@ mod tests {
     fn spreads_are_sample_sds_and_pooling_leaves_out_the_differences_between_worlds() {
         let s = Spread::of(&[0.5, 0.6, 0.7]);
         assert!((s.mean - 60.0).abs() < 1e-9 && (s.sd - 10.0).abs() < 1e-9 && s.n == 3, "{s:?}");
-        assert_eq!(Spread::of(&[0.4]), Spread { mean: 40.0, sd: 0.0, n: 1 });
+        assert_eq!(Spread::of(&[0.4]), Spread { mean: 40.0, sd: 0.0, n: 1, dof: 0 });
         // Two worlds 40 points apart, each with the same ±10 spread: the pooled sd is 10, not 25.
         let p = Spread::pooled(&[&[0.5, 0.6, 0.7], &[0.1, 0.2, 0.3]]);
         assert!((p.mean - 40.0).abs() < 1e-9 && (p.sd - 10.0).abs() < 1e-9 && p.n == 6, "{p:?}");
         assert_eq!(s.to_string(), " 60.0 ± 10.0");
         assert_eq!(Spread::of(&[0.4]).to_string(), " 40.0       ", "one run: no spread shown");
+        // One run on each of two worlds: two runs, but no spread.
+        let single = Spread::pooled(&[&[0.4], &[0.6]]);
+        assert_eq!((single.n, single.dof, single.to_string()), (2, 0, " 50.0       ".to_string()));
+    }
+
+    #[test]
+    fn one_run_a_world_is_no_spread_to_call_a_difference_by() {
+        let base = [0.2, 0.1, 0.3];
+        let mut runs = Vec::new();
+        // "a" with one run on each world, "b" with repeats: 20 points apart, yet not a difference.
+        for (w, x) in [("2", 0.4), ("5", 0.6)] {
+            runs.push(("a".to_string(), w.to_string(), 1, table("trained a", [base, base, [0.9, x, x]])));
+        }
+        for (w, s, x) in [("2", 1, 0.6), ("2", 2, 0.62), ("5", 1, 0.8), ("5", 2, 0.82)] {
+            runs.push(("b".to_string(), w.to_string(), s, table("trained b", [base, base, [0.9, x, x]])));
+        }
+        let c = Ablation::new(&runs, 10.0).unwrap().comparisons();
+        let all = c.iter().find(|c| c.world == "all worlds").unwrap();
+        assert!(all.delta() > 15.0 && !all.beyond_spread(), "{all}");
+        assert!(all.to_string().contains("no spread to judge it by"), "{all}");
     }
 
     #[test]
@@ -405,7 +430,7 @@ mod tests {
         let runs = vec![("a".into(), "1".into(), 1, t(0.3)), ("b".into(), "1".into(), 1, t(0.9))];
         let c = Ablation::new(&runs, 10.0).unwrap().comparisons();
         assert_eq!(c.len(), 1);
-        assert!(!c[0].beyond_spread() && c[0].to_string().contains("one run"), "{}", c[0]);
+        assert!(!c[0].beyond_spread() && c[0].to_string().contains("no repeats"), "{}", c[0]);
         assert!(Ablation::new(&runs, 15.0).unwrap_err().contains("a on world 1"));
     }
 }

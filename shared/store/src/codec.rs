@@ -195,6 +195,15 @@ pub fn resize(img: &RgbImage, width: u32, height: u32) -> RgbImage {
     RgbImage { width, height, pixels: dst.into_vec() }
 }
 
+/// An image size given as `WxH` (a decoder's, a refresher's or `quarry eval`'s `--size`).
+pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}`: expected WxH, e.g. 240x180"))?;
+    let n = |v: &str| {
+        v.parse::<u32>().ok().filter(|&v| v > 0 && v <= 4096).ok_or_else(|| format!("`{s}`: use 1..=4096 pixels each"))
+    };
+    Ok((n(w)?, n(h)?))
+}
+
 /// Size that makes the longer side `longer` pixels, keeping the aspect ratio (as the paper: 1280×960 → 240×180).
 pub fn fit_longer_side(width: u32, height: u32, longer: u32) -> (u32, u32) {
     if width >= height {
@@ -252,6 +261,14 @@ mod tests {
     fn fit_longer_side_matches_the_paper() {
         assert_eq!(fit_longer_side(1280, 960, 240), (240, 180));
         assert_eq!(fit_longer_side(480, 640, 240), (180, 240));
+    }
+
+    #[test]
+    fn sizes_parse_as_width_x_height_and_nonsense_is_refused() {
+        assert_eq!(parse_size("120x90"), Ok((120, 90)));
+        for bad in ["120", "0x90", "120x", "x90", "120x90x3", "-1x90", "5000x90"] {
+            assert!(parse_size(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -5,6 +5,9 @@ L2-normalised descriptors as quarry's own (tch) network::
 
     model = quarry.models.load("exported/")
     desc = model(images)        # (N, D)
+
+`model.input_size` is the (width, height) the network trained at (None when the checkpoint did
+not record it: the store's size); give it images of that size for the descriptors quarry gives.
 """
 import json
 import os
@@ -105,4 +108,6 @@ def load(directory, device="cpu"):
     missing, unexpected = net.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise ValueError(f"{directory}: weights do not fit the layout (missing {missing}, unexpected {unexpected})")
+    size = config.get("input_size")
+    net.input_size = tuple(size) if size else None
     return net.to(device).eval()
