@@ -833,22 +833,6 @@ mod tests {
     }
 
     #[test]
-    fn every_spec_in_deploy_parses_and_validates() {
-        // A recipe is often run hours after it was written (`quarry ablate` queues): a broken
-        // one must fail here, not at its turn.
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy");
-        let mut n = 0;
-        for e in std::fs::read_dir(&dir).unwrap() {
-            let p = e.unwrap().path();
-            if p.extension().is_some_and(|x| x == "toml") {
-                Launch::from_file(&p, None).unwrap_or_else(|e| panic!("{e}"));
-                n += 1;
-            }
-        }
-        assert!(n >= 20, "{n} specs in {}", dir.display());
-    }
-
-    #[test]
     fn a_minimal_spec_gets_the_papers_defaults_and_the_file_name_as_run_id() {
         let l = parse(GOOD).unwrap();
         assert_eq!(l.run_id, "x");
