@@ -70,9 +70,10 @@ pub fn embed_store_images(
         let stored = store.entry(id).map(|e| (e.width as u32, e.height as u32));
         match (stored, store.decode_into(id, img)) {
             (Ok(s), Ok(())) if s == (img.width, img.height) => {
-                match size {
-                    Some(_) => px.extend_from_slice(&quarry_store::codec::resize(img, w, h).pixels),
-                    None => px.extend_from_slice(&img.pixels),
+                if (w, h) == (img.width, img.height) {
+                    px.extend_from_slice(&img.pixels);
+                } else {
+                    px.extend_from_slice(&quarry_store::codec::resize(img, w, h).pixels);
                 }
                 ok.push(id);
             }
