@@ -928,6 +928,38 @@ mod tests {
     }
 
     #[test]
+    fn the_comparison_specs_change_only_what_they_name() {
+        // `quarry ablate` reads a difference between two recipes as the effect of what they
+        // change; the docs name that change, and nothing else may ride along.
+        let dir = std::env::var_os("CARGO_MANIFEST_DIR")
+            .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
+            .join("../../deploy");
+        let load = |f: &str| Launch::from_file(&dir.join(f), None).unwrap().spec;
+        type Undo = fn(&mut Spec, &Spec);
+        let pairs: [(&str, &str, Undo); 5] = [
+            ("demo.toml", "ablate-triplet.toml", |s, b| {
+                (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
+                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
+            }),
+            ("nordland.toml", "nordland-triplet.toml", |s, b| {
+                (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
+                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
+            }),
+            ("demo.toml", "ablate-ms.toml", |s, b| {
+                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
+            }),
+            ("demo.toml", "ablate-balanced.toml", |s, b| s.mining.anchors = b.mining.anchors.clone()),
+            ("demo.toml", "ablate-half.toml", |s, b| s.decoders.size = b.decoders.size),
+        ];
+        for (base, other, undo) in pairs {
+            let (b, mut o) = (load(base), load(other));
+            assert_ne!(format!("{b:?}"), format!("{o:?}"), "{other} changes something");
+            undo(&mut o, &b);
+            assert_eq!(format!("{o:?}"), format!("{b:?}"), "{other} is {base} with only its named change");
+        }
+    }
+
+    #[test]
     fn the_scale_specs_differ_only_in_their_store() {
         // docs/scale.md compares the two launches as the same recipe on two stores.
         let dir = std::env::var_os("CARGO_MANIFEST_DIR")

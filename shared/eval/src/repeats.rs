@@ -324,6 +324,28 @@ impl std::fmt::Display for Ablation {
                 }
                 writeln!(f)?;
             }
+            // Each run's figure beside the mean: a spread of three can hide one run far off.
+            let mut per_run: Vec<(String, &Group, usize)> = Vec::new();
+            if let Some((_, u, _)) = first.runs.bar_rows() {
+                per_run.push((first.runs.rows[u].clone(), first, u));
+            }
+            for g in &groups {
+                if let Some(t) = trained(g) {
+                    per_run.push((g.recipe.clone(), g, t));
+                }
+            }
+            if per_run.iter().any(|(_, g, _)| g.seeds.len() > 1) {
+                writeln!(f, "{MEAN} of each run, by training seed:")?;
+                for (name, g, r) in per_run {
+                    let each: Vec<String> = g
+                        .seeds
+                        .iter()
+                        .zip(&g.runs.acc[r][g.runs.columns.len() - 1])
+                        .map(|(s, x)| format!("seed {s} {:.1}", 100.0 * x))
+                        .collect();
+                    writeln!(f, "  {name:<w$} {}", each.join(" · "))?;
+                }
+            }
         }
         if self.worlds.len() > 1 {
             writeln!(f, "\ntrained {MEAN} over worlds (mean of the world means ± pooled within-world sd):")?;
@@ -422,6 +444,9 @@ mod tests {
         assert!(text.contains("world 5") && text.contains("b: trained b (3 runs)"), "{text}");
         assert!(text.contains(" 55.0 ±  5.0"), "{text}");
         assert!(text.contains("raw pixels (3 runs)") && !text.contains("a: raw"), "{text}");
+        // Each run's cross mean by its seed, under the world's table.
+        assert!(text.contains("seed 1 20.0 · seed 2 26.0 · seed 3 30.0"), "{text}");
+        assert!(text.contains("seed 1 15.0 · seed 2 15.0 · seed 3 15.0"), "the untrained row's: {text}");
     }
 
     #[test]
