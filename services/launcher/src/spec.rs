@@ -936,7 +936,7 @@ mod tests {
             .join("../../deploy");
         let load = |f: &str| Launch::from_file(&dir.join(f), None).unwrap().spec;
         type Undo = fn(&mut Spec, &Spec);
-        let pairs: [(&str, &str, Undo); 5] = [
+        let pairs: [(&str, &str, Undo); 7] = [
             ("demo.toml", "ablate-triplet.toml", |s, b| {
                 (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
                 (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
@@ -950,6 +950,13 @@ mod tests {
             }),
             ("demo.toml", "ablate-balanced.toml", |s, b| s.mining.anchors = b.mining.anchors.clone()),
             ("demo.toml", "ablate-half.toml", |s, b| s.decoders.size = b.decoders.size),
+            ("demo.toml", "ablate-long.toml", |s, b| {
+                (s.run.steps, s.trainer.max_minutes) = (b.run.steps, b.trainer.max_minutes);
+            }),
+            ("ablate-long.toml", "ablate-long-triplet.toml", |s, b| {
+                (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
+                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
+            }),
         ];
         for (base, other, undo) in pairs {
             let (b, mut o) = (load(base), load(other));
