@@ -936,15 +936,15 @@ mod tests {
             .join("../../deploy");
         let load = |f: &str| Launch::from_file(&dir.join(f), None).unwrap().spec;
         type Undo = fn(&mut Spec, &Spec);
+        // The paper's baseline: triplet loss without hard positives or pairwise negatives.
+        let triplet: Undo = |s, b| {
+            (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
+            (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
+        };
         let pairs: [(&str, &str, Undo); 7] = [
-            ("demo.toml", "ablate-triplet.toml", |s, b| {
-                (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
-                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
-            }),
-            ("nordland.toml", "nordland-triplet.toml", |s, b| {
-                (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
-                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
-            }),
+            ("demo.toml", "ablate-triplet.toml", triplet),
+            ("nordland.toml", "nordland-triplet.toml", triplet),
+            ("ablate-long.toml", "ablate-long-triplet.toml", triplet),
             ("demo.toml", "ablate-ms.toml", |s, b| {
                 (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
             }),
@@ -952,10 +952,6 @@ mod tests {
             ("demo.toml", "ablate-half.toml", |s, b| s.decoders.size = b.decoders.size),
             ("demo.toml", "ablate-long.toml", |s, b| {
                 (s.run.steps, s.trainer.max_minutes) = (b.run.steps, b.trainer.max_minutes);
-            }),
-            ("ablate-long.toml", "ablate-long-triplet.toml", |s, b| {
-                (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
-                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
             }),
         ];
         for (base, other, undo) in pairs {

@@ -83,11 +83,16 @@ impl Group {
         Spread::of(&self.runs.acc[r][c])
     }
 
+    /// Row `r`'s cross-condition mean of each run (fractions).
+    pub fn cross(&self, r: usize) -> &[f64] {
+        &self.runs.acc[r][self.runs.columns.len() - 1]
+    }
+
     /// The trained network's cross-condition mean of each run (fractions); None without a
     /// trained row.
     pub fn trained_cross(&self) -> Option<&[f64]> {
         let (t, _, _) = self.runs.bar_rows()?;
-        Some(&self.runs.acc[t][self.runs.columns.len() - 1])
+        Some(self.cross(t))
     }
 }
 
@@ -337,12 +342,8 @@ impl std::fmt::Display for Ablation {
             if per_run.iter().any(|(_, g, _)| g.seeds.len() > 1) {
                 writeln!(f, "{MEAN} of each run, by training seed:")?;
                 for (name, g, r) in per_run {
-                    let each: Vec<String> = g
-                        .seeds
-                        .iter()
-                        .zip(&g.runs.acc[r][g.runs.columns.len() - 1])
-                        .map(|(s, x)| format!("seed {s} {:.1}", 100.0 * x))
-                        .collect();
+                    let each: Vec<String> =
+                        g.seeds.iter().zip(g.cross(r)).map(|(s, x)| format!("seed {s} {:.1}", 100.0 * x)).collect();
                     writeln!(f, "  {name:<w$} {}", each.join(" · "))?;
                 }
             }
