@@ -1416,7 +1416,7 @@ fn an_ablation_repeats_each_recipe_with_its_own_seeds_reports_the_spread_and_res
     let seeds: Vec<u64> = report["runs"].as_array().unwrap().iter().map(|r| r["seed"].as_u64().unwrap()).collect();
     assert_eq!(seeds, [1, 2, 1, 2]);
     // Each seed has its own untrained network: the two runs' untrained rows differ somewhere.
-    let group = &report["ablation"]["groups"][0]["runs"];
+    let group = &report["reports"][0]["ablation"]["groups"][0]["runs"];
     let rows: Vec<&str> = group["rows"].as_array().unwrap().iter().map(|r| r.as_str().unwrap()).collect();
     let u = rows.iter().position(|r| r.starts_with("untrained")).unwrap();
     let cells = group["acc"][u].as_array().unwrap();

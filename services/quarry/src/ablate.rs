@@ -226,39 +226,33 @@ pub fn run(args: &AblateArgs) -> Result<()> {
 }
 
 /// Prints (and writes to `<dir>/ablate.json`) the table, the comparisons and the bars of the
-/// finished runs.
+/// finished runs: one report for the synthetic worlds and one for Nordland, each at its own
+/// threshold and margin (their tables have different columns).
 fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(usize, Finished)]) -> Result<()> {
     done.sort_by_key(|(i, _)| *i);
     if done.is_empty() {
         println!("no run of this ablation has finished yet");
         return Ok(());
     }
-    let mut runs = Vec::new();
-    for (i, _) in done.iter() {
-        let p = &plan[*i];
-        runs.push((recipes[p.recipe].name.clone(), p.world.to_string(), p.seed, crate::eval_cmd::read_table(&p.dir)?));
-    }
-    let ablation = Ablation::new(&runs, args.at).map_err(anyhow::Error::msg)?;
-    println!("\n{ablation}");
-    let comparisons = ablation.comparisons();
-    if !comparisons.is_empty() {
-        println!("trained cross mean, each recipe against the first (a difference only beyond the sum of the sds):");
-        for c in &comparisons {
-            println!("  {c}");
+    let mut reports = Vec::new();
+    for nordland in [false, true] {
+        let mut runs = Vec::new();
+        for (i, _) in done.iter().filter(|(i, _)| (plan[*i].world == World::Nordland) == nordland) {
+            let p = &plan[*i];
+            runs.push((
+                recipes[p.recipe].name.clone(),
+                p.world.to_string(),
+                p.seed,
+                crate::eval_cmd::read_table(&p.dir)?,
+            ));
         }
-    }
-    let bars = ablation.bars(args.margin);
-    if !bars.is_empty() {
-        println!(
-            "bar on the means over runs: trained cross mean >= {} points above raw pixels and untrained, no condition below untrained",
-            args.margin
-        );
-        for b in &bars {
-            println!(
-                "  {:<24} world {:<4} {} ({} of {} runs met it alone)",
-                b.recipe, b.on_means.world, b.on_means, b.runs_met, b.runs
-            );
-        }
+        let Some((.., first)) = runs.first() else { continue };
+        let (at, margin) = match nordland {
+            // Nordland's tables hold the strict (same frame) and the lenient threshold, strict first.
+            true => (args.at.unwrap_or(first.thresholds[0]), args.margin.unwrap_or(crate::NORDLAND_MARGIN)),
+            false => (args.at.unwrap_or(crate::SYNTHETIC_BAR.0), args.margin.unwrap_or(crate::SYNTHETIC_BAR.1)),
+        };
+        reports.push(section(&runs, at, margin)?);
     }
     let wall: f64 = done.iter().map(|(_, f)| f.wall_s).sum();
     println!(
@@ -269,9 +263,7 @@ fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(
         steps_range(done)
     );
     let json = serde_json::json!({
-        "ablation": ablation,
-        "comparisons": comparisons,
-        "bars": bars,
+        "reports": reports,
         "runs": done.iter().map(|(i, f)| {
             let p = &plan[*i];
             serde_json::json!({
@@ -285,6 +277,35 @@ fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(
     quarry_store::writer::write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
     println!("wrote {}", out.display());
     Ok(())
+}
+
+/// Prints one report (runs of worlds whose tables share their columns) and returns it as JSON.
+fn section(runs: &[quarry_eval::repeats::Run], at: f64, margin: f64) -> Result<serde_json::Value> {
+    let ablation = Ablation::new(runs, at).map_err(anyhow::Error::msg)?;
+    println!("\n{ablation}");
+    let comparisons = ablation.comparisons();
+    if !comparisons.is_empty() {
+        println!("trained cross mean, each recipe against the first (a difference only beyond the sum of the sds):");
+        for c in &comparisons {
+            println!("  {c}");
+        }
+    }
+    let bars = ablation.bars(margin);
+    if !bars.is_empty() {
+        println!(
+            "bar on the means over runs: trained cross mean >= {margin} points above raw pixels and untrained at {at} m, \
+             no condition below untrained"
+        );
+        for b in &bars {
+            println!(
+                "  {:<24} world {:<8} {} ({} of {} runs met it alone)",
+                b.recipe, b.on_means.world, b.on_means, b.runs_met, b.runs
+            );
+        }
+    }
+    Ok(
+        serde_json::json!({ "at": at, "margin": margin, "ablation": ablation, "comparisons": comparisons, "bars": bars }),
+    )
 }
 
 /// "min-max" of the runs' steps (one number when equal).
@@ -383,5 +404,60 @@ mod tests {
         );
         let e = planned(&["--worlds", "2,five"]).err().unwrap().to_string();
         assert!(e.contains("`five` is neither"), "{e}");
+    }
+
+    /// An eval.json in `dir` with one condition and the three rows the bar needs.
+    fn write_table(dir: &std::path::Path, thresholds: [f64; 2], condition: &str, acc: [f64; 3]) {
+        let rows: Vec<_> = ["raw pixels", "untrained small", "trained small (volume, HP+PN)"]
+            .iter()
+            .zip(acc)
+            .map(|(name, a)| serde_json::json!({ "name": name, "acc": [[a, a]] }))
+            .collect();
+        let table = serde_json::json!({
+            "thresholds": thresholds, "conditions": [condition], "counts": [100], "in_mean": [true], "rows": rows,
+        });
+        std::fs::create_dir_all(dir.join("eval")).unwrap();
+        std::fs::write(dir.join("eval").join("eval.json"), serde_json::json!({ "table": table }).to_string()).unwrap();
+    }
+
+    #[test]
+    fn synthetic_worlds_and_nordland_are_reported_apart_each_at_its_own_bar() {
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = tmp.path().join("a.toml");
+        std::fs::write(&spec, "[run]\nstore = \"x\"\nsteps = 10\n[trainer]\nkind = \"null\"\n").unwrap();
+        let dir = tmp.path().join("abl");
+        let report_of = |extra: &[&str]| {
+            let x = args(
+                &[
+                    &["--spec", spec.to_str().unwrap(), "--worlds", "2,nordland", "--repeats", "1"],
+                    &["--dir", dir.to_str().unwrap()][..],
+                    extra,
+                ]
+                .concat(),
+            );
+            let r = recipes(&x).unwrap();
+            let p = plan(&x, &r).unwrap();
+            // 10 m on the synthetic world; Nordland's same frame is 50 m, its lenient 150 m.
+            write_table(&p[0].dir, [10.0, 15.0], "sun", [0.3, 0.3, 0.5]);
+            write_table(&p[1].dir, [50.0, 150.0], "winter", [0.2, 0.1, 0.28]);
+            let mut done: Vec<(usize, Finished)> = (0..2)
+                .map(|i| (i, Finished { recipe: r[0].identity.clone(), wall_s: 60.0, steps: 10, tuples: 10 }))
+                .collect();
+            report(&x, &r, &p, &mut done).map(|()| {
+                serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(dir.join("ablate.json")).unwrap())
+                    .unwrap()
+            })
+        };
+        let v = report_of(&[]).unwrap();
+        let reports = v["reports"].as_array().unwrap();
+        let bar = |k: usize| (reports[k]["at"].as_f64().unwrap(), reports[k]["margin"].as_f64().unwrap());
+        assert_eq!((reports.len(), bar(0), bar(1)), (2, (10.0, 5.0), (50.0, 10.0)));
+        let met = |k: usize| reports[k]["bars"][0]["on_means"]["mean_met"].as_bool();
+        // +20 points meets the synthetic bar; +8 on Nordland misses its 10.
+        assert_eq!((met(0), met(1)), (Some(true), Some(false)), "{v:#}");
+        assert_eq!(reports[1]["bars"][0]["on_means"]["world"], "nordland");
+        // A threshold one of them lacks is named, not guessed.
+        let e = report_of(&["--at", "10"]).unwrap_err().to_string();
+        assert!(e.contains("no 10 m column"), "{e}");
     }
 }

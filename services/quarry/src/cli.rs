@@ -271,12 +271,14 @@ pub struct AblateArgs {
     /// Size preset of the worlds.
     #[arg(long, value_enum, default_value = "small")]
     pub preset: PresetArg,
-    /// Threshold of the table, metres.
-    #[arg(long, default_value_t = 10.0)]
-    pub at: f64,
-    /// Points the trained network's cross-condition mean must stand above both baselines.
-    #[arg(long, default_value_t = 5.0)]
-    pub margin: f64,
+    /// Threshold of the table, metres (default: 10 m on synthetic worlds; on Nordland the
+    /// strict one, the same frame, as its demo's bar).
+    #[arg(long)]
+    pub at: Option<f64>,
+    /// Points the trained network's cross-condition mean must stand above both baselines
+    /// (default: 5 on synthetic worlds, 10 on Nordland, as the demo's bars).
+    #[arg(long)]
+    pub margin: Option<f64>,
     /// Train images the evaluation's PCA is fitted on.
     #[arg(long, default_value_t = 5000)]
     pub pca_images: usize,

@@ -105,13 +105,22 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
     Ok(())
 }
 
+/// The synthetic worlds' bar: the threshold (metres) and the points the trained cross mean
+/// must stand above both baselines.
+pub const SYNTHETIC_BAR: (f64, f64) = (10.0, 5.0);
+
+/// Nordland's bar: points of strict top-1 (the same frame) above both baselines.
+pub const NORDLAND_MARGIN: f64 = 10.0;
+
 /// The demo's verdict for `table` of `store`: Nordland's strict top-1 bar (10 points above
 /// both baselines at the same frame) with its low-texture line, else the synthetic world's
 /// (5 points at 10 m).
 pub fn demo_verdict(table: &quarry_eval::AccuracyTable, store: &Path) -> Result<String> {
     Ok(match eval_cmd::nordland_spacing(&open_store(store)?) {
-        Some(s) => format!("{}\n{}", eval_cmd::verdict(table, s / 2.0, 10.0), low_texture_line(table, s / 2.0)),
-        None => eval_cmd::verdict(table, 10.0, 5.0),
+        Some(s) => {
+            format!("{}\n{}", eval_cmd::verdict(table, s / 2.0, NORDLAND_MARGIN), low_texture_line(table, s / 2.0))
+        }
+        None => eval_cmd::verdict(table, SYNTHETIC_BAR.0, SYNTHETIC_BAR.1),
     })
 }
 
