@@ -154,7 +154,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
     };
     println!(
         "ablation: {} recipe(s) × {} world(s) × {} run(s) = {} runs, {} finished, {} to run \
-         (each: training for {} plus ~3 min of evaluation)",
+         (each: training for {}, plus ~3 min of evaluation)",
         args.specs.len(),
         args.worlds.len(),
         args.repeats,
