@@ -248,8 +248,12 @@ fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(
         }
         let Some((.., first)) = runs.first() else { continue };
         let (at, margin) = match nordland {
-            // Nordland's tables hold the strict (same frame) and the lenient threshold, strict first.
-            true => (args.at.unwrap_or(first.thresholds[0]), args.margin.unwrap_or(crate::NORDLAND_MARGIN)),
+            // Nordland's tables hold the strict (same frame) and the lenient threshold: the smaller.
+            true => {
+                let strict = first.thresholds.iter().copied().reduce(f64::min);
+                let at = args.at.or(strict).context("Nordland's eval table has no thresholds: run it again")?;
+                (at, args.margin.unwrap_or(crate::NORDLAND_MARGIN))
+            }
             false => (args.at.unwrap_or(crate::SYNTHETIC_BAR.0), args.margin.unwrap_or(crate::SYNTHETIC_BAR.1)),
         };
         reports.push(section(&runs, at, margin)?);
