@@ -254,7 +254,7 @@ fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(
                 let at = args.at.or(strict).context("Nordland's eval table has no thresholds: run it again")?;
                 (at, args.margin.unwrap_or(crate::NORDLAND_MARGIN))
             }
-            false => (args.at.unwrap_or(crate::SYNTHETIC_BAR.0), args.margin.unwrap_or(crate::SYNTHETIC_BAR.1)),
+            false => (args.at.unwrap_or(crate::SYNTHETIC_AT_M), args.margin.unwrap_or(crate::SYNTHETIC_MARGIN)),
         };
         reports.push(section(&runs, at, margin)?);
     }

@@ -235,10 +235,10 @@ pub struct EvalWorldsArgs {
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
     /// Threshold of the table, metres.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = crate::SYNTHETIC_AT_M)]
     pub at: f64,
     /// Points the trained network's cross-condition mean must stand above both baselines.
-    #[arg(long, default_value_t = 5.0)]
+    #[arg(long, default_value_t = crate::SYNTHETIC_MARGIN)]
     pub margin: f64,
     /// Also write the table and the bar as JSON here.
     #[arg(long)]

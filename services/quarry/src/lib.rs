@@ -105,9 +105,11 @@ fn demo(args: &cli::DemoArgs) -> Result<()> {
     Ok(())
 }
 
-/// The synthetic worlds' bar: the threshold (metres) and the points the trained cross mean
-/// must stand above both baselines.
-pub const SYNTHETIC_BAR: (f64, f64) = (10.0, 5.0);
+/// The synthetic worlds' bar: its threshold, metres.
+pub const SYNTHETIC_AT_M: f64 = 10.0;
+
+/// The synthetic worlds' bar: points the trained cross mean must stand above both baselines.
+pub const SYNTHETIC_MARGIN: f64 = 5.0;
 
 /// Nordland's bar: points of strict top-1 (the same frame) above both baselines.
 pub const NORDLAND_MARGIN: f64 = 10.0;
@@ -120,7 +122,7 @@ pub fn demo_verdict(table: &quarry_eval::AccuracyTable, store: &Path) -> Result<
         Some(s) => {
             format!("{}\n{}", eval_cmd::verdict(table, s / 2.0, NORDLAND_MARGIN), low_texture_line(table, s / 2.0))
         }
-        None => eval_cmd::verdict(table, SYNTHETIC_BAR.0, SYNTHETIC_BAR.1),
+        None => eval_cmd::verdict(table, SYNTHETIC_AT_M, SYNTHETIC_MARGIN),
     })
 }
 
