@@ -941,7 +941,7 @@ mod tests {
             (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
             (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
         };
-        let pairs: [(&str, &str, Undo); 8] = [
+        let pairs: [(&str, &str, Undo); 9] = [
             ("demo.toml", "ablate-triplet.toml", triplet),
             ("nordland.toml", "nordland-triplet.toml", triplet),
             ("ablate-long.toml", "ablate-long-triplet.toml", triplet),
@@ -949,8 +949,12 @@ mod tests {
                 (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
             }),
             ("demo.toml", "ablate-balanced.toml", |s, b| s.mining.anchors = b.mining.anchors.clone()),
-            ("demo.toml", "ablate-half.toml", |s, b| s.decoders.size = b.decoders.size),
-            ("ablate-long.toml", "ablate-long-half.toml", |s, b| s.decoders.size = b.decoders.size),
+            ("demo.toml", "ablate-eighth.toml", |s, b| s.decoders.size = b.decoders.size),
+            ("ablate-long.toml", "ablate-long-eighth.toml", |s, b| s.decoders.size = b.decoders.size),
+            // Half resolution in the long budget's time: fewer, dearer steps.
+            ("ablate-long.toml", "ablate-long-half.toml", |s, b| {
+                (s.decoders.size, s.run.steps) = (b.decoders.size, b.run.steps);
+            }),
             ("demo.toml", "ablate-long.toml", |s, b| {
                 (s.run.steps, s.trainer.max_minutes) = (b.run.steps, b.trainer.max_minutes);
             }),

@@ -13,7 +13,7 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use quarry_eval::repeats::Ablation;
 
-use crate::cli::AblateArgs;
+use crate::cli::{AblateArgs, EvalSplit};
 
 /// A recipe: a spec, parsed once.
 struct Recipe {
@@ -184,11 +184,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
                 p.seed,
                 p.dir.display()
             );
-            let home = args.dir.join(format!("world-{}", p.world));
-            let store = match p.world {
-                World::Synthetic(seed) => crate::synthetic_store(&home, args.preset, seed)?,
-                World::Nordland => crate::nordland_store(&home, &args.nordland)?,
-            };
+            let store = store(args, p.world)?;
             let _ = std::fs::remove_file(p.dir.join("eval").join("eval.json"));
             std::fs::create_dir_all(&p.dir).with_context(|| format!("creating {}", p.dir.display()))?;
             let t = Instant::now();
@@ -225,7 +221,33 @@ pub fn run(args: &AblateArgs) -> Result<()> {
     report(args, &recipes, &plan, &mut done)
 }
 
-/// Prints (and writes to `<dir>/ablate.json`) the table, the comparisons and the bars of the
+/// The store of `world` in the ablation's directory (built on first use, reused after).
+fn store(args: &AblateArgs, world: World) -> Result<PathBuf> {
+    let home = args.dir.join(format!("world-{world}"));
+    match world {
+        World::Synthetic(seed) => crate::synthetic_store(&home, args.preset, seed),
+        World::Nordland => crate::nordland_store(&home, &args.nordland),
+    }
+}
+
+/// A finished run's table on `--split`: the one written after training (test), or its
+/// validation table, evaluated the first time it is asked for.
+fn table_of(args: &AblateArgs, recipe: &Recipe, p: &Planned) -> Result<quarry_eval::AccuracyTable> {
+    let dir = crate::split_dir(&p.dir, args.split);
+    if args.split == EvalSplit::Test || dir.join("eval.json").is_file() {
+        return crate::eval_cmd::read_table(&dir);
+    }
+    let checkpoints = crate::run_checkpoints(&p.dir);
+    anyhow::ensure!(
+        checkpoints.is_dir(),
+        "{}: no checkpoints to evaluate on the validation split (remove the run's directory and run it again)",
+        checkpoints.display()
+    );
+    println!("evaluating {} on its world's validation split into {}", p.dir.display(), dir.display());
+    crate::evaluate_split(&store(args, p.world)?, &recipe.launch, p.seed, &p.dir, args.pca_images, args.split)
+}
+
+/// Prints (and writes to `<dir>/ablate.json`, `ablate-val.json` for `--split val`) the table, the comparisons and the bars of the
 /// finished runs: one report for the synthetic worlds and one for Nordland, each at its own
 /// threshold and margin (their tables have different columns).
 fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(usize, Finished)]) -> Result<()> {
@@ -234,17 +256,16 @@ fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(
         println!("no run of this ablation has finished yet");
         return Ok(());
     }
+    if args.split == EvalSplit::Val {
+        println!("\non each world's validation split (Nordland: its validation stretch): figures to choose by");
+    }
     let mut reports = Vec::new();
     for nordland in [false, true] {
         let mut runs = Vec::new();
         for (i, _) in done.iter().filter(|(i, _)| (plan[*i].world == World::Nordland) == nordland) {
             let p = &plan[*i];
-            runs.push((
-                recipes[p.recipe].name.clone(),
-                p.world.to_string(),
-                p.seed,
-                crate::eval_cmd::read_table(&p.dir)?,
-            ));
+            let recipe = &recipes[p.recipe];
+            runs.push((recipe.name.clone(), p.world.to_string(), p.seed, table_of(args, recipe, p)?));
         }
         let Some((.., first)) = runs.first() else { continue };
         let (at, margin) = match nordland {
@@ -267,6 +288,7 @@ fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(
         steps_range(done)
     );
     let json = serde_json::json!({
+        "split": format!("{:?}", args.split).to_lowercase(),
         "reports": reports,
         "runs": done.iter().map(|(i, f)| {
             let p = &plan[*i];
@@ -277,7 +299,10 @@ fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(
         }).collect::<Vec<_>>(),
     });
     std::fs::create_dir_all(&args.dir).with_context(|| format!("creating {}", args.dir.display()))?;
-    let out = args.dir.join("ablate.json");
+    let out = args.dir.join(match args.split {
+        EvalSplit::Test => "ablate.json",
+        EvalSplit::Val => "ablate-val.json",
+    });
     quarry_store::writer::write_atomic(&out, serde_json::to_string_pretty(&json)?.as_bytes())?;
     println!("wrote {}", out.display());
     Ok(())
@@ -410,8 +435,13 @@ mod tests {
         assert!(e.contains("`five` is neither"), "{e}");
     }
 
-    /// An eval.json in `dir` with one condition and the three rows the bar needs.
+    /// An eval.json in `dir`'s `eval` with one condition and the three rows the bar needs.
     fn write_table(dir: &std::path::Path, thresholds: [f64; 2], condition: &str, acc: [f64; 3]) {
+        write_split_table(&dir.join("eval"), thresholds, condition, acc)
+    }
+
+    /// The same in the table directory `out` (`eval`, `eval-val`).
+    fn write_split_table(out: &std::path::Path, thresholds: [f64; 2], condition: &str, acc: [f64; 3]) {
         let rows: Vec<_> = ["raw pixels", "untrained small", "trained small (volume, HP+PN)"]
             .iter()
             .zip(acc)
@@ -420,8 +450,8 @@ mod tests {
         let table = serde_json::json!({
             "thresholds": thresholds, "conditions": [condition], "counts": [100], "in_mean": [true], "rows": rows,
         });
-        std::fs::create_dir_all(dir.join("eval")).unwrap();
-        std::fs::write(dir.join("eval").join("eval.json"), serde_json::json!({ "table": table }).to_string()).unwrap();
+        std::fs::create_dir_all(out).unwrap();
+        std::fs::write(out.join("eval.json"), serde_json::json!({ "table": table }).to_string()).unwrap();
     }
 
     #[test]
@@ -463,5 +493,52 @@ mod tests {
         // A threshold one of them lacks is named, not guessed.
         let e = report_of(&["--at", "10"]).unwrap_err().to_string();
         assert!(e.contains("no 10 m column"), "{e}");
+    }
+
+    #[test]
+    fn the_validation_report_reads_each_runs_validation_table_and_names_a_run_without_checkpoints() {
+        let tmp = tempfile::tempdir().unwrap();
+        let spec = tmp.path().join("a.toml");
+        std::fs::write(&spec, "[run]\nstore = \"x\"\nsteps = 10\n[trainer]\nkind = \"null\"\n").unwrap();
+        let dir = tmp.path().join("abl");
+        let x = args(&[
+            "--spec",
+            spec.to_str().unwrap(),
+            "--worlds",
+            "nordland",
+            "--repeats",
+            "2",
+            "--dir",
+            dir.to_str().unwrap(),
+            "--split",
+            "val",
+        ]);
+        let r = recipes(&x).unwrap();
+        let p = plan(&x, &r).unwrap();
+        for q in &p {
+            // +15 points on the test stretch meets Nordland's bar of 10; +5 on validation does not.
+            write_table(&q.dir, [50.0, 150.0], "winter", [0.2, 0.1, 0.35]);
+            write_split_table(&crate::split_dir(&q.dir, EvalSplit::Val), [50.0, 150.0], "winter", [0.2, 0.1, 0.25]);
+        }
+        let mut done: Vec<(usize, Finished)> = (0..2)
+            .map(|i| (i, Finished { recipe: r[0].identity.clone(), wall_s: 60.0, steps: 10, tuples: 10 }))
+            .collect();
+        report(&x, &r, &p, &mut done).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("ablate-val.json")).unwrap()).unwrap();
+        assert_eq!(v["split"], "val");
+        assert_eq!(v["reports"][0]["bars"][0]["on_means"]["mean_met"].as_bool(), Some(false), "{v:#}");
+        assert!(!dir.join("ablate.json").exists(), "the test report is not overwritten");
+        // The test report of the same runs still reads the tables written after training.
+        let test = AblateArgs { split: EvalSplit::Test, ..x };
+        report(&test, &r, &p, &mut done).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("ablate.json")).unwrap()).unwrap();
+        assert_eq!(v["reports"][0]["bars"][0]["on_means"]["mean_met"].as_bool(), Some(true), "{v:#}");
+        // A run with neither a validation table nor checkpoints to make one is named.
+        std::fs::remove_dir_all(crate::split_dir(&p[1].dir, EvalSplit::Val)).unwrap();
+        let x = AblateArgs { split: EvalSplit::Val, ..test };
+        let e = report(&x, &r, &p, &mut done).unwrap_err().to_string();
+        assert!(e.contains("seed-2") && e.contains("no checkpoints"), "{e}");
     }
 }

@@ -285,6 +285,12 @@ pub struct AblateArgs {
     /// Train nothing: the report of the runs already finished.
     #[arg(long)]
     pub report_only: bool,
+    /// The queries reported: each world's test queries (the table written after training), or
+    /// its validation split (Nordland: the validation stretch), each finished run's checkpoint
+    /// evaluated on it once into `<run>/eval-val` (~1-3 min a run) and the report written as
+    /// `ablate-val.json`: to choose between recipes on a world's own validation data.
+    #[arg(long, value_enum, default_value = "test")]
+    pub split: EvalSplit,
     /// Nordland's folder (summer/, winter/, low_texture.txt), for `--worlds nordland`.
     #[arg(long, default_value = "../shared/data/nordland")]
     pub nordland: PathBuf,

@@ -171,35 +171,14 @@ pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
         launch.spec.run.seed = s;
     }
     let arch = launch.spec.trainer.arch.clone();
-    let eval_args =
-        |untrained: Option<String>, checkpoint: Vec<std::path::PathBuf>, names: Vec<String>| cli::EvalArgs {
-            store: store.clone(),
-            checkpoint,
-            names,
-            untrained,
-            seed: launch.spec.run.seed,
-            no_raw_pixels: false,
-            dim: 256,
-            pca_images: p.pca_images,
-            max_queries: 1500,
-            split: cli::EvalSplit::Test,
-            thresholds: None,
-            spacing: 0.0,
-            recall_m: None,
-            batch: 32,
-            device: launch.spec.trainer.device.clone(),
-            threads: 2,
-            // The untrained row at the size the trained one is evaluated at: the training size.
-            size: launch.spec.decoders.size.map(|[w, h]| (w, h)),
-            out: dir.join("eval"),
-        };
+    let eval_args = || run_eval_args(store, &launch, p.pca_images, cli::EvalSplit::Test, dir.join("eval"));
     println!("\n== before training: raw pixels and the untrained {arch} network (PCA-whitened to 256-d)");
-    let before = eval_cmd::evaluate(&eval_args(Some(arch.clone()), vec![], vec![]))?;
+    let before = eval_cmd::evaluate(&cli::EvalArgs { untrained: Some(arch.clone()), ..eval_args() })?;
     println!("{before}");
 
     let log_dir = dir.join("launch");
     // A new run trains from scratch: the previous run's checkpoints would be resumed otherwise.
-    let _ = std::fs::remove_dir_all(log_dir.join("checkpoints"));
+    let _ = std::fs::remove_dir_all(run_checkpoints(dir));
     let steps = launch.spec.run.steps;
     let minutes =
         launch.spec.trainer.max_minutes.map_or(format!("{steps} steps"), |m| format!("{steps} steps or {m} minutes"));
@@ -224,11 +203,12 @@ pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
     let summary = quarry_launcher::run(&launch, &opts, quarry_ipc::stop_flag())?;
     println!("{summary}");
 
-    let mining = if launch.spec.mining.hp && launch.spec.mining.pn { ", HP+PN" } else { "" };
-    let trained_name = format!("trained {arch} ({}{mining})", launch.spec.trainer.loss);
-    let mut ev = eval_args(None, vec![log_dir.join("checkpoints")], vec![trained_name]);
-    ev.no_raw_pixels = true;
-    let after = eval_cmd::evaluate(&ev)?;
+    let after = eval_cmd::evaluate(&cli::EvalArgs {
+        checkpoint: vec![run_checkpoints(dir)],
+        names: vec![trained_row_name(&launch)],
+        no_raw_pixels: true,
+        ..eval_args()
+    })?;
     let mut table = before.clone();
     let upper = table.rows.pop();
     table.rows.extend(after.rows.into_iter().filter(|r| r.name != "upper bound"));
@@ -237,6 +217,85 @@ pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
     println!("{table}");
     let (json, png) = eval_cmd::write_outputs(&table, &dir.join("eval"))?;
     Ok(Trained { table, summary, json, png })
+}
+
+/// The evaluation of a run's rows (raw pixels, the untrained network of the run's seed, its
+/// checkpoints), at the size the spec trains at: one definition for the table written after
+/// training and for [`evaluate_split`]'s later one, so the two compare. The rows are the
+/// caller's to add (`untrained`, `checkpoint`).
+fn run_eval_args(
+    store: &Path,
+    launch: &quarry_launcher::Launch,
+    pca_images: usize,
+    split: cli::EvalSplit,
+    out: PathBuf,
+) -> cli::EvalArgs {
+    cli::EvalArgs {
+        store: store.to_path_buf(),
+        checkpoint: Vec::new(),
+        names: Vec::new(),
+        untrained: None,
+        seed: launch.spec.run.seed,
+        no_raw_pixels: false,
+        dim: 256,
+        pca_images,
+        max_queries: 1500,
+        split,
+        thresholds: None,
+        spacing: 0.0,
+        recall_m: None,
+        batch: 32,
+        device: launch.spec.trainer.device.clone(),
+        threads: 2,
+        // The untrained row at the size the trained one is evaluated at: the training size.
+        size: launch.spec.decoders.size.map(|[w, h]| (w, h)),
+        out,
+    }
+}
+
+/// The trained row's name in a run's table, e.g. "trained small (volume, HP+PN)".
+fn trained_row_name(launch: &quarry_launcher::Launch) -> String {
+    let mining = if launch.spec.mining.hp && launch.spec.mining.pn { ", HP+PN" } else { "" };
+    format!("trained {} ({}{mining})", launch.spec.trainer.arch, launch.spec.trainer.loss)
+}
+
+/// A run's checkpoints ([`TrainEval::dir`]`/launch/checkpoints`).
+pub fn run_checkpoints(dir: &Path) -> PathBuf {
+    dir.join("launch").join("checkpoints")
+}
+
+/// Where a run's table of `split` lives: `<dir>/eval` (the test queries, written after
+/// training) or `<dir>/eval-val`.
+pub fn split_dir(dir: &Path, split: cli::EvalSplit) -> PathBuf {
+    dir.join(match split {
+        cli::EvalSplit::Test => "eval",
+        cli::EvalSplit::Val => "eval-val",
+    })
+}
+
+/// A finished run's table on `split`, evaluated as after training (raw pixels, the untrained
+/// network of `seed`, the run's checkpoint) and written into [`split_dir`]: the figures to choose
+/// by on a world's validation data. `launch` is the run's spec; `dir` the run's directory
+/// ([`TrainEval::dir`]).
+pub fn evaluate_split(
+    store: &Path,
+    launch: &quarry_launcher::Launch,
+    seed: u64,
+    dir: &Path,
+    pca_images: usize,
+    split: cli::EvalSplit,
+) -> Result<quarry_eval::AccuracyTable> {
+    let out = split_dir(dir, split);
+    let mut launch = launch.clone();
+    launch.spec.run.seed = seed;
+    let table = eval_cmd::evaluate(&cli::EvalArgs {
+        untrained: Some(launch.spec.trainer.arch.clone()),
+        checkpoint: vec![run_checkpoints(dir)],
+        names: vec![trained_row_name(&launch)],
+        ..run_eval_args(store, &launch, pca_images, split, out.clone())
+    })?;
+    eval_cmd::write_outputs(&table, &out)?;
+    Ok(table)
 }
 
 /// The synthetic world `seed` at `preset` in `dir` (reused when built earlier with the same
