@@ -435,6 +435,18 @@ mod tests {
         assert!(e.contains("`five` is neither"), "{e}");
     }
 
+    /// `a.toml` in `dir`: a recipe of the null trainer.
+    fn null_spec(dir: &std::path::Path) -> PathBuf {
+        let spec = dir.join("a.toml");
+        std::fs::write(&spec, "[run]\nstore = \"x\"\nsteps = 10\n[trainer]\nkind = \"null\"\n").unwrap();
+        spec
+    }
+
+    /// The first `n` runs of the plan, finished with `recipe`.
+    fn all_finished(recipe: &Recipe, n: usize) -> Vec<(usize, Finished)> {
+        (0..n).map(|i| (i, Finished { recipe: recipe.identity.clone(), wall_s: 60.0, steps: 10, tuples: 10 })).collect()
+    }
+
     /// An eval.json in `dir`'s `eval` with one condition and the three rows the bar needs.
     fn write_table(dir: &std::path::Path, thresholds: [f64; 2], condition: &str, acc: [f64; 3]) {
         write_split_table(&dir.join("eval"), thresholds, condition, acc)
@@ -457,8 +469,7 @@ mod tests {
     #[test]
     fn synthetic_worlds_and_nordland_are_reported_apart_each_at_its_own_bar() {
         let tmp = tempfile::tempdir().unwrap();
-        let spec = tmp.path().join("a.toml");
-        std::fs::write(&spec, "[run]\nstore = \"x\"\nsteps = 10\n[trainer]\nkind = \"null\"\n").unwrap();
+        let spec = null_spec(tmp.path());
         let dir = tmp.path().join("abl");
         let report_of = |extra: &[&str]| {
             let x = args(
@@ -474,9 +485,7 @@ mod tests {
             // 10 m on the synthetic world; Nordland's same frame is 50 m, its lenient 150 m.
             write_table(&p[0].dir, [10.0, 15.0], "sun", [0.3, 0.3, 0.5]);
             write_table(&p[1].dir, [50.0, 150.0], "winter", [0.2, 0.1, 0.28]);
-            let mut done: Vec<(usize, Finished)> = (0..2)
-                .map(|i| (i, Finished { recipe: r[0].identity.clone(), wall_s: 60.0, steps: 10, tuples: 10 }))
-                .collect();
+            let mut done = all_finished(&r[0], 2);
             report(&x, &r, &p, &mut done).map(|()| {
                 serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(dir.join("ablate.json")).unwrap())
                     .unwrap()
@@ -498,8 +507,7 @@ mod tests {
     #[test]
     fn the_validation_report_reads_each_runs_validation_table_and_names_a_run_without_checkpoints() {
         let tmp = tempfile::tempdir().unwrap();
-        let spec = tmp.path().join("a.toml");
-        std::fs::write(&spec, "[run]\nstore = \"x\"\nsteps = 10\n[trainer]\nkind = \"null\"\n").unwrap();
+        let spec = null_spec(tmp.path());
         let dir = tmp.path().join("abl");
         let x = args(&[
             "--spec",
@@ -520,9 +528,7 @@ mod tests {
             write_table(&q.dir, [50.0, 150.0], "winter", [0.2, 0.1, 0.35]);
             write_split_table(&crate::split_dir(&q.dir, EvalSplit::Val), [50.0, 150.0], "winter", [0.2, 0.1, 0.25]);
         }
-        let mut done: Vec<(usize, Finished)> = (0..2)
-            .map(|i| (i, Finished { recipe: r[0].identity.clone(), wall_s: 60.0, steps: 10, tuples: 10 }))
-            .collect();
+        let mut done = all_finished(&r[0], 2);
         report(&x, &r, &p, &mut done).unwrap();
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.join("ablate-val.json")).unwrap()).unwrap();
