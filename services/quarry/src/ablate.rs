@@ -185,7 +185,9 @@ pub fn run(args: &AblateArgs) -> Result<()> {
                 p.dir.display()
             );
             let store = store(args, p.world)?;
-            let _ = std::fs::remove_file(p.dir.join("eval").join("eval.json"));
+            // Tables of an earlier, unfinished try are not this run's.
+            let _ = std::fs::remove_file(crate::split_dir(&p.dir, EvalSplit::Test).join("eval.json"));
+            let _ = std::fs::remove_dir_all(crate::split_dir(&p.dir, EvalSplit::Val));
             std::fs::create_dir_all(&p.dir).with_context(|| format!("creating {}", p.dir.display()))?;
             let t = Instant::now();
             let trained = crate::train_and_evaluate(&crate::TrainEval {
@@ -449,7 +451,7 @@ mod tests {
 
     /// An eval.json in `dir`'s `eval` with one condition and the three rows the bar needs.
     fn write_table(dir: &std::path::Path, thresholds: [f64; 2], condition: &str, acc: [f64; 3]) {
-        write_split_table(&dir.join("eval"), thresholds, condition, acc)
+        write_split_table(&crate::split_dir(dir, EvalSplit::Test), thresholds, condition, acc)
     }
 
     /// The same in the table directory `out` (`eval`, `eval-val`).

@@ -171,7 +171,8 @@ pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
         launch.spec.run.seed = s;
     }
     let arch = launch.spec.trainer.arch.clone();
-    let eval_args = || run_eval_args(store, &launch, p.pca_images, cli::EvalSplit::Test, dir.join("eval"));
+    let out = split_dir(dir, cli::EvalSplit::Test);
+    let eval_args = || run_eval_args(store, &launch, p.pca_images, cli::EvalSplit::Test, out.clone());
     println!("\n== before training: raw pixels and the untrained {arch} network (PCA-whitened to 256-d)");
     let before = eval_cmd::evaluate(&cli::EvalArgs { untrained: Some(arch.clone()), ..eval_args() })?;
     println!("{before}");
@@ -215,7 +216,7 @@ pub fn train_and_evaluate(p: &TrainEval) -> Result<Trained> {
     table.rows.extend(upper);
     println!("\n== after {} training steps ({} tuples)", summary.steps, summary.tuples);
     println!("{table}");
-    let (json, png) = eval_cmd::write_outputs(&table, &dir.join("eval"))?;
+    let (json, png) = eval_cmd::write_outputs(&table, &out)?;
     Ok(Trained { table, summary, json, png })
 }
 
