@@ -1426,6 +1426,18 @@ fn an_ablation_repeats_each_recipe_with_its_own_seeds_reports_the_spread_and_res
     let o = ablate(&["--report-only"]);
     let t2 = text(&o);
     assert!(o.status.success() && t2.contains("4 finished, 0 to run") && !t2.contains("=== ablate run"), "{t2}");
+    // The validation report evaluates each finished run's checkpoint once, then reuses the table.
+    let o = ablate(&["--report-only", "--split", "val"]);
+    let tv = text(&o);
+    let evaluated = |t: &str| t.matches("on its world's validation split into").count();
+    assert!(o.status.success() && evaluated(&tv) == 4 && tv.contains("b: trained small (volume"), "{tv}");
+    let val: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("ablate-val.json")).unwrap()).unwrap();
+    assert_eq!((val["split"].as_str(), val["runs"].as_array().map(Vec::len)), (Some("val"), Some(4)));
+    assert!(dir.join("world-3/b/seed-2/eval-val/eval.json").is_file());
+    let o = ablate(&["--report-only", "--split", "val"]);
+    let tv2 = text(&o);
+    assert!(o.status.success() && evaluated(&tv2) == 0, "{tv2}");
     std::fs::write(&b, std::fs::read_to_string(&b).unwrap().replace("steps = 6", "steps = 7")).unwrap();
     let o = ablate(&[]);
     let t3 = text(&o);
