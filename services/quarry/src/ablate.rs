@@ -5,7 +5,8 @@
 //! Every run keeps its directory (`<dir>/world-<w>/<recipe>/seed-<s>`: the launch's logs, the
 //! eval tables) and a `run.json` written last: a second call with the same recipes reuses the
 //! finished runs, so an interrupted ablation goes on where it stopped and `--report-only`
-//! prints the table of what is done.
+//! prints the table of what is done. `--split val` reports the same runs on each world's
+//! validation split instead, each checkpoint evaluated there once (`<run>/eval-val`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -249,9 +250,9 @@ fn table_of(args: &AblateArgs, recipe: &Recipe, p: &Planned) -> Result<quarry_ev
     crate::evaluate_split(&store(args, p.world)?, &recipe.launch, p.seed, &p.dir, args.pca_images, args.split)
 }
 
-/// Prints (and writes to `<dir>/ablate.json`, `ablate-val.json` for `--split val`) the table, the comparisons and the bars of the
-/// finished runs: one report for the synthetic worlds and one for Nordland, each at its own
-/// threshold and margin (their tables have different columns).
+/// Prints (and writes to `<dir>/ablate.json`, `ablate-val.json` for `--split val`) the table,
+/// the comparisons and the bars of the finished runs: one report for the synthetic worlds and
+/// one for Nordland, each at its own threshold and margin (their tables have different columns).
 fn report(args: &AblateArgs, recipes: &[Recipe], plan: &[Planned], done: &mut [(usize, Finished)]) -> Result<()> {
     done.sort_by_key(|(i, _)| *i);
     if done.is_empty() {
