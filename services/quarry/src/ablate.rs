@@ -5,8 +5,9 @@
 //! Every run keeps its directory (`<dir>/world-<w>/<recipe>/seed-<s>`: the launch's logs, the
 //! eval tables) and a `run.json` written last: a second call with the same recipes reuses the
 //! finished runs, so an interrupted ablation goes on where it stopped and `--report-only`
-//! prints the table of what is done. `--split val` reports the same runs on each world's
-//! validation split instead, each checkpoint evaluated there once (`<run>/eval-val`).
+//! prints the table of what is done; `--seeds` trains chosen seeds alone, as the same recipe, so
+//! that runs trained on two machines make one ablation. `--split val` reports the same runs on
+//! each world's validation split instead, each checkpoint evaluated there once (`<run>/eval-val`).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -102,15 +103,26 @@ fn recipes(args: &AblateArgs) -> Result<Vec<Recipe>> {
     Ok(out)
 }
 
+/// A recipe's training seeds: `--seeds`, or `--repeats` of them from the spec's own.
+fn seeds(args: &AblateArgs, recipe: &Recipe) -> Vec<u64> {
+    match args.seeds.is_empty() {
+        true => (0..args.repeats as u64).map(|i| recipe.launch.spec.run.seed + i).collect(),
+        false => args.seeds.clone(),
+    }
+}
+
 /// The runs, recipe-major then world then seed.
 fn plan(args: &AblateArgs, recipes: &[Recipe]) -> Result<Vec<Planned>> {
     anyhow::ensure!(args.repeats >= 1, "--repeats must be at least 1");
     anyhow::ensure!(!args.worlds.is_empty(), "--worlds names no world");
+    if let Some(s) = args.seeds.iter().enumerate().find_map(|(i, s)| args.seeds[..i].contains(s).then_some(s)) {
+        bail!("--seeds names seed {s} twice");
+    }
     let worlds: Vec<World> = args.worlds.iter().map(|w| World::parse(w)).collect::<Result<_>>()?;
     let mut out = Vec::new();
     for (k, r) in recipes.iter().enumerate() {
         for &world in &worlds {
-            for seed in (0..args.repeats as u64).map(|i| r.launch.spec.run.seed + i) {
+            for seed in seeds(args, r) {
                 let dir = args.dir.join(format!("world-{world}")).join(&r.name).join(format!("seed-{seed}"));
                 out.push(Planned { recipe: k, world, seed, dir });
             }
@@ -158,7 +170,7 @@ pub fn run(args: &AblateArgs) -> Result<()> {
          (each: training for {}, plus ~3 min of evaluation)",
         args.specs.len(),
         args.worlds.len(),
-        args.repeats,
+        recipes.first().map_or(0, |r| seeds(args, r).len()),
         plan.len(),
         done.len(),
         todo.len(),
@@ -416,6 +428,19 @@ mod tests {
         std::fs::write(p[0].dir.join("run.json"), "{").unwrap();
         let e = format!("{:#}", finished(&p[0], &r[0]).unwrap_err());
         assert!(e.contains("run.json: not a run record"), "{e}");
+
+        // `--seeds` plans only the seeds it names, as the same recipe: a later `--repeats` reuses them.
+        let x3 = args(&["--spec", a.to_str().unwrap(), "--worlds", "5", "--seeds", "3", "--dir", d]);
+        let r3 = recipes(&x3).unwrap();
+        let p3 = plan(&x3, &r3).unwrap();
+        assert_eq!(p3.iter().map(|p| (p.seed, p.dir.clone())).collect::<Vec<_>>(), [(3, dir.join("world-5/a/seed-3"))]);
+        assert_eq!(r3[0].identity, r[0].identity);
+        let Err(e) = plan(&args(&["--spec", a.to_str().unwrap(), "--seeds", "3,4,3", "--dir", d]), &r3) else {
+            panic!("a seed named twice is refused")
+        };
+        assert!(e.to_string().contains("seed 3 twice"), "{e}");
+        let both = ["quarry", "ablate", "--spec", "a.toml", "--seeds", "3", "--repeats", "2"];
+        assert!(crate::cli::Cli::try_parse_from(both).is_err(), "--seeds and --repeats conflict");
 
         let twin = tmp.path().join("sub");
         std::fs::create_dir(&twin).unwrap();

@@ -261,6 +261,11 @@ pub struct AblateArgs {
     /// recipe meets the same seeds.
     #[arg(long, default_value_t = 3)]
     pub repeats: usize,
+    /// The training seeds, comma-separated, instead of `--repeats`' (the spec's seed and the
+    /// next ones): to add one seed's runs alone, e.g. `--seeds 3` beside runs of seeds 1 and 2
+    /// that another machine trained; a later `--repeats 3` reuses them.
+    #[arg(long, value_delimiter = ',', conflicts_with = "repeats")]
+    pub seeds: Vec<u64>,
     /// Training budget of each run in minutes (default: each spec's `max_minutes`).
     #[arg(long)]
     pub minutes: Option<f64>,
