@@ -512,6 +512,38 @@ fn ctrl_c_stops_every_process_and_leaves_no_shared_memory() {
 }
 
 #[test]
+fn a_run_stopped_and_continued_as_by_ctrl_z_and_fg_trains_on_to_its_end() {
+    let _g = shared();
+    let fx = Fixture::new();
+    let run = unique("tstp");
+    let spec = fx.spec("tstp", 200, 20, "");
+    let mut child = fx.launch(&spec, &run).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let logs = fx.logs(&run);
+    wait_for_step(&logs, &mut child, 5);
+    // Ctrl-Z and `fg` (or `kill -STOP` and `kill -CONT`): every process of the run stopped and
+    // continued. The waits the stop cuts short (EINTR) are no request to stop.
+    let mut pids = vec![child.id() as i32];
+    for role in ["miner", "decoder", "feature-cache", "null-trainer"] {
+        for w in 0..2 {
+            pids.extend(pids_of(&run, role, w));
+        }
+    }
+    assert!(pids.len() >= 6, "launcher, 2 miners, 2 decoders, cache, trainer: {pids:?}");
+    for sig in [libc::SIGSTOP, libc::SIGCONT] {
+        for &p in &pids {
+            // SAFETY: kill(2) of processes of the run this test started.
+            unsafe { libc::kill(p, sig) };
+        }
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let o = child.wait_with_output().unwrap();
+    let t = text(&o);
+    assert!(o.status.success() && !t.contains("interrupted"), "{t}");
+    assert!(t.contains("restarts: data plane 0, feature cache 0"), "{t}");
+    assert_eq!(digests(&logs).len(), 200, "every step trained: {t}");
+}
+
+#[test]
 fn a_launcher_killed_outright_takes_its_run_with_it_and_the_next_start_is_clean() {
     let _g = exclusive();
     let fx = Fixture::new();

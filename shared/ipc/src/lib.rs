@@ -594,17 +594,37 @@ fn wait_loop<R>(
             return Ok(None);
         }
         keepalive();
-        match listener.timed_wait(|_| {}, left.min(Duration::from_millis(50))) {
+        match wait_slice(listener, left) {
             Ok(_) => {}
-            // SIGINT/SIGTERM interrupted the wait: raise the stop flag and let the caller wind down.
+            // A signal cut the wait short. Where quarry's handlers are installed only SIGINT and
+            // SIGTERM raise the stop flag: any other signal (SIGCONT after Ctrl-Z and `fg`, a
+            // debugger attaching) is no request to stop, and the wait goes on. A host without
+            // them (the Python client) learns of its own signal from the flag raised here.
             Err(ListenerWaitError::InterruptSignal) => {
-                STOP.store(true, std::sync::atomic::Ordering::SeqCst);
-                return Ok(None);
+                if !HANDLERS.load(std::sync::atomic::Ordering::SeqCst) {
+                    STOP.store(true, std::sync::atomic::Ordering::SeqCst);
+                }
+                if STOP.load(std::sync::atomic::Ordering::SeqCst) {
+                    return Ok(None);
+                }
             }
             Err(e) => return Err(err("wait", name)(&e)),
         }
     }
 }
+
+/// Sleeps on `listener`'s event for `left`, at least [`MIN_WAIT`] and at most 50 ms.
+///
+/// iceoryx2 hands the time to the socket's `SO_RCVTIMEO` in whole microseconds, and a timeout of
+/// zero there means none: a wait of under a microsecond (a deadline a few hundred nanoseconds
+/// away) would block until the next event, and a feature cache whose next update waits on its
+/// own next request froze that way mid-run until the launcher killed it.
+fn wait_slice(listener: &Listener<Ipc>, left: Duration) -> Result<(), ListenerWaitError> {
+    listener.timed_wait(|_| {}, left.clamp(MIN_WAIT, Duration::from_millis(50))).map(|_| ())
+}
+
+/// The shortest wait handed to iceoryx2 (see [`wait_slice`]).
+const MIN_WAIT: Duration = Duration::from_millis(1);
 
 /// Blocks until no consumer is connected any more or `stop` is raised. A producer calls this
 /// after its last message: samples live in the producer's shared memory, so a producer that
@@ -920,6 +940,9 @@ mod tests;
 
 static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
+/// Whether [`stop_flag`] installed the SIGINT/SIGTERM handlers: then only they raise [`STOP`].
+static HANDLERS: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
 extern "C" fn on_signal(_: libc::c_int) {
     STOP.store(true, std::sync::atomic::Ordering::SeqCst);
 }
@@ -932,5 +955,6 @@ pub fn stop_flag() -> &'static std::sync::atomic::AtomicBool {
         libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
         libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
     }
+    HANDLERS.store(true, std::sync::atomic::Ordering::SeqCst);
     &STOP
 }

@@ -140,6 +140,27 @@ fn a_missing_peer_is_a_clear_error() {
 }
 
 /// Heartbeats of `pid` on run `run`'s control service received during `f`.
+#[test]
+fn a_wait_of_under_a_microsecond_ends_instead_of_blocking_until_the_next_message() {
+    let name = service_name(&unique("sub-us"), quarry_proto::SERVICE_PLANS);
+    // The receiver's port stays on its thread; a wait that never ends is told by the watchdog.
+    let (done, took) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let node = node("waiter").unwrap();
+        let rx: Receiver<TuplePlan> = Receiver::open(&node, &name, Qos::default()).unwrap();
+        for left in [Duration::from_nanos(1), Duration::from_nanos(999), Duration::ZERO] {
+            let t = std::time::Instant::now();
+            wait_slice(&rx.listener, left).unwrap();
+            let _ = done.send((left, t.elapsed()));
+        }
+    });
+    for _ in 0..3 {
+        let (left, t) =
+            took.recv_timeout(Duration::from_secs(5)).expect("a sub-microsecond wait blocked (no timeout at all)");
+        assert!(t >= MIN_WAIT && t < Duration::from_secs(1), "{left:?} waited {t:?}");
+    }
+}
+
 fn beats_during(run: &str, f: impl FnOnce()) -> usize {
     let node = node("launcher").unwrap();
     let rx: Receiver<Control> = Receiver::open(&node, &control_service(run), control_qos()).unwrap();
