@@ -139,7 +139,6 @@ fn a_missing_peer_is_a_clear_error() {
     assert!(e.contains(&name) && e.contains("is the peer process running"), "{e}");
 }
 
-/// Heartbeats of `pid` on run `run`'s control service received during `f`.
 #[test]
 fn a_wait_of_under_a_microsecond_ends_instead_of_blocking_until_the_next_message() {
     let name = service_name(&unique("sub-us"), quarry_proto::SERVICE_PLANS);
@@ -161,6 +160,7 @@ fn a_wait_of_under_a_microsecond_ends_instead_of_blocking_until_the_next_message
     }
 }
 
+/// Heartbeats of `pid` on run `run`'s control service received during `f`.
 fn beats_during(run: &str, f: impl FnOnce()) -> usize {
     let node = node("launcher").unwrap();
     let rx: Receiver<Control> = Receiver::open(&node, &control_service(run), control_qos()).unwrap();
