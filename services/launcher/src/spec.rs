@@ -941,10 +941,11 @@ mod tests {
             (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
             (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
         };
-        let pairs: [(&str, &str, Undo); 9] = [
+        let pairs: [(&str, &str, Undo); 10] = [
             ("demo.toml", "ablate-triplet.toml", triplet),
             ("nordland.toml", "nordland-triplet.toml", triplet),
             ("ablate-long.toml", "ablate-long-triplet.toml", triplet),
+            ("ablate-long-half.toml", "ablate-long-half-triplet.toml", triplet),
             ("demo.toml", "ablate-ms.toml", |s, b| {
                 (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
             }),
