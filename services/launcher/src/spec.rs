@@ -941,8 +941,13 @@ mod tests {
             (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
             (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
         };
-        let pairs: [(&str, &str, Undo); 10] = [
+        let pairs: [(&str, &str, Undo); 12] = [
             ("demo.toml", "ablate-triplet.toml", triplet),
+            // The other two cells of the paper's 2 x 2: the loss alone, the hard examples alone.
+            ("demo.toml", "ablate-triplet-hppn.toml", |s, b| {
+                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
+            }),
+            ("demo.toml", "ablate-volume.toml", |s, b| (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn)),
             ("nordland.toml", "nordland-triplet.toml", triplet),
             ("ablate-long.toml", "ablate-long-triplet.toml", triplet),
             ("ablate-long-half.toml", "ablate-long-half-triplet.toml", triplet),
