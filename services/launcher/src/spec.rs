@@ -936,24 +936,27 @@ mod tests {
             .join("../../deploy");
         let load = |f: &str| Launch::from_file(&dir.join(f), None).unwrap().spec;
         type Undo = fn(&mut Spec, &Spec);
-        // The paper's baseline: triplet loss without hard positives or pairwise negatives.
-        let triplet: Undo = |s, b| {
-            (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
+        // The two halves of the paper's headline change, and the baseline that makes both.
+        fn loss(s: &mut Spec, b: &Spec) {
             (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
-        };
+        }
+        fn hard_examples(s: &mut Spec, b: &Spec) {
+            (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn);
+        }
+        // The paper's baseline: triplet loss without hard positives or pairwise negatives.
+        fn triplet(s: &mut Spec, b: &Spec) {
+            loss(s, b);
+            hard_examples(s, b);
+        }
         let pairs: [(&str, &str, Undo); 12] = [
             ("demo.toml", "ablate-triplet.toml", triplet),
             // The other two cells of the paper's 2 x 2: the loss alone, the hard examples alone.
-            ("demo.toml", "ablate-triplet-hppn.toml", |s, b| {
-                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
-            }),
-            ("demo.toml", "ablate-volume.toml", |s, b| (s.mining.hp, s.mining.pn) = (b.mining.hp, b.mining.pn)),
+            ("demo.toml", "ablate-triplet-hppn.toml", loss),
+            ("demo.toml", "ablate-volume.toml", hard_examples),
             ("nordland.toml", "nordland-triplet.toml", triplet),
             ("ablate-long.toml", "ablate-long-triplet.toml", triplet),
             ("ablate-long-half.toml", "ablate-long-half-triplet.toml", triplet),
-            ("demo.toml", "ablate-ms.toml", |s, b| {
-                (s.trainer.loss, s.trainer.volume_form) = (b.trainer.loss.clone(), b.trainer.volume_form.clone());
-            }),
+            ("demo.toml", "ablate-ms.toml", loss),
             ("demo.toml", "ablate-balanced.toml", |s, b| s.mining.anchors = b.mining.anchors.clone()),
             ("demo.toml", "ablate-eighth.toml", |s, b| s.decoders.size = b.decoders.size),
             ("ablate-long.toml", "ablate-long-eighth.toml", |s, b| s.decoders.size = b.decoders.size),
